@@ -1,0 +1,137 @@
+"""MPC-CBF solve time and verdicts: cavmerge's prebuilt MPC vs the reference formulation.
+
+A fixed closed-loop scenario of 500 control steps (episodes of one ego CAV with a
+leader that brakes hard and a vehicle merging from the other road; θ changes every
+step like an RL policy's action, a random walk in [-1, 1]^13). At each step the same
+problem is solved twice, in this process:
+
+* ours: `cavmerge.control.mpc.MPC.solve` (NLP built once, fatrop+JIT, warm start);
+* reference: a fresh ``casadi.Opti`` with hard CBFs and default IPOPT, rebuilt every
+  step, seeded with the same initial guess (`cavmerge.control.reference`).
+
+The plant (solve_ivp) is driven by our input. The closed loop runs first with our
+MPC alone (timed as a controller runs), recording every step's problem; the reference
+then solves each recorded step (so its garbage does not pollute our timings). Prints
+median / p95 of both (the full call, parameter set-up included), the ratio, the
+feasibility verdicts and where they differ, then ONE line of JSON.
+
+    python benchmarks/mpc_solve.py [--steps 500] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from cavmerge.control.dynamics import VehicleLimits, plant_step
+from cavmerge.control.geometry import MergeGeometry
+from cavmerge.control.mpc import MPC
+from cavmerge.control.prediction import MergeNeighbour, predict_along_lane, predict_distance_to_mp
+from cavmerge.control.reference import solve_reference
+from cavmerge.control.theta import Theta
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    rng = np.random.default_rng(args.seed)
+    geom = MergeGeometry()
+    lim = VehicleLimits()
+    mpc = MPC(geom, lim)
+    t0 = time.perf_counter()
+    mpc.problem.solver(mpc.settings.solver)
+    print(f"built + compiled the MPC once in {time.perf_counter() - t0:.1f} s")
+    N, dt = mpc.settings.horizon, mpc.settings.dt_s
+
+    ours_ms: list[float] = []
+    recorded: list = []
+    merges_active = 0
+    action = np.zeros(Theta.size())
+    episode = 0
+    while len(ours_ms) < args.steps:
+        road = ("merge", "main")[episode % 2]
+        other = "main" if road == "merge" else "merge"
+        key = ("ego", episode)
+        v0 = rng.uniform(8, 14)
+        x = np.array([*geom.point(road, 0.0), geom.heading(road, 0.0), v0])
+        s_lead, v_lead = rng.uniform(18, 30), rng.uniform(8, 14)
+        brake_t, brake_a = rng.uniform(0.5, 3.0), rng.uniform(-5.0, -3.0)
+        s_c = geom.road(other).arc_length_m - (geom.road(road).arc_length_m - rng.uniform(-2, 12))
+        v_c = rng.uniform(10, 14)
+        for k in range(90):
+            if len(ours_ms) >= args.steps:
+                break
+            t = k * dt
+            action = np.clip(action + rng.normal(0.0, 0.3, Theta.size()), -1, 1)
+            theta = Theta.from_action(action)
+            ip = predict_along_lane(geom, road, s_lead, v_lead, N, dt)
+            s_ego = geom.arc_length(road, x[0], x[1])
+            ic = None
+            if s_ego < geom.road(road).arc_length_m and s_c < geom.road(other).arc_length_m + 5:
+                d, v = predict_distance_to_mp(geom, other, s_c, v_c, N, dt)
+                ic = MergeNeighbour(d, v)
+                merges_active += 1
+            guess = mpc._initial_guess(key, road, x)
+            c0 = time.perf_counter()
+            res = mpc.solve(key, x, road, theta, ip, ic)
+            ours_ms.append((time.perf_counter() - c0) * 1e3)
+            recorded.append((x.copy(), road, theta, ip, ic, guess, res))
+            x = plant_step(x, res.u, dt, lim)
+            a_lead = brake_a if brake_t <= t < brake_t + 2.0 else 0.0
+            v_next = max(v_lead + a_lead * dt, 0.0)
+            s_lead += 0.5 * (v_lead + v_next) * dt
+            v_lead = v_next
+            s_c += v_c * dt
+            if geom.arc_length(road, x[0], x[1]) >= geom.total_length(road):
+                break
+        mpc.reset(key)
+        episode += 1
+
+    print(f"closed loop done; solving the {len(recorded)} steps the reference way ...")
+    ref_ms, ours_inf, ref_inf = [], [], []
+    mismatches: list[tuple[int, str, str]] = []
+    for step, (x, road, theta, ip, ic, guess, res) in enumerate(recorded):
+        ref_res = solve_reference(mpc, x, road, theta, ip, ic, guess=guess)
+        ref_ms.append(ref_res.solve_ms)
+        ours_inf.append(res.infeasible)
+        ref_inf.append(not ref_res.success)
+        if res.infeasible != (not ref_res.success):
+            mismatches.append((step, res.reason or res.status, ref_res.status))
+
+    ours = np.array(ours_ms)
+    ref = np.array(ref_ms)
+    n = len(ours)
+    out = {
+        "steps": n,
+        "median_ms": round(float(np.median(ours)), 3),
+        "p95_ms": round(float(np.percentile(ours, 95)), 3),
+        "rebuild_median_ms": round(float(np.median(ref)), 2),
+        "rebuild_p95_ms": round(float(np.percentile(ref, 95)), 2),
+        "speedup": round(float(np.median(ref) / np.median(ours)), 1),
+        "infeasible_ours": int(np.sum(ours_inf)),
+        "infeasible_reference": int(np.sum(ref_inf)),
+        "verdict_mismatch": len(mismatches),
+        "merge_active_steps": merges_active,
+        "episodes": episode,
+    }
+    print(f"steps: {n} in {episode} episodes, merge constraint active in {merges_active}")
+    print(f"ours      : median {out['median_ms']:.3f} ms  p95 {out['p95_ms']:.3f} ms")
+    print(f"reference : median {out['rebuild_median_ms']:.2f} ms  p95 {out['rebuild_p95_ms']:.2f} ms")
+    print(f"speed-up (median): {out['speedup']}x")
+    print(
+        f"infeasible steps: ours {out['infeasible_ours']}, reference {out['infeasible_reference']}; "
+        f"verdicts differ in {len(mismatches)} steps ({100 * len(mismatches) / n:.1f}%)"
+    )
+    for step, ours_s, ref_s in mismatches[:10]:
+        print(f"  step {step}: ours {ours_s!r} reference {ref_s!r}")
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,653 @@
+"""The MPC-CBF (SPEC §5, paper eq. MPC-CBF), built once per process and solved fast.
+
+Formulation (horizon N, step dt; stage h = 0..N-1):
+
+* variables, stage-wise ``[x_0, w_0, x_1, w_1, ..., x_N]`` with
+  ``w_h = (a, phi, e_v, e_psi, s_rear, s_merge, s_left, s_right, s_vmin, s_vmax)``;
+* dynamics ``x_{h+1} = RK4(x_h, u_h)`` (the model of `dynamics`), ``x_0`` = measured;
+* safety, every stage: ``zeta_j(x_h, u_h) + s_j,h >= 0`` for the rear-end CBF, the
+  merge CBF, the left/right boundary HOCBFs (relative degree 2) and the two speed
+  CBFs, against the neighbours' predicted states at stage h;
+* CLFs (soft): ``Vdot + c V <= e`` for speed and heading;
+* cost ``sum_h w_a a^2 + w_phi phi^2 + w_ev e_v^2 + w_epsi e_psi^2 + w_lat offset^2
+  + rho * sum_j s_j,h`` (+ ``1e-2 rho s^2`` for conditioning).
+
+The slacks ``s >= 0`` make an *exact* L1 penalty: with ``rho`` above the constraints'
+multipliers the solution equals the hard-constrained one whenever that exists, and
+otherwise is the least-violation solution. A (vehicle, step) is **infeasible** when
+the hard problem has no solution: some slack exceeds ``slack_tol`` (the constraints
+responsible are named in `MPCResult.violated`), or the solver did not converge to a
+point that passes our own check (finite, dynamics residual and bound violations
+<= ``verify_tol``). The benchmark ``benchmarks/mpc_solve.py`` counts how often this
+verdict differs from a hard-constrained reference IPOPT solve.
+
+Everything that changes between solves -- θ, ``x_0``, the ego's road, the neighbours'
+predictions and the boundary primitives of each stage (`geometry.Segment`) -- is a
+CasADi parameter. A neighbour that is absent, or the merge constraint once the ego
+has passed MP, is switched off exactly: a 0/1 parameter multiplies that CBF's
+expression, so its row becomes ``0 + s >= 0`` -- met by the slack's own bound at
+``s = 0`` and without any influence on the other variables (no far-away dummy vehicle,
+and no free row, which fatrop handles badly).
+
+Solvers: ``fatrop`` (structure-exploiting interior point, default) or ``ipopt``; if
+the primary solver fails, the other one retries from a cold start before the step is
+declared a solver failure. Measured on 300 closed-loop steps (benchmark scenario),
+fatrop with ``tol_acceptable = 1e-3`` converged in 296 and agreed with IPOPT's
+verdict in all of them; it may end in a different local minimum than IPOPT (both
+pass the check above). JIT compilation (``-O3``, ~7 s once per process) is used when
+a C compiler is present.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Hashable, Iterator
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from cavmerge.control import barriers as bf
+from cavmerge.control.dynamics import NU, NX, VehicleLimits, drift_and_input_matrix, rk4_step
+from cavmerge.control.geometry import MergeGeometry, RoadName, Segment
+from cavmerge.control.prediction import MergeNeighbour
+from cavmerge.control.theta import Theta
+from cavmerge.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+SAFETY = ("rear", "merge", "left", "right", "v_min", "v_max")
+NS = len(SAFETY)
+NE = 2  # CLF relaxations (e_v, e_psi)
+NW = NU + NE + NS  # per-stage "input" block
+NPS = 18  # per-stage parameters
+FALLBACKS = ("least_violation", "shifted_previous", "brake")
+SolverName = Literal["fatrop", "ipopt"]
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Settings of the MPC-CBF (structural ones fix the NLP; the rest are per solve)."""
+
+    horizon: int = 5  # N
+    dt_s: float = 0.2  # [s] Δ
+    solver: SolverName = "fatrop"
+    slack_weight: float = 1e6  # ρ, exact-penalty weight per unit of CBF violation
+    slack_tol: float = 1e-3  # a slack above this marks the step infeasible
+    verify_tol: float = 1e-4  # own check of the solution: max residual / bound violation
+    max_iter: int = 200  # IPOPT iteration cap
+    fatrop_max_iter: int = 60  # fatrop iteration cap (IPOPT retries beyond it)
+    fatrop_tol_acceptable: float = 1e-3  # fatrop's acceptable tolerance
+    tol: float = 1e-6  # solver tolerance (fatrop fails to converge to 1e-8 here)
+    jit: bool = True  # JIT-compile the NLP (only if a C compiler is found)
+    heading_lookahead_m: float = 8.0  # [m] look-ahead of the heading CLF reference
+    w_lateral: float = 0.5  # cost weight on the lateral offset^2 [1/m^2] (not learnt)
+    fallback: str = "least_violation"  # on infeasibility; see FALLBACKS
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.horizon, int) and self.horizon >= 1):
+            raise ConfigError(f"mpc.horizon must be an integer >= 1, got {self.horizon}")
+        if not self.dt_s > 0:
+            raise ConfigError(f"mpc.dt_s must be > 0 s, got {self.dt_s}")
+        if self.solver not in ("fatrop", "ipopt"):
+            raise ConfigError(f"mpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
+        if self.fallback not in FALLBACKS:
+            raise ConfigError(f"mpc.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
+        for name in ("slack_weight", "slack_tol", "verify_tol", "tol", "heading_lookahead_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"mpc.{name} must be > 0, got {getattr(self, name)}")
+        if not self.w_lateral >= 0:
+            raise ConfigError(f"mpc.w_lateral must be >= 0, got {self.w_lateral}")
+        if not self.max_iter >= 1:
+            raise ConfigError(f"mpc.max_iter must be >= 1, got {self.max_iter}")
+
+
+@dataclass(frozen=True)
+class MPCResult:
+    """Outcome of one solve; ``u`` is what to apply (solution or fallback)."""
+
+    u: np.ndarray  # (2,) [m/s^2, rad], always inside the control box
+    status: str  # solver's return status (or the failure)
+    success: bool  # solver converged AND the solution passed our own check
+    infeasible: bool  # the hard-constrained problem has no solution (or solver failure)
+    violated: tuple[str, ...]  # safety constraints whose slack exceeded slack_tol
+    reason: str  # "", "slack:<names>" or "solver:<status>"
+    iterations: int
+    solve_ms: float  # wall time of the solve call(s) [ms]
+    slacks: dict[str, float]  # max slack over the horizon, per safety constraint
+    cbf: dict[str, float]  # first-step barrier values b and constraint values zeta
+    fallback: str | None  # fallback applied, or None
+    solver: str  # solver that produced the accepted solution
+    plan_x: np.ndarray = field(repr=False)  # (N+1, 4) predicted states
+    plan_u: np.ndarray = field(repr=False)  # (N, 2) planned inputs
+
+
+@contextlib.contextmanager
+def _scratch_dir() -> Iterator[None]:
+    """Run inside a fresh temporary directory (CasADi removes its JIT files at exit)."""
+    old = os.getcwd()
+    os.chdir(tempfile.mkdtemp(prefix="cavmerge_jit_"))
+    try:
+        yield
+    finally:
+        os.chdir(old)
+
+
+def _has_compiler() -> bool:
+    return shutil.which("gcc") is not None or shutil.which("cc") is not None
+
+
+CBF_NAMES = (
+    "b_rear",
+    "b_merge",
+    "b_left",
+    "b_right",
+    "zeta_rear",
+    "zeta_merge",
+    "zeta_left",
+    "zeta_right",
+    "zeta_v_min",
+    "zeta_v_max",
+)
+
+
+def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: MPCSettings) -> ca.Function:
+    """One stage of the MPC-CBF as a CasADi Function (built once, used symbolically).
+
+    Inputs ``(x[4], u[2], e[2], p_stage[18], theta[13], road[2])``; outputs
+    ``safety[6]`` (CBF/HOCBF conditions, ``>= 0`` required; 0 when switched off),
+    ``barrier[4]`` (the barriers b_rear, b_merge, b_left, b_right themselves, ``>= 0``
+    required on the predicted states of stages 1..N-1), ``clf[2]`` (``<= 0`` required),
+    ``cost`` (stage cost without slack penalty) and ``cbf[10]`` (barrier and constraint
+    values, named by `CBF_NAMES`; NaN for a neighbour's barrier that is switched off).
+    """
+    alpha = bf.class_k(barrier.class_k)
+    xh = ca.SX.sym("x", NX)
+    uh = ca.SX.sym("u", NU)
+    eh = ca.SX.sym("e", NE)
+    p = ca.SX.sym("p_stage", NPS)
+    th = ca.SX.sym("theta", Theta.size())
+    road = ca.SX.sym("road", 2)
+    T = dict(zip(Theta.names(), ca.vertsplit(th), strict=True))
+    road_r, road_l = road[0], road[1]
+    xp_, rear_on, d_c, v_c, merge_on = p[0:4], p[4], p[5], p[6], p[7]
+    left, right, seg_line, seg_r = p[8:12], p[12:16], p[16], p[17]
+
+    f_sym, g_sym = drift_and_input_matrix(xh, limits.wheelbase_m)
+    ego = (xh, f_sym + ca.mtimes(g_sym, uh))
+    xp_dot = ca.vertcat(xp_[3] * ca.cos(xp_[2]), xp_[3] * ca.sin(xp_[2]), 0, 0)
+
+    def gain(name: str):
+        return lambda b: alpha(T[name], b)
+
+    b_rear = bf.rear_end(xh, xp_, barrier)
+    z_rear = bf.hocbf(b_rear, [gain("alpha_rear")], [ego, (xp_, xp_dot)])[-1]
+    b_merge = bf.merge(xh, d_c, road_r, road_l, barrier)
+    z_merge = bf.hocbf(b_merge, [gain("alpha_merge")], [ego, (d_c, -v_c)])[-1]
+    b_left = bf.boundary(xh, left)
+    z_left = bf.hocbf(b_left, [gain("alpha1_left"), gain("alpha2_left")], [ego])[-1]
+    b_right = bf.boundary(xh, right)
+    z_right = bf.hocbf(b_right, [gain("alpha1_right"), gain("alpha2_right")], [ego])[-1]
+    z_vmin = bf.hocbf(bf.speed_min(xh, limits.v_min_mps), [gain("alpha_speed")], [ego])[-1]
+    z_vmax = bf.hocbf(bf.speed_max(xh, limits.v_max_mps), [gain("alpha_speed")], [ego])[-1]
+    safety = ca.vertcat(rear_on * z_rear, merge_on * z_merge, z_left, z_right, z_vmin, z_vmax)
+
+    V_v = (xh[3] - limits.v_des_mps) ** 2
+    psi_ref = bf.heading_reference(xh, seg_r, seg_line, settings.heading_lookahead_m)
+    V_psi = (xh[2] - psi_ref) ** 2
+    clf = ca.vertcat(
+        bf.clf_constraint(V_v, T["c_v"], eh[0], [ego]),
+        bf.clf_constraint(V_psi, T["c_psi"], eh[1], [ego]),
+    )
+    offset = bf.lateral_offset(xh, seg_r, seg_line)
+    cost = (
+        T["w_accel"] * uh[0] ** 2
+        + T["w_steer"] * uh[1] ** 2
+        + T["w_ev"] * eh[0] ** 2
+        + T["w_epsi"] * eh[1] ** 2
+        + settings.w_lateral * offset**2
+    )
+    barrier = ca.vertcat(rear_on * b_rear, merge_on * b_merge, b_left, b_right)
+
+    def when(on: ca.SX, value: ca.SX) -> ca.SX:  # NaN for a switched-off barrier
+        return ca.if_else(on > 0.5, value, np.nan)
+
+    cbf = ca.vertcat(
+        when(rear_on, b_rear),
+        when(merge_on, b_merge),
+        b_left,
+        b_right,
+        when(rear_on, z_rear),
+        when(merge_on, z_merge),
+        z_left,
+        z_right,
+        z_vmin,
+        z_vmax,
+    )
+    return ca.Function(
+        "stage",
+        [xh, uh, eh, p, th, road],
+        [safety, barrier, clf, cost, cbf],
+        ["x", "u", "e", "p", "theta", "road"],
+        ["safety", "barrier", "clf", "cost", "cbf"],
+    )
+
+
+class _Problem:
+    """The symbolic NLP, its index maps and compiled solvers (one per process and key)."""
+
+    def __init__(
+        self,
+        limits: VehicleLimits,
+        barrier: bf.BarrierParams,
+        settings: MPCSettings,
+    ) -> None:
+        N, dt = settings.horizon, settings.dt_s
+        self.N = N
+        th = ca.SX.sym("theta", Theta.size())
+        x0 = ca.SX.sym("x0", NX)
+        road = ca.SX.sym("road", 2)
+        stage_p = [ca.SX.sym(f"p{h}", NPS) for h in range(N)]
+        P = ca.vertcat(th, x0, road, *stage_p)
+
+        X = [ca.SX.sym(f"x{h}", NX) for h in range(N + 1)]
+        W = [ca.SX.sym(f"w{h}", NW) for h in range(N)]
+        parts = []
+        for h in range(N):
+            parts += [X[h], W[h]]
+        V = ca.vertcat(*parts, X[N])
+        self.nv = V.numel()
+        stride = NX + NW
+        self.ix = [np.arange(h * stride, h * stride + NX) for h in range(N + 1)]
+        self.iw = [np.arange(h * stride + NX, (h + 1) * stride) for h in range(N)]
+
+        xs = ca.SX.sym("xs", NX)
+        us = ca.SX.sym("us", NU)
+        self.F = ca.Function("F", [xs, us], [rk4_step(xs, us, dt, limits.wheelbase_m)])
+        self.stage = stage_function(limits, barrier, settings)
+
+        J = 0
+        g: list[ca.SX] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
+        equality: list[bool] = []
+        self.gi_safety: list[np.ndarray] = []
+
+        def add(expr: ca.SX, lo: float, hi: float, eq: bool) -> np.ndarray:
+            start = len(lbg)
+            g.append(expr)
+            lbg.extend([lo] * expr.numel())
+            ubg.extend([hi] * expr.numel())
+            equality.extend([eq] * expr.numel())
+            return np.arange(start, len(lbg))
+
+        cbf_first = None
+        for h in range(N):
+            uh, eh, sl = W[h][:NU], W[h][NU : NU + NE], W[h][NU + NE :]
+            safety, barrier, clf, cost, cbf = self.stage(X[h], uh, eh, stage_p[h], th, road)
+            # dynamics gap first, then this stage's path constraints (fatrop's order)
+            add(X[h + 1] - self.F(X[h], uh), 0.0, 0.0, True)
+            if h == 0:
+                add(X[0] - x0, 0.0, 0.0, True)
+                cbf_first = cbf
+            self.gi_safety.append(add(safety + sl, 0.0, ca.inf, False))
+            if h >= 1:  # the barriers on the predicted state, sharing the CBFs' slacks
+                add(barrier + sl[:4], 0.0, ca.inf, False)
+            add(clf, -ca.inf, 0.0, False)
+            J += cost + settings.slack_weight * (ca.sum1(sl) + 1e-2 * ca.sumsqr(sl))
+
+        G = ca.vertcat(*g)
+        self.lbg = np.array(lbg, dtype=float)
+        self.ubg = np.array(ubg, dtype=float)
+        self.equality = equality
+        self.nlp = {"x": V, "p": P, "f": J, "g": G}
+        # constraint values and first-stage barrier values at a solution, in one call
+        self.post_fun = ca.Function("post", [V, P], [G, cbf_first])
+
+        lbx = np.full(self.nv, -np.inf)
+        ubx = np.full(self.nv, np.inf)
+        for iw in self.iw:
+            lbx[iw[:NU]] = limits.u_lower
+            ubx[iw[:NU]] = limits.u_upper
+            lbx[iw[NU + NE :]] = 0.0
+        self.lbx, self.ubx = lbx, ubx
+        self.settings = settings
+        self._solvers: dict[str, ca.Function] = {}
+
+    def solver(self, name: SolverName) -> ca.Function:
+        """``(x_init, p) -> (x, g(x), cbf(x))``: the solver with its bounds fixed, in one call.
+
+        Wrapping saves the per-call conversion of four bound vectors and a second call for
+        the check; ``.stats()`` of the wrapper is the inner solver's.
+        """
+        if name not in self._solvers:
+            inner = self._build(name)
+            x_init = ca.MX.sym("x_init", self.nv)
+            p = ca.MX.sym("p", self.nlp["p"].numel())
+            sol = inner(x0=x_init, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+            g, cbf = self.post_fun(sol["x"], p)
+            self._solvers[name] = ca.Function(f"solve_{name}", [x_init, p], [sol["x"], g, cbf])
+        return self._solvers[name]
+
+    def _build(self, name: SolverName) -> ca.Function:
+        s = self.settings
+        opts: dict = {"print_time": False, "error_on_fail": False}
+        # only the primary solver is JIT-compiled: the retry solver is rarely used and
+        # building it without JIT takes 0.1 s instead of ~7 s in the middle of a run
+        if s.jit and name == s.solver and _has_compiler():
+            opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O3"], "verbose": False})
+        if name == "ipopt":
+            opts["ipopt"] = {
+                "print_level": 0,
+                "sb": "yes",
+                "max_iter": s.max_iter,
+                "tol": s.tol,
+                "mu_strategy": "adaptive",
+            }
+        else:
+            opts.update(structure_detection="auto", equality=self.equality, debug=False)
+            # fatrop's return_flag 2 ("acceptable") is accepted, then checked by `_verify`
+            opts["fatrop"] = {
+                "print_level": 0,
+                "max_iter": s.fatrop_max_iter,
+                "tol": s.tol,
+                "tol_acceptable": s.fatrop_tol_acceptable,
+                "acceptable_iter": 1,
+            }
+        t0 = time.perf_counter()
+        try:
+            with _scratch_dir():  # JIT writes its C source and objects into the CWD
+                solver = ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
+        except RuntimeError as exc:
+            if not opts.get("jit"):
+                raise
+            log.warning("JIT compilation failed (%s); building %s without JIT", exc, name)
+            for k in ("jit", "compiler", "jit_options"):
+                opts.pop(k)
+            solver = ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
+        log.debug("built %s solver in %.2f s", name, time.perf_counter() - t0)
+        return solver
+
+
+@lru_cache(maxsize=8)
+def _problem(limits: VehicleLimits, barrier: bf.BarrierParams, settings: MPCSettings) -> _Problem:
+    return _Problem(limits, barrier, settings)
+
+
+@dataclass
+class _Warm:
+    v: np.ndarray  # primal vector of the last accepted solution
+
+
+class MPC:
+    """The per-process MPC-CBF. One instance serves any number of vehicles.
+
+    ``solve(key, ...)`` warm-starts vehicle ``key`` from the shifted previous accepted
+    solution of that key (a failed iterate is never reused) and seeds a new key with a
+    forward simulation of lane-keeping at constant speed.
+    """
+
+    def __init__(
+        self,
+        geometry: MergeGeometry | None = None,
+        limits: VehicleLimits | None = None,
+        barrier: bf.BarrierParams | None = None,
+        settings: MPCSettings | None = None,
+    ) -> None:
+        self.geometry = geometry or MergeGeometry()
+        self.limits = limits or VehicleLimits()
+        self.barrier = barrier or bf.BarrierParams()
+        self.settings = settings or MPCSettings()
+        self.problem = _problem(self.limits, self.barrier, self.settings)
+        self._warm: dict[Hashable, _Warm] = {}
+
+    # ------------------------------------------------------------ warm start
+    def reset(self, key: Hashable | None = None) -> None:
+        """Forget the warm start of one vehicle (or of all)."""
+        if key is None:
+            self._warm.clear()
+        else:
+            self._warm.pop(key, None)
+
+    def _lane_keep_steer(self, road: RoadName, x: np.ndarray) -> float:
+        """Curvature feed-forward plus a heading correction (0 for a non-finite state)."""
+        if not np.all(np.isfinite(x)):
+            return 0.0
+        seg = self.geometry.segment(road, self.geometry.arc_length(road, x[0], x[1]))
+        wb = self.limits.wheelbase_m
+        ff = 0.0 if seg.kind == "line" else -wb / seg.radius_m
+        psi_ref = float(
+            bf.heading_reference(x, seg.radius_m, seg.is_line, self.settings.heading_lookahead_m, np)
+        )
+        # turn the heading error away within one step: psi_dot = v phi / wb
+        steer = ff + (psi_ref - x[2]) * wb / (self.settings.dt_s * max(x[3], 1.0))
+        return float(np.clip(steer, -self.limits.steer_max_rad, self.limits.steer_max_rad))
+
+    def _initial_guess(self, key: Hashable, road: RoadName, x0: np.ndarray) -> np.ndarray:
+        pb = self.problem
+        v = np.zeros(pb.nv)
+        warm = self._warm.get(key)
+        if warm is not None:
+            prev = warm.v
+            for h in range(pb.N):
+                v[pb.ix[h]] = prev[pb.ix[h + 1]]
+                v[pb.iw[h]] = prev[pb.iw[min(h + 1, pb.N - 1)]]
+            v[pb.ix[pb.N]] = np.asarray(pb.F(prev[pb.ix[pb.N]], prev[pb.iw[pb.N - 1]][:NU])).ravel()
+            v[pb.ix[0]] = x0
+            return v
+        x = np.array(x0, dtype=float)
+        v[pb.ix[0]] = x
+        for h in range(pb.N):
+            u = np.array([0.0, self._lane_keep_steer(road, x)])
+            v[pb.iw[h]][:NU] = u
+            x = np.asarray(pb.F(x, u)).ravel()
+            v[pb.ix[h + 1]] = x
+        return v
+
+    # ---------------------------------------------------------------- params
+    def stage_segments(self, road: RoadName, v_guess: np.ndarray) -> list[Segment]:
+        pb = self.problem
+        out = []
+        for h in range(pb.N):
+            xh = v_guess[pb.ix[h]]
+            out.append(self.geometry.segment(road, self.geometry.arc_length(road, xh[0], xh[1])))
+        return out
+
+    def parameters(
+        self,
+        x0: np.ndarray,
+        road: RoadName,
+        theta: Theta,
+        ip: np.ndarray | None,
+        ic: MergeNeighbour | None,
+        v_guess: np.ndarray,
+    ) -> np.ndarray:
+        """The numeric parameter vector of one solve."""
+        pb = self.problem
+        geom = self.geometry
+        arc = geom.road(road)
+        stages = np.zeros((pb.N, NPS))
+        segs = self.stage_segments(road, v_guess)
+        for h in range(pb.N):
+            row = stages[h]
+            if ip is not None:
+                row[0:4] = ip[h]
+                row[4] = 1.0
+            else:
+                row[0:4] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
+            # merge CBF on until the first sample at or past MP (so the crossing itself
+            # lies inside a constrained interval): the previous stage is still before MP
+            x_prev = (
+                v_guess[pb.ix[h - 1]] if h > 0 else x0 - np.array([*_step_back(x0, self.settings.dt_s), 0, 0])
+            )
+            before_mp = geom.distance_to_mp(road, x_prev[0], x_prev[1]) > 0.0
+            if ic is not None and before_mp:
+                row[5], row[6], row[7] = ic.d_m[h], ic.v_mps[h], 1.0
+            seg = segs[h]
+            row[8:12] = seg.left
+            row[12:16] = seg.right
+            row[16] = seg.is_line
+            row[17] = seg.radius_m
+        p = np.concatenate(
+            [theta.to_array(), np.asarray(x0, float), [arc.radius_m, arc.arc_length_m], stages.ravel()]
+        )
+        return p
+
+    # ----------------------------------------------------------------- solve
+    def solve(
+        self,
+        key: Hashable,
+        x0: np.ndarray,
+        road: RoadName,
+        theta: Theta,
+        ip: np.ndarray | None = None,
+        ic: MergeNeighbour | None = None,
+    ) -> MPCResult:
+        """Solve the MPC-CBF of vehicle ``key`` at state ``x0`` on ``road`` with ``theta``.
+
+        ``ip``: predicted states (N, 4) of the vehicle ahead in the lane, or None.
+        ``ic``: `MergeNeighbour` of the vehicle merging ahead from the other road, or None.
+        Never raises on a numerical failure: that is an infeasible result with a fallback.
+        """
+        pb = self.problem
+        x0 = np.asarray(x0, dtype=float)
+        guess = self._initial_guess(key, road, x0)
+        p = self.parameters(x0, road, theta, ip, ic, guess)
+        primary = self.settings.solver
+        order: list[SolverName] = [primary, "ipopt" if primary == "fatrop" else "fatrop"]
+        t0 = time.perf_counter()
+        iterations = 0
+        status = ""
+        accepted: tuple[np.ndarray, np.ndarray, str, str] | None = None
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(guess))):
+            order, status = [], "invalid_input:non-finite state or parameters"
+        for i, name in enumerate(order):
+            x_init = guess if i == 0 else self._initial_guess(object(), road, x0)
+            solve = pb.solver(name)
+            v, g_val, cbf_val = (np.asarray(o).ravel() for o in solve(x_init, p))
+            st = solve.stats()
+            iterations += int(st.get("iter_count", 0))
+            status = _status(name, st)
+            if _converged(st):
+                if self._verify(v, g_val):
+                    accepted = (v, cbf_val, status, name)
+                    break
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        return self._result(key, road, x0, accepted, status, iterations, solve_ms)
+
+    def _verify(self, v: np.ndarray, g: np.ndarray) -> bool:
+        """Our own check: finite, and every constraint and bound met to ``verify_tol``."""
+        pb = self.problem
+        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(g))):
+            return False
+        tol = self.settings.verify_tol
+        viol_g = np.maximum(pb.lbg - g, 0.0) + np.maximum(g - pb.ubg, 0.0)
+        viol_x = np.maximum(pb.lbx - v, 0.0) + np.maximum(v - pb.ubx, 0.0)
+        return float(max(viol_g.max(), viol_x.max())) <= tol
+
+    def _result(
+        self,
+        key: Hashable,
+        road: RoadName,
+        x0: np.ndarray,
+        accepted: tuple[np.ndarray, np.ndarray, str, str] | None,
+        status: str,
+        iterations: int,
+        solve_ms: float,
+    ) -> MPCResult:
+        pb = self.problem
+        N = pb.N
+        if accepted is None:
+            # solver failure: never warm-start from it; apply a fallback that needs no solution
+            prev = self._warm.pop(key, None)
+            if self.settings.fallback in ("least_violation", "shifted_previous") and prev is not None:
+                u, fb = prev.v[pb.iw[min(1, N - 1)]][:NU].copy(), "shifted_previous"
+            else:
+                u, fb = self.brake_input(road, x0), "brake"
+            nan = float("nan")
+            return MPCResult(
+                u=self.limits.clip_input(u),
+                status=status,
+                success=False,
+                infeasible=True,
+                violated=(),
+                reason=f"solver:{status}",
+                iterations=iterations,
+                solve_ms=solve_ms,
+                slacks={n: nan for n in SAFETY},
+                cbf={n: nan for n in CBF_NAMES},
+                fallback=fb,
+                solver="",
+                plan_x=np.full((N + 1, NX), nan),
+                plan_u=np.full((N, NU), nan),
+            )
+        v, cbf_val, status, solver = accepted
+        prev = self._warm.get(key)
+        self._warm[key] = _Warm(v)
+        W = np.stack([v[pb.iw[h]] for h in range(N)])
+        slack = W[:, NU + NE :]
+        slacks = dict(zip(SAFETY, slack.max(axis=0).tolist(), strict=True))
+        violated = tuple(n for n, s in slacks.items() if s > self.settings.slack_tol)
+        u = W[0, :NU].copy()
+        fb = None
+        if violated and self.settings.fallback != "least_violation":
+            fb = self.settings.fallback
+            if fb == "shifted_previous" and prev is not None:
+                u = prev.v[pb.iw[min(1, N - 1)]][:NU].copy()
+            else:
+                fb, u = "brake", self.brake_input(road, x0)
+        elif violated:
+            fb = "least_violation"
+        cbf = dict(zip(CBF_NAMES, cbf_val.tolist(), strict=True))
+        return MPCResult(
+            u=self.limits.clip_input(u),
+            status=status,
+            success=True,
+            infeasible=bool(violated),
+            violated=violated,
+            reason=("slack:" + ",".join(violated)) if violated else "",
+            iterations=iterations,
+            solve_ms=solve_ms,
+            slacks=slacks,
+            cbf=cbf,
+            fallback=fb,
+            solver=solver,
+            plan_x=np.stack([v[pb.ix[h]] for h in range(N + 1)]),
+            plan_u=W[:, :NU],
+        )
+
+    def brake_input(self, road: RoadName, x0: np.ndarray) -> np.ndarray:
+        """The ``brake`` fallback: maximum braking with lane-keeping steer (inside the box)."""
+        a = self.limits.a_min_mps2 if x0[3] > 0 else 0.0
+        return np.array([a, self._lane_keep_steer(road, x0)])
+
+
+def _step_back(x: np.ndarray, dt: float) -> tuple[float, float]:
+    """Displacement (dx, dy) over the last ``dt`` at the current speed and heading."""
+    return (x[3] * np.cos(x[2]) * dt, x[3] * np.sin(x[2]) * dt)
+
+
+def _converged(stats: dict) -> bool:
+    """Solved, or solved to the acceptable level (IPOPT's status, fatrop's flag 2)."""
+    if stats.get("success"):
+        return True
+    if stats.get("return_status") == "Solved_To_Acceptable_Level":
+        return True
+    inner = stats.get("fatrop")
+    return isinstance(inner, dict) and inner.get("return_flag") == 2
+
+
+def _status(name: str, stats: dict) -> str:
+    st = str(stats.get("return_status", "unknown"))
+    if name == "fatrop" and not stats.get("success") and isinstance(stats.get("fatrop"), dict):
+        inner = stats["fatrop"].get("return_flag", stats["fatrop"].get("return_status"))
+        if inner is not None:
+            st = f"{st}({inner})"
+    return f"{name}:{st}"

@@ -1,0 +1,166 @@
+"""θ, the MPC-CBF's learnable parameters (SPEC §6): a named structure, never a list.
+
+θ = [θ_c, θ_o, θ_e]:
+
+* θ_c -- class-K gains of every CBF/HOCBF and the CLF rates (group ``"c"``),
+* θ_o -- the weights of the MPC stage cost (group ``"o"``),
+* θ_e -- the penalty weights of the CLF relaxations (group ``"e"``).
+
+The RL action ``a ∈ [-1, 1]^n`` is mapped to θ affinely, field by field, in
+`Theta.from_action` and nowhere else; `Theta.to_action` is its inverse.
+(ref) bounds: gains in [0.1, 5], weights in [1e-4, 1]; a scenario may override
+them (`ThetaBounds`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import astuple, dataclass, fields, replace
+from typing import Literal
+
+import numpy as np
+
+from cavmerge.errors import ConfigError
+
+Group = Literal["c", "o", "e"]
+
+GAIN_BOUNDS = (0.1, 5.0)  # (ref) class-K gains and CLF rates [1/s]
+WEIGHT_BOUNDS = (1e-4, 1.0)  # (ref) cost and penalty weights [-]
+
+
+@dataclass(frozen=True)
+class Theta:
+    """One value of θ. Field order is the order of the RL action vector."""
+
+    alpha_rear: float  # rear-end CBF gain [1/s]
+    alpha_merge: float  # safe-merging CBF gain [1/s]
+    alpha_speed: float  # speed-bound CBF gain (v_min and v_max) [1/s]
+    alpha1_left: float  # left-boundary HOCBF, first class-K gain [1/s]
+    alpha2_left: float  # left-boundary HOCBF, second class-K gain [1/s]
+    alpha1_right: float  # right-boundary HOCBF, first class-K gain [1/s]
+    alpha2_right: float  # right-boundary HOCBF, second class-K gain [1/s]
+    c_v: float  # speed CLF rate [1/s]
+    c_psi: float  # heading CLF rate [1/s]
+    w_accel: float  # cost weight on a^2
+    w_steer: float  # cost weight on phi^2
+    w_ev: float  # penalty weight on the speed-CLF relaxation e_v^2
+    w_epsi: float  # penalty weight on the heading-CLF relaxation e_psi^2
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def size(cls) -> int:
+        return len(fields(cls))
+
+    @classmethod
+    def group(cls, name: str) -> Group:
+        if name.startswith(("alpha", "c_")):
+            return "c"
+        if name in ("w_accel", "w_steer"):
+            return "o"
+        return "e"
+
+    def to_array(self) -> np.ndarray:
+        return np.array(astuple(self), dtype=float)
+
+    @classmethod
+    def from_array(cls, values: np.ndarray) -> Theta:
+        values = np.asarray(values, dtype=float).ravel()
+        if values.size != cls.size():
+            raise ValueError(f"θ needs {cls.size()} values, got {values.size}")
+        return cls(*map(float, values))
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(zip(self.names(), astuple(self), strict=True))
+
+    def replace(self, **changes: float) -> Theta:
+        return replace(self, **changes)
+
+    @classmethod
+    def from_action(cls, action: np.ndarray, bounds: ThetaBounds | None = None) -> Theta:
+        """The one affine map a ∈ [-1, 1]^n -> θ (a is clipped to [-1, 1] first)."""
+        b = bounds or ThetaBounds()
+        a = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
+        lo, hi = b.lower, b.upper
+        return cls.from_array(lo + 0.5 * (a + 1.0) * (hi - lo))
+
+    def to_action(self, bounds: ThetaBounds | None = None) -> np.ndarray:
+        """Inverse of `from_action`."""
+        b = bounds or ThetaBounds()
+        lo, hi = b.lower, b.upper
+        return 2.0 * (self.to_array() - lo) / (hi - lo) - 1.0
+
+
+@dataclass(frozen=True)
+class ThetaBounds:
+    """Per-field bounds of θ. Defaults: (ref) gains [0.1, 5], weights [1e-4, 1]."""
+
+    gains: tuple[float, float] = GAIN_BOUNDS
+    weights: tuple[float, float] = WEIGHT_BOUNDS
+    overrides: tuple[tuple[str, float, float], ...] = ()  # (field, lower, upper)
+
+    def __post_init__(self) -> None:
+        for label, (lo, hi) in (("gains", self.gains), ("weights", self.weights)):
+            if not 0 < lo < hi:
+                raise ConfigError(f"theta bounds.{label} must satisfy 0 < lower < upper, got {lo}, {hi}")
+        for name, lo, hi in self.overrides:
+            if name not in Theta.names():
+                raise ConfigError(f"theta bounds: unknown θ field {name!r}; fields: {Theta.names()}")
+            if not 0 < lo < hi:
+                raise ConfigError(f"theta bounds.{name} must satisfy 0 < lower < upper, got {lo}, {hi}")
+
+    def field_bounds(self, name: str) -> tuple[float, float]:
+        for n, lo, hi in self.overrides:
+            if n == name:
+                return (lo, hi)
+        return self.gains if Theta.group(name) == "c" else self.weights
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([self.field_bounds(n)[0] for n in Theta.names()])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([self.field_bounds(n)[1] for n in Theta.names()])
+
+    def check(self, theta: Theta) -> None:
+        """Raise `ConfigError` if a θ value lies outside its bounds."""
+        for name, value in theta.as_dict().items():
+            lo, hi = self.field_bounds(name)
+            if not lo <= value <= hi:
+                raise ConfigError(f"theta.{name} must be in [{lo}, {hi}], got {value}")
+
+
+# Fixed weights of the baselines: every other gain is 1 (SPEC §6), weights as below.
+_BASE = dict(
+    alpha_speed=1.0,
+    alpha1_left=1.0,
+    alpha2_left=1.0,
+    alpha1_right=1.0,
+    alpha2_right=1.0,
+    c_v=1.0,
+    c_psi=1.0,
+    w_accel=0.1,
+    w_steer=0.1,
+    w_ev=0.1,
+    w_epsi=1.0,
+)
+
+PRESETS: dict[str, Theta] = {
+    name: Theta(alpha_rear=g, alpha_merge=g, **_BASE)
+    for name, g in (
+        ("conservative", 0.5),
+        ("moderately-conservative", 1.0),
+        ("moderately-aggressive", 3.0),
+        ("aggressive", 4.0),
+    )
+}
+
+
+def preset(name: str) -> Theta:
+    """The θ of a named baseline controller."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown baseline {name!r}; choose one of: {', '.join(PRESETS)}") from None

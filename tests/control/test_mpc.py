@@ -1,0 +1,181 @@
+"""The MPC-CBF in closed loop with the solve_ivp plant (real CasADi solves, no mocks)."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cavmerge.control import barriers as bf
+from cavmerge.control.dynamics import VehicleLimits, plant_step
+from cavmerge.control.geometry import MergeGeometry, boundary_margins
+from cavmerge.control.mpc import MPC, MPCSettings
+from cavmerge.control.prediction import merge_neighbour, predict_states
+from cavmerge.control.theta import preset
+
+GEOM = MergeGeometry()
+LIM = VehicleLimits()
+PRM = bf.BarrierParams()
+THETA = preset("moderately-conservative")
+DT = 0.2
+GOLDEN = Path(__file__).parent / "golden" / "mpc_steps.json"
+
+
+@pytest.fixture(scope="module")
+def mpc():
+    return MPC(GEOM, LIM, PRM, MPCSettings())
+
+
+def start(road, s=0.0, v=10.0):
+    return np.array([*GEOM.point(road, s), GEOM.heading(road, s), v])
+
+
+def s_of(road, x):
+    return GEOM.arc_length(road, x[0], x[1])
+
+
+@pytest.mark.parametrize("road", ["main", "merge"])
+@pytest.mark.parametrize("v0", [5.0, 10.0, 15.0])
+def test_single_vehicle_reaches_the_exit_inside_the_lane(mpc, road, v0):
+    x = start(road, v=v0)
+    mpc.reset()
+    margins, steps = [], 0
+    while s_of(road, x) < GEOM.total_length(road):
+        r = mpc.solve("ego", x, road, THETA)
+        assert r.success and not r.infeasible, r.status
+        assert np.all(r.u >= LIM.u_lower) and np.all(r.u <= LIM.u_upper)
+        x = plant_step(x, r.u, DT, LIM)
+        margins.extend(boundary_margins(GEOM, road, x[0], x[1]))
+        steps += 1
+        assert steps < 200
+    assert min(margins) > 0.0  # inside both boundaries on the real trajectory
+    assert abs(x[3] - LIM.v_des_mps) < 0.5  # settled near v_des
+    assert abs(GEOM.project(road, x[0], x[1])[1]) < 0.05  # on the lane centre at the end
+
+
+def test_follower_keeps_rear_end_barrier_when_leader_brakes_hard(mpc):
+    road = "merge"
+    ego, s_lead, v_lead = start(road, 5.0, 12.0), 30.0, 12.0
+    mpc.reset()
+    b_real, feasible, v_ego = [], [], []
+    for k in range(40):
+        lead = np.array([*GEOM.point(road, s_lead), GEOM.heading(road, s_lead), v_lead])
+        ip = predict_states(GEOM, road, lead, mpc.settings.horizon, DT)
+        r = mpc.solve("ego", ego, road, THETA, ip=ip)
+        feasible.append(not r.infeasible)
+        ego = plant_step(ego, r.u, DT, LIM)
+        a_lead = -5.0 if k * DT >= 1.0 else 0.0  # full braking from t = 1 s to standstill
+        v_next = max(v_lead + a_lead * DT, 0.0)
+        s_lead += 0.5 * (v_lead + v_next) * DT
+        v_lead = v_next
+        lead = np.array([*GEOM.point(road, s_lead), GEOM.heading(road, s_lead), v_lead])
+        b_real.append(bf.rear_end(ego, lead, PRM))
+        v_ego.append(ego[3])
+    assert v_lead == 0.0 and min(v_ego) < 3.0  # the leader stopped and the follower braked
+    b_feasible = [b for b, ok in zip(b_real, feasible, strict=True) if ok]
+    assert len(b_feasible) >= 0.9 * len(b_real)
+    assert min(b_feasible) >= -1e-6
+
+
+def test_two_vehicles_from_the_two_roads_cross_mp_with_merge_barrier(mpc):
+    """A (main) and B (merge) arrive 0.5 s apart at 12 m/s; FIFO puts A first, B yields.
+
+    (Exactly simultaneous arrivals start outside the safe set: b_merge = -delta at s = 0.)
+    """
+    xa, xb = start("main", 6.0, 12.0), start("merge", 0.0, 12.0)
+    mpc.reset()
+    N = mpc.settings.horizon
+    b_merge_at_mp = None
+    for _ in range(150):
+        ra = mpc.solve("A", xa, "main", THETA)
+        b_past = s_of("merge", xb) > GEOM.merge.arc_length_m
+        if b_past:  # after MP, A is B's leader on the exit
+            rb = mpc.solve("B", xb, "merge", THETA, ip=predict_states(GEOM, "main", xa, N, DT))
+        else:
+            rb = mpc.solve("B", xb, "merge", THETA, ic=merge_neighbour(GEOM, "main", xa, N, DT))
+        assert not ra.infeasible and not rb.infeasible
+        xa_next, xb_next = plant_step(np.stack([xa, xb]), np.stack([ra.u, rb.u]), DT, LIM)
+        d_b = GEOM.distance_to_mp("merge", *xb[:2])
+        d_b_next = GEOM.distance_to_mp("merge", *xb_next[:2])
+        if d_b > 0 >= d_b_next:  # B crosses MP during this step: interpolate b to d_B = 0
+            w = d_b / (d_b - d_b_next)
+            R, L = GEOM.merge.radius_m, GEOM.merge.arc_length_m
+            b0 = bf.merge(xb, GEOM.distance_to_mp("main", *xa[:2]), R, L, PRM, np)
+            b1 = bf.merge(xb_next, GEOM.distance_to_mp("main", *xa_next[:2]), R, L, PRM, np)
+            b_merge_at_mp = (1 - w) * b0 + w * b1
+        xa, xb = xa_next, xb_next
+        if s_of("merge", xb) > GEOM.total_length("merge"):
+            break
+    assert b_merge_at_mp is not None, "B never crossed MP"
+    assert b_merge_at_mp >= -1e-6
+
+
+def test_infeasible_case_returns_fallback_and_never_raises(mpc):
+    road = "merge"
+    ego = start(road, 40.0, 15.0)
+    lead = start(road, 48.0, 0.0)  # standing 8 m ahead at 15 m/s: no input saves b_rear
+    ip = predict_states(GEOM, road, lead, mpc.settings.horizon, DT)
+    mpc.reset()
+    r = mpc.solve("ego", ego, road, THETA, ip=ip)
+    assert r.infeasible and r.success
+    assert "rear" in r.violated and r.reason.startswith("slack:")
+    assert r.fallback == "least_violation"
+    assert r.slacks["rear"] > mpc.settings.slack_tol
+    assert np.all(r.u >= LIM.u_lower) and np.all(r.u <= LIM.u_upper)
+    assert r.u[0] == pytest.approx(LIM.a_min_mps2, abs=1e-3)  # brakes as hard as allowed
+
+    braking = MPC(GEOM, LIM, PRM, MPCSettings(fallback="brake"))
+    rb = braking.solve("ego", ego, road, THETA, ip=ip)
+    assert rb.infeasible and rb.fallback == "brake" and rb.u[0] == LIM.a_min_mps2
+
+
+def test_solver_failure_is_data_not_an_exception(mpc):
+    bad = np.array([np.nan, 0.0, np.pi, 10.0])
+    r = mpc.solve("nan", bad, "main", THETA)
+    assert r.infeasible and not r.success
+    assert r.reason.startswith("solver:")
+    assert r.fallback == "brake"
+    assert np.all(np.isfinite(r.u)) and np.all(r.u >= LIM.u_lower) and np.all(r.u <= LIM.u_upper)
+
+
+def test_absent_neighbour_is_switched_off_exactly(mpc):
+    """A neighbour far away changes the problem; an absent one does not exist for it."""
+    road = "main"
+    ego = start(road, 20.0, 12.0)
+    mpc.reset()
+    free = mpc.solve("a", ego, road, THETA)
+    mpc.reset()
+    assert np.isnan(free.cbf["zeta_rear"]) and np.isnan(free.cbf["b_merge"])
+    assert free.slacks["rear"] < 1e-6 and free.slacks["merge"] < 1e-6
+    ip = predict_states(GEOM, road, start(road, 60.0, 12.0), mpc.settings.horizon, DT)
+    with_lead = mpc.solve("b", ego, road, THETA, ip=ip)
+    assert np.isfinite(with_lead.cbf["zeta_rear"]) and with_lead.cbf["b_rear"] > 0
+    assert np.allclose(with_lead.u, free.u, atol=1e-3)  # a lead 40 m ahead does not bind
+
+
+def _golden_run(mpc):
+    mpc.reset()
+    xa, xb = start("main", 0.0, 11.0), start("merge", 5.0, 13.0)
+    N = mpc.settings.horizon
+    rows = []
+    for _ in range(6):
+        ra = mpc.solve("A", xa, "main", THETA)
+        rb = mpc.solve("B", xb, "merge", THETA, ic=merge_neighbour(GEOM, "main", xa, N, DT))
+        rows.append({"u_a": ra.u.tolist(), "u_b": rb.u.tolist(), "b_merge": rb.cbf["b_merge"]})
+        xa, xb = plant_step(np.stack([xa, xb]), np.stack([ra.u, rb.u]), DT, LIM)
+    rows.append({"x_a": xa.tolist(), "x_b": xb.tolist()})
+    return rows
+
+
+def test_golden_closed_loop_steps(mpc):
+    """A few closed-loop steps of two vehicles against a stored run (regenerate with
+    CAVMERGE_UPDATE_GOLDEN=1 after an intended change, and say why in the commit)."""
+    rows = _golden_run(mpc)
+    if os.environ.get("CAVMERGE_UPDATE_GOLDEN"):
+        GOLDEN.write_text(json.dumps(rows, indent=1) + "\n")
+    golden = json.loads(GOLDEN.read_text())
+    assert len(rows) == len(golden)
+    for got, want in zip(rows, golden, strict=True):
+        for key in want:
+            assert np.allclose(got[key], want[key], atol=1e-5), (key, got[key], want[key])
