@@ -57,6 +57,7 @@ class BarrierParams:
     phi_r_s: float = 1.2  # [s] merge reaction time at MP
     delta_m: float = 3.74  # [m] minimum merge distance
     class_k: str = "linear"  # class-K family of every CBF and HOCBF
+    rear_frame: str = "lane"  # "lane" (gap along the leader's heading) or "xy" (SPEC's ellipse)
 
     def __post_init__(self) -> None:
         if not (self.ellipse_a2_s2 > 0 and self.ellipse_b2_s2 > 0):
@@ -66,6 +67,8 @@ class BarrierParams:
         if not self.delta_m >= 0:
             raise ConfigError(f"barriers.delta_m must be >= 0 m, got {self.delta_m}")
         class_k(self.class_k)
+        if self.rear_frame not in ("lane", "xy"):
+            raise ConfigError(f"barriers.rear_frame must be 'lane' or 'xy', got {self.rear_frame!r}")
 
 
 def _atan2(xp: ModuleType) -> Callable[[Any, Any], Any]:
@@ -74,10 +77,26 @@ def _atan2(xp: ModuleType) -> Callable[[Any, Any], Any]:
 
 # ------------------------------------------------------------------ barriers
 def rear_end(xi: Any, xp_: Any, prm: BarrierParams) -> Any:
-    """b1 = (x_i - x_p)^2 / a_e^2 + (y_i - y_p)^2 / b_e^2 - v_i^2  [m^2/s^2]."""
+    """Rear-end barrier b1 [m^2/s^2] of ego ``xi`` behind ``xp_`` (both (x, y, psi, v)).
+
+    ``rear_frame="xy"`` (SPEC): (x_i - x_p)^2 / a_e^2 + (y_i - y_p)^2 / b_e^2 - v_i^2.
+    ``rear_frame="lane"`` (default): (Δ_long)^2 / a_e^2 - v_i^2 with Δ_long the gap
+    along the leader's heading. In one lane a lateral offset does not separate two
+    vehicles (SUMO, like the road, sees them in the same lane), and with the x-y
+    ellipse an MPC pushed by the speed CLF swerves to the lane edge to "gain" b1 and
+    can pass a slow leader; on the exit (y = 0, heading pi) both forms are the same.
+    """
     dx = xi[0] - xp_[0]
     dy = xi[1] - xp_[1]
-    return dx * dx / prm.ellipse_a2_s2 + dy * dy / prm.ellipse_b2_s2 - xi[3] * xi[3]
+    if prm.rear_frame == "xy":
+        return dx * dx / prm.ellipse_a2_s2 + dy * dy / prm.ellipse_b2_s2 - xi[3] * xi[3]
+    cos, sin = (
+        (ca.cos, ca.sin)
+        if isinstance(xi, ca.SX | ca.MX) or isinstance(xp_, ca.SX | ca.MX)
+        else (np.cos, np.sin)
+    )
+    d_long = dx * cos(xp_[2]) + dy * sin(xp_[2])
+    return d_long * d_long / prm.ellipse_a2_s2 - xi[3] * xi[3]
 
 
 def distance_to_mp_on_arc(xi: Any, radius: Any, xp: ModuleType = ca) -> Any:

@@ -188,10 +188,13 @@ class MergeGeometry:
         return self.road(name).arc_length_m - self.arc_length(name, x, y)
 
     # ----------------------------------------------------------- primitives
-    def segment(self, name: RoadName, s: float) -> Segment:
-        """Boundary primitives and heading reference that apply at ``s`` on road ``name``."""
+    def segment(self, name: RoadName, s: float, backoff_m: float = 0.0) -> Segment:
+        """Boundary primitives and heading reference that apply at ``s`` on road ``name``.
+
+        ``backoff_m`` moves both boundaries inwards (a controller's safety margin).
+        """
         arc = self.road(name)
-        h = self.half_lane_m
+        h = self.half_lane_m - backoff_m
         if s < arc.arc_length_m:
             r_in = arc.radius_m - h
             r_out = arc.radius_m + h

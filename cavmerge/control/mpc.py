@@ -47,7 +47,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Hashable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Literal
 
@@ -68,7 +68,7 @@ NS = len(SAFETY)
 NE = 2  # CLF relaxations (e_v, e_psi)
 NW = NU + NE + NS  # per-stage "input" block
 NPS = 18  # per-stage parameters
-FALLBACKS = ("least_violation", "shifted_previous", "brake")
+FALLBACKS = ("least_violation", "shifted_previous", "brake")  # configurable; "creep" is automatic
 SolverName = Literal["fatrop", "ipopt"]
 
 
@@ -81,6 +81,7 @@ class MPCSettings:
     solver: SolverName = "fatrop"
     slack_weight: float = 1e6  # ρ, exact-penalty weight per unit of CBF violation
     slack_tol: float = 1e-3  # a slack above this marks the step infeasible
+    boundary_slack_factor: float = 100.0  # boundary slacks cost this many times more
     verify_tol: float = 1e-4  # own check of the solution: max residual / bound violation
     max_iter: int = 200  # IPOPT iteration cap
     fatrop_max_iter: int = 60  # fatrop iteration cap (IPOPT retries beyond it)
@@ -89,6 +90,8 @@ class MPCSettings:
     jit: bool = True  # JIT-compile the NLP (only if a C compiler is found)
     heading_lookahead_m: float = 8.0  # [m] look-ahead of the heading CLF reference
     w_lateral: float = 0.5  # cost weight on the lateral offset^2 [1/m^2] (not learnt)
+    heading_error_max_rad: float = 0.6  # [rad] hard bound on |psi - lane tangent|, stages 1..N-1
+    boundary_backoff_m: float = 0.1  # [m] the MPC's road boundaries lie this far inside the lane
     fallback: str = "least_violation"  # on infeasibility; see FALLBACKS
 
     def __post_init__(self) -> None:
@@ -100,7 +103,14 @@ class MPCSettings:
             raise ConfigError(f"mpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
         if self.fallback not in FALLBACKS:
             raise ConfigError(f"mpc.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
-        for name in ("slack_weight", "slack_tol", "verify_tol", "tol", "heading_lookahead_m"):
+        for name in (
+            "slack_weight",
+            "slack_tol",
+            "verify_tol",
+            "tol",
+            "heading_lookahead_m",
+            "heading_error_max_rad",
+        ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"mpc.{name} must be > 0, got {getattr(self, name)}")
         if not self.w_lateral >= 0:
@@ -164,7 +174,8 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
     Inputs ``(x[4], u[2], e[2], p_stage[18], theta[13], road[2])``; outputs
     ``safety[6]`` (CBF/HOCBF conditions, ``>= 0`` required; 0 when switched off),
     ``barrier[4]`` (the barriers b_rear, b_merge, b_left, b_right themselves, ``>= 0``
-    required on the predicted states of stages 1..N-1), ``clf[2]`` (``<= 0`` required),
+    required on the predicted states of stages 1..N-1), ``heading_error`` (psi minus the
+    lane tangent, bounded on stages 1..N-1), ``clf[2]`` (``<= 0`` required),
     ``cost`` (stage cost without slack penalty) and ``cbf[10]`` (barrier and constraint
     values, named by `CBF_NAMES`; NaN for a neighbour's barrier that is switched off).
     """
@@ -215,6 +226,8 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
         + settings.w_lateral * offset**2
     )
     barrier = ca.vertcat(rear_on * b_rear, merge_on * b_merge, b_left, b_right)
+    tangent = seg_line * np.pi + (1 - seg_line) * (np.pi + ca.atan2(xh[0], seg_r - xh[1]))
+    heading_error = xh[2] - tangent
 
     def when(on: ca.SX, value: ca.SX) -> ca.SX:  # NaN for a switched-off barrier
         return ca.if_else(on > 0.5, value, np.nan)
@@ -234,9 +247,9 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
     return ca.Function(
         "stage",
         [xh, uh, eh, p, th, road],
-        [safety, barrier, clf, cost, cbf],
+        [safety, barrier, heading_error, clf, cost, cbf],
         ["x", "u", "e", "p", "theta", "road"],
-        ["safety", "barrier", "clf", "cost", "cbf"],
+        ["safety", "barrier", "heading_error", "clf", "cost", "cbf"],
     )
 
 
@@ -288,10 +301,13 @@ class _Problem:
             equality.extend([eq] * expr.numel())
             return np.arange(start, len(lbg))
 
+        # road boundaries weigh 100x: the least-violation solution of an infeasible step must
+        # not buy rear-end or merge margin by leaving the lane
+        w_sl = ca.DM([1.0, 1.0, settings.boundary_slack_factor, settings.boundary_slack_factor, 1.0, 1.0])
         cbf_first = None
         for h in range(N):
             uh, eh, sl = W[h][:NU], W[h][NU : NU + NE], W[h][NU + NE :]
-            safety, barrier, clf, cost, cbf = self.stage(X[h], uh, eh, stage_p[h], th, road)
+            safety, barrier, heading_error, clf, cost, cbf = self.stage(X[h], uh, eh, stage_p[h], th, road)
             # dynamics gap first, then this stage's path constraints (fatrop's order)
             add(X[h + 1] - self.F(X[h], uh), 0.0, 0.0, True)
             if h == 0:
@@ -300,8 +316,10 @@ class _Problem:
             self.gi_safety.append(add(safety + sl, 0.0, ca.inf, False))
             if h >= 1:  # the barriers on the predicted state, sharing the CBFs' slacks
                 add(barrier + sl[:4], 0.0, ca.inf, False)
+                psi_max = settings.heading_error_max_rad
+                add(heading_error, -psi_max, psi_max, False)
             add(clf, -ca.inf, 0.0, False)
-            J += cost + settings.slack_weight * (ca.sum1(sl) + 1e-2 * ca.sumsqr(sl))
+            J += cost + settings.slack_weight * (ca.dot(w_sl, sl) + 1e-2 * ca.sumsqr(sl))
 
         G = ca.vertcat(*g)
         self.lbg = np.array(lbg, dtype=float)
@@ -457,7 +475,8 @@ class MPC:
         out = []
         for h in range(pb.N):
             xh = v_guess[pb.ix[h]]
-            out.append(self.geometry.segment(road, self.geometry.arc_length(road, xh[0], xh[1])))
+            s_h = self.geometry.arc_length(road, xh[0], xh[1])
+            out.append(self.geometry.segment(road, s_h, self.settings.boundary_backoff_m))
         return out
 
     def parameters(
@@ -540,7 +559,36 @@ class MPC:
                     accepted = (v, cbf_val, status, name)
                     break
         solve_ms = (time.perf_counter() - t0) * 1e3
-        return self._result(key, road, x0, accepted, status, iterations, solve_ms)
+        res = self._result(key, road, x0, accepted, status, iterations, solve_ms)
+        return self._unstick(road, x0, res)
+
+    def _unstick(self, road: RoadName, x0: np.ndarray, res: MPCResult) -> MPCResult:
+        """Escape the HOCBF standstill deadlock at a road boundary ("creep" fallback).
+
+        A vehicle that came to rest on its (backed-off) boundary while heading into it
+        cannot move under the boundary HOCBF (at v = 0 steering has no effect and any
+        forward motion lowers b), and stays there for ever. Then: creep at low speed
+        with full steering away from the boundary; the heading turns within ~0.2 m of
+        travel, well inside ``boundary_backoff_m``.
+        """
+        if not (res.success and x0[3] < 0.05 and np.nanmax(res.plan_x[:, 3]) < 0.05):
+            return res
+        seg = self.geometry.segment(
+            road, self.geometry.arc_length(road, x0[0], x0[1]), self.settings.boundary_backoff_m
+        )
+        b_left = float(bf.boundary(x0, seg.left))
+        b_right = float(bf.boundary(x0, seg.right))
+        if min(b_left, b_right) > 0.02:
+            return res
+        tangent = np.pi if seg.kind == "line" else np.pi + np.arctan2(x0[0], seg.radius_m - x0[1])
+        err = x0[2] - tangent
+        # "left" is the inner side (the centre's side, to the right of travel on these
+        # clockwise arcs): away from it is a larger heading (phi > 0), from "right" smaller
+        turn = 1.0 if b_left < b_right else -1.0
+        if abs(err) < 0.02 or np.sign(err) == turn:
+            return res  # not heading into the boundary: a real stop (queue, merge), keep it
+        u = np.array([min(0.5, self.limits.a_max_mps2), turn * self.limits.steer_max_rad])
+        return replace(res, u=self.limits.clip_input(u), fallback="creep")
 
     def _verify(self, v: np.ndarray, g: np.ndarray) -> bool:
         """Our own check: finite, and every constraint and bound met to ``verify_tol``."""

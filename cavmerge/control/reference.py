@@ -69,7 +69,12 @@ def solve_reference(
         opti.subject_to(X[:, h + 1] == pb.F(X[:, h], U[:, h]))
         opti.subject_to(opti.bounded(lim.u_lower[0], U[0, h], lim.u_upper[0]))
         opti.subject_to(opti.bounded(lim.u_lower[1], U[1, h], lim.u_upper[1]))
-        safety, barrier, clf, cost, _ = pb.stage(X[:, h], U[:, h], E[:, h], stage_p[h], th, road_p)
+        safety, barrier, heading_error, clf, cost, _ = pb.stage(
+            X[:, h], U[:, h], E[:, h], stage_p[h], th, road_p
+        )
+        if h >= 1:
+            psi_max = mpc.settings.heading_error_max_rad
+            opti.subject_to(opti.bounded(-psi_max, heading_error, psi_max))
         rear_on, merge_on = stage_p[h][4] > 0, stage_p[h][7] > 0
         for j, on in enumerate((rear_on, merge_on, True, True, True, True)):
             if on:

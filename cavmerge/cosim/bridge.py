@@ -381,6 +381,15 @@ class SumoBridge:
         if v_mps is not None:
             self.set_speed_now(vid, v_mps)
 
+    def ignore_junction_priority(self, vid: str) -> None:
+        """A SUMO-driven vehicle keeps its car-following (safe speed to its leader, speed
+        and acceleration limits) but no longer yields at MP by SUMO's right of way
+        (speed mode 23 = 31 without bit 8). Used for human drivers among CAVs: SUMO's
+        priority (main before merge) and the CAVs' FIFO order through MP can wait on each
+        other for ever; the CAVs yield to human drivers through their merge barrier."""
+        self._get(vid)
+        libsumo.vehicle.setSpeedMode(vid, 23)
+
     def is_controlled(self, vid: str) -> bool:
         return vid in self._controlled
 

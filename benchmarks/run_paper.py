@@ -1,0 +1,129 @@
+"""Wall time of the paper-scale co-simulation: `scenarios/paper.toml`, in this process.
+
+What it measures:
+
+* build: the MPC-CBF's NLP built and its primary solver JIT-compiled (~7 s), timed on
+  its own BEFORE the run, with the scenario's settings. `cavmerge.control.mpc._problem`
+  is cached per process, so the run's `MPC` (equal settings) reuses this solver and the
+  run itself compiles nothing;
+* the run: `cavmerge.experiment.run_scenario(..., steps=False, quiet=True)` into a
+  temporary folder (SUMO network + routes + start, the co-simulation to the end,
+  metrics and CSV writing), timed around the call; with ``--repeat`` the median over
+  the repeats (all in this process, all reusing the compiled solver);
+* before the first step: from the call to `run_scenario` to the first
+  `MergeSimulation.step` (network, routes, SUMO start), the build excluded;
+* vehicle-steps: the sum of the ``steps`` column of vehicles.csv (the rows of the
+  vehicles that left the CZ), and vehicle-steps per second of the run's wall time;
+* from the run's summary: MPC solve time median / p95 [ms], collisions, breaches,
+  infeasible steps in total.
+
+Prints a few readable lines, then ONE line of JSON: ``wall_s`` and ``run_wall_s`` are
+the run's median wall time (compiled solver reused), ``wall_incl_build_s`` adds the
+build, ``target_wall_s`` is the target for ``wall_s``.
+
+    .venv/bin/python benchmarks/run_paper.py [--controller moderately-conservative] [--seed 0] [--repeat 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from cavmerge import experiment
+from cavmerge.config import load_scenario
+from cavmerge.control.mpc import MPC
+
+SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+TARGET_WALL_S = 20.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--controller", default="moderately-conservative")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeat", type=int, default=1)
+    args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error("--repeat must be >= 1")
+
+    sc = load_scenario(SCENARIO)
+    t0 = time.perf_counter()
+    mpc = MPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
+    mpc.problem.solver(mpc.settings.solver)
+    build_s = time.perf_counter() - t0
+    print(f"built + compiled the MPC ({mpc.settings.solver}, jit={mpc.settings.jit}) in {build_s:.2f} s")
+
+    # time from the run_scenario call to the first co-simulation step (SUMO start etc.)
+    sim_cls = experiment.MergeSimulation
+    original_step = sim_cls.step
+    first_step_at: list[float] = []
+
+    def timed_step(self: experiment.MergeSimulation) -> None:
+        if not first_step_at:
+            first_step_at.append(time.perf_counter())
+        original_step(self)
+
+    walls: list[float] = []
+    before_first: list[float] = []
+    res = None
+    sim_cls.step = timed_step  # type: ignore[method-assign]
+    try:
+        for k in range(args.repeat):
+            first_step_at.clear()
+            with tempfile.TemporaryDirectory(prefix="cavmerge_bench_") as tmp:
+                t0 = time.perf_counter()
+                res = experiment.run_scenario(
+                    SCENARIO,
+                    controller=args.controller,
+                    seed=args.seed,
+                    out_dir=Path(tmp) / "run",
+                    steps=False,
+                    quiet=True,
+                )
+                walls.append(time.perf_counter() - t0)
+            before_first.append(first_step_at[0] - t0 if first_step_at else float("nan"))
+            print(f"run {k + 1}/{args.repeat}: {walls[-1]:.2f} s ({before_first[-1]:.2f} s before 1st step)")
+    finally:
+        sim_cls.step = original_step  # type: ignore[method-assign]
+    assert res is not None
+
+    s = res.summary
+    run_wall = statistics.median(walls)
+    vsteps = int(sum(int(v["steps"]) for v in res.vehicles))
+    out = {
+        "wall_s": round(run_wall, 3),
+        "build_s": round(build_s, 3),
+        "run_wall_s": round(run_wall, 3),
+        "wall_incl_build_s": round(build_s + run_wall, 3),
+        "before_first_step_s": round(statistics.median(before_first), 3),
+        "repeat": args.repeat,
+        "controller": args.controller,
+        "seed": args.seed,
+        "n_vehicles": int(s["n_vehicles"]),
+        "vehicle_steps": vsteps,
+        "vehicle_steps_per_s": round(vsteps / run_wall, 1),
+        "solve_ms_median": round(float(s["solve_ms_median"]), 3),
+        "solve_ms_p95": round(float(s["solve_ms_p95"]), 3),
+        "collisions": int(s["collisions"]),
+        "breaches": int(s["breaches"]),
+        "infeasible_total": int(s["infeasible_total"]),
+        "target_wall_s": TARGET_WALL_S,
+    }
+    print(
+        f"{args.controller} seed {args.seed}: {out['n_vehicles']} vehicles, {vsteps} vehicle-steps; "
+        f"wall {run_wall:.2f} s (median of {args.repeat}), {build_s + run_wall:.2f} s including the build; "
+        f"{out['vehicle_steps_per_s']:.1f} vehicle-steps/s"
+    )
+    print(
+        f"solve {out['solve_ms_median']:.2f} ms median, {out['solve_ms_p95']:.2f} ms p95; "
+        f"collisions {out['collisions']}, breaches {out['breaches']}, infeasible {out['infeasible_total']}"
+    )
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,166 @@
+"""Metrics per vehicle and per run (SPEC §9), computed from the recorded vehicle-steps.
+
+Every metric comes from the real trajectories (`simulation.StepRow`, the content of
+``steps.csv``), one row per vehicle and 0.2 s step, the input held over the step:
+
+* travel time = CZ exit - CZ arrival (the scheduled Poisson/table arrival, so SUMO's
+  insertion delay counts); time to merge = MP crossing - arrival (both crossings
+  interpolated within their step);
+* ½u² = sum of ½ a² dt; polynomial fuel (Kamal model, (ref) coefficients) = sum of
+  f_v(v, a) dt with v at the start of the step. Cruise fuel counts always; the
+  acceleration term only while a > 0. (The reference counts nothing at all while
+  a < 0; we keep the engine's cruise consumption, which the model defines for v.)
+* SUMO fuel = SUMO's emission device (HBEFA4/default) on the speed and acceleration we
+  wrote, summed over the steps in the CZ [mg];
+* infeasible steps, in total and per safety constraint (``solver`` when no solution);
+* safety: min b_rear to the real i_p, b_merge interpolated to the MP crossing against
+  the real i_c, min exact boundary margin [m], SUMO collisions. A breach is a value
+  below -1e-6; ``breaches`` counts (vehicle, constraint) pairs that breached.
+
+Run summaries are over the CAVs (mean, std over vehicles; totals).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+from cavmerge.control.mpc import SAFETY
+
+POLY_OMEGA = (0.1569, 0.02450, -7.415e-4, 5.975e-5)  # (ref) cruise [mL/s, mL/m, mL s/m^2, mL s^2/m^3]
+POLY_R = (0.07224, 0.09681, 0.001075)  # (ref) acceleration term [mL s/m, mL s^2/m^2, mL s^3/m^3]
+BREACH_TOL = 1e-6
+
+VEHICLE_COLUMNS = (
+    "vehicle_id", "road", "is_cav", "arrival_time_s", "depart_time_s", "mp_time_s", "exit_time_s",
+    "travel_time_s", "time_to_merge_s", "half_u2", "fuel_ml", "fuel_sumo_mg", "infeasible_steps",
+    *(f"infeasible_{c}" for c in (*SAFETY, "solver")),
+    "min_b_rear", "b_merge_at_mp", "min_boundary_margin_m", "collisions", "breaches", "steps",
+)  # fmt: skip
+
+SUMMARY_COLUMNS = (
+    "controller", "seed", "n_vehicles", "travel_time_s_mean", "travel_time_s_std", "time_to_merge_s_mean",
+    "half_u2_mean", "half_u2_std", "fuel_ml_mean", "fuel_ml_std", "fuel_sumo_mg_mean", "fuel_sumo_mg_std",
+    "infeasible_total", *(f"infeasible_{c}" for c in (*SAFETY, "solver")), "breaches", "collisions",
+    "min_b_rear", "min_b_merge_at_mp", "min_boundary_margin_m", "solve_ms_median", "solve_ms_p95",
+    "wall_s",
+)  # fmt: skip
+
+
+def fuel_rate_ml_s(v: float, a: float) -> float:
+    """Kamal polynomial fuel rate [mL/s]: cruise always, acceleration term for a > 0."""
+    w0, w1, w2, w3 = POLY_OMEGA
+    r0, r1, r2 = POLY_R
+    cruise = w0 + w1 * v + w2 * v * v + w3 * v**3
+    accel = (r0 + r1 * v + r2 * v * v) * a if a > 0 else 0.0
+    return cruise + accel
+
+
+def _min(values: Iterable[float]) -> float:
+    vals = [v for v in values if not math.isnan(v)]
+    return min(vals) if vals else math.nan
+
+
+def merge_value_at_crossing(rows: Sequence[Any]) -> float:
+    """b_merge linearly interpolated to d_MP = 0 between the two samples around MP."""
+    for r0, r1 in itertools.pairwise(rows):
+        if r0.d_mp_m > 0 >= r1.d_mp_m:
+            if math.isnan(r0.b_merge) or math.isnan(r1.b_merge):
+                return math.nan  # no vehicle merged ahead from the other road
+            w = r0.d_mp_m / (r0.d_mp_m - r1.d_mp_m)
+            return (1 - w) * r0.b_merge + w * r1.b_merge
+    return math.nan
+
+
+def vehicle_metrics(vehicles: Sequence[Any], rows: Sequence[Any], dt: float) -> list[dict[str, Any]]:
+    """One dict per finished vehicle (columns `VEHICLE_COLUMNS`)."""
+    by_vid: dict[str, list[Any]] = defaultdict(list)
+    for r in rows:
+        by_vid[r.vehicle_id].append(r)
+    out = []
+    for veh in vehicles:
+        rs = sorted(by_vid.get(veh.vid, []), key=lambda r: r.time_s)
+        inf = {c: 0 for c in (*SAFETY, "solver")}
+        for r in rs:
+            if r.infeasible:
+                names = r.violated.split("|") if r.violated else ["solver"]
+                for n in names:
+                    inf[n] += 1
+        m = {
+            "vehicle_id": veh.vid,
+            "road": veh.road,
+            "is_cav": int(veh.is_cav),
+            "arrival_time_s": veh.arrival_s,
+            "depart_time_s": veh.depart_s,
+            "mp_time_s": math.nan if veh.mp_s is None else veh.mp_s,
+            "exit_time_s": math.nan if veh.exit_s is None else veh.exit_s,
+            "travel_time_s": math.nan if veh.exit_s is None else veh.exit_s - veh.arrival_s,
+            "time_to_merge_s": math.nan if veh.mp_s is None else veh.mp_s - veh.arrival_s,
+            "half_u2": sum(0.5 * r.a_mps2**2 * dt for r in rs),
+            "fuel_ml": sum(fuel_rate_ml_s(r.v_mps, r.a_mps2) * dt for r in rs),
+            "fuel_sumo_mg": sum(r.fuel_sumo_mg for r in rs),
+            "infeasible_steps": sum(1 for r in rs if r.infeasible),
+            **{f"infeasible_{c}": n for c, n in inf.items()},
+            "min_b_rear": _min(r.b_rear for r in rs),
+            "b_merge_at_mp": merge_value_at_crossing(rs),
+            "min_boundary_margin_m": _min(min(r.b_left, r.b_right) for r in rs),
+            "collisions": sum(r.collisions for r in rs),
+            "steps": len(rs),
+        }
+        m["breaches"] = sum(
+            1 for k in ("min_b_rear", "b_merge_at_mp", "min_boundary_margin_m") if m[k] < -BREACH_TOL
+        )
+        out.append(m)
+    return out
+
+
+def _stat(values: Sequence[float], fn: Any) -> float:
+    vals = [v for v in values if not math.isnan(v)]
+    return float(fn(vals)) if vals else math.nan
+
+
+def run_summary(
+    vehicle_rows: Sequence[dict[str, Any]],
+    step_rows: Sequence[Any],
+    controller: str,
+    seed: int,
+    wall_s: float,
+) -> dict[str, Any]:
+    """One summary row (columns `SUMMARY_COLUMNS`) over the CAVs of a run."""
+    cav = [m for m in vehicle_rows if m["is_cav"]]
+    ids = {m["vehicle_id"] for m in cav}
+    solve = [r.solve_ms for r in step_rows if r.vehicle_id in ids and not math.isnan(r.solve_ms)]
+
+    def col(k: str) -> list[float]:
+        return [m[k] for m in cav]
+
+    s = {
+        "controller": controller,
+        "seed": seed,
+        "n_vehicles": len(cav),
+        "travel_time_s_mean": _stat(col("travel_time_s"), np.mean),
+        "travel_time_s_std": _stat(col("travel_time_s"), np.std),
+        "time_to_merge_s_mean": _stat(col("time_to_merge_s"), np.mean),
+        "half_u2_mean": _stat(col("half_u2"), np.mean),
+        "half_u2_std": _stat(col("half_u2"), np.std),
+        "fuel_ml_mean": _stat(col("fuel_ml"), np.mean),
+        "fuel_ml_std": _stat(col("fuel_ml"), np.std),
+        "fuel_sumo_mg_mean": _stat(col("fuel_sumo_mg"), np.mean),
+        "fuel_sumo_mg_std": _stat(col("fuel_sumo_mg"), np.std),
+        "infeasible_total": int(sum(col("infeasible_steps"))),
+        **{f"infeasible_{c}": int(sum(col(f"infeasible_{c}"))) for c in (*SAFETY, "solver")},
+        "breaches": int(sum(col("breaches"))),
+        "collisions": int(sum(m["collisions"] for m in vehicle_rows)),
+        "min_b_rear": _stat(col("min_b_rear"), min),
+        "min_b_merge_at_mp": _stat(col("b_merge_at_mp"), min),
+        "min_boundary_margin_m": _stat(col("min_boundary_margin_m"), min),
+        "solve_ms_median": _stat(solve, np.median),
+        "solve_ms_p95": _stat(solve, lambda v: np.percentile(v, 95)),
+        "wall_s": wall_s,
+    }
+    return s

@@ -1,0 +1,516 @@
+"""The co-simulation core: SUMO hosts the traffic, every CAV runs its own MPC-CBF.
+
+One `MergeSimulation` per process (libsumo runs one simulation per process). Each
+step of ``dt`` (0.2 s):
+
+1. new departures get our book-keeping; a CAV is taken over from SUMO and gets its
+   initial speed v0 ~ U[v0_min, v0_max] from the run's seeded RNG (human-driven
+   vehicles get it too, then SUMO's car-following drives them);
+2. the order through MP (FIFO by scheduled arrival, or SDF by distance to MP) and,
+   per vehicle, i_p (the nearest vehicle ahead in its lane: of its own road -- also on
+   the exit -- and, once the ego itself is past MP, any vehicle ahead on the exit; before
+   that, a vehicle of the other road is the merge barrier's business) and
+   i_c (the vehicle immediately ahead of it in the order, if it comes from the other
+   road, kept until the first sample at or past MP);
+3. the controller gives each CAV its θ; the CAVs' MPC-CBFs are solved in the order
+   through MP, leaders first (one prebuilt NLP for all, warm-started per vehicle), and a
+   neighbour that is a CAV already solved this step is predicted by its fresh plan
+   (CAVs are connected: they share plans), any other one at constant speed along its
+   lane (`control.prediction`);
+4. the plant integrates all CAVs at once (`solve_ivp`), the poses go to SUMO, SUMO
+   steps (human drivers move, fuel and collisions are computed);
+5. a vehicle whose arc length passes the end of the exit has left the CZ (the exit
+   time is interpolated within the step) and is removed from SUMO.
+
+Every vehicle-step becomes one `StepRow` (what ``steps.csv`` holds), from which
+`metrics` computes everything; safety values are on the REAL trajectories: b_rear to
+the real i_p, b_merge to the real i_c, exact boundary margins in metres.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from cavmerge.config import Scenario
+from cavmerge.control import barriers as bf
+from cavmerge.control.dynamics import plant_step
+from cavmerge.control.geometry import RoadName, boundary_margins
+from cavmerge.control.mpc import MPC, MPCResult
+from cavmerge.control.prediction import MergeNeighbour, merge_neighbour, predict_states
+from cavmerge.control.theta import Theta, preset
+from cavmerge.cosim.bridge import SumoBridge
+from cavmerge.cosim.demand import (
+    Arrival,
+    PoissonDemand,
+    VehicleTypes,
+    load_arrivals_csv,
+    write_arrival_routes,
+    write_poisson_routes,
+)
+from cavmerge.cosim.network import build_network
+from cavmerge.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+SUMO_EXTRA_ARGS = (
+    # a collision is a physical overlap of two vehicle bodies (SUMO's default also
+    # counts any gap below the car-following minGap of 2.5 m as a collision)
+    "--collision.mingap-factor", "0",
+    # SUMO warns of an "emergency stop" for every controlled vehicle near the end of its
+    # route (we remove it there ourselves)
+    "--no-warnings", "true",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class VehicleView:
+    """What a controller sees of one CAV at one step (the RL observation's raw values)."""
+
+    vid: str
+    road: RoadName
+    x: np.ndarray  # (4,) ego state (x, y, psi, v)
+    u_prev: np.ndarray  # (2,) previous input (a, phi)
+    ip: np.ndarray | None  # (4,) state of i_p, or None
+    ic: np.ndarray | None  # (4,) state of i_c, or None
+    ic_road: RoadName | None
+    time_s: float
+
+
+class Controller(Protocol):
+    """Gives every CAV its θ each step."""
+
+    name: str
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]: ...
+
+
+@dataclass
+class BaselineController:
+    """A fixed θ preset (the paper's fixed linear class-K baselines)."""
+
+    name: str
+    theta: Theta = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.theta = preset(self.name)
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
+        return [self.theta] * len(views)
+
+
+@dataclass
+class Vehicle:
+    """Book-keeping of one vehicle in the CZ."""
+
+    vid: str
+    road: RoadName
+    is_cav: bool
+    arrival_s: float  # scheduled (Poisson / table) arrival = CZ entry time [s]
+    depart_s: float  # SUMO's actual insertion time [s]
+    x: np.ndarray  # current state (x, y, psi, v)
+    u_prev: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    s_m: float = 0.0  # arc length travelled [m]
+    d_prev_m: float = math.inf  # distance to MP at the previous sample [m]
+    mp_s: float | None = None  # MP crossing time (interpolated) [s]
+    exit_s: float | None = None  # CZ exit time (interpolated) [s]
+    collisions: int = 0
+
+
+@dataclass
+class StepRow:
+    """One vehicle-step: the state at ``time_s`` and the input held until the next step."""
+
+    time_s: float
+    vehicle_id: str
+    road: str
+    is_cav: bool
+    x_m: float
+    y_m: float
+    psi_rad: float
+    v_mps: float
+    a_mps2: float
+    steer_rad: float
+    s_m: float
+    d_mp_m: float
+    ip_id: str
+    ic_id: str
+    status: str
+    infeasible: bool
+    violated: str
+    fallback: str
+    solve_ms: float
+    b_rear: float
+    b_merge: float
+    b_left: float
+    b_right: float
+    fuel_sumo_mg: float = 0.0
+    collisions: int = 0
+    theta: dict[str, float] = field(default_factory=dict)
+
+
+class MergeSimulation:
+    """A merge scenario co-simulated in SUMO; `run_to_end` or `step` until `done`."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        controller: Controller,
+        seed: int,
+        work_dir: Path | None = None,
+        mpc: MPC | None = None,
+    ) -> None:
+        self.sc = scenario
+        self.controller = controller
+        self.seed = int(seed)
+        self.geom = scenario.geometry_params()
+        self.limits = scenario.limits()
+        self.barrier = scenario.barrier_params()
+        self.mpc = mpc or MPC(self.geom, self.limits, self.barrier, scenario.mpc_settings())
+        self.dt = scenario.mpc.dt_s
+        self.standstill_m = scenario.barriers.rear_standstill_m
+        self.N = scenario.mpc.horizon
+        self.rng = np.random.default_rng(self.seed)
+        self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_run_") if work_dir is None else None
+        self.work_dir = Path(work_dir) if work_dir is not None else Path(self._tmp.name)
+        self.bridge = SumoBridge()
+        self.vehicles: dict[str, Vehicle] = {}
+        self.finished: list[Vehicle] = []
+        self.rows: list[StepRow] = []
+        self.collision_pairs: set[tuple[str, str]] = set()  # distinct (collider, victim)
+        self.n_target = scenario.demand.n_vehicles
+        self.time_s = 0.0
+        self._started = False
+
+    # ------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        net = build_network(self.geom)
+        routes = self.work_dir / "demand.rou.xml"
+        d = self.sc.demand
+        if d.arrivals_csv is not None:
+            arrivals: list[Arrival] = load_arrivals_csv(d.arrivals_csv)
+            if not arrivals:
+                raise ConfigError(f"demand.arrivals_csv: {d.arrivals_csv} has no rows")
+            self.n_target = min(self.n_target, len(arrivals))
+            write_arrival_routes(routes, arrivals, self._vtypes())
+        else:
+            write_poisson_routes(
+                routes,
+                PoissonDemand(
+                    rate_main_vps=d.rate_main_vps,
+                    rate_merge_vps=d.rate_merge_vps,
+                    cav_share=d.cav_share,
+                    max_vehicles_per_road=d.n_vehicles,
+                    # SUMO checks the insertion gap at this speed; the real v0 is set just after
+                    depart_speed_mps=d.v0_min_mps,
+                ),
+                self._vtypes(),
+            )
+        self.bridge.start(net, routes, seed=self.seed, step_length=self.dt, extra_args=SUMO_EXTRA_ARGS)
+        self.time_s = self.bridge.time
+        self._started = True
+
+    def _vtypes(self) -> VehicleTypes:
+        v = self.sc.vehicle
+        return VehicleTypes(
+            length_m=v.length_m,
+            accel_mps2=v.a_max_mps2,
+            decel_mps2=-v.a_min_mps2,
+            cav_max_speed_mps=v.v_max_mps,
+            human_max_speed_mps=v.v_des_mps,
+        )
+
+    def close(self) -> None:
+        if self._started:
+            self.bridge.close()
+            self._started = False
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __enter__(self) -> MergeSimulation:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def done(self) -> bool:
+        return len(self.finished) >= self.n_target or self.time_s >= self.sc.demand.time_cap_s
+
+    def run_to_end(self, progress: object | None = None) -> None:
+        """Step until N vehicles have left the CZ or the time cap; ``progress``: a tqdm bar."""
+        while not self.done:
+            before = len(self.finished)
+            self.step()
+            if progress is not None and len(self.finished) > before:
+                progress.update(min(len(self.finished), self.n_target) - before)  # type: ignore[attr-defined]
+
+    # ------------------------------------------------------------------ step
+    def _admit(self) -> None:
+        lo, hi = self.sc.demand.v0_min_mps, self.sc.demand.v0_max_mps
+        for dep in self.bridge.departed():
+            v0 = float(self.rng.uniform(lo, hi)) if dep.v0_mps is None else float(dep.v0_mps)
+            x, y, psi, _ = self.bridge.pose(dep.vid)
+            s0 = self.geom.arc_length(dep.road, x, y)
+            if dep.lateral_offset_m or dep.heading_offset_rad:
+                px, py = self.geom.point(dep.road, s0)
+                h = self.geom.heading(dep.road, s0)
+                off = dep.lateral_offset_m or 0.0
+                x, y = px + off * math.sin(h), py - off * math.cos(h)
+                psi = h + (dep.heading_offset_rad or 0.0)
+            else:
+                psi = self.geom.heading(dep.road, s0)
+            if dep.v0_mps is None:
+                v0 = min(v0, self._safe_arrival_speed(dep.road, x, y, s0))
+            veh = Vehicle(
+                vid=dep.vid,
+                road=dep.road,
+                is_cav=dep.is_cav,
+                arrival_s=dep.scheduled_s,
+                depart_s=dep.depart_s,
+                x=np.array([x, y, psi, v0]),
+                s_m=s0,
+                d_prev_m=self.geom.road(dep.road).arc_length_m - s0,
+            )
+            if dep.is_cav:
+                self.bridge.take_control(dep.vid, v_mps=v0)
+            else:
+                self.bridge.set_speed_now(dep.vid, v0)
+                self.bridge.ignore_junction_priority(dep.vid)
+            self.vehicles[dep.vid] = veh
+
+    def _safe_arrival_speed(self, road: RoadName, x: float, y: float, s0: float) -> float:
+        """Highest speed [m/s] at which a new arrival starts inside the rear-end safe set.
+
+        A Poisson arrival's v0 ~ U[v0_min, v0_max] is capped at the speed where b_rear to
+        the nearest vehicle ahead on its road is 0 (SUMO's own insertion check only keeps
+        the vehicles from overlapping): an arrival cannot start already unsafe.
+        """
+        ahead = [v for v in self.vehicles.values() if v.road == road and v.s_m > s0]
+        if not ahead:
+            return math.inf
+        lead = rear_bumper(min(ahead, key=lambda v: v.s_m).x, self.standstill_m)
+        at_rest = np.array([x, y, self.geom.heading(road, s0), 0.0])
+        return 0.95 * math.sqrt(max(float(bf.rear_end(at_rest, lead, self.barrier)), 0.0))
+
+    def _path_position(self, ego: Vehicle, other: Vehicle) -> float | None:
+        """``other``'s arc length along ``ego``'s path, or None if not on it."""
+        L_other = self.geom.road(other.road).arc_length_m
+        L_ego = self.geom.road(ego.road).arc_length_m
+        if other.road == ego.road:
+            return other.s_m
+        if other.s_m > L_other and ego.s_m > L_ego:  # both on the exit
+            return L_ego + (other.s_m - L_other)
+        return None
+
+    def _order_key(self, v: Vehicle) -> tuple:
+        """Position in the order through MP: FIFO by arrival, or SDF by distance to MP."""
+        if self.sc.sequencing == "fifo":
+            return (v.arrival_s, v.depart_s, v.vid)
+        return (self.geom.road(v.road).arc_length_m - v.s_m, v.vid)
+
+    def _plan(self, other: Vehicle, results: dict[str, MPCResult]) -> np.ndarray | None:
+        """``other``'s fresh MPC plan of this step, states at stages 0..N-1, if it has one."""
+        res = results.get(other.vid)
+        if res is None or not np.all(np.isfinite(res.plan_x)):
+            return None
+        return res.plan_x[: self.N]
+
+    def _predict(self, ip: Vehicle | None, results: dict[str, MPCResult]) -> np.ndarray | None:
+        """i_p over the horizon (its rear-end reference point, see module doc): its plan if it
+        is a CAV solved this step, else constant speed along its lane."""
+        if ip is None:
+            return None
+        plan = self._plan(ip, results)
+        if plan is None:
+            plan = predict_states(self.geom, ip.road, ip.x, self.N, self.dt)
+        return rear_bumper(plan, self.standstill_m)
+
+    def _merge_pred(self, ic: Vehicle | None, results: dict[str, MPCResult]) -> MergeNeighbour | None:
+        """i_c's distance to MP and speed over the horizon (plan or constant speed)."""
+        if ic is None:
+            return None
+        plan = self._plan(ic, results)
+        if plan is None:
+            return merge_neighbour(self.geom, ic.road, ic.x, self.N, self.dt)
+        L = self.geom.road(ic.road).arc_length_m
+        d = np.array([L - self.geom.arc_length(ic.road, p[0], p[1]) for p in plan])
+        return MergeNeighbour(d, plan[:, 3].copy())
+
+    def _neighbours(self) -> dict[str, tuple[Vehicle | None, Vehicle | None]]:
+        vs = list(self.vehicles.values())
+        order = sorted(vs, key=self._order_key)
+        out: dict[str, tuple[Vehicle | None, Vehicle | None]] = {}
+        for k, ego in enumerate(order):
+            ip, best = None, math.inf
+            for other in vs:
+                if other is ego:
+                    continue
+                p = self._path_position(ego, other)
+                if p is not None and ego.s_m < p < best:
+                    ip, best = other, p
+            ic = None
+            if k > 0 and order[k - 1].road != ego.road and ego.d_prev_m > 0.0:
+                ic = order[k - 1]
+            out[ego.vid] = (ip, ic)
+        return out
+
+    def step(self) -> None:
+        """One co-simulation step of ``dt``."""
+        if not self._started:
+            raise RuntimeError("MergeSimulation.step() before start()")
+        self._admit()
+        t = self.time_s
+        nb = self._neighbours()
+        cavs = [v for v in self.vehicles.values() if v.is_cav]
+        views = [
+            VehicleView(
+                vid=v.vid,
+                road=v.road,
+                x=v.x.copy(),
+                u_prev=v.u_prev.copy(),
+                ip=None if nb[v.vid][0] is None else nb[v.vid][0].x.copy(),
+                ic=None if nb[v.vid][1] is None else nb[v.vid][1].x.copy(),
+                ic_road=None if nb[v.vid][1] is None else nb[v.vid][1].road,
+                time_s=t,
+            )
+            for v in cavs
+        ]
+        thetas = self.controller.thetas(views) if views else []
+        theta_of = dict(zip((v.vid for v in cavs), thetas, strict=True))
+        results: dict[str, MPCResult] = {}
+        for veh in sorted(cavs, key=lambda v: self._order_key(v)):  # leaders first
+            ip, ic = nb[veh.vid]
+            results[veh.vid] = self.mpc.solve(
+                veh.vid,
+                veh.x,
+                veh.road,
+                theta_of[veh.vid],
+                self._predict(ip, results),
+                self._merge_pred(ic, results),
+            )
+
+        rows: dict[str, StepRow] = {}
+        for veh in self.vehicles.values():
+            ip, ic = nb[veh.vid]
+            res = results.get(veh.vid)
+            u = res.u if res is not None else np.array([self.bridge.acceleration(veh.vid), np.nan])
+            left, right = boundary_margins(self.geom, veh.road, veh.x[0], veh.x[1])
+            b_merge = math.nan
+            if ic is not None:
+                d_c = self.geom.road(ic.road).arc_length_m - ic.s_m
+                arc = self.geom.road(veh.road)
+                b_merge = float(bf.merge(veh.x, d_c, arc.radius_m, arc.arc_length_m, self.barrier, np))
+            theta = theta_of[veh.vid].as_dict() if res is not None else {}
+            rows[veh.vid] = StepRow(
+                time_s=round(t, 6),
+                vehicle_id=veh.vid,
+                road=veh.road,
+                is_cav=veh.is_cav,
+                x_m=float(veh.x[0]),
+                y_m=float(veh.x[1]),
+                psi_rad=float(veh.x[2]),
+                v_mps=float(veh.x[3]),
+                a_mps2=float(u[0]),
+                steer_rad=float(u[1]),
+                s_m=veh.s_m,
+                d_mp_m=self.geom.road(veh.road).arc_length_m - veh.s_m,
+                ip_id="" if ip is None else ip.vid,
+                ic_id="" if ic is None else ic.vid,
+                status="human" if res is None else res.status,
+                infeasible=False if res is None else res.infeasible,
+                violated="" if res is None else "|".join(res.violated),
+                fallback="" if res is None or res.fallback is None else res.fallback,
+                solve_ms=math.nan if res is None else res.solve_ms,
+                b_rear=(
+                    math.nan
+                    if ip is None
+                    else float(bf.rear_end(veh.x, rear_bumper(ip.x, self.standstill_m), self.barrier))
+                ),
+                b_merge=b_merge,
+                b_left=left,
+                b_right=right,
+                theta=theta,
+            )
+
+        # plant: all CAVs in one solve_ivp call, then the poses to SUMO
+        if cavs:
+            X = np.stack([v.x for v in cavs])
+            U = np.stack([results[v.vid].u for v in cavs])
+            X_next = plant_step(X, U, self.dt, self.limits)
+            for veh, xn, u in zip(cavs, X_next, U, strict=True):
+                veh.x_next = xn  # type: ignore[attr-defined]
+                veh.u_prev = u.copy()
+                self.bridge.set_pose(veh.vid, xn[0], xn[1], xn[2], xn[3])
+        self.bridge.step()
+        self.time_s = self.bridge.time
+        for col in self.bridge.collisions():
+            self.collision_pairs.add((col.collider, col.victim))
+            for vid in (col.collider, col.victim):
+                if vid in rows:
+                    rows[vid].collisions += 1
+                if vid in self.vehicles:
+                    self.vehicles[vid].collisions += 1
+
+        gone = set(self.bridge.arrived())
+        for veh in list(self.vehicles.values()):
+            row = rows[veh.vid]
+            row.fuel_sumo_mg = self.bridge.fuel_rate_mgps(veh.vid) * self.dt if veh.vid not in gone else 0.0
+            self.rows.append(row)
+            if veh.is_cav:
+                x_next = veh.x_next  # type: ignore[attr-defined]
+            elif veh.vid in gone:
+                x_next = None
+            else:
+                x_next = np.array(self.bridge.pose(veh.vid))
+                x_next[2] = _unwrap_near(x_next[2], veh.x[2])
+            self._advance(veh, t, x_next, gone)
+
+    def _advance(self, veh: Vehicle, t: float, x_next: np.ndarray | None, gone: set[str]) -> None:
+        """Move book-keeping to the next sample; detect MP crossing and CZ exit."""
+        L = self.geom.road(veh.road).arc_length_m
+        total = self.geom.total_length(veh.road)
+        if x_next is None:  # a human-driven vehicle SUMO let arrive at the end of its route
+            veh.exit_s = t + self.dt
+            self._finish(veh)
+            return
+        s_next = self.geom.arc_length(veh.road, x_next[0], x_next[1])
+        d_now, d_next = L - veh.s_m, L - s_next
+        if d_now > 0 >= d_next and veh.mp_s is None:
+            veh.mp_s = t + self.dt * d_now / (d_now - d_next)
+        veh.d_prev_m = d_now
+        if s_next >= total:
+            veh.exit_s = t + self.dt * (total - veh.s_m) / max(s_next - veh.s_m, 1e-12)
+            if veh.vid not in gone:
+                self.bridge.remove(veh.vid)
+            self._finish(veh)
+            return
+        veh.x = x_next
+        veh.s_m = s_next
+
+    def _finish(self, veh: Vehicle) -> None:
+        self.mpc.reset(veh.vid)
+        del self.vehicles[veh.vid]
+        self.finished.append(veh)
+
+
+def rear_bumper(states: np.ndarray, length_m: float) -> np.ndarray:
+    """States (..., 4) with the position moved back along the heading by ``length_m``."""
+    out = np.array(states, dtype=float, copy=True)
+    out[..., 0] -= length_m * np.cos(out[..., 2])
+    out[..., 1] -= length_m * np.sin(out[..., 2])
+    return out
+
+
+def _unwrap_near(psi: float, ref: float) -> float:
+    """``psi`` shifted by a multiple of 2 pi to lie within pi of ``ref``."""
+    return psi + 2 * math.pi * round((ref - psi) / (2 * math.pi))
