@@ -97,7 +97,12 @@ class VehicleConfig(_Model):
     v_min_mps: float = Field(0.0, ge=0)
     v_max_mps: float = Field(20.0, gt=0)
     v_des_mps: float = Field(15.0, gt=0)
-    length_m: float = Field(5.0, gt=0, le=20, description="vehicle length in SUMO [m]")
+    length_m: float = Field(
+        3.0,
+        gt=0,
+        le=20,
+        description="vehicle length [m]; 3 m keeps the paper's delta = 3.74 m collision-free",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> VehicleConfig:
@@ -111,8 +116,8 @@ class BarrierConfig(_Model):
     ellipse_b2_s2: float = Field(1.0, gt=0, description="rear-end ellipse b_e^2 [s^2]")
     phi_r_s: float = Field(1.2, ge=0, description="merge reaction time at MP [s]")
     delta_m: float = Field(3.74, ge=0, description="minimum merge distance [m]")
-    rear_standstill_m: float = Field(
-        3.0, ge=0, description="leader's point in the rear-end barrier moved back by this [m] (0 = SPEC)"
+    rear_clearance_m: float = Field(
+        0.4, ge=0, description="rear-end barrier: standstill clearance behind the leader's rear bumper [m]"
     )
     class_k: Literal["linear", "quadratic", "cubic"] = "linear"
     rear_frame: Literal["lane", "xy"] = Field(
@@ -129,6 +134,7 @@ class MPCConfig(_Model):
     jit: bool = True
     heading_lookahead_m: float = Field(8.0, gt=0)
     w_lateral: float = Field(0.5, ge=0, description="cost weight on the lateral offset^2 [1/m^2]")
+    barrier_backoff: float = Field(0.05, ge=0, description="predicted b_rear [m^2/s^2], b_merge [m] >= this")
     boundary_backoff_m: float = Field(0.1, ge=0, lt=1.0, description="MPC boundaries inside the lane by [m]")
     heading_error_max_rad: float = Field(0.6, gt=0, lt=math.pi / 2, description="|psi - tangent| bound [rad]")
     fallback: Literal["least_violation", "shifted_previous", "brake"] = "least_violation"
@@ -167,7 +173,7 @@ class Scenario(_Model):
         return VehicleLimits(**self.vehicle.model_dump(exclude={"length_m"}))
 
     def barrier_params(self) -> BarrierParams:
-        return BarrierParams(**self.barriers.model_dump(exclude={"rear_standstill_m"}))
+        return BarrierParams(**self.barriers.model_dump(exclude={"rear_clearance_m"}))
 
     def mpc_settings(self) -> MPCSettings:
         return MPCSettings(**self.mpc.model_dump())

@@ -25,6 +25,19 @@ step of ``dt`` (0.2 s):
 Every vehicle-step becomes one `StepRow` (what ``steps.csv`` holds), from which
 `metrics` computes everything; safety values are on the REAL trajectories: b_rear to
 the real i_p, b_merge to the real i_c, exact boundary margins in metres.
+
+Positions are SUMO's: the FRONT bumper. The paper's vehicles are points; SUMO's have a
+length (``vehicle.length_m``), so the rear-end barrier is taken from the follower's
+front bumper to the leader's REAR bumper (front minus the length along its heading), in
+the MPC and in the metrics alike: b_rear >= 0 then means no overlap at any speed. The
+default length is 3 m: the merge barrier's spacing at MP (phi_r v + delta, front to
+front, delta = 3.74 m (ref)) must leave no overlap at standstill and must satisfy the
+rear-end barrier once the merged vehicle becomes i_p, which holds for length <= delta
+- 0.02 v; SUMO's default 5-m car would overlap at MP below ~1 m/s. A clearance of
+``barriers.rear_clearance_m`` (0.4 m) is added behind the leader's rear bumper: SUMO
+measures bumper gaps along the lane, ours along the leader's heading, and in a slow
+queue the two differ by ~0.1 m (length 3 m + 0.4 m still fits the merge spacing up to
+17 m/s).
 """
 
 from __future__ import annotations
@@ -175,7 +188,8 @@ class MergeSimulation:
         self.barrier = scenario.barrier_params()
         self.mpc = mpc or MPC(self.geom, self.limits, self.barrier, scenario.mpc_settings())
         self.dt = scenario.mpc.dt_s
-        self.standstill_m = scenario.barriers.rear_standstill_m
+        # the rear-end barrier's leader point: its rear bumper plus a standstill clearance
+        self.length_m = scenario.vehicle.length_m + scenario.barriers.rear_clearance_m
         self.N = scenario.mpc.horizon
         self.rng = np.random.default_rng(self.seed)
         self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_run_") if work_dir is None else None
@@ -291,16 +305,16 @@ class MergeSimulation:
     def _safe_arrival_speed(self, road: RoadName, x: float, y: float, s0: float) -> float:
         """Highest speed [m/s] at which a new arrival starts inside the rear-end safe set.
 
-        A Poisson arrival's v0 ~ U[v0_min, v0_max] is capped at the speed where b_rear to
+        A Poisson arrival's v0 ~ U[v0_min, v0_max] is capped at 80% of the speed where b_rear to
         the nearest vehicle ahead on its road is 0 (SUMO's own insertion check only keeps
         the vehicles from overlapping): an arrival cannot start already unsafe.
         """
         ahead = [v for v in self.vehicles.values() if v.road == road and v.s_m > s0]
         if not ahead:
             return math.inf
-        lead = rear_bumper(min(ahead, key=lambda v: v.s_m).x, self.standstill_m)
+        lead = rear_bumper(min(ahead, key=lambda v: v.s_m).x, self.length_m)
         at_rest = np.array([x, y, self.geom.heading(road, s0), 0.0])
-        return 0.95 * math.sqrt(max(float(bf.rear_end(at_rest, lead, self.barrier)), 0.0))
+        return 0.8 * math.sqrt(max(float(bf.rear_end(at_rest, lead, self.barrier)), 0.0))
 
     def _path_position(self, ego: Vehicle, other: Vehicle) -> float | None:
         """``other``'s arc length along ``ego``'s path, or None if not on it."""
@@ -326,14 +340,14 @@ class MergeSimulation:
         return res.plan_x[: self.N]
 
     def _predict(self, ip: Vehicle | None, results: dict[str, MPCResult]) -> np.ndarray | None:
-        """i_p over the horizon (its rear-end reference point, see module doc): its plan if it
-        is a CAV solved this step, else constant speed along its lane."""
+        """i_p's REAR bumper over the horizon: its plan if it is a CAV solved this step, else
+        constant speed along its lane."""
         if ip is None:
             return None
         plan = self._plan(ip, results)
         if plan is None:
             plan = predict_states(self.geom, ip.road, ip.x, self.N, self.dt)
-        return rear_bumper(plan, self.standstill_m)
+        return rear_bumper(plan, self.length_m)
 
     def _merge_pred(self, ic: Vehicle | None, results: dict[str, MPCResult]) -> MergeNeighbour | None:
         """i_c's distance to MP and speed over the horizon (plan or constant speed)."""
@@ -434,7 +448,7 @@ class MergeSimulation:
                 b_rear=(
                     math.nan
                     if ip is None
-                    else float(bf.rear_end(veh.x, rear_bumper(ip.x, self.standstill_m), self.barrier))
+                    else float(bf.rear_end(veh.x, rear_bumper(ip.x, self.length_m), self.barrier))
                 ),
                 b_merge=b_merge,
                 b_left=left,
@@ -504,7 +518,7 @@ class MergeSimulation:
 
 
 def rear_bumper(states: np.ndarray, length_m: float) -> np.ndarray:
-    """States (..., 4) with the position moved back along the heading by ``length_m``."""
+    """States (..., 4) with the position moved from the front to the rear bumper."""
     out = np.array(states, dtype=float, copy=True)
     out[..., 0] -= length_m * np.cos(out[..., 2])
     out[..., 1] -= length_m * np.sin(out[..., 2])

@@ -41,14 +41,17 @@ a C compiler is present.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
+import platform
 import shutil
 import tempfile
 import time
 from collections.abc import Hashable, Iterator
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from pathlib import Path
 from typing import Literal
 
 import casadi as ca
@@ -92,6 +95,7 @@ class MPCSettings:
     w_lateral: float = 0.5  # cost weight on the lateral offset^2 [1/m^2] (not learnt)
     heading_error_max_rad: float = 0.6  # [rad] hard bound on |psi - lane tangent|, stages 1..N-1
     boundary_backoff_m: float = 0.1  # [m] the MPC's road boundaries lie this far inside the lane
+    barrier_backoff: float = 0.05  # predicted b_rear [m^2/s^2] and b_merge [m] must be >= this
     fallback: str = "least_violation"  # on infeasibility; see FALLBACKS
 
     def __post_init__(self) -> None:
@@ -225,7 +229,10 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
         + T["w_epsi"] * eh[1] ** 2
         + settings.w_lateral * offset**2
     )
-    barrier = ca.vertcat(rear_on * b_rear, merge_on * b_merge, b_left, b_right)
+    # predicted barriers carry a small back-off so that riding an active constraint does
+    # not leave the real trajectory at -1e-5 (solver tolerance) instead of >= 0
+    eps = settings.barrier_backoff
+    barrier = ca.vertcat(rear_on * (b_rear - eps), merge_on * (b_merge - eps), b_left, b_right)
     tangent = seg_line * np.pi + (1 - seg_line) * (np.pi + ca.atan2(xh[0], seg_r - xh[1]))
     heading_error = xh[2] - tangent
 
@@ -380,6 +387,12 @@ class _Problem:
                 "acceptable_iter": 1,
             }
         t0 = time.perf_counter()
+        if opts.get("jit"):
+            opts["jit_serialize"] = "embed"  # the saved Function carries its compiled code
+            cached = self._load_cached(name, opts)
+            if cached is not None:
+                log.debug("loaded the compiled %s solver from the cache", name)
+                return cached
         try:
             with _scratch_dir():  # JIT writes its C source and objects into the CWD
                 solver = ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
@@ -387,11 +400,56 @@ class _Problem:
             if not opts.get("jit"):
                 raise
             log.warning("JIT compilation failed (%s); building %s without JIT", exc, name)
-            for k in ("jit", "compiler", "jit_options"):
+            for k in ("jit", "compiler", "jit_options", "jit_serialize"):
                 opts.pop(k)
-            solver = ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
+            return ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
         log.debug("built %s solver in %.2f s", name, time.perf_counter() - t0)
+        if opts.get("jit"):
+            self._save_cached(name, opts, solver)
         return solver
+
+    # --------------------------------------------------- compiled-solver cache
+    def _cache_path(self, name: str, opts: dict) -> Path | None:
+        """Cache file of this exact NLP + solver options + CasADi version, or None if off.
+
+        The key hashes the serialised NLP itself, so any change of the formulation, the
+        settings or the limits gets its own entry. ``CAVMERGE_JIT_CACHE=0`` turns it off;
+        the folder is ``$CAVMERGE_CACHE_DIR/jit`` or ``~/.cache/cavmerge/jit``.
+        """
+        if os.environ.get("CAVMERGE_JIT_CACHE", "1") == "0":
+            return None
+        nlp_fun = ca.Function("nlp", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"], self.nlp["g"]])
+        h = hashlib.sha256()
+        h.update(nlp_fun.serialize().encode())
+        h.update(repr(sorted((k, repr(v)) for k, v in opts.items())).encode())
+        h.update(f"{ca.__version__}|{name}|{platform.machine()}|{platform.python_version()}".encode())
+        base = os.environ.get("CAVMERGE_CACHE_DIR") or os.path.join(
+            os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "cavmerge"
+        )
+        return Path(base) / "jit" / f"mpc_{name}_{h.hexdigest()[:20]}.casadi"
+
+    def _load_cached(self, name: str, opts: dict) -> ca.Function | None:
+        path = self._cache_path(name, opts)
+        if path is None or not path.is_file():
+            return None
+        try:
+            return ca.Function.load(str(path))
+        except RuntimeError as exc:  # a corrupt or foreign file: rebuild and replace it
+            log.warning("ignoring unreadable solver cache %s (%s)", path, exc)
+            return None
+
+    def _save_cached(self, name: str, opts: dict, solver: ca.Function) -> None:
+        path = self._cache_path(name, opts)
+        if path is None:
+            return
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
+            os.close(fd)
+            solver.save(tmp)
+            os.replace(tmp, path)
+        except (OSError, RuntimeError) as exc:  # a read-only home must not stop a run
+            log.warning("could not cache the compiled solver at %s (%s)", path, exc)
 
 
 @lru_cache(maxsize=8)
