@@ -136,7 +136,7 @@ class MPCConfig(_Model):
     w_lateral: float = Field(0.5, ge=0, description="cost weight on the lateral offset^2 [1/m^2]")
     barrier_backoff: float = Field(0.05, ge=0, description="predicted b_rear [m^2/s^2], b_merge [m] >= this")
     boundary_backoff_m: float = Field(0.1, ge=0, lt=1.0, description="MPC boundaries inside the lane by [m]")
-    heading_error_max_rad: float = Field(0.6, gt=0, lt=math.pi / 2, description="|psi - tangent| bound [rad]")
+    heading_error_max_rad: float = Field(0.4, gt=0, lt=math.pi / 2, description="|psi - tangent| bound [rad]")
     fallback: Literal["least_violation", "shifted_previous", "brake"] = "least_violation"
 
 

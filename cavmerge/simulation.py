@@ -312,9 +312,23 @@ class MergeSimulation:
         ahead = [v for v in self.vehicles.values() if v.road == road and v.s_m > s0]
         if not ahead:
             return math.inf
-        lead = rear_bumper(min(ahead, key=lambda v: v.s_m).x, self.length_m)
+        lead_veh = min(ahead, key=lambda v: v.s_m)
+        lead = self._rear_point(lead_veh.road, lead_veh.x)
         at_rest = np.array([x, y, self.geom.heading(road, s0), 0.0])
         return 0.8 * math.sqrt(max(float(bf.rear_end(at_rest, lead, self.barrier)), 0.0))
+
+    def _rear_point(self, road: RoadName, states: np.ndarray) -> np.ndarray:
+        """The leader's point in the rear-end barrier: rear bumper (+ clearance) moved back
+        along the LANE tangent, with the tangent as heading (the frame of the gap).
+
+        SUMO places the rear bumper ``length`` behind the front along the lane, whatever the
+        vehicle's yaw; using the lane tangent here keeps our gap equal to SUMO's even for a
+        leader that stands at an angle (a creeping vehicle, say)."""
+        out = np.array(states, dtype=float, copy=True)
+        for row in out.reshape(-1, 4):
+            tangent = self.geom.heading(road, self.geom.arc_length(road, row[0], row[1]))
+            row[2] = tangent
+        return rear_bumper(out, self.length_m)
 
     def _path_position(self, ego: Vehicle, other: Vehicle) -> float | None:
         """``other``'s arc length along ``ego``'s path, or None if not on it."""
@@ -347,7 +361,7 @@ class MergeSimulation:
         plan = self._plan(ip, results)
         if plan is None:
             plan = predict_states(self.geom, ip.road, ip.x, self.N, self.dt)
-        return rear_bumper(plan, self.length_m)
+        return self._rear_point(ip.road, plan)
 
     def _merge_pred(self, ic: Vehicle | None, results: dict[str, MPCResult]) -> MergeNeighbour | None:
         """i_c's distance to MP and speed over the horizon (plan or constant speed)."""
@@ -448,7 +462,7 @@ class MergeSimulation:
                 b_rear=(
                     math.nan
                     if ip is None
-                    else float(bf.rear_end(veh.x, rear_bumper(ip.x, self.length_m), self.barrier))
+                    else float(bf.rear_end(veh.x, self._rear_point(ip.road, ip.x), self.barrier))
                 ),
                 b_merge=b_merge,
                 b_left=left,

@@ -93,7 +93,7 @@ class MPCSettings:
     jit: bool = True  # JIT-compile the NLP (only if a C compiler is found)
     heading_lookahead_m: float = 8.0  # [m] look-ahead of the heading CLF reference
     w_lateral: float = 0.5  # cost weight on the lateral offset^2 [1/m^2] (not learnt)
-    heading_error_max_rad: float = 0.6  # [rad] hard bound on |psi - lane tangent|, stages 1..N-1
+    heading_error_max_rad: float = 0.4  # [rad] hard bound on |psi - lane tangent|, stages 1..N-1
     boundary_backoff_m: float = 0.1  # [m] the MPC's road boundaries lie this far inside the lane
     barrier_backoff: float = 0.05  # predicted b_rear [m^2/s^2] and b_merge [m] must be >= this
     fallback: str = "least_violation"  # on infeasibility; see FALLBACKS
