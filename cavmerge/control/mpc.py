@@ -515,7 +515,7 @@ class MPC:
             for h in range(pb.N):
                 v[pb.ix[h]] = prev[pb.ix[h + 1]]
                 v[pb.iw[h]] = prev[pb.iw[min(h + 1, pb.N - 1)]]
-            v[pb.ix[pb.N]] = np.asarray(pb.F(prev[pb.ix[pb.N]], prev[pb.iw[pb.N - 1]][:NU])).ravel()
+            v[pb.ix[pb.N]] = prev[pb.ix[pb.N]]  # last state held (the solver fixes it in 1 iteration)
             v[pb.ix[0]] = x0
             return v
         x = np.array(x0, dtype=float)

@@ -14,7 +14,7 @@ them (`ThetaBounds`).
 
 from __future__ import annotations
 
-from dataclasses import astuple, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -62,7 +62,7 @@ class Theta:
         return "e"
 
     def to_array(self) -> np.ndarray:
-        return np.array(astuple(self), dtype=float)
+        return np.array([getattr(self, n) for n in _NAMES], dtype=float)
 
     @classmethod
     def from_array(cls, values: np.ndarray) -> Theta:
@@ -72,7 +72,7 @@ class Theta:
         return cls(*map(float, values))
 
     def as_dict(self) -> dict[str, float]:
-        return dict(zip(self.names(), astuple(self), strict=True))
+        return {n: getattr(self, n) for n in _NAMES}
 
     def replace(self, **changes: float) -> Theta:
         return replace(self, **changes)
@@ -90,6 +90,9 @@ class Theta:
         b = bounds or ThetaBounds()
         lo, hi = b.lower, b.upper
         return 2.0 * (self.to_array() - lo) / (hi - lo) - 1.0
+
+
+_NAMES = Theta.names()
 
 
 @dataclass(frozen=True)
