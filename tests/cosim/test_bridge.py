@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import subprocess
-from collections.abc import Iterator
 from pathlib import Path
 from xml.etree import ElementTree
 
@@ -29,15 +28,6 @@ from cavmerge.cosim.network import build_network, netconvert_binary
 DT = 0.2  # [s]
 POS_TOL_M = 1e-6
 HEADING_TOL_RAD = 1e-9
-
-
-@pytest.fixture()
-def bridge() -> Iterator[SumoBridge]:
-    b = SumoBridge()
-    try:
-        yield b
-    finally:
-        b.close()
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -27,15 +26,6 @@ from cavmerge.errors import ConfigError
 
 HORIZON_S = 2000.0  # [s] long enough for ~600 gaps at 0.3 veh/s
 DRAIN_S = 5.0  # [s] extra time for insertions due just before the end
-
-
-@pytest.fixture()
-def bridge() -> Iterator[SumoBridge]:
-    b = SumoBridge()
-    try:
-        yield b
-    finally:
-        b.close()
 
 
 def run_departures(
