@@ -45,7 +45,7 @@ from __future__ import annotations
 import logging
 import math
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -95,6 +95,8 @@ class VehicleView:
     ic: np.ndarray | None  # (4,) state of i_c, or None
     ic_road: RoadName | None
     time_s: float
+    ip_id: str | None = None  # SUMO id of i_p, or None
+    ic_id: str | None = None  # SUMO id of i_c, or None
 
 
 class Controller(Protocol):
@@ -135,6 +137,7 @@ class Vehicle:
     mp_s: float | None = None  # MP crossing time (interpolated) [s]
     exit_s: float | None = None  # CZ exit time (interpolated) [s]
     collisions: int = 0
+    x_next: np.ndarray | None = None  # CAV: plant state at the end of the last step
 
 
 @dataclass
@@ -169,8 +172,36 @@ class StepRow:
     theta: dict[str, float] = field(default_factory=dict)
 
 
+InputPerturbation = Callable[[str, np.ndarray], np.ndarray]
+
+
+def scenario_vehicle_types(scenario: Scenario) -> VehicleTypes:
+    """The SUMO vehicle types of a scenario (CAV and human-driven)."""
+    v = scenario.vehicle
+    return VehicleTypes(
+        length_m=v.length_m,
+        accel_mps2=v.a_max_mps2,
+        decel_mps2=-v.a_min_mps2,
+        cav_max_speed_mps=v.v_max_mps,
+        human_max_speed_mps=v.v_des_mps,
+    )
+
+
 class MergeSimulation:
-    """A merge scenario co-simulated in SUMO; `run_to_end` or `step` until `done`."""
+    """A merge scenario co-simulated in SUMO; `run_to_end` or `step` until `done`.
+
+    Optional keyword arguments (all off by default; `cavmerge run` uses none of them):
+
+    * ``arrivals``: an arrival table given in memory, used instead of the scenario's
+      demand (Poisson flows or ``demand.arrivals_csv``);
+    * ``vehicle_types``: the SUMO vehicle types to write instead of the scenario's
+      (`scenario_vehicle_types`), e.g. other human-driver parameters;
+    * ``perturb_input``: ``(vid, u) -> u`` applied to every CAV's MPC input before
+      the plant (e.g. actuation noise); the result is clipped to the control box and
+      is what the plant integrates and the step rows record;
+    * ``cap_table_v0``: also cap a table arrival's v0 at the safe arrival speed (as
+      Poisson arrivals are), so that no arrival starts outside the rear-end safe set.
+    """
 
     def __init__(
         self,
@@ -179,6 +210,11 @@ class MergeSimulation:
         seed: int,
         work_dir: Path | None = None,
         mpc: MPC | None = None,
+        *,
+        arrivals: Sequence[Arrival] | None = None,
+        vehicle_types: VehicleTypes | None = None,
+        perturb_input: InputPerturbation | None = None,
+        cap_table_v0: bool = False,
     ) -> None:
         self.sc = scenario
         self.controller = controller
@@ -202,13 +238,26 @@ class MergeSimulation:
         self.n_target = scenario.demand.n_vehicles
         self.time_s = 0.0
         self._started = False
+        self._arrivals = None if arrivals is None else list(arrivals)
+        self._vehicle_types = vehicle_types
+        self.perturb_input = perturb_input
+        self.cap_table_v0 = cap_table_v0
+        self._admit_pending = True  # the departures of the last SUMO step are still to take over
+        # the last step's MPC results and applied inputs of the CAVs, by vehicle id
+        self.last_results: dict[str, MPCResult] = {}
+        self.last_inputs: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
         net = build_network(self.geom)
         routes = self.work_dir / "demand.rou.xml"
         d = self.sc.demand
-        if d.arrivals_csv is not None:
+        if self._arrivals is not None:
+            if not self._arrivals:
+                raise ConfigError("the arrival table given to MergeSimulation has no rows")
+            self.n_target = min(self.n_target, len(self._arrivals))
+            write_arrival_routes(routes, self._arrivals, self._vtypes())
+        elif d.arrivals_csv is not None:
             arrivals: list[Arrival] = load_arrivals_csv(d.arrivals_csv)
             if not arrivals:
                 raise ConfigError(f"demand.arrivals_csv: {d.arrivals_csv} has no rows")
@@ -230,16 +279,10 @@ class MergeSimulation:
         self.bridge.start(net, routes, seed=self.seed, step_length=self.dt, extra_args=SUMO_EXTRA_ARGS)
         self.time_s = self.bridge.time
         self._started = True
+        self._admit_pending = True
 
     def _vtypes(self) -> VehicleTypes:
-        v = self.sc.vehicle
-        return VehicleTypes(
-            length_m=v.length_m,
-            accel_mps2=v.a_max_mps2,
-            decel_mps2=-v.a_min_mps2,
-            cav_max_speed_mps=v.v_max_mps,
-            human_max_speed_mps=v.v_des_mps,
-        )
+        return self._vehicle_types or scenario_vehicle_types(self.sc)
 
     def close(self) -> None:
         if self._started:
@@ -269,6 +312,17 @@ class MergeSimulation:
                 progress.update(min(len(self.finished), self.n_target) - before)  # type: ignore[attr-defined]
 
     # ------------------------------------------------------------------ step
+    def admit(self) -> None:
+        """Take over the vehicles SUMO inserted in its last step (once; `step` does it too).
+
+        Call it between steps to see new arrivals in `vehicles` and `view` before the next
+        `step` controls them."""
+        if not self._started:
+            raise RuntimeError("MergeSimulation.admit() before start()")
+        if self._admit_pending:
+            self._admit_pending = False
+            self._admit()
+
     def _admit(self) -> None:
         lo, hi = self.sc.demand.v0_min_mps, self.sc.demand.v0_max_mps
         for dep in self.bridge.departed():
@@ -283,7 +337,7 @@ class MergeSimulation:
                 psi = h + (dep.heading_offset_rad or 0.0)
             else:
                 psi = self.geom.heading(dep.road, s0)
-            if dep.v0_mps is None:
+            if dep.v0_mps is None or self.cap_table_v0:
                 v0 = min(v0, self._safe_arrival_speed(dep.road, x, y, s0))
             veh = Vehicle(
                 vid=dep.vid,
@@ -392,27 +446,55 @@ class MergeSimulation:
             out[ego.vid] = (ip, ic)
         return out
 
+    def _view(self, v: Vehicle, ip: Vehicle | None, ic: Vehicle | None) -> VehicleView:
+        return VehicleView(
+            vid=v.vid,
+            road=v.road,
+            x=v.x.copy(),
+            u_prev=v.u_prev.copy(),
+            ip=None if ip is None else ip.x.copy(),
+            ic=None if ic is None else ic.x.copy(),
+            ic_road=None if ic is None else ic.road,
+            time_s=self.time_s,
+            ip_id=None if ip is None else ip.vid,
+            ic_id=None if ic is None else ic.vid,
+        )
+
+    def view(self, vid: str) -> VehicleView:
+        """What the controller sees of vehicle ``vid`` (in the CZ) at the current state."""
+        ip, ic = self._neighbours()[vid]
+        return self._view(self.vehicles[vid], ip, ic)
+
+    def _safety(self, veh: Vehicle, ip: Vehicle | None, ic: Vehicle | None) -> dict[str, float]:
+        """Real safety values of ``veh``'s current state (NaN for an absent neighbour)."""
+        left, right = boundary_margins(self.geom, veh.road, veh.x[0], veh.x[1])
+        b_merge = math.nan
+        if ic is not None:
+            d_c = self.geom.road(ic.road).arc_length_m - ic.s_m
+            arc = self.geom.road(veh.road)
+            b_merge = float(bf.merge(veh.x, d_c, arc.radius_m, arc.arc_length_m, self.barrier, np))
+        b_rear = (
+            math.nan
+            if ip is None
+            else float(bf.rear_end(veh.x, self._rear_point(ip.road, ip.x), self.barrier))
+        )
+        return {"b_rear": b_rear, "b_merge": b_merge, "b_left": left, "b_right": right}
+
+    def safety(self, vid: str) -> dict[str, float]:
+        """``b_rear`` [m^2/s^2] to the real i_p, ``b_merge`` [m] to the real i_c, ``b_left``,
+        ``b_right`` [m] of vehicle ``vid`` (in the CZ) now, as the step rows hold them."""
+        ip, ic = self._neighbours()[vid]
+        return self._safety(self.vehicles[vid], ip, ic)
+
     def step(self) -> None:
         """One co-simulation step of ``dt``."""
         if not self._started:
             raise RuntimeError("MergeSimulation.step() before start()")
-        self._admit()
+        self.admit()
         t = self.time_s
         nb = self._neighbours()
         cavs = [v for v in self.vehicles.values() if v.is_cav]
-        views = [
-            VehicleView(
-                vid=v.vid,
-                road=v.road,
-                x=v.x.copy(),
-                u_prev=v.u_prev.copy(),
-                ip=None if nb[v.vid][0] is None else nb[v.vid][0].x.copy(),
-                ic=None if nb[v.vid][1] is None else nb[v.vid][1].x.copy(),
-                ic_road=None if nb[v.vid][1] is None else nb[v.vid][1].road,
-                time_s=t,
-            )
-            for v in cavs
-        ]
+        views = [self._view(v, *nb[v.vid]) for v in cavs]
         thetas = self.controller.thetas(views) if views else []
         theta_of = dict(zip((v.vid for v in cavs), thetas, strict=True))
         results: dict[str, MPCResult] = {}
@@ -426,18 +508,18 @@ class MergeSimulation:
                 self._predict(ip, results),
                 self._merge_pred(ic, results),
             )
+        applied: dict[str, np.ndarray] = {vid: res.u for vid, res in results.items()}
+        if self.perturb_input is not None:
+            for vid, u in applied.items():
+                applied[vid] = self.limits.clip_input(self.perturb_input(vid, u.copy()))
+        self.last_results, self.last_inputs = results, applied
 
         rows: dict[str, StepRow] = {}
         for veh in self.vehicles.values():
             ip, ic = nb[veh.vid]
             res = results.get(veh.vid)
-            u = res.u if res is not None else np.array([self.bridge.acceleration(veh.vid), np.nan])
-            left, right = boundary_margins(self.geom, veh.road, veh.x[0], veh.x[1])
-            b_merge = math.nan
-            if ic is not None:
-                d_c = self.geom.road(ic.road).arc_length_m - ic.s_m
-                arc = self.geom.road(veh.road)
-                b_merge = float(bf.merge(veh.x, d_c, arc.radius_m, arc.arc_length_m, self.barrier, np))
+            u = applied[veh.vid] if res is not None else np.array([self.bridge.acceleration(veh.vid), np.nan])
+            safety = self._safety(veh, ip, ic)
             theta = theta_of[veh.vid].as_dict() if res is not None else {}
             rows[veh.vid] = StepRow(
                 time_s=round(t, 6),
@@ -459,27 +541,24 @@ class MergeSimulation:
                 violated="" if res is None else "|".join(res.violated),
                 fallback="" if res is None or res.fallback is None else res.fallback,
                 solve_ms=math.nan if res is None else res.solve_ms,
-                b_rear=(
-                    math.nan
-                    if ip is None
-                    else float(bf.rear_end(veh.x, self._rear_point(ip.road, ip.x), self.barrier))
-                ),
-                b_merge=b_merge,
-                b_left=left,
-                b_right=right,
+                b_rear=safety["b_rear"],
+                b_merge=safety["b_merge"],
+                b_left=safety["b_left"],
+                b_right=safety["b_right"],
                 theta=theta,
             )
 
         # plant: all CAVs in one solve_ivp call, then the poses to SUMO
         if cavs:
             X = np.stack([v.x for v in cavs])
-            U = np.stack([results[v.vid].u for v in cavs])
+            U = np.stack([applied[v.vid] for v in cavs])
             X_next = plant_step(X, U, self.dt, self.limits)
             for veh, xn, u in zip(cavs, X_next, U, strict=True):
-                veh.x_next = xn  # type: ignore[attr-defined]
+                veh.x_next = xn
                 veh.u_prev = u.copy()
                 self.bridge.set_pose(veh.vid, xn[0], xn[1], xn[2], xn[3])
         self.bridge.step()
+        self._admit_pending = True
         self.time_s = self.bridge.time
         for col in self.bridge.collisions():
             self.collision_pairs.add((col.collider, col.victim))
@@ -495,7 +574,7 @@ class MergeSimulation:
             row.fuel_sumo_mg = self.bridge.fuel_rate_mgps(veh.vid) * self.dt if veh.vid not in gone else 0.0
             self.rows.append(row)
             if veh.is_cav:
-                x_next = veh.x_next  # type: ignore[attr-defined]
+                x_next = veh.x_next
             elif veh.vid in gone:
                 x_next = None
             else:
