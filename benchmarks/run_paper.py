@@ -2,8 +2,9 @@
 
 What it measures:
 
-* build: the MPC-CBF's NLP built and its primary solver JIT-compiled (~7 s), timed on
-  its own BEFORE the run, with the scenario's settings. `cavmerge.control.mpc._problem`
+* build: the MPC-CBF's NLP built and its primary solver JIT-compiled (~7-10 s; ~1 s
+  when the compiled solver is already in ~/.cache/cavmerge/jit), timed on its own BEFORE
+  the run, with the scenario's settings. `cavmerge.control.mpc._problem`
   is cached per process, so the run's `MPC` (equal settings) reuses this solver and the
   run itself compiles nothing;
 * the run: `cavmerge.experiment.run_scenario(..., steps=False, quiet=True)` into a
