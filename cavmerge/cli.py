@@ -52,6 +52,46 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from cavmerge.sweep import one_line, run_sweep
+
+    try:
+        res = run_sweep(
+            args.sweep,
+            args.out,
+            workers=args.workers,
+            backend=args.backend,
+            ray_address=args.ray_address,
+            resume=args.resume,
+            steps=args.steps,
+            quiet=args.quiet,
+            command=sys.argv,
+        )
+    except KeyboardInterrupt:
+        print(
+            "cavmerge: interrupted; finished cells are kept, run the same command to resume", file=sys.stderr
+        )
+        return 130
+    print(one_line(res))
+    return 1 if res.n_failed else 0
+
+
+def _table(args: argparse.Namespace) -> int:
+    from cavmerge.table import write_table
+
+    for path in write_table(args.dir, by=args.by):
+        print(path)
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from cavmerge.plot import plot_folder
+
+    for path in plot_folder(args.dir, x=args.x, time_s=args.time, vehicles=args.vehicles, out_dir=args.out):
+        print(path)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cavmerge", description="RL-tuned MPC-CBF for CAVs at a merge, co-simulated in SUMO")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
@@ -68,6 +108,29 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", action="store_true", help="also write steps.csv (one row per vehicle-step)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_run)
+    swp = sub.add_parser("sweep", help="run a grid of scenarios (a sweep file) in parallel into one folder")
+    swp.add_argument("sweep", help="sweep file (TOML): base scenario, [overrides], [grid], [zip]")
+    swp.add_argument("--out", required=True, help="sweep folder (cells/, cells.csv, sweep.json)")
+    swp.add_argument(
+        "--workers", type=int, help="cells run at once (default: the CPUs; Ray cluster: its CPUs)"
+    )
+    swp.add_argument("--backend", choices=("local", "ray"), default="local", help="process pool or Ray tasks")
+    swp.add_argument("--ray-address", help="address of a running Ray cluster (with --backend ray)")
+    swp.add_argument("--resume", action="store_true", help="continue the sweep in --out (must exist)")
+    swp.add_argument("--steps", action="store_true", help="also write steps.csv in every cell")
+    swp.add_argument("--quiet", action="store_true", help="no progress bar")
+    swp.set_defaults(func=_sweep)
+    tab = sub.add_parser("table", help="the paper's Table I from a sweep folder: table.csv and table.md")
+    tab.add_argument("dir", help="sweep folder (with cells.csv)")
+    tab.add_argument("--by", help="one table per value of this cells.csv column (e.g. demand.rate_main_vps)")
+    tab.set_defaults(func=_table)
+    plt = sub.add_parser("plot", help="PNG figures of a sweep folder or of a run folder with steps.csv")
+    plt.add_argument("dir", help="sweep folder (cells.csv) or run folder (steps.csv)")
+    plt.add_argument("--x", help="sweep: x axis, a cells.csv column (default: total arrival rate [veh/s])")
+    plt.add_argument("--time", type=float, help="run: time of the snapshot [s] (default: see README)")
+    plt.add_argument("--vehicles", help="run: vehicle ids for the CBF and theta panels, comma separated")
+    plt.add_argument("--out", help="folder for the PNGs (default: DIR)")
+    plt.set_defaults(func=_plot)
     return p
 
 

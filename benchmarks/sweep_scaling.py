@@ -1,0 +1,132 @@
+"""Parallel speed-up of `cavmerge sweep` (local backend): the same sweep with 1 and 2 workers.
+
+The sweep: `scenarios/tiny.toml` with ``demand.n_vehicles`` = ``--vehicles`` (default
+12) over 2 controllers x ``--cells``/2 seeds (default 8 cells), run by
+`cavmerge.sweep.run_sweep` into a fresh temporary folder for each worker count (nothing
+is resumed). Each worker count is timed around the whole `run_sweep` call, so the
+worker processes' start-up (spawn, imports, loading the compiled MPC) counts.
+
+What it prints: per worker count the sweep's wall time and the sum of the cells' own
+wall times (``cell_wall_s``, the work), then the speed-up wall(1) / wall(2), then ONE
+line of JSON (``speedup``, ``target_speedup`` = 1.8 on a 2-core machine). The cells'
+non-timing values of the two sweeps are also compared (``same_values``).
+
+The machine's own ceiling is measured too (``machine_speedup``): the same number of
+pure-Python CPU-bound tasks (no I/O, no shared state) in a spawn pool of 1 and of 2
+processes. On a virtual machine whose vCPUs share physical cores with other guests
+this is well below 2, and no sweep can beat it; ``efficiency`` = speedup /
+machine_speedup.
+
+    .venv/bin/python benchmarks/sweep_scaling.py [--vehicles 12] [--cells 8] [--workers 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from cavmerge.sweep import TIMING_COLUMNS, run_sweep
+
+TINY = Path(__file__).resolve().parent.parent / "scenarios" / "tiny.toml"
+TARGET_SPEEDUP = 1.8  # wall(1 worker) / wall(2 workers) on a 2-core machine
+
+
+def sweep_text(n_vehicles: int, n_cells: int) -> str:
+    seeds = list(range(max(1, n_cells // 2)))
+    return (
+        f'base = "{TINY}"\nname = "scaling"\n\n[overrides]\ndemand.n_vehicles = {n_vehicles}\n\n'
+        f'[grid]\ncontroller = ["conservative", "aggressive"]\nseed = {seeds}\n'
+    )
+
+
+def _burn(n: int) -> float:
+    """Pure-Python CPU work; returns its wall time [s]."""
+    t0 = time.perf_counter()
+    acc = 0
+    for i in range(n):
+        acc += i * i % 7
+    return time.perf_counter() - t0
+
+
+def machine_speedup(
+    workers: tuple[int, int], tasks: int = 8, n: int = 12_000_000
+) -> tuple[float, float, float]:
+    """``(wall(lo), wall(hi), wall(lo) / wall(hi))`` of ``tasks`` CPU-bound tasks in spawn pools."""
+    ctx = multiprocessing.get_context("spawn")
+    walls = []
+    for w in workers:
+        with ctx.Pool(w) as pool:
+            pool.map(_burn, [1000] * w)  # start the processes before timing
+            t0 = time.perf_counter()
+            pool.map(_burn, [n] * tasks, chunksize=1)
+            walls.append(time.perf_counter() - t0)
+    return walls[0], walls[1], walls[0] / walls[1]
+
+
+def read(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", type=int, default=12, help="demand.n_vehicles of each cell")
+    ap.add_argument("--cells", type=int, default=8, help="cells (2 controllers x cells/2 seeds)")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    args = ap.parse_args()
+
+    results: dict[int, dict[str, float]] = {}
+    rows: dict[int, list[dict[str, str]]] = {}
+    with tempfile.TemporaryDirectory(prefix="cavmerge_scaling_") as tmp:
+        sweep = Path(tmp) / "scaling.toml"
+        sweep.write_text(sweep_text(args.vehicles, args.cells))
+        for w in args.workers:
+            out = Path(tmp) / f"w{w}"
+            t0 = time.perf_counter()
+            res = run_sweep(sweep, out, workers=w, quiet=True)
+            wall = time.perf_counter() - t0
+            rows[w] = read(out / "cells.csv")
+            work = sum(float(r["cell_wall_s"]) for r in rows[w])
+            results[w] = {"wall_s": wall, "cells_wall_sum_s": work, "ok": res.n_ok, "failed": res.n_failed}
+            print(
+                f"{w} worker(s): {res.n_ok}/{res.n_cells} cells ok, {wall:.1f} s wall, {work:.1f} s cell work"
+            )
+    lo, hi = min(args.workers), max(args.workers)
+    speedup = results[lo]["wall_s"] / results[hi]["wall_s"]
+    m_lo, m_hi, ceiling = machine_speedup((lo, hi))
+    print(
+        f"machine ceiling (CPU-bound tasks): {m_lo:.1f} s with {lo}, {m_hi:.1f} s with {hi} processes, "
+        f"{ceiling:.2f}x"
+    )
+    strip = [[{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows[w]] for w in args.workers]
+    same = all(s == strip[0] for s in strip)
+    print(f"speed-up {lo} -> {hi} workers: {speedup:.2f}x (target >= {TARGET_SPEEDUP}x); same values: {same}")
+    print(
+        json.dumps(
+            {
+                "benchmark": "sweep_scaling",
+                "cells": args.cells,
+                "vehicles_per_cell": args.vehicles,
+                "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+                **{f"wall_s_{w}_workers": round(results[w]["wall_s"], 3) for w in args.workers},
+                **{
+                    f"cell_work_s_{w}_workers": round(results[w]["cells_wall_sum_s"], 3) for w in args.workers
+                },
+                "speedup": round(speedup, 3),
+                "target_speedup": TARGET_SPEEDUP,
+                "machine_speedup": round(ceiling, 3),
+                "efficiency": round(speedup / ceiling, 3),
+                "same_values": same,
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,382 @@
+"""Figures (PNG, matplotlib Agg) from the CSVs of a sweep folder or of a run folder.
+
+Only the files a sweep or run wrote are read (``cells.csv`` + ``sweep.json``;
+``steps.csv`` + ``run.json``), never a simulation.
+
+Sweep folder (``cells.csv``) -> ``metrics_vs_<x>.png``: average travel time, ½u², fuel,
+infeasible steps, breaches and collisions per run against ``x``, one line per
+controller (and per value of any other grid key except the seed), each point the mean
+over the runs (seeds) at that ``x`` with the sample std as error bar. ``x`` defaults to
+the total arrival rate ``rate_total_vps`` = ``demand.rate_main_vps`` +
+``demand.rate_merge_vps`` [veh/s] (a rate that is not a grid key is the base
+scenario's, from ``sweep.json``); any numeric ``cells.csv`` column can be chosen.
+
+Run folder with ``steps.csv`` (``cavmerge run --steps``) -> the panels of the paper's
+Fig. 3/4:
+
+* ``snapshot.png`` -- the merge (lane centrelines and edges from
+  `cavmerge.control.geometry`) with every vehicle at one time (a rectangle of the
+  scenario's length and `VEHICLE_WIDTH_M`, centred on its (x, y), turned by ψ; CAVs
+  blue, human-driven grey, infeasible at that step red) and its last 3 s of track;
+* ``inputs.png``   -- acceleration and steering of every CAV over time against their bounds;
+* ``cbf.png``      -- b_rear, b_merge, b_left, b_right over time for the chosen vehicles;
+* ``theta.png``    -- θ over time for the chosen vehicles: class-K gains and CLF rates
+  (``theta_alpha*``, ``theta_c_*``), and the weights (``theta_w_*``, log scale).
+
+Defaults: the chosen vehicles are the two CAVs with the most infeasible steps (ties:
+the lowest b_merge); the snapshot time is the first infeasible step, else the time with
+the most vehicles in the control zone.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cavmerge.errors import ConfigError
+from cavmerge.table import ITEMS, controller_order, read_cells
+
+VEHICLE_WIDTH_M = 1.8  # drawn width of a vehicle [m] (the model has none)
+TRAIL_S = 3.0  # track drawn behind each vehicle in the snapshot [s]
+DPI = 120
+RATE_KEYS = ("demand.rate_main_vps", "demand.rate_merge_vps")
+SWEEP_METRICS = (
+    *((col, label.replace("Total infeasibility", "Infeasible")) for _, label, col, _ in ITEMS[:4]),
+    ("breaches", "Breaches [per run]"),
+    ("collisions", "Collisions [per run]"),
+)
+CBF_COLUMNS = (
+    ("b_rear", "b_rear, rear-end [m²/s²]"),
+    ("b_merge", "b_merge, safe merging [m]"),
+    ("b_left", "b_left, left boundary [m]"),
+    ("b_right", "b_right, right boundary [m]"),
+)
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_folder(
+    folder: str | Path,
+    x: str | None = None,
+    time_s: float | None = None,
+    vehicles: str | Sequence[str] | None = None,
+    out_dir: str | Path | None = None,
+) -> list[Path]:
+    """Figures of a sweep folder (``cells.csv``) or a run folder (``steps.csv``); their paths."""
+    d = Path(folder)
+    out = Path(out_dir) if out_dir is not None else d
+    if (d / "cells.csv").is_file():
+        return [plot_sweep(d, out, x=x)]
+    if (d / "steps.csv").is_file():
+        ids = vehicles.split(",") if isinstance(vehicles, str) else vehicles
+        return plot_run(d, out, time_s=time_s, vehicles=ids)
+    if (d / "run.json").is_file():
+        raise ConfigError(f"{d}: this run folder has no steps.csv; run it with --steps to plot it")
+    raise ConfigError(f"{d}: neither a sweep folder (cells.csv) nor a run folder with steps.csv")
+
+
+# ------------------------------------------------------------------- sweeps
+def _fnum(text: str | None) -> float:
+    try:
+        return float(text) if text not in (None, "") else math.nan
+    except ValueError:
+        return math.nan
+
+
+def _base_value(meta: dict, key: str) -> float:
+    node: Any = meta.get("base_resolved", {})
+    for part in key.split("."):
+        node = node.get(part, {}) if isinstance(node, dict) else {}
+    return float(node) if isinstance(node, int | float) else math.nan
+
+
+def sweep_x(rows: Sequence[dict[str, str]], meta: dict, x: str | None) -> tuple[str, str, list[float]]:
+    """``(name, axis label, values)`` of the x axis per row."""
+    if x is None or x == "rate_total_vps":
+        vals = []
+        for r in rows:
+            parts = [_fnum(r[k]) if k in r else _base_value(meta, k) for k in RATE_KEYS]
+            vals.append(sum(parts))
+        return "rate_total_vps", "total arrival rate, main + merging road [veh/s]", vals
+    if not rows or x not in rows[0]:
+        cols = ", ".join(c for c in (rows[0] if rows else {}) if c not in ("cell_id", "status", "error"))
+        raise ConfigError(f"--x {x!r}: not a column of cells.csv; choose rate_total_vps or one of: {cols}")
+    vals = [_fnum(r[x]) for r in rows]
+    if all(math.isnan(v) for v in vals):
+        raise ConfigError(f"--x {x!r}: the column is not numeric")
+    return x, x, vals
+
+
+def plot_sweep(folder: Path, out: Path, x: str | None = None) -> Path:
+    """``metrics_vs_<x>.png``: each metric against ``x``, a line per controller, error bars."""
+    rows, meta = read_cells(folder)
+    ok = [r for r in rows if r.get("status") == "ok"]
+    if not ok:
+        raise ConfigError(f"{folder}: cells.csv has no finished (status ok) cell yet")
+    xname, xlabel, xs = sweep_x(ok, meta, x)
+    skip = {"seed", "controller", xname, *(RATE_KEYS if xname == "rate_total_vps" else ())}
+    other = [k for k in meta.get("keys", []) if k not in skip and k in ok[0]]
+    ctrl_rank = {c: i for i, c in enumerate(controller_order([r["controller"] for r in ok]))}
+
+    def series_of(r: dict[str, str]) -> tuple:
+        return (ctrl_rank[r["controller"]], r["controller"], *(r[k] for k in other))
+
+    groups: dict[tuple, dict[float, list[dict[str, str]]]] = defaultdict(lambda: defaultdict(list))
+    for r, xv in zip(ok, xs, strict=True):
+        groups[series_of(r)][xv].append(r)
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8), constrained_layout=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, (col, label) in zip(axes.flat, SWEEP_METRICS, strict=True):
+        for i, key in enumerate(sorted(groups)):
+            pts = sorted(groups[key].items())
+            xv = [p for p, _ in pts]
+            vals = [[v for v in (_fnum(r[col]) for r in rs) if not math.isnan(v)] for _, rs in pts]
+            mean = [np.mean(v) if v else math.nan for v in vals]
+            std = [np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in vals]
+            name = ", ".join(
+                [key[1], *(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in zip(other, key[2:], strict=True))]
+            )
+            ax.errorbar(
+                xv, mean, yerr=std, marker="o", capsize=3, label=name, color=colours[i % len(colours)]
+            )
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend(fontsize=8)
+    n_runs = max(len(rs) for g in groups.values() for rs in g.values())
+    fig.suptitle(f"{meta.get('name', folder.name)}: mean ± std over runs (up to {n_runs} per point)")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"metrics_vs_{re.sub(r'[^A-Za-z0-9_.-]+', '_', xname)}.png"
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------- runs
+def _read_steps(path: Path) -> dict[str, list[dict[str, str]]]:
+    """steps.csv rows per vehicle, in time order."""
+    per: dict[str, list[dict[str, str]]] = defaultdict(list)
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            per[r["vehicle_id"]].append(r)
+    for rows in per.values():
+        rows.sort(key=lambda r: float(r["time_s"]))
+    return dict(per)
+
+
+def _col(rows: Sequence[dict[str, str]], name: str) -> np.ndarray:
+    return np.array([_fnum(r.get(name)) for r in rows])
+
+
+def choose_vehicles(per: dict[str, list[dict[str, str]]], n: int = 2) -> list[str]:
+    """The ``n`` CAVs with the most infeasible steps (ties: the lowest b_merge, then id)."""
+
+    def rank(vid: str) -> tuple:
+        rows = per[vid]
+        bm = _col(rows, "b_merge")
+        low = float(np.nanmin(bm)) if np.isfinite(bm).any() else math.inf
+        return (-sum(r["infeasible"] == "1" for r in rows), low, vid)
+
+    cavs = [v for v, rows in per.items() if rows and rows[0].get("is_cav") == "1"]
+    return sorted(cavs, key=rank)[:n]
+
+
+def snapshot_time(per: dict[str, list[dict[str, str]]]) -> float:
+    """The first infeasible step, else the sample time with the most vehicles."""
+    infeasible = [float(r["time_s"]) for rows in per.values() for r in rows if r["infeasible"] == "1"]
+    if infeasible:
+        return min(infeasible)
+    counts: dict[float, int] = defaultdict(int)
+    for rows in per.values():
+        for r in rows:
+            counts[round(float(r["time_s"]), 6)] += 1
+    return max(counts, key=lambda t: (counts[t], -t))
+
+
+def _geometry(meta: dict) -> Any:
+    from cavmerge.config import GeometryConfig
+
+    return GeometryConfig.model_validate(meta["scenario"]["geometry"]).to_geometry()
+
+
+def plot_run(
+    folder: Path, out: Path, time_s: float | None = None, vehicles: Sequence[str] | None = None
+) -> list[Path]:
+    """The four PNGs of a run folder with steps.csv (see the module docstring)."""
+    per = _read_steps(folder / "steps.csv")
+    if not per:
+        raise ConfigError(f"{folder}/steps.csv has no rows")
+    meta = json.loads((folder / "run.json").read_text()) if (folder / "run.json").is_file() else {}
+    if "scenario" not in meta:
+        raise ConfigError(
+            f"{folder}: run.json with the resolved scenario is needed for the geometry and bounds"
+        )
+    chosen = [v.strip() for v in vehicles if v.strip()] if vehicles else choose_vehicles(per)
+    unknown = [v for v in chosen if v not in per]
+    if unknown:
+        raise ConfigError(
+            f"--vehicles: no vehicle {unknown[0]!r} in steps.csv; ids: {', '.join(sorted(per)[:20])}"
+        )
+    t_snap = snapshot_time(per) if time_s is None else float(time_s)
+    title = f"{meta.get('controller', '')}, seed {meta.get('seed', '')} ({folder.name})"
+    out.mkdir(parents=True, exist_ok=True)
+    plt = _pyplot()
+    paths = [
+        _snapshot(plt, per, meta, chosen, t_snap, title, out / "snapshot.png"),
+        _inputs(plt, per, meta, chosen, title, out / "inputs.png"),
+        _cbf(plt, per, chosen, title, out / "cbf.png"),
+        _theta(plt, per, chosen, title, out / "theta.png"),
+    ]
+    return paths
+
+
+def _snapshot(
+    plt: Any, per: dict, meta: dict, chosen: Sequence[str], t: float, title: str, path: Path
+) -> Path:
+    from matplotlib.patches import Polygon
+
+    geom = _geometry(meta)
+    length = float(meta["scenario"].get("vehicle", {}).get("length_m", 5.0))
+    half_w = geom.lane_width_m / 2
+    fig, ax = plt.subplots(figsize=(12, 6.5), constrained_layout=True)
+    for road in ("main", "merge"):
+        s = np.linspace(0.0, geom.total_length(road), 400)
+        pts = np.array([geom.point(road, si) for si in s])
+        psi = np.array([geom.heading(road, si) for si in s])
+        normal = np.stack([-np.sin(psi), np.cos(psi)], axis=1)
+        ax.plot(pts[:, 0], pts[:, 1], color="0.6", lw=0.8, ls="--")
+        for side in (-1, 1):
+            edge = pts + side * half_w * normal
+            ax.plot(edge[:, 0], edge[:, 1], color="0.2", lw=1.2)
+    ax.plot([0], [0], marker="x", color="k")
+    ax.annotate("MP", (0, 0), textcoords="offset points", xytext=(4, -12))
+    shown = 0
+    for vid, rows in per.items():
+        times = np.array([float(r["time_s"]) for r in rows])
+        i = int(np.argmin(np.abs(times - t)))
+        if not times[0] - 1e-6 <= t <= times[-1] + 1e-6:
+            continue  # not in the control zone at t
+        r = rows[i]
+        x, y, psi = float(r["x_m"]), float(r["y_m"]), float(r["psi_rad"])
+        c, s_ = math.cos(psi), math.sin(psi)
+        corners = [
+            (x + dx * c - dy * s_, y + dx * s_ + dy * c)
+            for dx, dy in ((length / 2, VEHICLE_WIDTH_M / 2), (length / 2, -VEHICLE_WIDTH_M / 2),
+                           (-length / 2, -VEHICLE_WIDTH_M / 2), (-length / 2, VEHICLE_WIDTH_M / 2))
+        ]  # fmt: skip
+        cav = r.get("is_cav") == "1"
+        face = "tab:red" if r["infeasible"] == "1" else ("tab:blue" if cav else "0.6")
+        ax.add_patch(Polygon(corners, closed=True, fc=face, ec="k", lw=1.5 if vid in chosen else 0.5))
+        trail = [j for j in range(i + 1) if times[j] >= t - TRAIL_S]
+        ax.plot(
+            _col([rows[j] for j in trail], "x_m"), _col([rows[j] for j in trail], "y_m"), color=face, lw=1
+        )
+        ax.annotate(vid, (x, y), textcoords="offset points", xytext=(0, 8), ha="center", fontsize=8,
+                    fontweight="bold" if vid in chosen else "normal")  # fmt: skip
+        shown += 1
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(
+        f"{title}: t = {t:.1f} s, {shown} vehicles (blue CAV, grey human-driven, red infeasible at this step)"
+    )
+    ax.grid(alpha=0.2)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _inputs(plt: Any, per: dict, meta: dict, chosen: Sequence[str], title: str, path: Path) -> Path:
+    veh = meta["scenario"].get("vehicle", {})
+    bounds = {
+        "a_mps2": (veh.get("a_min_mps2", -5.0), veh.get("a_max_mps2", 4.0)),
+        "steer_rad": (-veh.get("steer_max_rad", math.pi / 4), veh.get("steer_max_rad", math.pi / 4)),
+    }
+    fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True, constrained_layout=True)
+    panels = (("a_mps2", "acceleration a [m/s²]"), ("steer_rad", "steering φ [rad]"))
+    for ax, (col, label) in zip(axes, panels, strict=True):
+        for vid, rows in per.items():
+            if rows[0].get("is_cav") != "1":
+                continue
+            em = vid in chosen
+            ax.plot(_col(rows, "time_s"), _col(rows, col), lw=1.8 if em else 0.7, alpha=1 if em else 0.5,
+                    label=vid if em else None)  # fmt: skip
+        for b in bounds[col]:
+            ax.axhline(b, color="tab:red", ls="--", lw=1)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(title="chosen", fontsize=8)
+    axes[0].set_title(f"{title}: inputs of every CAV and their bounds (red dashes)")
+    axes[1].set_xlabel("time [s]")
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _cbf(plt: Any, per: dict, chosen: Sequence[str], title: str, path: Path) -> Path:
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True, constrained_layout=True)
+    for ax, (col, label) in zip(axes.flat, CBF_COLUMNS, strict=True):
+        for vid in chosen:
+            rows = per[vid]
+            t, b = _col(rows, "time_s"), _col(rows, col)
+            (line,) = ax.plot(t, b, label=vid)
+            bad = np.array([r["infeasible"] == "1" for r in rows])
+            if bad.any():
+                ax.plot(t[bad], b[bad], "x", color=line.get_color(), ms=5)
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"{title}: barrier values on the real trajectories (x: infeasible step; safe set b >= 0)")
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _theta(plt: Any, per: dict, chosen: Sequence[str], title: str, path: Path) -> Path:
+    cols = [c for c in next(iter(per.values()))[0] if c.startswith("theta_")]
+    gains = [c for c in cols if c.startswith(("theta_alpha", "theta_c_"))]
+    weights = [c for c in cols if c not in gains]
+    n = max(1, len(chosen))
+    fig, axes = plt.subplots(
+        n, 2, figsize=(13, 3.2 * n + 0.8), sharex=True, squeeze=False, constrained_layout=True
+    )
+    for row, vid in zip(axes, chosen, strict=False):
+        rows = per[vid]
+        t = _col(rows, "time_s")
+        for ax, group, label in (
+            (row[0], gains, "class-K gains, CLF rates [1/s]"),
+            (row[1], weights, "weights"),
+        ):
+            for c in group:
+                ax.plot(t, _col(rows, c), label=c.removeprefix("theta_"))
+            ax.set_ylabel(f"{vid}: {label}")
+            ax.grid(alpha=0.3)
+        if weights:
+            row[1].set_yscale("log")
+        row[0].legend(fontsize=7, ncol=3)
+        row[1].legend(fontsize=7, ncol=2)
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]")
+    fig.suptitle(f"{title}: θ over time")
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path

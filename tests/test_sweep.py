@@ -1,0 +1,316 @@
+"""`cavmerge sweep`, `table` and `plot` end to end on real SUMO (cells of 3 vehicles).
+
+The local sweep (2 rates x 2 controllers x 2 seeds, 2 worker processes) is the
+reference: the Ray backend and a SIGKILLed-then-resumed sweep must give the same rows
+and values (timing columns aside).
+"""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from cavmerge import cli
+from cavmerge.config import parse_scenario
+from cavmerge.sweep import FAIL_CELL_ENV, TIMING_COLUMNS, load_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "scenarios" / "tiny.toml"
+
+SWEEP = """
+base = "{base}"
+name = "small"
+
+[overrides]
+demand.n_vehicles = 3
+
+[grid]
+controller = ["aggressive", "conservative"]
+seed = [0, 1]
+
+[zip]
+demand.rate_main_vps = [0.3, 0.5]
+demand.rate_merge_vps = [0.3, 0.5]
+"""
+
+
+def write_sweep(folder: Path, text: str = SWEEP, name: str = "small.toml") -> Path:
+    """A sweep file in ``folder`` whose base is tiny.toml, relative to the sweep file."""
+    path = folder / name
+    path.write_text(text.format(base=os.path.relpath(TINY, folder)))
+    return path
+
+
+def sweep_cli(*args, env=None, check=True, timeout=600, cwd=None):
+    p = subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "sweep", *map(str, args), "--quiet"],
+        capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd,
+    )  # fmt: skip
+    if check:
+        assert p.returncode == 0, p.stderr
+    return p
+
+
+def read(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def values(rows):
+    """Rows without the timing columns."""
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    base = tmp_path_factory.mktemp("sweep")
+    sweep = write_sweep(base)
+    p = sweep_cli(sweep, "--out", base / "out", "--workers", "2")
+    return sweep, base / "out", p.stdout
+
+
+def test_local_sweep_writes_one_row_and_folder_per_cell(local_sweep):
+    sweep, out, stdout = local_sweep
+    rows = read(out / "cells.csv")
+    assert len(rows) == 8 and "8 ok, 0 failed" in stdout
+    assert [r["status"] for r in rows] == ["ok"] * 8 and all(r["error"] == "" for r in rows)
+    header = list(rows[0])
+    assert header[:8] == [
+        "cell_id", "controller", "seed", "demand.rate_main_vps", "demand.rate_merge_vps",
+        "status", "error", "cell_wall_s",
+    ]  # fmt: skip
+    assert {"travel_time_s_mean", "half_u2_mean", "fuel_ml_mean", "infeasible_total", "wall_s"} <= set(header)
+    # grid order, the zipped rates vary together
+    assert [(r["controller"], r["seed"], r["demand.rate_main_vps"]) for r in rows[:3]] == [
+        ("aggressive", "0", "0.3"), ("aggressive", "0", "0.5"), ("aggressive", "1", "0.3"),
+    ]  # fmt: skip
+    assert all(r["demand.rate_main_vps"] == r["demand.rate_merge_vps"] for r in rows)
+    assert len({r["cell_id"] for r in rows}) == 8
+    for r in rows:
+        cell = out / "cells" / r["cell_id"]
+        assert {"run.json", "summary.csv", "vehicles.csv", "scenario.toml", "cell.json"} <= {
+            f.name for f in cell.iterdir()
+        }
+        summary = read(cell / "summary.csv")[0]
+        assert summary["travel_time_s_mean"] == r["travel_time_s_mean"]
+        meta = json.loads((cell / "run.json").read_text())
+        assert meta["controller"] == r["controller"] and meta["seed"] == int(r["seed"])
+        assert meta["scenario"]["demand"]["n_vehicles"] == 3
+        assert meta["scenario"]["demand"]["rate_main_vps"] == float(r["demand.rate_main_vps"])
+        assert len(read(cell / "vehicles.csv")) == 3
+        # the cell's scenario.toml is the resolved scenario: `cavmerge run` on it repeats the cell
+        sc = parse_scenario(tomllib.loads((cell / "scenario.toml").read_text()))
+        assert sc.resolved() == meta["scenario"]
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["sweep_toml"] == sweep.read_text() and meta["base_scenario"] == str(TINY)
+    assert meta["grid"]["controller"] == ["aggressive", "conservative"]
+    assert [c["cell_id"] for c in meta["cells"]] == [r["cell_id"] for r in rows]
+    inv = meta["invocations"][0]
+    assert inv["backend"] == "local" and inv["workers"] == 2 and "casadi" in inv["versions"]
+    assert inv["command"][1:3] == ["sweep", str(sweep)]
+    assert not list(out.rglob(".*.tmp"))
+
+
+def test_rerun_skips_finished_cells(local_sweep):
+    sweep, out, _ = local_sweep
+    before = (out / "cells.csv").read_text()
+    # the same sweep, named by another path (relative, from its folder)
+    p = sweep_cli(sweep.name, "--out", out, "--resume", cwd=sweep.parent)
+    assert "8 cells (8 finished before): 8 ok" in p.stdout
+    assert (out / "cells.csv").read_text() == before
+    assert len(json.loads((out / "sweep.json").read_text())["invocations"]) == 2
+
+
+def test_ray_backend_gives_the_same_numbers(local_sweep, tmp_path):
+    sweep, out, _ = local_sweep
+    sweep_cli(sweep, "--out", tmp_path / "ray", "--backend", "ray", "--workers", "2")
+    ray_rows, local_rows = read(tmp_path / "ray" / "cells.csv"), read(out / "cells.csv")
+    assert len(ray_rows) == 8
+    assert values(ray_rows) == values(local_rows)
+    assert json.loads((tmp_path / "ray" / "sweep.json").read_text())["invocations"][0]["backend"] == "ray"
+
+
+def test_sigkilled_sweep_resumes_to_the_uninterrupted_result(local_sweep, tmp_path):
+    sweep, reference, _ = local_sweep
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cavmerge.cli", "sweep", str(sweep), "--out", str(out), "--workers", "1", "--quiet"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )  # fmt: skip
+    n_rows, deadline = 0, time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (out / "cells.csv").is_file():
+                n_rows = len(read(out / "cells.csv"))
+                if n_rows >= 1:
+                    break
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert 1 <= n_rows < 8, "the sweep was not caught part-way"
+    p = sweep_cli(sweep, "--out", out, "--resume", "--workers", "2")
+    assert "8 ok, 0 failed" in p.stdout
+    rows = read(out / "cells.csv")
+    assert len(rows) == len({r["cell_id"] for r in rows}) == 8
+    assert values(rows) == values(read(reference / "cells.csv"))
+    assert sorted(d.name for d in (out / "cells").iterdir()) == sorted(r["cell_id"] for r in rows)
+    assert all((out / "cells" / r["cell_id"] / "run.json").is_file() for r in rows)
+    assert not list(out.rglob(".*.tmp"))
+
+
+FAIL_SWEEP = """
+base = "{base}"
+
+[overrides]
+demand.n_vehicles = 3
+controller = "moderately-conservative"
+
+[grid]
+seed = [0, 1]
+"""
+
+
+@pytest.fixture(scope="module")
+def failed_sweep(tmp_path_factory):
+    """A 2-cell sweep whose cell seed=1 raises (test hook), with steps.csv."""
+    base = tmp_path_factory.mktemp("fail")
+    sweep = write_sweep(base, FAIL_SWEEP, "fail.toml")
+    env = {**os.environ, FAIL_CELL_ENV: "seed=1"}
+    p = sweep_cli(sweep, "--out", base / "out", "--steps", env=env, check=False)
+    return sweep, base / "out", p
+
+
+def test_a_failing_cell_is_recorded_and_the_others_finish(failed_sweep):
+    _, out, p = failed_sweep
+    assert p.returncode == 1, p.stderr
+    assert "1 ok, 1 failed" in p.stdout
+    rows = {r["cell_id"]: r for r in read(out / "cells.csv")}
+    assert rows["seed=0"]["status"] == "ok" and rows["seed=1"]["status"] == "failed"
+    assert FAIL_CELL_ENV in rows["seed=1"]["error"] and "\n" not in rows["seed=1"]["error"]
+    assert rows["seed=1"]["travel_time_s_mean"] == "nan" and rows["seed=1"]["seed"] == "1"
+    assert (out / "cells" / "seed=1" / "error.txt").is_file()
+    assert not (out / "cells" / "seed=1" / "run.json").exists()
+    assert (out / "cells" / "seed=0" / "steps.csv").is_file()
+
+
+def test_rerun_retries_the_failed_cell(failed_sweep, tmp_path):
+    sweep, out, _ = failed_sweep
+    import shutil
+
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    p = sweep_cli(sweep, "--out", again, "--steps")
+    assert "2 cells (1 finished before): 2 ok, 0 failed" in p.stdout
+    rows = read(again / "cells.csv")
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    assert not (again / "cells" / "seed=1" / "error.txt").exists()
+
+
+def test_table_has_the_papers_rows(local_sweep, capsys):
+    _, out, _ = local_sweep
+    assert cli.main(["table", str(out)]) == 0
+    md = (out / "table.md").read_text()
+    for row in (
+        "Ave. travel time",
+        "Ave. ½u²",
+        "Ave. fuel consumption",
+        "Total infeasibility",
+        "Breaches",
+        "Collisions",
+    ):
+        assert f"| {row}" in md
+    assert "| Item | conservative | aggressive |" in md  # the paper's column order
+    table = read(out / "table.csv")
+    assert list(table[0]) == ["item", "stat", "conservative", "aggressive"]
+    cells = read(out / "cells.csv")
+    tt = [float(r["travel_time_s_mean"]) for r in cells if r["controller"] == "aggressive"]
+    mean = next(r for r in table if r["item"] == "travel_time" and r["stat"] == "mean")
+    assert float(mean["aggressive"]) == pytest.approx(sum(tt) / len(tt))
+    n = next(r for r in table if r["item"] == "travel_time" and r["stat"] == "n")
+    assert n["conservative"] == "4.0"
+    assert cli.main(["table", str(out), "--by", "demand.rate_main_vps"]) == 0
+    md = (out / "table.md").read_text()
+    assert "## demand.rate_main_vps = 0.3" in md and "## demand.rate_main_vps = 0.5" in md
+    assert cli.main(["table", str(out), "--by", "nope"]) == 2
+    assert "--by 'nope'" in capsys.readouterr().err
+
+
+def test_plot_sweep_and_run_folders(local_sweep, failed_sweep, tmp_path):
+    _, out, _ = local_sweep
+    assert cli.main(["plot", str(out), "--out", str(tmp_path / "s")]) == 0
+    png = tmp_path / "s" / "metrics_vs_rate_total_vps.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert cli.main(["plot", str(out), "--x", "seed", "--out", str(tmp_path / "s")]) == 0
+    assert (tmp_path / "s" / "metrics_vs_seed.png").is_file()
+    _, fout, _ = failed_sweep
+    cell = fout / "cells" / "seed=0"
+    assert cli.main(["plot", str(cell), "--out", str(tmp_path / "r")]) == 0
+    for name in ("snapshot.png", "inputs.png", "cbf.png", "theta.png"):
+        assert (tmp_path / "r" / name).stat().st_size > 20_000, name
+    assert cli.main(["plot", str(out / "cells" / read(out / "cells.csv")[0]["cell_id"])]) == 2  # no steps.csv
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('base = "{base}"\nnope = 1\n', "unknown key 'nope'"),
+        ('base = "missing.toml"\n', "scenario file not found"),
+        ('base = "{base}"\n[grid]\ndemand.rate_mian_vps = [0.1]\n', "demand.rate_mian_vps: unknown key"),
+        ('base = "{base}"\n[grid]\ndemand.rate_main_vps = [0.1, 9.0]\n', "rate_main_vps=9.0"),
+        ('base = "{base}"\n[grid]\ncontroller = ["conservative", "nope"]\n', "unknown controller 'nope'"),
+        ('base = "{base}"\n[grid]\nseed = 3\n', "grid.seed: must be a non-empty list"),
+        ('base = "{base}"\n[grid]\nseed = [1, 1]\n', "listed twice"),
+        ('base = "{base}"\n[zip]\nseed = [1, 2]\ndemand.cav_share = [1.0]\n', "same length"),
+        ('base = "{base}"\n[grid]\nseed = [-1]\n', "seed"),
+        ('base = "{base}"\n[grid\n', "not valid TOML"),
+    ],
+)
+def test_bad_sweep_file_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, text, message):
+    sweep = write_sweep(tmp_path, text, "bad.toml")
+    assert cli.main(["sweep", str(sweep), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("cavmerge: error: ") and message in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_sweep_file_through_the_cli(tmp_path):
+    sweep = write_sweep(tmp_path, 'base = "{base}"\n[grid]\nmpc.horizon = [5, 0]\n', "bad.toml")
+    p = sweep_cli(sweep, "--out", tmp_path / "out", check=False, timeout=120)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "cell horizon=0" in p.stderr and "mpc.horizon" in p.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_folder_of_another_sweep_is_refused(local_sweep, tmp_path, capsys):
+    _, out, _ = local_sweep
+    other = write_sweep(tmp_path, FAIL_SWEEP, "other.toml")
+    assert cli.main(["sweep", str(other), "--out", str(out)]) == 2
+    assert "holds another sweep" in capsys.readouterr().err
+    assert cli.main(["sweep", str(other), "--out", str(tmp_path / "new"), "--resume"]) == 2
+    assert "holds no sweep" in capsys.readouterr().err
+
+
+def test_cell_ids_are_readable_and_deterministic(tmp_path):
+    plan = load_sweep(write_sweep(tmp_path))
+    again = load_sweep(tmp_path / "small.toml")
+    assert [c.cell_id for c in plan.cells] == [c.cell_id for c in again.cells]
+    assert plan.cells[0].cell_id == "controller=aggressive__seed=0__rate_main_vps=0.3__rate_merge_vps=0.3"
+    assert plan.fingerprint == again.fingerprint
+
+
+def test_shipped_studies_validate():
+    table = load_sweep(ROOT / "scenarios" / "paper_table.toml")
+    assert len(table.cells) == 40 and table.grid["seed"] == list(range(10))
+    assert table.grid["controller"] == [
+        "conservative", "moderately-conservative", "moderately-aggressive", "aggressive",
+    ]  # fmt: skip
+    rates = load_sweep(ROOT / "scenarios" / "rate_sweep.toml")
+    assert len(rates.cells) == 4 * 4 * 3
