@@ -13,6 +13,7 @@ import sys
 from typing import NoReturn
 
 from cavmerge.errors import CavmergeError
+from cavmerge.rl.cli import add_train_parser  # imports no torch
 
 
 class _Parser(argparse.ArgumentParser):
@@ -25,6 +26,7 @@ def _controllers(_: argparse.Namespace) -> int:
 
     for name, theta in PRESETS.items():
         print(f"{name:26s} baseline: fixed linear class-K, rear-end/merge alpha = {theta.alpha_rear:g}")
+    print(f"{'rl':26s} θ per CAV and step from a trained SAC policy (--policy, or the shipped one)")
     return 0
 
 
@@ -47,6 +49,7 @@ def _run(args: argparse.Namespace) -> int:
         steps=args.steps,
         quiet=args.quiet,
         command=sys.argv,
+        policy=args.policy,
     )
     print(one_line(res))
     return 0
@@ -107,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", help="run folder (default: results/<scenario>-<controller>-seed<N>)")
     run.add_argument("--steps", action="store_true", help="also write steps.csv (one row per vehicle-step)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--policy", help="policy file for --controller rl (default: the shipped policy)")
     run.set_defaults(func=_run)
     swp = sub.add_parser("sweep", help="run a grid of scenarios (a sweep file) in parallel into one folder")
     swp.add_argument("sweep", help="sweep file (TOML): base scenario, [overrides], [grid], [zip]")
@@ -131,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     plt.add_argument("--vehicles", help="run: vehicle ids for the CBF and theta panels, comma separated")
     plt.add_argument("--out", help="folder for the PNGs (default: DIR)")
     plt.set_defaults(func=_plot)
+    add_train_parser(sub)
     return p
 
 

@@ -55,13 +55,22 @@ STEP_COLUMNS = (
 
 
 def controller_names() -> list[str]:
-    return [*PRESETS]
+    return [*PRESETS, "rl"]
 
 
-def make_controller(name: str) -> Controller:
-    """The controller called ``name`` (a baseline preset)."""
+def make_controller(
+    name: str, scenario: Scenario | None = None, policy: str | Path | None = None
+) -> Controller:
+    """The controller called ``name``: a baseline preset, or ``rl`` (θ per CAV per step
+    from a trained SAC policy: ``policy``, default the shipped one)."""
     if name in PRESETS:
+        if policy is not None:
+            raise ConfigError("--policy is only for --controller rl")
         return BaselineController(name)
+    if name == "rl":
+        from cavmerge.rl.controller import RLController  # torch only for this controller
+
+        return RLController(Path(policy) if policy is not None else None, scenario or Scenario())
     raise ConfigError(f"unknown controller {name!r}; choose one of: {', '.join(controller_names())}")
 
 
@@ -152,6 +161,7 @@ def run_scenario(
     steps: bool = False,
     quiet: bool = True,
     command: Sequence[str] | None = None,
+    policy: str | Path | None = None,
 ) -> RunResult:
     """Run one scenario to the end and write its run folder; returns the summary."""
     source_text = ""
@@ -161,7 +171,7 @@ def run_scenario(
         sc = load_scenario(scenario)
         source_text = Path(scenario).read_text()
     ctrl_name = controller or sc.controller
-    ctrl = make_controller(ctrl_name)
+    ctrl = make_controller(ctrl_name, sc, policy)
     seed = sc.seed if seed is None else int(seed)
     if seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {seed}")
@@ -193,6 +203,7 @@ def run_scenario(
         "command": list(command) if command is not None else None,
         "scenario": sc.resolved(),
         "controller": ctrl_name,
+        "policy": str(getattr(ctrl, "policy_path", "") or "") or None,
         "seed": seed,
         "steps_csv": steps,
         "versions": versions(),

@@ -1,0 +1,11 @@
+"""Reinforcement learning of θ (SPEC §8): SAC training and the RL controller.
+
+The only package of cavmerge that imports torch / stable-baselines3; nothing here is
+imported by the rest of the package at import time (the CLI and `experiment` import
+`cavmerge.rl.train` / `cavmerge.rl.controller` only when they are asked to train or to
+run the ``rl`` controller), so ``cavmerge run`` with a baseline never pays for torch.
+
+* `cavmerge.rl.train`      -- the training config (TOML), `train`, `DualRateSAC`;
+* `cavmerge.rl.controller` -- `RLController` (a `simulation.Controller`), `load_policy`;
+* `cavmerge.rl.cli`        -- the ``train`` subcommand (`add_train_parser`).
+"""

@@ -1,0 +1,129 @@
+"""The RL controller: θ for every CAV from a trained SAC policy (paper: the RL-tuned MPC-CBF).
+
+`RLController` implements `simulation.Controller`. Each step it encodes every CAV's
+`VehicleView` with the training env's `ObservationEncoder` (the run's scenario gives the
+geometry and vehicle limits, the policy file the observation margins it was trained
+with), asks the policy for all CAVs' actions in ONE batched ``policy.predict`` call
+(deterministic: the mean action squashed to [-1, 1]) and maps every action to θ with
+the one affine map `Theta.from_action` and the scenario's θ bounds. θ is therefore
+always inside the bounds.
+
+A policy file is the SB3 model zip that ``cavmerge train`` writes (``policy.zip``, or
+a checkpoint). `load_policy` checks that it is one and that its spaces are the env's
+(14 observations, |θ| actions); anything else is a `ConfigError` with one line.
+"""
+
+from __future__ import annotations
+
+import logging
+import pickle
+import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from stable_baselines3.common.policies import BasePolicy
+
+from cavmerge.config import Scenario
+from cavmerge.control.theta import Theta
+from cavmerge.env import OBS_NAMES, MergeEnvConfig, ObservationEncoder
+from cavmerge.errors import ConfigError
+from cavmerge.rl.train import DualRateSAC
+from cavmerge.simulation import VehicleView
+
+log = logging.getLogger(__name__)
+
+# where the package's shipped policy lives (with its training config and curves beside it)
+DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policies" / "sac" / "policy.zip"
+_LOAD_ERRORS = (
+    ValueError,
+    KeyError,
+    OSError,
+    EOFError,
+    RuntimeError,
+    TypeError,
+    AttributeError,
+    ImportError,
+    AssertionError,  # SB3 asserts on a zip without its "data" entry
+    zipfile.BadZipFile,
+    pickle.UnpicklingError,
+)
+
+
+@dataclass(frozen=True)
+class TrainedPolicy:
+    """A loaded policy and the observation settings it was trained with."""
+
+    path: Path
+    policy: BasePolicy  # SB3 SAC policy (actor + critics), on the CPU, eval mode
+    obs_margin_m: float  # `MergeEnvConfig.obs_margin_m` of its training env [m]
+    obs_heading_margin_rad: float  # `MergeEnvConfig.obs_heading_margin_rad` [rad]
+
+
+def load_policy(path: str | Path) -> TrainedPolicy:
+    """Load a policy file written by ``cavmerge train``; `ConfigError` (one line) if it is
+    missing, unreadable, not an SB3 model or made for other observation/action spaces."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"policy file not found: {p}")
+    try:
+        model = DualRateSAC.load(p, device="cpu")
+    except _LOAD_ERRORS as exc:
+        text = " ".join(str(exc).split())[:200] or "(no message)"
+        raise ConfigError(
+            f"policy file {p} cannot be loaded (not a policy.zip written by cavmerge train?): "
+            f"{type(exc).__name__}: {text}"
+        ) from None
+    obs_shape = getattr(model.observation_space, "shape", None)
+    act_shape = getattr(model.action_space, "shape", None)
+    if obs_shape != (len(OBS_NAMES),) or act_shape != (Theta.size(),):
+        raise ConfigError(
+            f"policy file {p} was trained for observations {obs_shape} and actions {act_shape}; "
+            f"this cavmerge needs ({len(OBS_NAMES)},) and ({Theta.size()},)"
+        )
+    defaults = MergeEnvConfig()
+    settings = getattr(model, "observation_settings", None) or {}
+    policy = model.policy
+    policy.set_training_mode(False)
+    return TrainedPolicy(
+        path=p,
+        policy=policy,
+        obs_margin_m=float(settings.get("obs_margin_m", defaults.obs_margin_m)),
+        obs_heading_margin_rad=float(settings.get("obs_heading_margin_rad", defaults.obs_heading_margin_rad)),
+    )
+
+
+class RLController:
+    """θ per CAV per step from a trained policy (see the module doc).
+
+    ``policy_path``: a policy file, or None for the shipped one (`DEFAULT_POLICY`).
+    ``scenario``: the run's scenario (observation scaling and θ bounds).
+    """
+
+    name = "rl"
+
+    def __init__(self, policy_path: str | Path | None, scenario: Scenario) -> None:
+        path = DEFAULT_POLICY if policy_path is None else Path(policy_path)
+        if policy_path is None and not path.is_file():
+            raise ConfigError(
+                f"no trained policy ships with this cavmerge yet ({path}); train one with "
+                "`cavmerge train configs/train_sac.toml` and pass its policy.zip"
+            )
+        self.trained = load_policy(path)
+        self.policy_path = path
+        self.encoder = ObservationEncoder.from_scenario(
+            scenario, self.trained.obs_margin_m, self.trained.obs_heading_margin_rad
+        )
+        self.bounds = scenario.theta_bounds_params()
+
+    def actions(self, views: Sequence[VehicleView]) -> np.ndarray:
+        """The policy's deterministic actions, shape (len(views), |θ|), in [-1, 1]."""
+        if not views:
+            return np.zeros((0, Theta.size()))
+        obs = np.stack([self.encoder.encode(v) for v in views])  # (n, 14) float32
+        actions, _ = self.trained.policy.predict(obs, deterministic=True)
+        return np.asarray(actions, dtype=float).reshape(len(views), Theta.size())
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
+        return [Theta.from_action(a, self.bounds) for a in self.actions(views)]

@@ -1,0 +1,861 @@
+"""SAC training of the θ policy on the three-vehicle env (SPEC §8): ``cavmerge train``.
+
+A training config (TOML, `load_train_config`; e.g. ``configs/train_sac.toml``) holds
+every setting; unknown keys are refused, paths resolve relative to the config file::
+
+    name = "sac"                       # run name (default folder results/train-<name>-seed<S>)
+    scenario = "../scenarios/paper.toml"  # optional: geometry, vehicle, MPC, θ bounds (default: paper)
+    seed = 0                           # torch, numpy, the action space and the training env
+    device = "cpu"                     # torch device: cpu, cuda, cuda:N or auto
+    torch_threads = 1                  # torch.set_num_threads
+
+    [train]    total_steps, eval_freq_steps, eval_episodes, eval_seed, checkpoint_freq_steps,
+               keep_checkpoints, log_interval_episodes, progress_bar
+    [sac]      net_arch, actor_lr, critic_lr, ent_coef_lr, batch_size, buffer_size,
+               learning_starts, train_freq_steps, gradient_steps, gamma, tau, ent_coef,
+               target_entropy, target_update_interval
+    [env]      any `MergeEnvConfig` field (passed to the env), e.g. max_episode_steps = 150
+
+The algorithm is stable-baselines3's SAC with actor and critics of ``net_arch`` (paper:
+2 x 512) and two learning rates (paper: 1e-5 actor, 1e-4 critic): SB3 drives every
+optimiser from one schedule and rewrites the optimisers' rates on every training call,
+so `DualRateSAC` overrides that one hook to hold the actor's and the critics' optimisers
+at their own constant rates (saved in the model, so a loaded checkpoint keeps them);
+SB3's ``learning_rate`` schedule (``ent_coef_lr``) then only drives the entropy
+coefficient's optimiser (with ``ent_coef = "auto"``).
+
+Terminal states are never bootstrapped: the env keeps ``terminated`` (exit, breach) and
+``truncated`` (time limit) apart, SB3's VecEnv writes ``truncated and not terminated`` to
+``info["TimeLimit.truncated"]`` and the terminal observation to
+``info["terminal_observation"]``, and the replay buffer (``handle_timeout_termination``)
+stores ``done`` with a ``timeout`` flag, so the critic's target is ``r + γ (1 - done +
+done·timeout) Q'``: it bootstraps through a time limit, never through an exit or a breach.
+
+Processes: libsumo runs one SUMO per process, so the training env runs in this process
+(`DummyVecEnv`) and the evaluation env in a child process (`SubprocVecEnv`, ``spawn``).
+Evaluation (``eval_freq_steps``): ``eval_episodes`` deterministic episodes, the eval env
+re-seeded with ``eval_seed`` before every evaluation, so every evaluation sees the same
+episodes and the curve compares like with like.
+
+The training folder (``--out DIR``):
+
+* ``config.toml``, ``scenario.toml`` -- the resolved config and scenario of the latest
+  invocation (``cavmerge train DIR/config.toml`` repeats the run);
+* ``command.txt`` -- one line per invocation (the first, then every ``--resume``);
+* ``progress.csv`` -- SB3's logger: ``time/``, ``rollout/`` (episode return and length,
+  success rate), ``train/`` (losses, entropy coefficient, the three learning rates),
+  ``eval/``, ``mpc/infeasible_rate`` (share of env steps whose MPC was infeasible since the
+  previous row), ``mpc/infeasible_steps`` and ``safety/breaches`` (totals since step 0),
+  ``safety/breach_rate`` and ``reward/<term>`` (mean weighted reward terms per step);
+  appended to on ``--resume``;
+* ``tb/`` -- the same in TensorBoard event files;
+* ``checkpoints/sac_<N>_steps.zip`` + ``sac_replay_buffer_<N>_steps.pkl`` -- every
+  ``checkpoint_freq_steps`` env steps (at multiples of it, counted from step 0), at the
+  end and on Ctrl-C; the last ``keep_checkpoints`` are kept; written to a temporary
+  name and renamed (the buffer first), so a killed run leaves no half checkpoint;
+* ``eval/evaluations.npz``, ``eval/best_model.zip`` -- SB3's evaluation record;
+* ``policy.zip`` -- the final model (SB3 zip; `cavmerge.rl.controller.load_policy`);
+* ``train.json`` -- one entry per invocation (steps from/to, wall time [s], steps/s,
+  device, versions, git commit) and the totals.
+
+``--resume DIR`` loads DIR's latest checkpoint (model with its step count and
+optimiser states, replay buffer) and trains on to ``train.total_steps`` (``--steps``);
+the config must equal DIR's ``config.toml`` except ``train.total_steps``, ``device``,
+``torch_threads`` and ``train.progress_bar``. The resumed training env is seeded from
+(seed, step count), so it does not replay the episodes of step 0; a resumed run is a
+continuation, not bit-identical to an uninterrupted one (the episode in progress at the
+checkpoint is dropped and the RNG streams differ).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import pickle
+import re
+import signal
+import sys
+import time
+import tomllib
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import update_learning_rate
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+from cavmerge.config import Scenario, load_scenario
+from cavmerge.env import REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
+from cavmerge.errors import ConfigError
+from cavmerge.experiment import atomic_write, git_commit, versions
+from cavmerge.sweep import scenario_toml
+
+log = logging.getLogger(__name__)
+
+CKPT_PREFIX = "sac"
+_CKPT_RE = re.compile(rf"^{CKPT_PREFIX}_(\d+)_steps\.zip$")
+EVAL_STREAM = 1  # SeedSequence stream of the default evaluation seed
+RESUME_STREAM = 2  # SeedSequence stream of a resumed training env's seed
+# keys that may differ between a run's config.toml and the config of its --resume
+RESUME_MAY_CHANGE = ("train.total_steps", "train.progress_bar", "device", "torch_threads")
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+# ----------------------------------------------------------------------- config
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, validate_default=True)
+
+
+class TrainSettings(_Model):
+    """``[train]``: length, evaluation, checkpoints and logging (counts in env steps)."""
+
+    total_steps: int = Field(300_000, ge=1, description="env steps of the whole run (paper: 300 000)")
+    eval_freq_steps: int = Field(10_000, ge=0, description="evaluate every this many env steps (0: never)")
+    eval_episodes: int = Field(10, ge=1, description="episodes per evaluation")
+    eval_seed: int | None = Field(None, ge=0, description="eval env seed (default: derived from seed)")
+    checkpoint_freq_steps: int = Field(10_000, ge=1, description="checkpoint every this many env steps")
+    keep_checkpoints: int = Field(3, ge=1, description="checkpoints kept (the newest)")
+    log_interval_episodes: int = Field(4, ge=1, description="a progress.csv row every this many episodes")
+    progress_bar: bool = True
+
+
+class SACSettings(_Model):
+    """``[sac]``: the algorithm's hyperparameters (SB3 names; rates in 1/update)."""
+
+    net_arch: tuple[int, ...] = Field((512, 512), min_length=1, description="hidden units, actor and critics")
+    actor_lr: float = Field(1e-5, gt=0, le=1, description="actor learning rate (paper)")
+    critic_lr: float = Field(1e-4, gt=0, le=1, description="critic learning rate (paper)")
+    ent_coef_lr: float = Field(1e-4, gt=0, le=1, description="entropy-coefficient learning rate")
+    batch_size: int = Field(256, ge=1)
+    buffer_size: int = Field(300_000, ge=1, description="replay buffer capacity [transitions]")
+    learning_starts: int = Field(5_000, ge=0, description="uniformly random actions for this many steps")
+    train_freq_steps: int = Field(1, ge=1, description="a training call every this many env steps")
+    gradient_steps: int = Field(1, ge=1, description="gradient updates per training call")
+    gamma: float = Field(0.99, gt=0, le=1, description="discount per step (0.2 s)")
+    tau: float = Field(0.005, gt=0, le=1, description="target-network Polyak coefficient")
+    ent_coef: str | float = Field("auto", description='"auto", "auto_<initial>" or a fixed value > 0')
+    target_entropy: str | float = Field("auto", description='"auto" (-|A|) or a number')
+    target_update_interval: int = Field(1, ge=1, description="gradient updates per target update")
+
+    @field_validator("net_arch")
+    @classmethod
+    def _positive_layers(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if any(n < 1 for n in v):
+            raise ValueError(f"every layer needs >= 1 unit, got {list(v)}")
+        return v
+
+    @field_validator("ent_coef")
+    @classmethod
+    def _ent_coef(cls, v: str | float) -> str | float:
+        if isinstance(v, str):
+            if v == "auto":
+                return v
+            m = re.fullmatch(r"auto_(.+)", v)
+            try:
+                ok = m is not None and float(m.group(1)) > 0
+            except ValueError:
+                ok = False
+            if not ok:
+                raise ValueError(f'must be "auto", "auto_<initial value > 0>" or a number > 0, got {v!r}')
+        elif not (math.isfinite(v) and v > 0):
+            raise ValueError(f"a fixed entropy coefficient must be > 0, got {v}")
+        return v
+
+    @field_validator("target_entropy")
+    @classmethod
+    def _target_entropy(cls, v: str | float) -> str | float:
+        if isinstance(v, str) and v != "auto":
+            raise ValueError(f'must be "auto" or a number, got {v!r}')
+        if not isinstance(v, str) and not math.isfinite(v):
+            raise ValueError(f"must be finite, got {v}")
+        return v
+
+    @property
+    def updates_per_step(self) -> float:
+        """Update-to-data ratio: gradient updates per env step."""
+        return self.gradient_steps / self.train_freq_steps
+
+
+class TrainConfig(_Model):
+    """One training config file (see the module doc)."""
+
+    name: str = Field("sac", pattern=r"^[A-Za-z0-9_.-]+$", description="run name")
+    scenario: Path | None = Field(None, description="scenario file (TOML), relative to the config")
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    device: str = Field("cpu", min_length=1, description="torch device: cpu, cuda, cuda:N, auto")
+    torch_threads: int = Field(1, ge=1, le=1024, description="torch.set_num_threads")
+    train: TrainSettings = TrainSettings()
+    sac: SACSettings = SACSettings()
+    env: dict[str, Any] = Field(default_factory=dict, description="MergeEnvConfig overrides")
+
+    def env_config(self) -> MergeEnvConfig:
+        """The env settings: `MergeEnvConfig` defaults with ``[env]`` applied."""
+        return _env_config(self.env)
+
+    def load_scenario(self) -> Scenario:
+        return Scenario() if self.scenario is None else load_scenario(self.scenario)
+
+    def eval_seed(self) -> int:
+        """The eval env's seed: ``train.eval_seed``, or drawn from (seed, `EVAL_STREAM`)."""
+        if self.train.eval_seed is not None:
+            return self.train.eval_seed
+        return int(np.random.SeedSequence([self.seed, EVAL_STREAM]).generate_state(1)[0])
+
+    def resolved(self, scenario_file: str = "scenario.toml") -> dict[str, Any]:
+        """The TOML-ready resolved config (env settings in full, the eval seed drawn);
+        ``scenario`` names ``scenario_file`` (the resolved scenario written beside it)."""
+        d = self.model_dump(mode="json")
+        d["scenario"] = scenario_file
+        d["train"]["eval_seed"] = self.eval_seed()
+        d["sac"]["net_arch"] = list(self.sac.net_arch)
+        d["env"] = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.env_config()).items()}
+        return d
+
+
+def _env_config(overrides: dict[str, Any]) -> MergeEnvConfig:
+    known = {f.name for f in fields(MergeEnvConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ConfigError(f"env: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    try:
+        return replace(MergeEnvConfig(), **values)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"env: {' '.join(str(exc).split())}") from None
+
+
+def _one_line(err: ValidationError) -> str:
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"])
+        msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
+        got = e.get("input")
+        shown = "" if e["type"] == "extra_forbidden" or isinstance(got, dict) else f" (got {got!r})"
+        parts.append(f"{loc or '(top level)'}: {msg}{shown}")
+    return "; ".join(dict.fromkeys(parts))
+
+
+def parse_train_config(
+    data: dict[str, Any], source: str = "config", base_dir: Path | None = None
+) -> TrainConfig:
+    """Validate a config mapping; a relative ``scenario`` resolves against ``base_dir``."""
+    try:
+        cfg = TrainConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{source}: {_one_line(exc)}") from None
+    try:
+        cfg.env_config()
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    if cfg.scenario is not None:
+        path = cfg.scenario if cfg.scenario.is_absolute() else (base_dir or Path.cwd()) / cfg.scenario
+        path = path.resolve()
+        if not path.is_file():
+            raise ConfigError(f"{source}: scenario: file not found: {path}")
+        cfg = cfg.model_copy(update={"scenario": path})
+        cfg.load_scenario()  # validated now, with the scenario file's name in the message
+    return cfg
+
+
+def load_train_config(path: str | Path) -> TrainConfig:
+    """Read and validate a training config file (TOML)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"training config not found: {p}")
+    try:
+        data = tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
+    return parse_train_config(data, source=str(p), base_dir=p.resolve().parent)
+
+
+def with_overrides(
+    cfg: TrainConfig, steps: int | None = None, seed: int | None = None, device: str | None = None
+) -> TrainConfig:
+    """``cfg`` with the command line's ``--steps``, ``--seed`` and ``--device`` (validated)."""
+    if steps is not None and steps < 1:
+        raise ConfigError(f"--steps must be >= 1 env step, got {steps}")
+    if seed is not None and not 0 <= seed <= 2**32 - 1:
+        raise ConfigError(f"--seed must be in [0, 2**32 - 1], got {seed}")
+    if device is not None and not device.strip():
+        raise ConfigError("--device must name a torch device (cpu, cuda, cuda:N, auto)")
+    train = cfg.train if steps is None else cfg.train.model_copy(update={"total_steps": int(steps)})
+    update: dict[str, Any] = {"train": train}
+    if seed is not None:
+        update["seed"] = int(seed)
+    if device is not None:
+        update["device"] = device.strip()
+    return cfg.model_copy(update=update)
+
+
+def resolve_device(spec: str) -> torch.device:
+    """The torch device ``spec`` names (``auto``: CUDA if available, else CPU)."""
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(spec)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"device: unknown torch device {spec!r}; use cpu, cuda, cuda:N or auto") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            f"device: {spec!r} asked for, but this torch ({torch.__version__}) sees no CUDA GPU"
+        )
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device: {spec!r} is not supported; use cpu, cuda, cuda:N or auto")
+    return dev
+
+
+# -------------------------------------------------------------------- algorithm
+class DualRateSAC(SAC):
+    """SB3 SAC whose actor and critic optimisers keep their own constant learning rates.
+
+    ``actor_lr`` and ``critic_lr`` [1/update] are set on the two optimisers when the
+    model is built or loaded, and `_update_learning_rate` (which SB3 calls before every
+    batch of gradient steps, and which would otherwise overwrite both with the one
+    ``learning_rate`` schedule) sets them again; the schedule drives only the entropy
+    coefficient's optimiser. Both rates are attributes, saved in every checkpoint.
+    ``safety_breaches`` and ``mpc_infeasible_steps`` are running totals of the training
+    env (kept by `EnvStatsCallback`, saved with the model so a resumed run counts on).
+    """
+
+    def __init__(self, *args: Any, actor_lr: float = 1e-5, critic_lr: float = 1e-4, **kwargs: Any) -> None:
+        self.actor_lr = float(actor_lr)
+        self.critic_lr = float(critic_lr)
+        self.safety_breaches = 0
+        self.mpc_infeasible_steps = 0
+        self.observation_settings: dict[str, float] = {}  # the env's observation-scaling settings
+        super().__init__(*args, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._apply_learning_rates()
+
+    def _apply_learning_rates(self) -> None:
+        update_learning_rate(self.actor.optimizer, self.actor_lr)
+        update_learning_rate(self.critic.optimizer, self.critic_lr)
+
+    def _update_learning_rate(self, optimizers: list[torch.optim.Optimizer] | torch.optim.Optimizer) -> None:
+        ent_lr = self.lr_schedule(self._current_progress_remaining)
+        for opt in optimizers if isinstance(optimizers, list) else [optimizers]:
+            if opt is self.actor.optimizer:
+                update_learning_rate(opt, self.actor_lr)
+            elif opt is self.critic.optimizer:
+                update_learning_rate(opt, self.critic_lr)
+            else:
+                update_learning_rate(opt, ent_lr)
+        self.logger.record("train/actor_learning_rate", self.actor_lr)
+        self.logger.record("train/critic_learning_rate", self.critic_lr)
+        self.logger.record("train/ent_coef_learning_rate", ent_lr)
+
+    def learning_rates(self) -> dict[str, float]:
+        """The rates the optimisers hold now (every param group must agree)."""
+        out = {}
+        for name, opt in (("actor", self.actor.optimizer), ("critic", self.critic.optimizer)):
+            rates = {float(g["lr"]) for g in opt.param_groups}
+            assert len(rates) == 1, f"{name} optimiser param groups disagree: {rates}"
+            out[name] = rates.pop()
+        if self.ent_coef_optimizer is not None:
+            out["ent_coef"] = float(self.ent_coef_optimizer.param_groups[0]["lr"])
+        return out
+
+
+@dataclass(frozen=True)
+class EnvFactory:
+    """Builds one training/evaluation env (picklable, for `SubprocVecEnv`).
+
+    ``ignore_sigint``: the process that builds the env ignores Ctrl-C from then on (an
+    eval env's child process: Ctrl-C stops the training process, which closes it)."""
+
+    scenario: Scenario
+    config: MergeEnvConfig
+    ignore_sigint: bool = False
+
+    def __call__(self) -> Monitor:
+        if self.ignore_sigint:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return Monitor(ThreeVehicleMergeEnv(self.scenario, config=self.config))
+
+
+def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu") -> DualRateSAC:
+    """A fresh `DualRateSAC` with every hyperparameter from ``cfg`` (seeded by ``cfg.seed``)."""
+    s = cfg.sac
+    arch = list(s.net_arch)
+    model = DualRateSAC(
+        "MlpPolicy",
+        env,
+        actor_lr=s.actor_lr,
+        critic_lr=s.critic_lr,
+        learning_rate=s.ent_coef_lr,
+        buffer_size=s.buffer_size,
+        learning_starts=s.learning_starts,
+        batch_size=s.batch_size,
+        tau=s.tau,
+        gamma=s.gamma,
+        train_freq=(s.train_freq_steps, "step"),
+        gradient_steps=s.gradient_steps,
+        ent_coef=s.ent_coef,
+        target_entropy=s.target_entropy,
+        target_update_interval=s.target_update_interval,
+        policy_kwargs={"net_arch": {"pi": arch, "qf": arch}},
+        seed=cfg.seed,
+        device=device,
+        verbose=0,
+    )
+    ec = cfg.env_config()
+    model.observation_settings = {
+        "obs_margin_m": ec.obs_margin_m,
+        "obs_heading_margin_rad": ec.obs_heading_margin_rad,
+    }
+    return model
+
+
+# -------------------------------------------------------------------- callbacks
+class AppendingCSVOutputFormat(CSVOutputFormat):
+    """SB3's CSV writer that continues an existing file (its header) instead of truncating it."""
+
+    def __init__(self, filename: str | Path) -> None:
+        path = Path(filename)
+        if not (path.is_file() and path.stat().st_size > 0):
+            super().__init__(str(path))
+            return
+        self.file = path.open("r+")
+        header = self.file.readline().rstrip("\n")
+        self.keys = header.split(",") if header else []
+        self.separator = ","
+        self.quotechar = '"'
+        self.file.seek(0, os.SEEK_END)
+
+
+class EnvStatsCallback(BaseCallback):
+    """``mpc/``, ``safety/`` and ``reward/`` keys from the training env's ``info``."""
+
+    def _on_step(self) -> bool:
+        model = self.model
+        assert isinstance(model, DualRateSAC)
+        for info in self.locals["infos"]:
+            infeasible, breach = bool(info.get("infeasible", False)), bool(info.get("breach", False))
+            model.mpc_infeasible_steps += int(infeasible)
+            model.safety_breaches += int(breach)
+            self.logger.record_mean("mpc/infeasible_rate", float(infeasible))
+            self.logger.record_mean("safety/breach_rate", float(breach))
+            terms = info.get("reward_terms", {})
+            for k in REWARD_TERMS:
+                if k in terms:
+                    self.logger.record_mean(f"reward/{k}", float(terms[k]))
+        self.logger.record("mpc/infeasible_steps", model.mpc_infeasible_steps)
+        self.logger.record("safety/breaches", model.safety_breaches)
+        return True
+
+
+class StepCheckpoints(CheckpointCallback):
+    """Model + replay buffer at every multiple of ``save_freq`` env steps (counted from
+    step 0, also across ``--resume``), atomically; keeps the newest ``keep``."""
+
+    def __init__(self, save_freq: int, save_path: Path, keep: int) -> None:
+        super().__init__(save_freq, str(save_path), name_prefix=CKPT_PREFIX, save_replay_buffer=True)
+        self.keep = keep
+        self.last_saved_step = -1
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.save_freq == 0:
+            self.save(self.model)
+        return True
+
+    def save(self, model: Any) -> Path:
+        """Save ``model``'s checkpoint at its current step (once per step); the model's path."""
+        self.num_timesteps = int(model.num_timesteps)
+        model_path = Path(self._checkpoint_path(extension="zip"))
+        if self.last_saved_step == self.num_timesteps:
+            return model_path
+        buffer_path = Path(self._checkpoint_path("replay_buffer_", extension="pkl"))
+        _atomic_save(model.save_replay_buffer, buffer_path)
+        _atomic_save(model.save, model_path)  # the model's zip marks a complete checkpoint
+        self.last_saved_step = self.num_timesteps
+        log.info("checkpoint at step %d: %s", self.num_timesteps, model_path)
+        for old in list_checkpoints(Path(self.save_path))[: -self.keep]:
+            old.model.unlink(missing_ok=True)
+            old.replay_buffer.unlink(missing_ok=True)
+        return model_path
+
+
+class SeededEvalCallback(EvalCallback):
+    """SB3's `EvalCallback` at multiples of ``eval_freq`` env steps, the eval env re-seeded
+    with ``seed`` before every evaluation; continues an existing ``evaluations.npz``."""
+
+    def __init__(self, eval_env: VecEnv, seed: int, **kwargs: Any) -> None:
+        super().__init__(eval_env, **kwargs)
+        self.seed = seed
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        path = None if self.log_path is None else Path(self.log_path + ".npz")
+        if path is not None and path.is_file():
+            with np.load(path) as old:
+                keep = old["timesteps"] <= self.model.num_timesteps
+                self.evaluations_timesteps = [int(t) for t in old["timesteps"][keep]]
+                self.evaluations_results = [list(r) for r in old["results"][keep]]
+                self.evaluations_length = [list(r) for r in old["ep_lengths"][keep]]
+                if "successes" in old and len(old["successes"]) == len(keep):
+                    self.evaluations_successes = [list(r) for r in old["successes"][keep]]
+            if self.evaluations_results:
+                self.best_mean_reward = float(max(np.mean(r) for r in self.evaluations_results))
+
+    def _on_step(self) -> bool:
+        self.n_calls = self.num_timesteps  # one env: evaluations at multiples of eval_freq steps
+        if self.eval_freq > 0 and self.num_timesteps % self.eval_freq == 0:
+            self.eval_env.seed(self.seed)
+        return super()._on_step()
+
+
+class ProgressBarCallback(BaseCallback):
+    """A tqdm bar over env steps on stderr (SB3's own bar needs ``rich``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bar: Any = None
+
+    def _on_training_start(self) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(
+            total=int(self.locals["total_timesteps"]),
+            initial=int(self.model.num_timesteps),
+            desc="train",
+            unit="step",
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ------------------------------------------------------------------ checkpoints
+@dataclass(frozen=True)
+class Checkpoint:
+    steps: int  # env steps trained when it was written
+    model: Path  # the model's zip
+    replay_buffer: Path  # its replay buffer (pickle)
+
+
+def list_checkpoints(folder: Path) -> list[Checkpoint]:
+    """The complete checkpoints (model zip and replay buffer) in ``folder``, oldest first."""
+    out = []
+    for p in folder.glob(f"{CKPT_PREFIX}_*_steps.zip") if folder.is_dir() else ():
+        m = _CKPT_RE.match(p.name)
+        if m is None:
+            continue
+        n = int(m.group(1))
+        buf = folder / f"{CKPT_PREFIX}_replay_buffer_{n}_steps.pkl"
+        if buf.is_file():
+            out.append(Checkpoint(n, p, buf))
+    return sorted(out, key=lambda c: c.steps)
+
+
+def latest_checkpoint(run_dir: Path) -> Checkpoint:
+    """The newest complete checkpoint of a training folder (or of its ``checkpoints/``)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(f"--resume {run_dir}: no such folder")
+    folder = run_dir / "checkpoints" if (run_dir / "checkpoints").is_dir() else run_dir
+    found = list_checkpoints(folder)
+    if not found:
+        raise ConfigError(
+            f"--resume {run_dir}: no complete checkpoint ({CKPT_PREFIX}_<N>_steps.zip with its "
+            f"{CKPT_PREFIX}_replay_buffer_<N>_steps.pkl) in {folder}"
+        )
+    return found[-1]
+
+
+def _atomic_save(save: Callable[[Path], None], path: Path) -> None:
+    """``save(tmp)`` then rename ``tmp`` to ``path`` (same folder)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        save(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _check_resumable(cfg: TrainConfig, scenario: Scenario, run_dir: Path) -> None:
+    """Refuse a ``--resume`` whose config differs from the run's (beyond `RESUME_MAY_CHANGE`)."""
+    old_path = run_dir / "config.toml"
+    if not old_path.is_file():
+        raise ConfigError(f"--resume {run_dir}: no config.toml (not a training folder written by train)")
+    old = load_train_config(old_path)
+    if old.load_scenario() != scenario:
+        raise ConfigError(
+            f"--resume {run_dir}: the scenario differs from the run's scenario.toml; "
+            f"resume with its own config: {old_path}"
+        )
+    new_flat, old_flat = _flatten(cfg.resolved()), _flatten(old.resolved())
+    for key in sorted(set(new_flat) | set(old_flat)):
+        if key in RESUME_MAY_CHANGE:
+            continue
+        if new_flat.get(key) != old_flat.get(key):
+            raise ConfigError(
+                f"--resume {run_dir}: {key} = {new_flat.get(key)!r} differs from the run's "
+                f"{old_flat.get(key)!r} (config.toml); only {', '.join(RESUME_MAY_CHANGE)} may change"
+            )
+
+
+# ------------------------------------------------------------------------ train
+@dataclass(frozen=True)
+class TrainResult:
+    out_dir: Path
+    steps_start: int  # env steps of the model when this invocation began (0, or the checkpoint's)
+    steps_end: int  # env steps when it ended
+    wall_s: float  # wall time of the training loop [s]
+    policy: Path  # the final model
+    checkpoint: Path  # the last checkpoint (model zip)
+    interrupted: bool = False
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during training; a checkpoint of the step reached was saved first."""
+
+    def __init__(self, result: TrainResult) -> None:
+        super().__init__(f"interrupted at step {result.steps_end}")
+        self.result = result
+
+
+def default_out_dir(cfg: TrainConfig) -> Path:
+    return Path("results") / f"train-{cfg.name}-seed{cfg.seed}"
+
+
+def make_logger(out: Path) -> Logger:
+    """SB3 logger to ``out/progress.csv`` (appended to) and TensorBoard ``out/tb/``."""
+    return Logger(
+        folder=str(out),
+        output_formats=[
+            AppendingCSVOutputFormat(out / "progress.csv"),
+            TensorBoardOutputFormat(str(out / "tb")),
+        ],
+    )
+
+
+def _write_train_json(out: Path, entry: dict[str, Any]) -> None:
+    path = out / "train.json"
+    runs: list[dict[str, Any]] = []
+    if path.is_file():
+        try:
+            runs = list(json.loads(path.read_text()).get("invocations", []))
+        except (json.JSONDecodeError, AttributeError):
+            log.warning("%s is not valid JSON; starting a new record", path)
+    runs.append(entry)
+    doc = {
+        "steps": entry["steps_end"],
+        "wall_s_total": round(sum(r["wall_s"] for r in runs), 3),
+        "invocations": runs,
+    }
+    atomic_write(path, json.dumps(doc, indent=2) + "\n")
+
+
+def train(
+    config: str | Path | TrainConfig,
+    out_dir: str | Path | None = None,
+    *,
+    steps: int | None = None,
+    seed: int | None = None,
+    resume: str | Path | None = None,
+    device: str | None = None,
+    quiet: bool = True,
+    command: Sequence[str] | None = None,
+) -> TrainResult:
+    """Train (or, with ``resume``, continue training) SAC and write the training folder.
+
+    ``steps`` is the total env-step count to reach (``train.total_steps``), also when
+    resuming. Raises `ConfigError` for bad input before anything is written, and
+    `TrainingInterrupted` on Ctrl-C (after saving a checkpoint).
+    """
+    cfg = config if isinstance(config, TrainConfig) else load_train_config(config)
+    cfg = with_overrides(cfg, steps=steps, seed=seed, device=device)
+    scenario = cfg.load_scenario()
+    dev = resolve_device(cfg.device)
+    ckpt: Checkpoint | None = None
+    if resume is not None:
+        resume_dir = Path(resume)
+        ckpt = latest_checkpoint(resume_dir)
+        _check_resumable(cfg, scenario, resume_dir)
+        if ckpt.steps >= cfg.train.total_steps:
+            raise ConfigError(
+                f"--resume {resume_dir}: its latest checkpoint is at step {ckpt.steps} >= total steps "
+                f"{cfg.train.total_steps}; pass --steps N with N > {ckpt.steps} to train on"
+            )
+        out = Path(out_dir) if out_dir is not None else resume_dir
+        if out.resolve() != resume_dir.resolve() and (out / "config.toml").exists():
+            raise ConfigError(
+                f"--out {out} already holds another training run; resume into {resume_dir} itself "
+                "(leave --out out) or choose an empty --out"
+            )
+    else:
+        out = Path(out_dir) if out_dir is not None else default_out_dir(cfg)
+        if (out / "config.toml").exists():
+            raise ConfigError(
+                f"--out {out} already holds a training run; continue it with --resume {out}, "
+                "or choose another --out"
+            )
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a folder")
+    env_cfg = cfg.env_config()
+    train_env = DummyVecEnv([EnvFactory(scenario, env_cfg)])  # the env's own checks raise ConfigError here
+    eval_env: VecEnv | None = None
+    logger: Logger | None = None
+    try:
+        torch.set_num_threads(cfg.torch_threads)
+        if ckpt is None:
+            model = build_model(cfg, train_env, dev)
+        else:
+            model = _load_checkpoint(ckpt, train_env, dev)
+            model.set_random_seed(
+                int(np.random.SeedSequence([cfg.seed, RESUME_STREAM, ckpt.steps]).generate_state(1)[0])
+            )
+            log.info("resumed from %s (step %d)", ckpt.model, ckpt.steps)
+
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write(out / "scenario.toml", scenario_toml(scenario.resolved()))
+        atomic_write(out / "config.toml", scenario_toml(cfg.resolved("scenario.toml")))
+        cmd = " ".join(command) if command is not None else "(python API) cavmerge.rl.train.train"
+        with (out / "command.txt").open("a") as f:
+            f.write(cmd + "\n")
+        logger = make_logger(out)
+        model.set_logger(logger)
+        start = int(model.num_timesteps)
+        checkpoints = StepCheckpoints(
+            cfg.train.checkpoint_freq_steps, out / "checkpoints", cfg.train.keep_checkpoints
+        )
+        callbacks: list[BaseCallback] = [EnvStatsCallback(), checkpoints]
+        if cfg.train.eval_freq_steps > 0:
+            for var in THREAD_ENV:  # the eval env's process inherits them
+                os.environ.setdefault(var, str(cfg.torch_threads))
+            eval_factory = EnvFactory(scenario, env_cfg, ignore_sigint=True)
+            eval_env = SubprocVecEnv([eval_factory], start_method="spawn")
+            callbacks.append(
+                SeededEvalCallback(
+                    eval_env,
+                    seed=cfg.eval_seed(),
+                    n_eval_episodes=cfg.train.eval_episodes,
+                    eval_freq=cfg.train.eval_freq_steps,
+                    log_path=str(out / "eval"),
+                    best_model_save_path=str(out / "eval"),
+                    deterministic=True,
+                    verbose=0,
+                )
+            )
+        if cfg.train.progress_bar and not quiet:
+            callbacks.append(ProgressBarCallback())
+        t0 = time.perf_counter()
+        interrupted = False
+        try:
+            with warnings.catch_warnings():
+                # in-process training env, eval env in a subprocess (libsumo: one SUMO per process)
+                warnings.filterwarnings("ignore", message="Training and eval env are not of the same type")
+                model.learn(
+                    total_timesteps=cfg.train.total_steps - start,
+                    callback=CallbackList(callbacks),
+                    log_interval=cfg.train.log_interval_episodes,
+                    reset_num_timesteps=ckpt is None,
+                    progress_bar=False,
+                )
+        except KeyboardInterrupt:
+            interrupted = True
+        wall = time.perf_counter() - t0
+        last = checkpoints.save(model)
+        policy = out / "policy.zip"
+        if not interrupted:
+            _atomic_save(model.save, policy)
+        end = int(model.num_timesteps)
+        _write_train_json(
+            out,
+            {
+                "command": cmd,
+                "resumed_from": None if ckpt is None else str(ckpt.model),
+                "steps_start": start,
+                "steps_end": end,
+                "wall_s": round(wall, 3),
+                "steps_per_s": round((end - start) / wall, 3) if wall > 0 else None,
+                "interrupted": interrupted,
+                "device": str(dev),
+                "torch_threads": cfg.torch_threads,
+                "seed": cfg.seed,
+                "learning_rates": model.learning_rates(),
+                "safety_breaches_total": model.safety_breaches,
+                "mpc_infeasible_steps_total": model.mpc_infeasible_steps,
+                "versions": versions(),
+                "git_commit": git_commit(),
+            },
+        )
+        result = TrainResult(out, start, end, wall, policy, last, interrupted)
+        if interrupted:
+            raise TrainingInterrupted(result)
+        return result
+    finally:
+        if logger is not None:
+            logger.close()
+        for env in (eval_env, train_env):
+            if env is not None:
+                try:
+                    env.close()
+                except (OSError, EOFError) as exc:  # a child killed by Ctrl-C has no pipe left
+                    log.warning("closing an env failed: %s", exc)
+
+
+def _load_checkpoint(ckpt: Checkpoint, env: VecEnv, device: torch.device) -> DualRateSAC:
+    """A checkpoint's model with its replay buffer, on ``env``; `ConfigError` if unreadable."""
+    try:
+        model = DualRateSAC.load(ckpt.model, env=env, device=device)
+        model.load_replay_buffer(ckpt.replay_buffer)
+    except (
+        ValueError,
+        KeyError,
+        OSError,
+        EOFError,
+        RuntimeError,
+        AssertionError,
+        pickle.UnpicklingError,
+    ) as exc:
+        raise ConfigError(f"--resume: checkpoint {ckpt.model} cannot be loaded: {_short(exc)}") from None
+    return model
+
+
+def _short(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or "(no message)"
+    return f"{type(exc).__name__}: {text}"[:300]
+
+
+def one_line(res: TrainResult) -> str:
+    n = res.steps_end - res.steps_start
+    rate = n / res.wall_s if res.wall_s > 0 else math.nan
+    return (
+        f"SAC: steps {res.steps_start} -> {res.steps_end} in {res.wall_s:.1f} s ({rate:.1f} steps/s), "
+        f"policy {res.policy}, checkpoint {res.checkpoint}"
+    )

@@ -1,0 +1,345 @@
+"""SAC training (SPEC §8) and the RL controller, on real SUMO and real SB3 updates.
+
+One 500-step training run in a subprocess (module fixture) feeds most tests; a copy of
+its folder is resumed in a second subprocess. The in-process tests (learning rates,
+truncation, the controller in a co-simulation) close every env / simulation they start
+(libsumo runs one simulation per process).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("torch")
+
+import torch
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from cavmerge.config import Scenario, load_scenario
+from cavmerge.control.theta import Theta
+from cavmerge.cosim import bridge as bridge_mod
+from cavmerge.env import MergeEnvConfig
+from cavmerge.errors import ConfigError
+from cavmerge.rl.controller import DEFAULT_POLICY, RLController, load_policy
+from cavmerge.rl.train import (
+    DualRateSAC,
+    EnvFactory,
+    build_model,
+    latest_checkpoint,
+    load_train_config,
+    parse_train_config,
+    resolve_device,
+    with_overrides,
+)
+from cavmerge.simulation import MergeSimulation, VehicleView
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY_SCENARIO = ROOT / "scenarios" / "tiny.toml"
+STEPS = 500
+TINY_CONFIG = """\
+name = "tiny"
+scenario = "{scenario}"
+seed = 3
+[train]
+total_steps = {steps}
+eval_freq_steps = 250
+eval_episodes = 2
+checkpoint_freq_steps = 200
+keep_checkpoints = 2
+log_interval_episodes = 1
+progress_bar = false
+[sac]
+batch_size = 64
+buffer_size = 2000
+learning_starts = 100
+[env]
+max_episode_steps = 55   # with random actions episodes last ~45-60 steps: exits and time limits
+"""
+
+
+def train_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "train", *args],
+        capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+    )  # fmt: skip
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    base = tmp_path_factory.mktemp("train")
+    cfg = base / "tiny.toml"
+    cfg.write_text(TINY_CONFIG.format(scenario=TINY_SCENARIO.as_posix(), steps=STEPS))
+    out = base / "run"
+    p = train_cli(str(cfg), "--out", str(out), "--steps", str(STEPS), "--quiet")
+    assert p.returncode == 0, p.stderr
+    assert f"steps 0 -> {STEPS}" in p.stdout
+    return out
+
+
+def test_train_writes_policy_logs_and_checkpoint(trained: Path) -> None:
+    out = trained
+    for name in ("policy.zip", "config.toml", "scenario.toml", "command.txt", "train.json", "progress.csv"):
+        assert (out / name).is_file(), name
+    assert any((out / "tb").glob("events.out.tfevents.*"))
+    rows = read_csv(out / "progress.csv")
+    keys = set(rows[0])
+    for key in (
+        "rollout/ep_rew_mean", "rollout/ep_len_mean", "rollout/success_rate", "train/actor_loss",
+        "train/critic_loss", "train/ent_coef", "train/n_updates", "eval/mean_reward", "eval/success_rate",
+        "mpc/infeasible_rate", "safety/breaches", "reward/accel", "time/total_timesteps",
+    ):  # fmt: skip
+        assert key in keys, key
+    trained_rows = [r for r in rows if r["train/n_updates"]]
+    assert trained_rows, "no row after learning_starts"
+    # SB3 trains once num_timesteps > learning_starts: at most STEPS - 100 updates of 1 gradient step
+    assert 0 < int(trained_rows[-1]["train/n_updates"]) <= STEPS - 100
+    assert {float(r["train/actor_learning_rate"]) for r in trained_rows} == {1e-5}
+    assert {float(r["train/critic_learning_rate"]) for r in trained_rows} == {1e-4}
+    steps = [int(r["time/total_timesteps"]) for r in rows]
+    assert steps == sorted(steps) and steps[-1] <= STEPS
+    rates = [float(r["mpc/infeasible_rate"]) for r in rows if r["mpc/infeasible_rate"]]
+    assert rates and all(0.0 <= x <= 1.0 for x in rates)
+
+    # checkpoints: every 200 steps and at the end, the newest 2 kept, each with its replay buffer
+    ck = latest_checkpoint(out)
+    assert ck.steps == STEPS and ck.replay_buffer.is_file()
+    assert sorted(p.name for p in (out / "checkpoints").glob("*.zip")) == [
+        "sac_400_steps.zip",
+        "sac_500_steps.zip",
+    ]
+    buf = load_from_pkl(ck.replay_buffer)
+    assert buf.pos == STEPS and not buf.full  # every env step is one transition
+    dones, timeouts = buf.dones[:STEPS, 0], buf.timeouts[:STEPS, 0]
+    assert dones.sum() >= 5  # ~9 episodes of ~55 steps
+    assert np.all(timeouts <= dones)  # a time-limit flag only on an episode end
+
+    # evaluation on its own env at 250 and 500 steps, the same seeded episodes each time
+    with np.load(out / "eval" / "evaluations.npz") as ev:
+        assert list(ev["timesteps"]) == [250, 500]
+        assert ev["results"].shape == (2, 2)
+
+    # the resolved config reloads to the same config; train.json records the run
+    again = load_train_config(out / "config.toml")
+    assert again.train.total_steps == STEPS and again.sac.batch_size == 64 and again.seed == 3
+    assert again.env_config().max_episode_steps == 55
+    assert again.load_scenario() == load_scenario(TINY_SCENARIO)
+    info = json.loads((out / "train.json").read_text())
+    assert info["steps"] == STEPS and info["invocations"][0]["steps_start"] == 0
+    assert info["invocations"][0]["learning_rates"] == {"actor": 1e-5, "critic": 1e-4, "ent_coef": 1e-4}
+    assert "train" in (out / "command.txt").read_text()
+
+
+def test_resume_continues_from_the_latest_checkpoint(trained: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    rows_before = len(read_csv(run / "progress.csv"))
+    p = train_cli(str(run / "config.toml"), "--resume", str(run), "--steps", "650", "--quiet")
+    assert p.returncode == 0, p.stderr
+    assert f"steps {STEPS} -> 650" in p.stdout
+    assert latest_checkpoint(run).steps == 650
+    info = json.loads((run / "train.json").read_text())
+    assert [(r["steps_start"], r["steps_end"]) for r in info["invocations"]] == [(0, STEPS), (STEPS, 650)]
+    rows = read_csv(run / "progress.csv")  # appended to, not restarted
+    assert len(rows) > rows_before
+    steps = [int(r["time/total_timesteps"]) for r in rows]
+    assert steps == sorted(steps) and steps[-1] > STEPS
+    updates_before = max(int(r["train/n_updates"]) for r in rows[:rows_before] if r["train/n_updates"])
+    assert int(rows[-1]["train/n_updates"]) > updates_before  # the update counter (and model) carried on
+    buf = load_from_pkl(latest_checkpoint(run).replay_buffer)
+    assert buf.pos == 650  # the old transitions were kept
+    assert len((run / "command.txt").read_text().splitlines()) == 2
+
+    # a resume that changes the algorithm's settings is refused (one line, exit 2)
+    text = (run / "config.toml").read_text().replace("batch_size = 64", "batch_size = 32")
+    (tmp_path / "changed.toml").write_text(
+        text.replace('scenario = "scenario.toml"', f'scenario = "{run / "scenario.toml"}"')
+    )
+    p = train_cli(str(tmp_path / "changed.toml"), "--resume", str(run), "--steps", "900")
+    assert p.returncode == 2 and "sac.batch_size" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def _small_config(**sac: object) -> tuple:
+    cfg = parse_train_config(
+        {
+            "seed": 7,
+            "sac": {"batch_size": 4, "learning_starts": 2, "buffer_size": 100, **sac},
+            "env": {"max_episode_steps": 3},
+        }
+    )
+    return cfg, DummyVecEnv([EnvFactory(Scenario(), cfg.env_config())])
+
+
+def test_actor_and_critic_rates_survive_updates_and_a_checkpoint_load(trained: Path) -> None:
+    cfg, env = _small_config()
+    try:
+        model = build_model(cfg, env)
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        # SB3's one schedule is the entropy coefficient's rate here; without DualRateSAC's hook
+        # both optimisers would be reset to it on every training call
+        assert model.lr_schedule(1.0) == pytest.approx(1e-4) and model.actor_lr != model.lr_schedule(1.0)
+        model.learn(total_timesteps=6)
+        assert model._n_updates == 6 - 2
+        assert model.learning_rates() == {"actor": 1e-5, "critic": 1e-4, "ent_coef": 1e-4}
+
+        # time limits (every 3 steps here) are stored as done + timeout: bootstrapped, not terminal
+        buf = model.replay_buffer
+        assert buf.pos == 6
+        assert list(buf.dones[:6, 0]) == [0, 0, 1, 0, 0, 1]
+        assert list(buf.timeouts[:6, 0]) == [0, 0, 1, 0, 0, 1]
+        # the stored next observation of the last step is the terminal one, not the next reset's
+        assert not np.array_equal(buf.next_observations[2], buf.observations[3])
+        assert np.array_equal(buf.next_observations[0], buf.observations[1])
+
+        # a checkpoint of the subprocess run: loaded rates, then more updates
+        ck = latest_checkpoint(trained)
+        loaded = DualRateSAC.load(ck.model, env=env, device="cpu")
+        loaded.load_replay_buffer(ck.replay_buffer)
+        assert loaded.learning_rates() == {"actor": 1e-5, "critic": 1e-4, "ent_coef": 1e-4}
+        n0 = loaded._n_updates
+        loaded.set_logger(Logger(folder=None, output_formats=[]))
+        loaded.learn(total_timesteps=3, reset_num_timesteps=False)
+        assert loaded.num_timesteps == STEPS + 3 and loaded._n_updates == n0 + 3
+        assert loaded.learning_rates() == {"actor": 1e-5, "critic": 1e-4, "ent_coef": 1e-4}
+        assert (
+            len(loaded.actor.optimizer.param_groups) == 1 and len(loaded.critic.optimizer.param_groups) == 1
+        )
+    finally:
+        env.close()
+    assert bridge_mod._ACTIVE is None
+
+
+def test_rl_controller_gives_theta_inside_the_bounds(trained: Path) -> None:
+    sc = load_scenario(TINY_SCENARIO)
+    ctrl = RLController(trained / "policy.zip", sc)
+    assert ctrl.name == "rl"
+    lo, hi = sc.theta_bounds_params().lower, sc.theta_bounds_params().upper
+
+    # by hand: a view without neighbours, one with both, one far outside the observation box
+    x0 = np.array([104.0, 5.4, np.pi + 0.1, 12.0])
+    views = [
+        VehicleView("a", "main", x0, np.array([0.5, 0.0]), None, None, None, 0.0),
+        VehicleView("b", "merge", np.array([86.0, 49.0, 4.2, 9.0]), np.zeros(2), x0 - [20, 1, 0, 2], x0 - [30, 2, 0, 0], "main", 1.0),
+        VehicleView("c", "main", np.array([1e4, -1e4, 0.0, 99.0]), np.array([9.0, 2.0]), None, None, None, 2.0),
+    ]  # fmt: skip
+    thetas = ctrl.thetas(views)
+    assert len(thetas) == 3 and all(isinstance(t, Theta) for t in thetas)
+    for t in thetas:
+        arr = t.to_array()
+        assert np.all(arr >= lo - 1e-12) and np.all(arr <= hi + 1e-12)
+    # one batched prediction equals the per-CAV ones (to float32 rounding), is deterministic, and
+    # goes through Theta.from_action
+    batch = np.array([t.to_array() for t in thetas])
+    single = np.array([ctrl.thetas([v])[0].to_array() for v in views])
+    np.testing.assert_allclose(single, batch, rtol=1e-5)
+    assert ctrl.thetas(views) == thetas
+    actions, _ = ctrl.trained.policy.predict(
+        np.stack([ctrl.encoder.encode(v) for v in views]), deterministic=True
+    )
+    assert thetas == [Theta.from_action(a, sc.theta_bounds_params()) for a in actions]
+    assert ctrl.thetas([]) == []
+
+    # in the co-simulation: every CAV of every step gets its θ from the policy
+    with MergeSimulation(sc, ctrl, seed=2) as sim:
+        for _ in range(40):
+            sim.step()
+    cav_rows = [r for r in sim.rows if r.is_cav and r.theta]
+    assert len({r.vehicle_id for r in cav_rows}) >= 2
+    for r in cav_rows:
+        arr = Theta(**r.theta).to_array()
+        assert np.all(arr >= lo - 1e-12) and np.all(arr <= hi + 1e-12)
+    assert bridge_mod._ACTIVE is None
+
+
+def test_missing_or_corrupt_policy_is_a_one_line_config_error(tmp_path: Path) -> None:
+    sc = Scenario()
+    with pytest.raises(ConfigError, match="policy file not found") as e:
+        load_policy(tmp_path / "nope.zip")
+    assert "\n" not in str(e.value)
+    garbage = tmp_path / "garbage.zip"
+    garbage.write_bytes(b"\x00not a zip file\xff" * 10)
+    with pytest.raises(ConfigError, match="cannot be loaded") as e:
+        RLController(garbage, sc)
+    assert "\n" not in str(e.value)
+    other = tmp_path / "other.zip"
+    with zipfile.ZipFile(other, "w") as z:
+        z.writestr("readme.txt", "a zip, but no SB3 model")
+    with pytest.raises(ConfigError, match="cannot be loaded") as e:
+        load_policy(other)
+    assert "\n" not in str(e.value)
+    if not DEFAULT_POLICY.is_file():
+        with pytest.raises(ConfigError, match="no trained policy ships"):
+            RLController(None, sc)
+
+
+def test_config_errors_name_the_key(tmp_path: Path) -> None:
+    cfg = load_train_config(ROOT / "configs" / "train_sac.toml")  # the repository's config is valid
+    assert cfg.sac.net_arch == (512, 512) and (cfg.sac.actor_lr, cfg.sac.critic_lr) == (1e-5, 1e-4)
+    assert cfg.train.total_steps == 300_000 and cfg.device == "cpu" and cfg.torch_threads == 1
+    for data, match in (
+        ({"sac": {"batch_sise": 64}}, "sac.batch_sise: unknown key"),
+        ({"sac": {"actor_lr": -1}}, "sac.actor_lr"),
+        ({"sac": {"ent_coef": "sometimes"}}, "sac.ent_coef"),
+        ({"train": {"total_steps": 0}}, "train.total_steps"),
+        ({"env": {"p_ipp": 0.5}}, "env: unknown key"),
+        ({"env": {"p_ip": 1.5}}, "env.p_ip"),
+        ({"scenario": "missing.toml"}, "scenario: file not found"),
+    ):
+        with pytest.raises(ConfigError, match=match) as e:
+            parse_train_config(data, source="t.toml", base_dir=tmp_path)
+        assert "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match="--steps must be >= 1"):
+        with_overrides(cfg, steps=0)
+    with pytest.raises(ConfigError, match="--seed"):
+        with_overrides(cfg, seed=-1)
+    assert with_overrides(cfg, steps=10, seed=4).train.total_steps == 10
+    with pytest.raises(ConfigError, match="device"):
+        resolve_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no CUDA GPU"):
+            resolve_device("cuda")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sac]\nbatch_size = 0\n")
+    p = train_cli(str(bad), "--out", str(tmp_path / "out"))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "sac.batch_size" in p.stderr
+    assert not (tmp_path / "out").exists()
+    p = train_cli(str(tmp_path / "nothere.toml"))
+    assert p.returncode == 2 and "training config not found" in p.stderr
+    p = train_cli(str(ROOT / "configs" / "train_sac.toml"), "--resume", str(tmp_path))
+    assert (
+        p.returncode == 2 and "no complete checkpoint" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    )
+    assert MergeEnvConfig().max_episode_steps == 150  # the env's defaults are the config's defaults
+
+
+def test_run_with_the_trained_policy_through_the_cli(trained: Path, tmp_path: Path) -> None:
+    """`cavmerge run --controller rl --policy` loads the smoke run's policy and drives CAVs."""
+    out = tmp_path / "run"
+    p = subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "run", str(TINY_SCENARIO), "--controller", "rl",
+         "--policy", str(trained / "policy.zip"), "--out", str(out), "--steps", "--quiet"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "rl seed" in p.stdout
+    steps = read_csv(out / "steps.csv")
+    cav = [r for r in steps if r["is_cav"] == "1"]
+    assert cav and len({r["theta_alpha_rear"] for r in cav}) > 1  # θ changes with the state
+    meta = (out / "run.json").read_text()
+    assert "policy.zip" in meta
