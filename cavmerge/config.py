@@ -215,15 +215,21 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", base_dir: Pat
     return sc
 
 
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """The mapping in a TOML file; a missing or unparsable file is a one-line `ConfigError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} not found: {p}")
+    try:
+        return tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
+
+
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
     """Read and validate a scenario file; ``overrides`` maps dotted keys to values."""
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"scenario file not found: {p}")
-    try:
-        data = tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
+    data = read_toml(p, "scenario file")
     for key, value in (overrides or {}).items():
         set_dotted(data, key, value)
     return parse_scenario(data, source=str(p), base_dir=p.resolve().parent)

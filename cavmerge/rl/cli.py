@@ -9,11 +9,8 @@ checkpoint of the step reached is saved; ``--resume`` continues from it).
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
-from typing import Any, NoReturn
-
-from cavmerge.errors import CavmergeError
+from typing import Any
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -68,26 +65,11 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line, exit 2
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m cavmerge.rl.cli`` (``cavmerge train`` once wired in)."""
-    p = _Parser(prog="cavmerge", description="SAC training of cavmerge's θ policy")
-    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    add_train_parser(sub)
-    args = p.parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
-    )
-    try:
-        return int(args.func(args))
-    except CavmergeError as exc:
-        print(f"cavmerge: error: {exc}", file=sys.stderr)
-        return 2
+    """``python -m cavmerge.rl.cli train ...``: the same as ``cavmerge train ...``."""
+    from cavmerge.cli import main as cavmerge_main
+
+    return cavmerge_main(argv)
 
 
 if __name__ == "__main__":

@@ -78,7 +78,6 @@ import re
 import signal
 import sys
 import time
-import tomllib
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields, replace
@@ -95,7 +94,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
-from cavmerge.config import Scenario, load_scenario
+from cavmerge.config import Scenario, load_scenario, read_toml
 from cavmerge.env import REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import atomic_write, git_commit, versions
@@ -273,12 +272,7 @@ def parse_train_config(
 def load_train_config(path: str | Path) -> TrainConfig:
     """Read and validate a training config file (TOML)."""
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"training config not found: {p}")
-    try:
-        data = tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
+    data = read_toml(p, "training config")
     return parse_train_config(data, source=str(p), base_dir=p.resolve().parent)
 
 
