@@ -245,3 +245,15 @@ def set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
             raise ConfigError(f"override {key!r}: {part!r} is not a table")
         node = nxt
     node[parts[-1]] = value
+
+
+def flatten_dotted(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"demand": {"rate_main_vps": 0.2}}`` -> ``{"demand.rate_main_vps": 0.2}`` (inverse of
+    `set_dotted` applied key by key)."""
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        if isinstance(v, dict):
+            out.update(flatten_dotted(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out

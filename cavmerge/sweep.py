@@ -88,7 +88,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
-from cavmerge.config import Scenario, load_scenario, parse_scenario
+from cavmerge.config import Scenario, flatten_dotted, load_scenario, parse_scenario
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import atomic_write, controller_names, git_commit, versions
 from cavmerge.metrics import SUMMARY_COLUMNS
@@ -189,16 +189,6 @@ def _flatten(table: dict[str, Any], where: str, prefix: str = "") -> dict[str, A
     return out
 
 
-def _flatten_overrides(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in table.items():
-        if isinstance(v, dict):
-            out.update(_flatten_overrides(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def _slug(value: Any) -> str:
     if isinstance(value, bool):
         text = "true" if value else "false"
@@ -296,7 +286,7 @@ def load_sweep(path: str | Path) -> SweepPlan:
     for section in ("overrides", "grid", "zip"):
         if not isinstance(data.get(section, {}), dict):
             raise ConfigError(f"{p}: {section}: must be a table ([{section}])")
-    fixed = _flatten_overrides(data.get("overrides", {}))
+    fixed = flatten_dotted(data.get("overrides", {}))
     grid = _flatten(data.get("grid", {}), "grid")
     zipped = _flatten(data.get("zip", {}), "zip")
     for where, table in (("grid", grid), ("zip", zipped)):

@@ -94,7 +94,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
-from cavmerge.config import Scenario, load_scenario, read_toml
+from cavmerge.config import Scenario, flatten_dotted, load_scenario, read_toml
 from cavmerge.env import REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import atomic_write, git_commit, versions
@@ -590,16 +590,6 @@ def _atomic_save(save: Callable[[Path], None], path: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def _check_resumable(cfg: TrainConfig, scenario: Scenario, run_dir: Path) -> None:
     """Refuse a ``--resume`` whose config differs from the run's (beyond `RESUME_MAY_CHANGE`)."""
     old_path = run_dir / "config.toml"
@@ -611,7 +601,7 @@ def _check_resumable(cfg: TrainConfig, scenario: Scenario, run_dir: Path) -> Non
             f"--resume {run_dir}: the scenario differs from the run's scenario.toml; "
             f"resume with its own config: {old_path}"
         )
-    new_flat, old_flat = _flatten(cfg.resolved()), _flatten(old.resolved())
+    new_flat, old_flat = flatten_dotted(cfg.resolved()), flatten_dotted(old.resolved())
     for key in sorted(set(new_flat) | set(old_flat)):
         if key in RESUME_MAY_CHANGE:
             continue
