@@ -287,6 +287,8 @@ class _Problem:
         stride = NX + NW
         self.ix = [np.arange(h * stride, h * stride + NX) for h in range(N + 1)]
         self.iw = [np.arange(h * stride + NX, (h + 1) * stride) for h in range(N)]
+        self.ix_all = np.stack(self.ix)  # (N+1, NX): v[ix_all] = the states
+        self.iw_all = np.stack(self.iw)  # (N, NW): v[iw_all] = the stage blocks
 
         xs = ca.SX.sym("xs", NX)
         us = ca.SX.sym("us", NU)
@@ -299,6 +301,7 @@ class _Problem:
         ubg: list[float] = []
         equality: list[bool] = []
         self.gi_safety: list[np.ndarray] = []
+        self.gi_barrier: list[np.ndarray] = []  # stages 1..N-1
 
         def add(expr: ca.SX, lo: float, hi: float, eq: bool) -> np.ndarray:
             start = len(lbg)
@@ -322,7 +325,7 @@ class _Problem:
                 cbf_first = cbf
             self.gi_safety.append(add(safety + sl, 0.0, ca.inf, False))
             if h >= 1:  # the barriers on the predicted state, sharing the CBFs' slacks
-                add(barrier + sl[:4], 0.0, ca.inf, False)
+                self.gi_barrier.append(add(barrier + sl[:4], 0.0, ca.inf, False))
                 psi_max = settings.heading_error_max_rad
                 add(heading_error, -psi_max, psi_max, False)
             add(clf, -ca.inf, 0.0, False)
@@ -330,6 +333,7 @@ class _Problem:
 
         G = ca.vertcat(*g)
         self.lbg = np.array(lbg, dtype=float)
+        self.ng = len(lbg)
         self.ubg = np.array(ubg, dtype=float)
         self.equality = equality
         self.nlp = {"x": V, "p": P, "f": J, "g": G}
@@ -347,7 +351,7 @@ class _Problem:
         self._solvers: dict[str, ca.Function] = {}
 
     def solver(self, name: SolverName) -> ca.Function:
-        """``(x_init, p) -> (x, g(x), cbf(x))``: the solver with its bounds fixed, in one call.
+        """``(x_init, p) -> [x; g(x); cbf(x)]``: the solver with its bounds fixed, in one call.
 
         Wrapping saves the per-call conversion of four bound vectors and a second call for
         the check; ``.stats()`` of the wrapper is the inner solver's.
@@ -358,7 +362,8 @@ class _Problem:
             p = ca.MX.sym("p", self.nlp["p"].numel())
             sol = inner(x0=x_init, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
             g, cbf = self.post_fun(sol["x"], p)
-            self._solvers[name] = ca.Function(f"solve_{name}", [x_init, p], [sol["x"], g, cbf])
+            # one output vector: one conversion to NumPy per call
+            self._solvers[name] = ca.Function(f"solve_{name}", [x_init, p], [ca.vertcat(sol["x"], g, cbf)])
         return self._solvers[name]
 
     def _build(self, name: SolverName) -> ca.Function:
@@ -385,6 +390,9 @@ class _Problem:
                 "tol": s.tol,
                 "tol_acceptable": s.fatrop_tol_acceptable,
                 "acceptable_iter": 1,
+                # fatrop's extra-accurate linear solves cost ~20 % of the solve time here
+                # and changed no verdict on the benchmark's 500 steps
+                "linsol_increased_accuracy": False,
             }
         t0 = time.perf_counter()
         if opts.get("jit"):
@@ -483,6 +491,7 @@ class MPC:
         self.settings = settings or MPCSettings()
         self.problem = _problem(self.limits, self.barrier, self.settings)
         self._warm: dict[Hashable, _Warm] = {}
+        self._segments: dict[tuple[RoadName, bool], Segment] = {}
 
     # ------------------------------------------------------------ warm start
     def reset(self, key: Hashable | None = None) -> None:
@@ -512,9 +521,9 @@ class MPC:
         warm = self._warm.get(key)
         if warm is not None:
             prev = warm.v
-            for h in range(pb.N):
-                v[pb.ix[h]] = prev[pb.ix[h + 1]]
-                v[pb.iw[h]] = prev[pb.iw[min(h + 1, pb.N - 1)]]
+            shift = np.minimum(np.arange(1, pb.N + 1), pb.N - 1)
+            v[pb.ix_all[:-1]] = prev[pb.ix_all[1:]]
+            v[pb.iw_all] = prev[pb.iw_all[shift]]
             v[pb.ix[pb.N]] = prev[pb.ix[pb.N]]  # last state held (the solver fixes it in 1 iteration)
             v[pb.ix[0]] = x0
             return v
@@ -528,14 +537,19 @@ class MPC:
         return v
 
     # ---------------------------------------------------------------- params
+    def _segment(self, road: RoadName, s_m: float) -> Segment:
+        """The (backed-off) boundary primitives at ``s_m``: one per road and kind, cached."""
+        key = (road, s_m < self.geometry.road(road).arc_length_m)
+        seg = self._segments.get(key)
+        if seg is None:
+            seg = self._segments[key] = self.geometry.segment(road, s_m, self.settings.boundary_backoff_m)
+        return seg
+
     def stage_segments(self, road: RoadName, v_guess: np.ndarray) -> list[Segment]:
+        """Boundary primitives of each stage, at the guess's predicted states."""
         pb = self.problem
-        out = []
-        for h in range(pb.N):
-            xh = v_guess[pb.ix[h]]
-            s_h = self.geometry.arc_length(road, xh[0], xh[1])
-            out.append(self.geometry.segment(road, s_h, self.settings.boundary_backoff_m))
-        return out
+        geom = self.geometry
+        return [self._segment(road, geom.arc_length(road, *v_guess[pb.ix[h]][:2])) for h in range(pb.N)]
 
     def parameters(
         self,
@@ -548,34 +562,35 @@ class MPC:
     ) -> np.ndarray:
         """The numeric parameter vector of one solve."""
         pb = self.problem
+        N = pb.N
         geom = self.geometry
         arc = geom.road(road)
-        stages = np.zeros((pb.N, NPS))
-        segs = self.stage_segments(road, v_guess)
-        for h in range(pb.N):
+        stages = np.zeros((N, NPS))
+        if ip is not None:
+            stages[:, 0:4] = ip[:N]
+            stages[:, 4] = 1.0
+        else:
+            stages[:, 0:4] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
+        # arc length of the point one step back and of the guess's states 0..N-1
+        dx, dy = _step_back(x0, self.settings.dt_s)
+        s_prev = geom.arc_length(road, x0[0] - dx, x0[1] - dy)
+        for h in range(N):
+            xh = v_guess[pb.ix[h]]
+            s_h = geom.arc_length(road, xh[0], xh[1])
             row = stages[h]
-            if ip is not None:
-                row[0:4] = ip[h]
-                row[4] = 1.0
-            else:
-                row[0:4] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
             # merge CBF on until the first sample at or past MP (so the crossing itself
             # lies inside a constrained interval): the previous stage is still before MP
-            x_prev = (
-                v_guess[pb.ix[h - 1]] if h > 0 else x0 - np.array([*_step_back(x0, self.settings.dt_s), 0, 0])
-            )
-            before_mp = geom.distance_to_mp(road, x_prev[0], x_prev[1]) > 0.0
-            if ic is not None and before_mp:
+            if ic is not None and s_prev < arc.arc_length_m:
                 row[5], row[6], row[7] = ic.d_m[h], ic.v_mps[h], 1.0
-            seg = segs[h]
+            seg = self._segment(road, s_h)
             row[8:12] = seg.left
             row[12:16] = seg.right
             row[16] = seg.is_line
             row[17] = seg.radius_m
-        p = np.concatenate(
+            s_prev = s_h
+        return np.concatenate(
             [theta.to_array(), np.asarray(x0, float), [arc.radius_m, arc.arc_length_m], stages.ravel()]
         )
-        return p
 
     # ----------------------------------------------------------------- solve
     def solve(
@@ -608,7 +623,8 @@ class MPC:
         for i, name in enumerate(order):
             x_init = guess if i == 0 else self._initial_guess(object(), road, x0)
             solve = pb.solver(name)
-            v, g_val, cbf_val = (np.asarray(o).ravel() for o in solve(x_init, p))
+            out = solve(x_init, p).full().ravel()
+            v, g_val, cbf_val = out[: pb.nv], out[pb.nv : pb.nv + pb.ng], out[pb.nv + pb.ng :]
             st = solve.stats()
             iterations += int(st.get("iter_count", 0))
             status = _status(name, st)
@@ -697,9 +713,8 @@ class MPC:
         v, cbf_val, status, solver = accepted
         prev = self._warm.get(key)
         self._warm[key] = _Warm(v)
-        W = np.stack([v[pb.iw[h]] for h in range(N)])
-        slack = W[:, NU + NE :]
-        slacks = dict(zip(SAFETY, slack.max(axis=0).tolist(), strict=True))
+        W = v[pb.iw_all]
+        slacks = dict(zip(SAFETY, W[:, NU + NE :].max(axis=0).tolist(), strict=True))
         violated = tuple(n for n, s in slacks.items() if s > self.settings.slack_tol)
         u = W[0, :NU].copy()
         fb = None
@@ -725,7 +740,7 @@ class MPC:
             cbf=cbf,
             fallback=fb,
             solver=solver,
-            plan_x=np.stack([v[pb.ix[h]] for h in range(N + 1)]),
+            plan_x=v[pb.ix_all],
             plan_u=W[:, :NU],
         )
 
