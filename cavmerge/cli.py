@@ -129,7 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     tab.add_argument("--by", help="one table per value of this cells.csv column (e.g. demand.rate_main_vps)")
     tab.set_defaults(func=_table)
     plt = sub.add_parser("plot", help="PNG figures of a sweep folder or of a run folder with steps.csv")
-    plt.add_argument("dir", help="sweep folder (cells.csv) or run folder (steps.csv)")
+    plt.add_argument(
+        "dir", help="sweep folder (cells.csv), run folder (steps.csv) or training folder (progress.csv)"
+    )
     plt.add_argument("--x", help="sweep: x axis, a cells.csv column (default: total arrival rate [veh/s])")
     plt.add_argument("--time", type=float, help="run: time of the snapshot [s] (default: see README)")
     plt.add_argument("--vehicles", help="run: vehicle ids for the CBF and theta panels, comma separated")

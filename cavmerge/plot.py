@@ -85,9 +85,72 @@ def plot_folder(
     if (d / "steps.csv").is_file():
         ids = vehicles.split(",") if isinstance(vehicles, str) else vehicles
         return plot_run(d, out, time_s=time_s, vehicles=ids)
+    if (d / "progress.csv").is_file():
+        return [plot_training(d, out)]
     if (d / "run.json").is_file():
         raise ConfigError(f"{d}: this run folder has no steps.csv; run it with --steps to plot it")
-    raise ConfigError(f"{d}: neither a sweep folder (cells.csv) nor a run folder with steps.csv")
+    raise ConfigError(
+        f"{d}: neither a sweep folder (cells.csv), a run folder with steps.csv "
+        "nor a training folder (progress.csv)"
+    )
+
+
+# ----------------------------------------------------------------- training
+# (column of progress.csv, panel title); rollout/ columns are per logging interval, eval/
+# columns per evaluation (the same seeded episodes every time)
+TRAINING_PANELS = (
+    (("rollout/ep_rew_mean", "eval/mean_reward"), "episode return"),
+    (("rollout/success_rate", "eval/success_rate"), "share of episodes reaching the exit"),
+    (("mpc/infeasible_rate", "safety/breach_rate"), "infeasible / breaching steps (share)"),
+    (("train/actor_loss", "train/critic_loss"), "losses"),
+    (("train/ent_coef",), "entropy coefficient"),
+    (("rollout/ep_len_mean", "eval/mean_ep_length"), "episode length [steps]"),
+)
+
+
+def _smooth(y: np.ndarray, n: int) -> np.ndarray:
+    """Trailing moving average over ``n`` points (NaN-free input)."""
+    if n <= 1 or len(y) < n:
+        return y
+    c = np.cumsum(np.insert(y, 0, 0.0))
+    head = c[1:n] / np.arange(1, n)
+    return np.concatenate([head, (c[n:] - c[:-n]) / n])
+
+
+def plot_training(folder: Path, out: Path) -> Path:
+    """Training curves of a ``cavmerge train`` folder (from its progress.csv) -> training.png."""
+    with (folder / "progress.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise ConfigError(f"{folder / 'progress.csv'} has no rows yet")
+    steps = _col(rows, "time/total_timesteps")
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
+    for ax, (cols, title) in zip(axes.ravel(), TRAINING_PANELS, strict=True):
+        for col in cols:
+            y = _col(rows, col)
+            ok = np.isfinite(y) & np.isfinite(steps)
+            if not ok.any():
+                continue
+            xs, ys = steps[ok], y[ok]
+            if col.startswith("eval/"):
+                ax.plot(xs, ys, "o-", ms=3, label=col)
+            else:
+                colour = "C0" if col == cols[0] else "C1"
+                ax.plot(xs, ys, lw=0.5, alpha=0.35, color=colour)
+                ax.plot(xs, _smooth(ys, 20), lw=1.5, color=colour, label=f"{col} (avg of 20)")
+        ax.set_title(title)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7)
+    fig.suptitle(f"cavmerge train: {folder.name}")
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "training.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 # ------------------------------------------------------------------- sweeps

@@ -343,3 +343,12 @@ def test_run_with_the_trained_policy_through_the_cli(trained: Path, tmp_path: Pa
     assert cav and len({r["theta_alpha_rear"] for r in cav}) > 1  # θ changes with the state
     meta = (out / "run.json").read_text()
     assert "policy.zip" in meta
+
+
+def test_plot_draws_the_training_curves_of_a_training_folder(trained: Path, tmp_path: Path) -> None:
+    from cavmerge.plot import plot_folder
+
+    (png,) = plot_folder(trained, out_dir=tmp_path)
+    assert png.name == "training.png" and png.stat().st_size > 10_000
+    with png.open("rb") as fh:
+        assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
