@@ -15,7 +15,9 @@ The machine's own ceiling is measured too (``machine_speedup``): the same number
 pure-Python CPU-bound tasks (no I/O, no shared state) in a spawn pool of 1 and of 2
 processes. On a virtual machine whose vCPUs share physical cores with other guests
 this is well below 2, and no sweep can beat it; ``efficiency`` = speedup /
-machine_speedup.
+machine_speedup. A second ceiling uses the project's own numerics as the task
+(``numeric_speedup``: 8 tasks of 600 MPC-CBF solves (and plant steps) each, compiled CasADi + NumPy, no
+SUMO and no I/O): what two processes of this kind of work get from the machine.
 
     .venv/bin/python benchmarks/sweep_scaling.py [--vehicles 12] [--cells 8] [--workers 1 2]
 """
@@ -69,6 +71,52 @@ def machine_speedup(
     return walls[0], walls[1], walls[0] / walls[1]
 
 
+def _solve_many(n: int) -> float:
+    """``n`` MPC-CBF solves of the benchmark's kind (compiled CasADi + NumPy, no SUMO, no
+    I/O): a follower behind a leader, θ changing every solve; returns the wall time [s]."""
+    import numpy as np
+
+    from cavmerge.control.dynamics import VehicleLimits, plant_step
+    from cavmerge.control.geometry import MergeGeometry
+    from cavmerge.control.mpc import MPC
+    from cavmerge.control.prediction import predict_along_lane
+    from cavmerge.control.theta import Theta
+
+    geom, lim = MergeGeometry(), VehicleLimits()
+    mpc = MPC(geom, lim)
+    mpc.problem.solver(mpc.settings.solver)  # load/compile before timing
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    done = 0
+    while done < n:
+        x = np.array([*geom.point("main", 0.0), geom.heading("main", 0.0), 12.0])
+        s_lead = 20.0
+        mpc.reset()
+        for _ in range(60):
+            if done >= n:
+                break
+            ip = predict_along_lane(geom, "main", s_lead, 10.0, mpc.settings.horizon, mpc.settings.dt_s)
+            theta = Theta.from_action(rng.uniform(-1, 1, Theta.size()))
+            res = mpc.solve("ego", x, "main", theta, ip, None)
+            x = plant_step(x, res.u, mpc.settings.dt_s, lim)
+            s_lead += 10.0 * mpc.settings.dt_s
+            done += 1
+    return time.perf_counter() - t0
+
+
+def numeric_speedup(workers: tuple[int, int], tasks: int = 8, n: int = 600) -> tuple[float, float, float]:
+    """Like `machine_speedup` with the project's own numerics (MPC solves) as the task."""
+    ctx = multiprocessing.get_context("spawn")
+    walls = []
+    for w in workers:
+        with ctx.Pool(w) as pool:
+            pool.map(_solve_many, [1] * w)  # start the processes and load the solver first
+            t0 = time.perf_counter()
+            pool.map(_solve_many, [n] * tasks, chunksize=1)
+            walls.append(time.perf_counter() - t0)
+    return walls[0], walls[1], walls[0] / walls[1]
+
+
 def read(path: Path) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
@@ -104,6 +152,11 @@ def main() -> None:
         f"machine ceiling (CPU-bound tasks): {m_lo:.1f} s with {lo}, {m_hi:.1f} s with {hi} processes, "
         f"{ceiling:.2f}x"
     )
+    n_lo, n_hi, numeric = numeric_speedup((lo, hi))
+    print(
+        f"numeric ceiling (MPC solves, no SUMO/I-O): {n_lo:.1f} s with {lo}, {n_hi:.1f} s with {hi} "
+        f"processes, {numeric:.2f}x"
+    )
     strip = [[{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows[w]] for w in args.workers]
     same = all(s == strip[0] for s in strip)
     print(f"speed-up {lo} -> {hi} workers: {speedup:.2f}x (target >= {TARGET_SPEEDUP}x); same values: {same}")
@@ -122,6 +175,8 @@ def main() -> None:
                 "target_speedup": TARGET_SPEEDUP,
                 "machine_speedup": round(ceiling, 3),
                 "efficiency": round(speedup / ceiling, 3),
+                "numeric_speedup": round(numeric, 3),
+                "numeric_efficiency": round(speedup / numeric, 3),
                 "same_values": same,
             }
         )
