@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from stable_baselines3.common.policies import BasePolicy
 
 from cavmerge.config import Scenario
@@ -110,6 +111,10 @@ class RLController:
                 f"no trained policy ships with this cavmerge yet ({path}); train one with "
                 "`cavmerge train configs/train_sac.toml` and pass its policy.zip"
             )
+        # one small forward pass per step: extra threads only contend (one SUMO/MPC per process,
+        # several processes per machine in a sweep; 2 threads on a busy 2-core machine were
+        # measured 8-14x slower for SAC updates)
+        torch.set_num_threads(1)
         self.trained = load_policy(path)
         self.policy_path = path
         self.encoder = ObservationEncoder.from_scenario(
