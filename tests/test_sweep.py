@@ -308,9 +308,9 @@ def test_cell_ids_are_readable_and_deterministic(tmp_path):
 
 def test_shipped_studies_validate():
     table = load_sweep(ROOT / "scenarios" / "paper_table.toml")
-    assert len(table.cells) == 40 and table.grid["seed"] == list(range(10))
+    assert len(table.cells) == 50 and table.grid["seed"] == list(range(10))
     assert table.grid["controller"] == [
-        "conservative", "moderately-conservative", "moderately-aggressive", "aggressive",
+        "conservative", "moderately-conservative", "moderately-aggressive", "aggressive", "rl",
     ]  # fmt: skip
     rates = load_sweep(ROOT / "scenarios" / "rate_sweep.toml")
     assert len(rates.cells) == 4 * 4 * 3

@@ -1,0 +1,58 @@
+"""The policy that ships inside the package (cavmerge/policies/sac/): present, loadable,
+stored with the config that trained it and its curves, and used by `run --controller rl`
+when no ``--policy`` is given."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from cavmerge.config import load_scenario
+from cavmerge.control.theta import Theta
+from cavmerge.rl.controller import DEFAULT_POLICY, load_policy
+from cavmerge.rl.train import load_train_config
+
+ROOT = Path(__file__).resolve().parents[2]
+SHIPPED = DEFAULT_POLICY.parent
+
+
+def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time() -> None:
+    trained = load_policy(DEFAULT_POLICY)
+    assert trained.policy.action_space.shape == (Theta.size(),)
+    for name in ("config.toml", "scenario.toml", "progress.csv", "training.png", "train.json", "command.txt"):
+        assert (SHIPPED / name).is_file(), name
+    # the stored config is the repository's training config (paths aside)
+    stored = load_train_config(SHIPPED / "config.toml")
+    repo = load_train_config(ROOT / "configs" / "train_sac_merge_speed.toml")
+    assert stored.sac == repo.sac and stored.env_config() == repo.env_config() and stored.seed == repo.seed
+    assert stored.train.total_steps == repo.train.total_steps
+    assert stored.load_scenario() == load_scenario(ROOT / "scenarios" / "paper.toml")
+    # it ran to the end, within the 2.5-h budget, and the curves cover the whole run
+    info = json.loads((SHIPPED / "train.json").read_text())
+    assert info["steps"] == repo.train.total_steps
+    assert 0 < info["wall_s_total"] <= 2.5 * 3600
+    with (SHIPPED / "progress.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert int(rows[-1]["time/total_timesteps"]) >= 0.95 * repo.train.total_steps
+
+
+def test_run_with_the_rl_controller_uses_the_shipped_policy(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "run", str(ROOT / "scenarios" / "tiny.toml"),
+         "--controller", "rl", "--out", str(out), "--steps", "--quiet"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    meta = json.loads((out / "run.json").read_text())
+    assert str(DEFAULT_POLICY) in json.dumps(meta)
+    with (out / "steps.csv").open(newline="") as fh:
+        cav = [r for r in csv.DictReader(fh) if r["is_cav"] == "1"]
+    assert cav and len({r["theta_alpha_rear"] for r in cav}) > 1
