@@ -16,8 +16,8 @@ pure-Python CPU-bound tasks (no I/O, no shared state) in a spawn pool of 1 and o
 processes. On a virtual machine whose vCPUs share physical cores with other guests
 this is well below 2, and no sweep can beat it; ``efficiency`` = speedup /
 machine_speedup. A second ceiling uses the project's own numerics as the task
-(``numeric_speedup``: 8 tasks of 600 MPC-CBF solves (and plant steps) each, compiled CasADi + NumPy, no
-SUMO and no I/O): what two processes of this kind of work get from the machine.
+(``numeric_speedup``: 8 tasks of 600 MPC-CBF solves and plant steps each, compiled
+CasADi + NumPy, no SUMO and no I/O): what two processes of this kind of work get from the machine.
 
     .venv/bin/python benchmarks/sweep_scaling.py [--vehicles 12] [--cells 8] [--workers 1 2]
 """
@@ -31,6 +31,7 @@ import multiprocessing
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from cavmerge.sweep import TIMING_COLUMNS, run_sweep
@@ -56,19 +57,27 @@ def _burn(n: int) -> float:
     return time.perf_counter() - t0
 
 
-def machine_speedup(
-    workers: tuple[int, int], tasks: int = 8, n: int = 12_000_000
+def _pool_speedup(
+    task: Callable[[int], float], warm: int, n: int, workers: tuple[int, int], tasks: int
 ) -> tuple[float, float, float]:
-    """``(wall(lo), wall(hi), wall(lo) / wall(hi))`` of ``tasks`` CPU-bound tasks in spawn pools."""
+    """``(wall(lo), wall(hi), wall(lo) / wall(hi))`` of ``tasks`` calls ``task(n)`` in spawn
+    pools of ``workers`` processes (each pool started and warmed with ``task(warm)`` first)."""
     ctx = multiprocessing.get_context("spawn")
     walls = []
     for w in workers:
         with ctx.Pool(w) as pool:
-            pool.map(_burn, [1000] * w)  # start the processes before timing
+            pool.map(task, [warm] * w)  # start the processes (and load the solver) before timing
             t0 = time.perf_counter()
-            pool.map(_burn, [n] * tasks, chunksize=1)
+            pool.map(task, [n] * tasks, chunksize=1)
             walls.append(time.perf_counter() - t0)
     return walls[0], walls[1], walls[0] / walls[1]
+
+
+def machine_speedup(
+    workers: tuple[int, int], tasks: int = 8, n: int = 12_000_000
+) -> tuple[float, float, float]:
+    """``(wall(lo), wall(hi), wall(lo) / wall(hi))`` of ``tasks`` CPU-bound tasks in spawn pools."""
+    return _pool_speedup(_burn, 1000, n, workers, tasks)
 
 
 def _solve_many(n: int) -> float:
@@ -106,15 +115,7 @@ def _solve_many(n: int) -> float:
 
 def numeric_speedup(workers: tuple[int, int], tasks: int = 8, n: int = 600) -> tuple[float, float, float]:
     """Like `machine_speedup` with the project's own numerics (MPC solves) as the task."""
-    ctx = multiprocessing.get_context("spawn")
-    walls = []
-    for w in workers:
-        with ctx.Pool(w) as pool:
-            pool.map(_solve_many, [1] * w)  # start the processes and load the solver first
-            t0 = time.perf_counter()
-            pool.map(_solve_many, [n] * tasks, chunksize=1)
-            walls.append(time.perf_counter() - t0)
-    return walls[0], walls[1], walls[0] / walls[1]
+    return _pool_speedup(_solve_many, 1, n, workers, tasks)
 
 
 def read(path: Path) -> list[dict[str, str]]:

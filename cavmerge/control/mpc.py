@@ -301,7 +301,6 @@ class _Problem:
         ubg: list[float] = []
         equality: list[bool] = []
         self.gi_safety: list[np.ndarray] = []
-        self.gi_barrier: list[np.ndarray] = []  # stages 1..N-1
 
         def add(expr: ca.SX, lo: float, hi: float, eq: bool) -> np.ndarray:
             start = len(lbg)
@@ -325,7 +324,7 @@ class _Problem:
                 cbf_first = cbf
             self.gi_safety.append(add(safety + sl, 0.0, ca.inf, False))
             if h >= 1:  # the barriers on the predicted state, sharing the CBFs' slacks
-                self.gi_barrier.append(add(barrier + sl[:4], 0.0, ca.inf, False))
+                add(barrier + sl[:4], 0.0, ca.inf, False)
                 psi_max = settings.heading_error_max_rad
                 add(heading_error, -psi_max, psi_max, False)
             add(clf, -ca.inf, 0.0, False)
@@ -544,12 +543,6 @@ class MPC:
         if seg is None:
             seg = self._segments[key] = self.geometry.segment(road, s_m, self.settings.boundary_backoff_m)
         return seg
-
-    def stage_segments(self, road: RoadName, v_guess: np.ndarray) -> list[Segment]:
-        """Boundary primitives of each stage, at the guess's predicted states."""
-        pb = self.problem
-        geom = self.geometry
-        return [self._segment(road, geom.arc_length(road, *v_guess[pb.ix[h]][:2])) for h in range(pb.N)]
 
     def parameters(
         self,
