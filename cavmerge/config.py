@@ -138,6 +138,10 @@ class MPCConfig(_Model):
     boundary_backoff_m: float = Field(0.1, ge=0, lt=1.0, description="MPC boundaries inside the lane by [m]")
     heading_error_max_rad: float = Field(0.4, gt=0, lt=math.pi / 2, description="|psi - tangent| bound [rad]")
     fallback: Literal["least_violation", "shifted_previous", "brake"] = "least_violation"
+    state_barriers: Literal["always", "inside"] = Field(
+        "always",
+        description="predicted b_merge >= 0 at stages >= 1 always, or only while b_merge >= 0 now",
+    )
 
 
 class ThetaBoundsConfig(_Model):

@@ -8,6 +8,9 @@ Formulation (horizon N, step dt; stage h = 0..N-1):
 * safety, every stage: ``zeta_j(x_h, u_h) + s_j,h >= 0`` for the rear-end CBF, the
   merge CBF, the left/right boundary HOCBFs (relative degree 2) and the two speed
   CBFs, against the neighbours' predicted states at stage h;
+* the barriers themselves, ``b_j(x_h) + s_j,h >= 0`` on the predicted states of stages
+  1..N-1 (rear-end, merge, boundaries; sharing the CBF slacks); with
+  ``state_barriers = "inside"`` the merge one only while ``b_merge(x_0) >= 0``;
 * CLFs (soft): ``Vdot + c V <= e`` for speed and heading;
 * cost ``sum_h w_a a^2 + w_phi phi^2 + w_ev e_v^2 + w_epsi e_psi^2 + w_lat offset^2
   + rho * sum_j s_j,h`` (+ ``1e-2 rho s^2`` for conditioning).
@@ -97,6 +100,10 @@ class MPCSettings:
     boundary_backoff_m: float = 0.1  # [m] the MPC's road boundaries lie this far inside the lane
     barrier_backoff: float = 0.05  # predicted b_rear [m^2/s^2] and b_merge [m] must be >= this
     fallback: str = "least_violation"  # on infeasibility; see FALLBACKS
+    # "always": every predicted-state barrier at every stage >= 1; "inside": the merge one only
+    # while b_merge(x_0) >= 0, so that an ego outside the merge safe set (a close arrival on the
+    # other road) returns at the rate its merge CBF gain sets (the paper's problem)
+    state_barriers: Literal["always", "inside"] = "always"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -313,6 +320,13 @@ class _Problem:
         # road boundaries weigh 100x: the least-violation solution of an infeasible step must
         # not buy rear-end or merge margin by leaving the lane
         w_sl = ca.DM([1.0, 1.0, settings.boundary_slack_factor, settings.boundary_slack_factor, 1.0, 1.0])
+        # the barriers on the predicted states hold the ego inside the safe sets; with
+        # "inside", a merge barrier already negative at x_0 is switched off (row 0 + s >= 0)
+        # and the merge CBF condition alone governs the return (see MPCSettings.state_barriers)
+        hold: ca.SX | None = None
+        if settings.state_barriers == "inside":
+            b_now = self.stage(x0, ca.DM.zeros(NU), ca.DM.zeros(NE), stage_p[0], th, road)[1]
+            hold = ca.vertcat(1, ca.if_else(b_now[1] + settings.barrier_backoff >= 0, 1, 0), 1, 1)
         cbf_first = None
         for h in range(N):
             uh, eh, sl = W[h][:NU], W[h][NU : NU + NE], W[h][NU + NE :]
@@ -324,7 +338,7 @@ class _Problem:
                 cbf_first = cbf
             self.gi_safety.append(add(safety + sl, 0.0, ca.inf, False))
             if h >= 1:  # the barriers on the predicted state, sharing the CBFs' slacks
-                add(barrier + sl[:4], 0.0, ca.inf, False)
+                add((barrier if hold is None else hold * barrier) + sl[:4], 0.0, ca.inf, False)
                 psi_max = settings.heading_error_max_rad
                 add(heading_error, -psi_max, psi_max, False)
             add(clf, -ca.inf, 0.0, False)

@@ -58,6 +58,10 @@ def solve_reference(
     road_p = p[Theta.size() + NX : Theta.size() + NX + 2]
     stage_p = p[Theta.size() + NX + 2 :].reshape(N, NPS)
     lim = mpc.limits
+    hold_merge = True  # MPCSettings.state_barriers: "inside" drops predicted b_merge >= 0 outside
+    if mpc.settings.state_barriers == "inside":
+        b_now = pb.stage(x0, np.zeros(NU), np.zeros(NE), stage_p[0], th, road_p)[1]
+        hold_merge = float(b_now[1]) + mpc.settings.barrier_backoff >= 0
 
     opti = ca.Opti()
     X = opti.variable(NX, N + 1)
@@ -79,7 +83,7 @@ def solve_reference(
         for j, on in enumerate((rear_on, merge_on, True, True, True, True)):
             if on:
                 opti.subject_to(safety[j] >= 0)
-                if h >= 1 and j < 4:
+                if h >= 1 and j < 4 and (j != 1 or hold_merge):
                     opti.subject_to(barrier[j] >= 0)
         opti.subject_to(clf <= 0)
         J += cost

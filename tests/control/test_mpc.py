@@ -180,3 +180,38 @@ def test_golden_closed_loop_steps(mpc):
     for got, want in zip(rows, golden, strict=True):
         for key in want:
             assert np.allclose(got[key], want[key], atol=1e-4), (key, got[key], want[key])
+
+
+def test_state_barriers_inside_lets_the_merge_gain_decide_outside_the_safe_set():
+    """An ego entering outside the merge safe set (i_c level with it on the other road, but
+    faster): with the predicted-state barriers "always" no θ is feasible (b_merge cannot be
+    >= 0 after 0.2 s); with "inside" the merge CBF alone decides, so a small merge gain is
+    feasible and a large one is not. The rebuilt IPOPT reference agrees on every verdict."""
+    from dataclasses import replace
+
+    from cavmerge.control.reference import solve_reference
+
+    ego, other = start("merge", 20.0, 8.0), start("main", 20.0, 14.0)
+    L, R = GEOM.merge.arc_length_m, GEOM.merge.radius_m
+    b0 = bf.merge(ego, GEOM.distance_to_mp("main", *other[:2]), R, L, PRM, np)
+    assert -7.0 < b0 < -4.0
+    slow, fast = replace(THETA, alpha_merge=0.5), replace(THETA, alpha_merge=5.0)
+    verdicts = {}
+    for mode in ("always", "inside"):
+        m = MPC(GEOM, LIM, PRM, MPCSettings(state_barriers=mode))
+        ic = merge_neighbour(GEOM, "main", other, m.settings.horizon, DT)
+        for label, theta in (("slow", slow), ("fast", fast)):
+            m.reset()
+            r = m.solve("ego", ego, "merge", theta, ic=ic)
+            ref = solve_reference(m, ego, "merge", theta, ic=ic)
+            assert r.success
+            assert ref.success == (not r.infeasible), (mode, label, r.reason, ref.status)
+            verdicts[mode, label] = r.infeasible
+            if r.infeasible:
+                assert "merge" in r.violated
+    assert verdicts == {
+        ("always", "slow"): True,
+        ("always", "fast"): True,
+        ("inside", "slow"): False,
+        ("inside", "fast"): True,
+    }
