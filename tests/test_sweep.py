@@ -314,3 +314,6 @@ def test_shipped_studies_validate():
     ]  # fmt: skip
     rates = load_sweep(ROOT / "scenarios" / "rate_sweep.toml")
     assert len(rates.cells) == 4 * 4 * 3
+    inside = load_sweep(ROOT / "scenarios" / "paper_table_inside.toml")
+    assert len(inside.cells) == 40 and inside.grid["seed"] == list(range(10))
+    assert all(c.overrides["mpc.state_barriers"] == "inside" for c in inside.cells)

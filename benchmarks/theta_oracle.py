@@ -1,0 +1,152 @@
+"""How far can ANY choice of θ cut the infeasible steps of the paper protocol? A greedy oracle.
+
+For each seed, two runs of `scenarios/paper.toml` (50 CAVs) with a baseline preset
+(``--base``, default the best baseline of the paper protocol, moderately-aggressive):
+
+* ``base``: the preset as it is (exactly `cavmerge run ... --controller BASE`);
+* ``oracle``: the same, except that whenever a CAV's solve with the preset's θ is
+  infeasible, the same step is solved again with each candidate θ in turn and the first
+  feasible solution is applied (its warm start kept; if none is feasible, the preset's
+  least-violation solution is applied as in ``base``). Candidates: the preset with the
+  merge gain at its lower / upper bound, with the rear-end and merge gains at the lower /
+  upper bound, every gain at the lower / upper bound, the preset with the lowest merge
+  gain and the lowest / highest input weights, the four presets, and ``--random`` θ
+  drawn uniformly through `Theta.from_action` (seeded).
+
+The oracle sees the step it is in, and picks per vehicle per step among ~30 θ, so it is
+a strong (not a strict: it is greedy) bound on what a θ policy -- the RL controller --
+can do about infeasibility with this MPC. The MPC option ``--state-barriers`` is the
+scenario's ``mpc.state_barriers`` ("always", the default, or "inside").
+
+Each seed runs in its own process (libsumo: one simulation per process), ``--workers``
+at a time. Prints a row per seed, totals, and ONE line of JSON: the totals, the ratio
+oracle / base of the infeasible steps, and the issue's target ratio (0.5).
+
+    .venv/bin/python benchmarks/theta_oracle.py [--seeds 0 1 2 ...] [--base moderately-aggressive]
+        [--state-barriers always] [--random 20] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing
+import tempfile
+from pathlib import Path
+
+SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+TARGET_RATIO = 0.5  # issue 4: RL's total infeasibility <= 50 % of the best baseline's
+
+
+def candidates(base_name: str, n_random: int, bounds) -> list:
+    import numpy as np
+
+    from cavmerge.control.theta import PRESETS, Theta
+
+    base = PRESETS[base_name]
+    (glo, ghi), (wlo, whi) = bounds.gains, bounds.weights
+    gains = [n for n in Theta.names() if Theta.group(n) == "c"]
+    out = [
+        dataclasses.replace(base, alpha_merge=glo),
+        dataclasses.replace(base, alpha_merge=ghi),
+        dataclasses.replace(base, alpha_merge=glo, alpha_rear=glo),
+        dataclasses.replace(base, alpha_merge=ghi, alpha_rear=ghi),
+        dataclasses.replace(base, **{n: glo for n in gains}),
+        dataclasses.replace(base, **{n: ghi for n in gains}),
+        dataclasses.replace(base, alpha_merge=glo, w_accel=wlo, w_steer=wlo),
+        dataclasses.replace(base, alpha_merge=glo, w_accel=whi, w_steer=whi),
+        *PRESETS.values(),
+    ]
+    rng = np.random.default_rng(0)
+    out += [Theta.from_action(rng.uniform(-1.0, 1.0, Theta.size()), bounds) for _ in range(n_random)]
+    return [c for c in out if c != base]
+
+
+def one_seed(job: tuple[int, str, str, int, bool]) -> dict:
+    seed, base_name, state_barriers, n_random, use_oracle = job
+    from cavmerge.config import load_scenario
+    from cavmerge.control import mpc as mpc_mod
+    from cavmerge.experiment import run_scenario
+
+    sc = load_scenario(SCENARIO, {"mpc.state_barriers": state_barriers})
+    counts = {"first_infeasible": 0, "rescued": 0}
+    if use_oracle:
+        cands = candidates(base_name, n_random, sc.theta_bounds_params())
+        plain = mpc_mod.MPC.solve
+
+        def solve(self, key, x0, road, theta, ip=None, ic=None):
+            res = plain(self, key, x0, road, theta, ip, ic)
+            if not res.infeasible:
+                return res
+            counts["first_infeasible"] += 1
+            warm = self._warm.get(key)
+            for cand in cands:
+                self._warm[key] = warm  # every candidate starts from the preset solve's warm start
+                alt = plain(self, key, x0, road, cand, ip, ic)
+                if not alt.infeasible:
+                    counts["rescued"] += 1
+                    return alt
+            self._warm[key] = warm
+            return res
+
+        mpc_mod.MPC.solve = solve  # this worker process only
+    with tempfile.TemporaryDirectory() as tmp:
+        s = run_scenario(sc, base_name, seed, Path(tmp) / "run").summary
+    keys = (
+        "infeasible_total",
+        "breaches",
+        "collisions",
+        "travel_time_s_mean",
+        "half_u2_mean",
+        "fuel_ml_mean",
+    )
+    return {"seed": seed, "oracle": use_oracle, **{k: s[k] for k in keys}, **counts}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
+    ap.add_argument("--base", default="moderately-aggressive")
+    ap.add_argument("--state-barriers", choices=["always", "inside"], default="always")
+    ap.add_argument("--random", type=int, default=20)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+
+    jobs = [(s, args.base, args.state_barriers, args.random, o) for s in args.seeds for o in (False, True)]
+    with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
+        rows = pool.map(one_seed, jobs, chunksize=1)
+    by = {(r["seed"], r["oracle"]): r for r in rows}
+    print(f"base {args.base}, state_barriers {args.state_barriers}, {args.random} random candidates")
+    print("seed  infeasible base -> oracle   (first-try infeasible, rescued)   breaches base/oracle")
+    for s in args.seeds:
+        b, o = by[s, False], by[s, True]
+        print(
+            f"{s:4d}  {b['infeasible_total']:6d} -> {o['infeasible_total']:6d}"
+            f"   ({o['first_infeasible']:5d}, {o['rescued']:5d})   {b['breaches']}/{o['breaches']}"
+        )
+
+    def total(key: str, oracle: bool) -> float:
+        return sum(by[s, oracle][key] for s in args.seeds)
+
+    n = len(args.seeds)
+    out = {
+        "base": args.base,
+        "state_barriers": args.state_barriers,
+        "seeds": len(args.seeds),
+        "infeasible_per_run_base": total("infeasible_total", False) / n,
+        "infeasible_per_run_oracle": total("infeasible_total", True) / n,
+        "ratio": round(total("infeasible_total", True) / max(total("infeasible_total", False), 1), 3),
+        "target_ratio": TARGET_RATIO,
+        "rescued_share": round(total("rescued", True) / max(total("first_infeasible", True), 1), 3),
+        "breaches_base": total("breaches", False),
+        "breaches_oracle": total("breaches", True),
+        "collisions_oracle": total("collisions", True),
+        "travel_s_base": round(total("travel_time_s_mean", False) / n, 3),
+        "travel_s_oracle": round(total("travel_time_s_mean", True) / n, 3),
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
