@@ -13,7 +13,7 @@ every setting; unknown keys are refused, paths resolve relative to the config fi
                keep_checkpoints, log_interval_episodes, progress_bar
     [sac]      net_arch, actor_lr, critic_lr, ent_coef_lr, batch_size, buffer_size,
                learning_starts, train_freq_steps, gradient_steps, gamma, tau, ent_coef,
-               target_entropy, target_update_interval
+               target_entropy, target_update_interval, init_theta
     [env]      any `MergeEnvConfig` field (passed to the env), e.g. max_episode_steps = 150
 
 The algorithm is stable-baselines3's SAC with actor and critics of ``net_arch`` (paper:
@@ -95,6 +95,7 @@ from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from cavmerge.config import Scenario, flatten_dotted, load_scenario, read_toml
+from cavmerge.control.theta import PRESETS, preset
 from cavmerge.env import REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import atomic_write, git_commit, versions
@@ -146,6 +147,16 @@ class SACSettings(_Model):
     ent_coef: str | float = Field("auto", description='"auto", "auto_<initial>" or a fixed value > 0')
     target_entropy: str | float = Field("auto", description='"auto" (-|A|) or a number')
     target_update_interval: int = Field(1, ge=1, description="gradient updates per target update")
+    init_theta: str | None = Field(
+        None, description="start the actor's mean action at this baseline preset's θ (None: SB3's init)"
+    )
+
+    @field_validator("init_theta")
+    @classmethod
+    def _preset(cls, v: str | None) -> str | None:
+        if v is not None and v not in PRESETS:
+            raise ValueError(f"unknown baseline {v!r}; choose one of: {', '.join(PRESETS)}")
+        return v
 
     @field_validator("net_arch")
     @classmethod
@@ -408,12 +419,26 @@ def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu
         device=device,
         verbose=0,
     )
+    if s.init_theta is not None:
+        start_at_theta(model, preset(s.init_theta).to_action(cfg.load_scenario().theta_bounds_params()))
     ec = cfg.env_config()
     model.observation_settings = {
         "obs_margin_m": ec.obs_margin_m,
         "obs_heading_margin_rad": ec.obs_heading_margin_rad,
     }
     return model
+
+
+def start_at_theta(model: SAC, action: np.ndarray) -> None:
+    """Make the actor's mean action ``action`` (in [-1, 1]) for every observation, to start
+    from a baseline's θ: the output layer's bias is atanh(action) (SB3 squashes the mean
+    with tanh) and its weights are scaled by 1e-2, so the mean hardly depends on the
+    observation at first but every layer still gets gradients."""
+    mu = model.actor.mu
+    target = torch.as_tensor(np.clip(action, -0.995, 0.995), dtype=mu.bias.dtype, device=mu.bias.device)
+    with torch.no_grad():
+        mu.weight.mul_(1e-2)
+        mu.bias.copy_(torch.atanh(target))
 
 
 # -------------------------------------------------------------------- callbacks

@@ -300,6 +300,7 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         ({"env": {"p_ipp": 0.5}}, "env: unknown key"),
         ({"env": {"p_ip": 1.5}}, "env.p_ip"),
         ({"scenario": "missing.toml"}, "scenario: file not found"),
+        ({"sac": {"init_theta": "bold"}}, "sac.init_theta"),
     ):
         with pytest.raises(ConfigError, match=match) as e:
             parse_train_config(data, source="t.toml", base_dir=tmp_path)
@@ -352,3 +353,29 @@ def test_plot_draws_the_training_curves_of_a_training_folder(trained: Path, tmp_
     assert png.name == "training.png" and png.stat().st_size > 10_000
     with png.open("rb") as fh:
         assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_init_theta_starts_the_actor_at_a_baseline_and_it_still_learns(tmp_path: Path) -> None:
+    """``[sac] init_theta``: the fresh actor's deterministic θ is the preset's for any
+    observation (to the affine map's 1e-2), and one real SAC update moves the actor."""
+    from cavmerge.control.theta import preset
+
+    cfg = parse_train_config(
+        {"scenario": TINY_SCENARIO.as_posix(), "sac": {"init_theta": "conservative", "buffer_size": 500,
+                                                       "batch_size": 8, "learning_starts": 0}},
+        source="t.toml", base_dir=tmp_path,
+    )  # fmt: skip
+    env = DummyVecEnv([EnvFactory(cfg.load_scenario(), cfg.env_config())])
+    try:
+        model = build_model(cfg, env)
+        obs = np.random.default_rng(0).uniform(-1.0, 1.0, (16, 14)).astype(np.float32)
+        bounds = cfg.load_scenario().theta_bounds_params()
+        want = preset("conservative").to_array()
+        for a in model.predict(obs, deterministic=True)[0]:
+            assert np.allclose(Theta.from_action(a, bounds).to_array(), want, rtol=2e-2, atol=1e-3)
+        before = [p.detach().clone() for p in model.actor.parameters()]
+        model.learn(total_timesteps=16)
+        moved = any(not torch.equal(b, p) for b, p in zip(before, model.actor.parameters(), strict=True))
+        assert moved
+    finally:
+        env.close()
