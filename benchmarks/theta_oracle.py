@@ -13,6 +13,11 @@ For each seed, two runs of `scenarios/paper.toml` (50 CAVs) with a baseline pres
   gain and the lowest / highest input weights, the four presets, and ``--random`` θ
   drawn uniformly through `Theta.from_action` (seeded).
 
+With ``--rule GAIN:DIST`` the second run is not the oracle but a hand rule: the preset,
+with the merge gain set to GAIN while the ego is outside the merge safe set (b_merge < 0
+against its i_c, computed from what the controller sees) and more than DIST m before MP
+(a state-dependent θ of the kind the RL policy could learn; meant for ``inside``).
+
 The oracle sees the step it is in, and picks per vehicle per step among ~30 θ, so it is
 a strong (not a strict: it is greedy) bound on what a θ policy -- the RL controller --
 can do about infeasibility with this MPC. The MPC option ``--state-barriers`` is the
@@ -23,7 +28,7 @@ at a time. Prints a row per seed, totals, and ONE line of JSON: the totals, the 
 oracle / base of the infeasible steps, and the issue's target ratio (0.5).
 
     .venv/bin/python benchmarks/theta_oracle.py [--seeds 0 1 2 ...] [--base moderately-aggressive]
-        [--state-barriers always] [--random 20] [--workers 2]
+        [--state-barriers always] [--random 20] [--rule GAIN:DIST] [--workers 2]
 """
 
 from __future__ import annotations
@@ -63,15 +68,50 @@ def candidates(base_name: str, n_random: int, bounds) -> list:
     return [c for c in out if c != base]
 
 
-def one_seed(job: tuple[int, str, str, int, bool]) -> dict:
-    seed, base_name, state_barriers, n_random, use_oracle = job
+class MergeGainRule:
+    """The preset, with ``alpha_merge = gain`` while outside the merge safe set and more
+    than ``dist_m`` before MP (a `simulation.Controller`)."""
+
+    def __init__(self, base_name: str, gain: float, dist_m: float, sc) -> None:
+        from cavmerge.control.theta import PRESETS
+
+        self.name = base_name
+        self.base = PRESETS[base_name]
+        self.low = dataclasses.replace(self.base, alpha_merge=gain)
+        self.dist_m = dist_m
+        self.geom, self.barrier = sc.geometry_params(), sc.barrier_params()
+
+    def thetas(self, views):
+        import numpy as np
+
+        from cavmerge.control import barriers as bf
+
+        out = []
+        for v in views:
+            theta = self.base
+            if v.ic is not None and v.ic_road is not None:
+                road = self.geom.road(v.road)
+                d_i = self.geom.distance_to_mp(v.road, *v.x[:2])
+                d_c = self.geom.distance_to_mp(v.ic_road, *v.ic[:2])
+                b = bf.merge(v.x, d_c, road.radius_m, road.arc_length_m, self.barrier, np)
+                if b < 0 and d_i > self.dist_m:
+                    theta = self.low
+            out.append(theta)
+        return out
+
+
+def one_seed(job: tuple[int, str, str, int, bool, tuple[float, float] | None]) -> dict:
+    seed, base_name, state_barriers, n_random, use_oracle, rule = job
+    from cavmerge import experiment
     from cavmerge.config import load_scenario
     from cavmerge.control import mpc as mpc_mod
     from cavmerge.experiment import run_scenario
 
     sc = load_scenario(SCENARIO, {"mpc.state_barriers": state_barriers})
     counts = {"first_infeasible": 0, "rescued": 0}
-    if use_oracle:
+    if use_oracle and rule is not None:
+        experiment.make_controller = lambda *a, **k: MergeGainRule(base_name, *rule, sc)  # this worker only
+    elif use_oracle:
         cands = candidates(base_name, n_random, sc.theta_bounds_params())
         plain = mpc_mod.MPC.solve
 
@@ -110,15 +150,28 @@ def main() -> None:
     ap.add_argument("--base", default="moderately-aggressive")
     ap.add_argument("--state-barriers", choices=["always", "inside"], default="always")
     ap.add_argument("--random", type=int, default=20)
+    ap.add_argument("--rule", default=None, help="GAIN:DIST: a hand rule instead of the oracle")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    rule = None
+    if args.rule is not None:
+        try:
+            gain, dist = (float(x) for x in args.rule.split(":"))
+        except ValueError:
+            ap.error(f"--rule must be GAIN:DIST, got {args.rule!r}")
+        rule = (gain, dist)
 
-    jobs = [(s, args.base, args.state_barriers, args.random, o) for s in args.seeds for o in (False, True)]
+    jobs = [
+        (s, args.base, args.state_barriers, args.random, second, rule)
+        for s in args.seeds
+        for second in (False, True)
+    ]
     with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
         rows = pool.map(one_seed, jobs, chunksize=1)
     by = {(r["seed"], r["oracle"]): r for r in rows}
-    print(f"base {args.base}, state_barriers {args.state_barriers}, {args.random} random candidates")
-    print("seed  infeasible base -> oracle   (first-try infeasible, rescued)   breaches base/oracle")
+    second = f"rule {args.rule}" if rule else f"oracle, {args.random} random candidates"
+    print(f"base {args.base}, state_barriers {args.state_barriers}, second run: {second}")
+    print("seed  infeasible base -> second   (first-try infeasible, rescued)   breaches base/second")
     for s in args.seeds:
         b, o = by[s, False], by[s, True]
         print(
@@ -132,6 +185,7 @@ def main() -> None:
     n = len(args.seeds)
     out = {
         "base": args.base,
+        "second": "rule " + args.rule if rule else "oracle",
         "state_barriers": args.state_barriers,
         "seeds": len(args.seeds),
         "infeasible_per_run_base": total("infeasible_total", False) / n,
@@ -144,6 +198,10 @@ def main() -> None:
         "collisions_oracle": total("collisions", True),
         "travel_s_base": round(total("travel_time_s_mean", False) / n, 3),
         "travel_s_oracle": round(total("travel_time_s_mean", True) / n, 3),
+        "half_u2_base": round(total("half_u2_mean", False) / n, 3),
+        "half_u2_oracle": round(total("half_u2_mean", True) / n, 3),
+        "fuel_ml_base": round(total("fuel_ml_mean", False) / n, 3),
+        "fuel_ml_oracle": round(total("fuel_ml_mean", True) / n, 3),
     }
     print(json.dumps(out))
 

@@ -103,3 +103,24 @@ def test_bad_cli_arguments_exit_2(tmp_path):
         assert p.returncode == 2, (args, p.stderr)
         assert len(p.stderr.strip().splitlines()) == 1 and needle in p.stderr, p.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_every_shipped_scenario_and_sweep_file_is_valid():
+    import tomllib
+
+    from cavmerge.sweep import load_sweep
+
+    files = sorted((ROOT / "scenarios").glob("*.toml"))
+    assert len(files) >= 5
+    for f in files:
+        data = tomllib.loads(f.read_text())
+        if "grid" in data:
+            assert load_sweep(f).cells, f.name
+        else:
+            load_scenario(f)
+    paper, inside = (
+        load_scenario(ROOT / "scenarios" / "paper.toml"),
+        load_scenario(ROOT / "scenarios" / "paper_inside.toml"),
+    )
+    assert inside.mpc.state_barriers == "inside" and paper.mpc.state_barriers == "always"
+    assert inside.model_copy(update={"name": paper.name, "mpc": paper.mpc}) == paper

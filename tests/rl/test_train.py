@@ -327,6 +327,9 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         p.returncode == 2 and "no complete checkpoint" in p.stderr and len(p.stderr.strip().splitlines()) == 1
     )
     assert MergeEnvConfig().max_episode_steps == 150  # the env's defaults are the config's defaults
+    for f in sorted((ROOT / "configs").glob("*.toml")):  # every shipped training config is valid
+        c = load_train_config(f)
+        assert c.env_config() is not None and c.load_scenario() is not None, f.name
 
 
 def test_run_with_the_trained_policy_through_the_cli(trained: Path, tmp_path: Path) -> None:
