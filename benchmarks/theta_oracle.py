@@ -21,14 +21,15 @@ against its i_c, computed from what the controller sees) and more than DIST m be
 The oracle sees the step it is in, and picks per vehicle per step among ~30 θ, so it is
 a strong (not a strict: it is greedy) bound on what a θ policy -- the RL controller --
 can do about infeasibility with this MPC. The MPC option ``--state-barriers`` is the
-scenario's ``mpc.state_barriers`` ("always", the default, or "inside").
+scenario's ``mpc.state_barriers`` ("always", the default, or "inside"); ``--sequencing``
+is its ``sequencing`` ("fifo", the default, "fifo_entry" or "sdf").
 
 Each seed runs in its own process (libsumo: one simulation per process), ``--workers``
 at a time. Prints a row per seed, totals, and ONE line of JSON: the totals, the ratio
 oracle / base of the infeasible steps, and the issue's target ratio (0.5).
 
     .venv/bin/python benchmarks/theta_oracle.py [--seeds 0 1 2 ...] [--base moderately-aggressive]
-        [--state-barriers always] [--random 20] [--rule GAIN:DIST] [--workers 2]
+        [--state-barriers always] [--sequencing fifo] [--random 20] [--rule GAIN:DIST] [--workers 2]
 """
 
 from __future__ import annotations
@@ -100,14 +101,14 @@ class MergeGainRule:
         return out
 
 
-def one_seed(job: tuple[int, str, str, int, bool, tuple[float, float] | None]) -> dict:
-    seed, base_name, state_barriers, n_random, use_oracle, rule = job
+def one_seed(job: tuple[int, str, str, str, int, bool, tuple[float, float] | None]) -> dict:
+    seed, base_name, state_barriers, sequencing, n_random, use_oracle, rule = job
     from cavmerge import experiment
     from cavmerge.config import load_scenario
     from cavmerge.control import mpc as mpc_mod
     from cavmerge.experiment import run_scenario
 
-    sc = load_scenario(SCENARIO, {"mpc.state_barriers": state_barriers})
+    sc = load_scenario(SCENARIO, {"mpc.state_barriers": state_barriers, "sequencing": sequencing})
     counts = {"first_infeasible": 0, "rescued": 0}
     if use_oracle and rule is not None:
         experiment.make_controller = lambda *a, **k: MergeGainRule(base_name, *rule, sc)  # this worker only
@@ -149,6 +150,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     ap.add_argument("--base", default="moderately-aggressive")
     ap.add_argument("--state-barriers", choices=["always", "inside"], default="always")
+    ap.add_argument("--sequencing", choices=["fifo", "fifo_entry", "sdf"], default="fifo")
     ap.add_argument("--random", type=int, default=20)
     ap.add_argument("--rule", default=None, help="GAIN:DIST: a hand rule instead of the oracle")
     ap.add_argument("--workers", type=int, default=2)
@@ -162,7 +164,7 @@ def main() -> None:
         rule = (gain, dist)
 
     jobs = [
-        (s, args.base, args.state_barriers, args.random, second, rule)
+        (s, args.base, args.state_barriers, args.sequencing, args.random, second, rule)
         for s in args.seeds
         for second in (False, True)
     ]
@@ -170,7 +172,10 @@ def main() -> None:
         rows = pool.map(one_seed, jobs, chunksize=1)
     by = {(r["seed"], r["oracle"]): r for r in rows}
     second = f"rule {args.rule}" if rule else f"oracle, {args.random} random candidates"
-    print(f"base {args.base}, state_barriers {args.state_barriers}, second run: {second}")
+    print(
+        f"base {args.base}, state_barriers {args.state_barriers}, sequencing {args.sequencing},"
+        f" second run: {second}"
+    )
     print("seed  infeasible base -> second   (first-try infeasible, rescued)   breaches base/second")
     for s in args.seeds:
         b, o = by[s, False], by[s, True]
@@ -187,6 +192,7 @@ def main() -> None:
         "base": args.base,
         "second": "rule " + args.rule if rule else "oracle",
         "state_barriers": args.state_barriers,
+        "sequencing": args.sequencing,
         "seeds": len(args.seeds),
         "infeasible_per_run_base": total("infeasible_total", False) / n,
         "infeasible_per_run_oracle": total("infeasible_total", True) / n,

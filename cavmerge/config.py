@@ -162,7 +162,7 @@ class Scenario(_Model):
     name: str = Field("scenario", min_length=1)
     seed: int = Field(0, ge=0, description="default seed (SUMO --seed and the run's RNG)")
     controller: str = Field("moderately-conservative", description="default controller name")
-    sequencing: Literal["fifo", "sdf"] = "fifo"
+    sequencing: Literal["fifo", "fifo_entry", "sdf"] = "fifo"
     geometry: GeometryConfig = GeometryConfig()
     demand: DemandConfig = DemandConfig()
     vehicle: VehicleConfig = VehicleConfig()

@@ -13,6 +13,12 @@ Every metric comes from the real trajectories (`simulation.StepRow`, the content
 * SUMO fuel = SUMO's emission device (HBEFA4/default) on the speed and acceleration we
   wrote, summed over the steps in the CZ [mg];
 * infeasible steps, in total and per safety constraint (``solver`` when no solution);
+  ``infeasible_at_entry`` counts those of them in the unbroken run of infeasible steps
+  that begins at the vehicle's first step in the CZ (0 if its first solve is feasible):
+  an arrival that starts outside a safe set -- typically within δ of the vehicle from the
+  other road it must follow through MP -- cannot be made feasible at once by any θ, so
+  this part of the total measures the arrival process and the physics of the return
+  (braking), not the tuning of the controller;
 * safety: min b_rear to the real i_p, b_merge interpolated to the MP crossing against
   the real i_c, min exact boundary margin [m], SUMO collisions. A breach is a value
   below -1e-6; ``breaches`` counts (vehicle, constraint) pairs that breached.
@@ -39,14 +45,15 @@ BREACH_TOL = 1e-6
 VEHICLE_COLUMNS = (
     "vehicle_id", "road", "is_cav", "arrival_time_s", "depart_time_s", "mp_time_s", "exit_time_s",
     "travel_time_s", "time_to_merge_s", "half_u2", "fuel_ml", "fuel_sumo_mg", "infeasible_steps",
-    *(f"infeasible_{c}" for c in (*SAFETY, "solver")),
+    *(f"infeasible_{c}" for c in (*SAFETY, "solver")), "infeasible_at_entry",
     "min_b_rear", "b_merge_at_mp", "min_boundary_margin_m", "collisions", "breaches", "steps",
 )  # fmt: skip
 
 SUMMARY_COLUMNS = (
     "controller", "seed", "n_vehicles", "travel_time_s_mean", "travel_time_s_std", "time_to_merge_s_mean",
     "half_u2_mean", "half_u2_std", "fuel_ml_mean", "fuel_ml_std", "fuel_sumo_mg_mean", "fuel_sumo_mg_std",
-    "infeasible_total", *(f"infeasible_{c}" for c in (*SAFETY, "solver")), "breaches", "collisions",
+    "infeasible_total", *(f"infeasible_{c}" for c in (*SAFETY, "solver")), "infeasible_at_entry",
+    "breaches", "collisions",
     "min_b_rear", "min_b_merge_at_mp", "min_boundary_margin_m", "solve_ms_median", "solve_ms_p95",
     "wall_s",
 )  # fmt: skip
@@ -75,6 +82,16 @@ def merge_value_at_crossing(rows: Sequence[Any]) -> float:
             w = r0.d_mp_m / (r0.d_mp_m - r1.d_mp_m)
             return (1 - w) * r0.b_merge + w * r1.b_merge
     return math.nan
+
+
+def infeasible_at_entry(rows: Sequence[Any]) -> int:
+    """Length of the unbroken run of infeasible steps that starts at the first row (time order)."""
+    n = 0
+    for r in rows:
+        if not r.infeasible:
+            break
+        n += 1
+    return n
 
 
 def vehicle_metrics(vehicles: Sequence[Any], rows: Sequence[Any], dt: float) -> list[dict[str, Any]]:
@@ -106,6 +123,7 @@ def vehicle_metrics(vehicles: Sequence[Any], rows: Sequence[Any], dt: float) -> 
             "fuel_sumo_mg": sum(r.fuel_sumo_mg for r in rs),
             "infeasible_steps": sum(1 for r in rs if r.infeasible),
             **{f"infeasible_{c}": n for c, n in inf.items()},
+            "infeasible_at_entry": infeasible_at_entry(rs),
             "min_b_rear": _min(r.b_rear for r in rs),
             "b_merge_at_mp": merge_value_at_crossing(rs),
             "min_boundary_margin_m": _min(min(r.b_left, r.b_right) for r in rs),
@@ -154,6 +172,7 @@ def run_summary(
         "fuel_sumo_mg_std": _stat(col("fuel_sumo_mg"), np.std),
         "infeasible_total": int(sum(col("infeasible_steps"))),
         **{f"infeasible_{c}": int(sum(col(f"infeasible_{c}"))) for c in (*SAFETY, "solver")},
+        "infeasible_at_entry": int(sum(col("infeasible_at_entry"))),
         "breaches": int(sum(col("breaches"))),
         "collisions": int(sum(m["collisions"] for m in vehicle_rows)),
         "min_b_rear": _stat(col("min_b_rear"), min),

@@ -6,7 +6,8 @@ step of ``dt`` (0.2 s):
 1. new departures get our book-keeping; a CAV is taken over from SUMO and gets its
    initial speed v0 ~ U[v0_min, v0_max] from the run's seeded RNG (human-driven
    vehicles get it too, then SUMO's car-following drives them);
-2. the order through MP (FIFO by scheduled arrival, or SDF by distance to MP) and,
+2. the order through MP (FIFO by scheduled arrival; FIFO by entry, i.e. SUMO's
+   insertion, with ``sequencing = "fifo_entry"``; or SDF by distance to MP) and,
    per vehicle, i_p (the nearest vehicle ahead in its lane: of its own road -- also on
    the exit -- and, once the ego itself is past MP, any vehicle ahead on the exit; before
    that, a vehicle of the other road is the merge barrier's business) and
@@ -128,7 +129,7 @@ class Vehicle:
     vid: str
     road: RoadName
     is_cav: bool
-    arrival_s: float  # scheduled (Poisson / table) arrival = CZ entry time [s]
+    arrival_s: float  # scheduled (Poisson / table) arrival = CZ arrival time of the metrics [s]
     depart_s: float  # SUMO's actual insertion time [s]
     x: np.ndarray  # current state (x, y, psi, v)
     u_prev: np.ndarray = field(default_factory=lambda: np.zeros(2))
@@ -395,9 +396,18 @@ class MergeSimulation:
         return None
 
     def _order_key(self, v: Vehicle) -> tuple:
-        """Position in the order through MP: FIFO by arrival, or SDF by distance to MP."""
+        """Position in the order through MP: FIFO by scheduled arrival, FIFO by entry into the
+        CZ (SUMO's insertion time, ties by scheduled arrival), or SDF by distance to MP.
+
+        With ``"fifo"`` a vehicle whose insertion SUMO delayed (the lane at its road's start
+        still occupied) keeps its scheduled place and can take it ahead of a vehicle of
+        the other road that is already well inside the CZ -- which then finds itself far
+        outside its merge safe set. ``"fifo_entry"`` queues it behind, as a coordinator
+        that assigns the order when a vehicle enters the CZ would."""
         if self.sc.sequencing == "fifo":
             return (v.arrival_s, v.depart_s, v.vid)
+        if self.sc.sequencing == "fifo_entry":
+            return (v.depart_s, v.arrival_s, v.vid)
         return (self.geom.road(v.road).arc_length_m - v.s_m, v.vid)
 
     def _plan(self, other: Vehicle, results: dict[str, MPCResult]) -> np.ndarray | None:

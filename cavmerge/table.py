@@ -9,6 +9,9 @@ order of ``cells.csv``. Only cells with status ``ok`` count; every such cell is 
 * Total infeasibility [steps]: mean ± std over the runs of each run's
   ``infeasible_total`` (infeasible (vehicle, step) solves of the run). The paper gives
   one number per controller; ``table.csv`` also has the sum over the runs.
+* … of it from arrival: the part of it in each vehicle's unbroken run of infeasible steps
+  from its first step in the CZ (``infeasible_at_entry``, see `cavmerge.metrics`): an
+  arrival that starts outside a safe set, which no θ can make feasible at once.
 * Breaches, collisions: summed over the runs (``table.csv`` also has mean and std).
 
 The std over runs is the sample standard deviation (ddof = 1; ``nan`` for one run).
@@ -43,6 +46,7 @@ ITEMS: tuple[tuple[str, str, str, Shown], ...] = (
     ("half_u2", "Ave. ½u² [m²/s³]", "half_u2_mean", "mean_std"),
     ("fuel", "Ave. fuel consumption [mL]", "fuel_ml_mean", "mean_std"),
     ("infeasibility", "Total infeasibility [steps per run]", "infeasible_total", "mean_std"),
+    ("infeasibility_at_entry", "… of it from arrival [steps per run]", "infeasible_at_entry", "mean_std"),
     ("breaches", "Breaches [Σ over runs]", "breaches", "sum"),
     ("collisions", "Collisions [Σ over runs]", "collisions", "sum"),
 )
@@ -158,7 +162,9 @@ def write_table(sweep_dir: str | Path, by: str | None = None) -> list[Path]:
         "",
         "Mean ± std (sample std, ddof 1) over the runs (seeds) of each run's mean over its CAVs. "
         "Total infeasibility: mean ± std over the runs of each run's count of infeasible "
-        "(vehicle, step) MPC solves (`infeasible_total`; the sum over the runs is in table.csv). "
+        "(vehicle, step) MPC solves (`infeasible_total`; the sum over the runs is in table.csv); "
+        "“of it from arrival”: the part in each vehicle's unbroken run of infeasible steps from its "
+        "first step in the CZ (`infeasible_at_entry`). "
         "Breaches and collisions: summed over the runs. Only cells with status ok count.",
     ]
     for g, items in table.items():

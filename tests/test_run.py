@@ -118,6 +118,9 @@ def test_metrics_recomputed_from_steps_equal_vehicles(two_runs):
         assert f["fuel_sumo_mg"] == pytest.approx(sum(float(r["fuel_sumo_mg"]) for r in rows), rel=1e-9)
         assert f["fuel_sumo_mg"] > 0
         assert int(veh["infeasible_steps"]) == sum(r["infeasible"] == "1" for r in rows)
+        flags = [r["infeasible"] == "1" for r in rows]
+        lead = [*flags, False].index(False)  # the unbroken run from the first step
+        assert int(veh["infeasible_at_entry"]) == lead <= int(veh["infeasible_steps"])
         assert int(veh["collisions"]) == sum(int(r["collisions"]) for r in rows)
         b_rear = [float(r["b_rear"]) for r in rows if r["b_rear"] != "nan"]
         assert (math.isnan(f["min_b_rear"]) and not b_rear) or f["min_b_rear"] == pytest.approx(min(b_rear))
@@ -161,6 +164,29 @@ def test_a_different_seed_gives_different_traffic(two_runs, tmp_path):
     assert arr_a != arr_c
 
 
+@pytest.mark.parametrize("sequencing", ["fifo", "fifo_entry"])
+def test_fifo_entry_queues_a_delayed_insertion_behind_the_vehicles_already_in(tmp_path, sequencing):
+    """Two merge-road arrivals 0.1 s apart: SUMO inserts the second only once the first has
+    left room, after a main-road arrival scheduled later. FIFO by scheduled arrival puts
+    it ahead of the main-road vehicle, whose i_c switches to it once it appears; FIFO by
+    entry queues it behind."""
+    (tmp_path / "arr.csv").write_text("time_s,road,v0_mps\n0.0,merge,10\n0.1,merge,10\n0.4,main,10\n")
+    (tmp_path / "s.toml").write_text(
+        f'name = "q"\nsequencing = "{sequencing}"\n[demand]\narrivals_csv = "arr.csv"\nn_vehicles = 3\n'
+    )
+    run_cli(tmp_path / "s.toml", tmp_path / "out", "--steps", cwd=tmp_path)
+    veh = sorted(read(tmp_path / "out" / "vehicles.csv"), key=lambda v: float(v["arrival_time_s"]))
+    first, late, main = (v["vehicle_id"] for v in veh)
+    assert float(veh[1]["depart_time_s"]) > float(veh[2]["depart_time_s"])  # the delayed insertion
+    steps = read(tmp_path / "out" / "steps.csv")
+    main_ic = [r["ic_id"] for r in steps if r["vehicle_id"] == main and float(r["d_mp_m"]) > 0]
+    late_ic = {r["ic_id"] for r in steps if r["vehicle_id"] == late and float(r["d_mp_m"]) > 0}
+    if sequencing == "fifo":
+        assert main_ic[0] == first and main_ic[-1] == late and late_ic == {""}
+    else:
+        assert set(main_ic) == {first} and late_ic == {main}
+
+
 def test_arrival_table_and_mixed_traffic(tmp_path):
     """An explicit arrival table is replayed exactly; human drivers are neighbours too."""
     (tmp_path / "arr.csv").write_text(
@@ -179,3 +205,17 @@ def test_arrival_table_and_mixed_traffic(tmp_path):
     assert any(human in (r["ip_id"], r["ic_id"]) for r in steps)
     first = {r["vehicle_id"]: float(r["v_mps"]) for r in reversed(steps)}
     assert first[next(k for k, v in veh.items() if float(v["arrival_time_s"]) == 0.0)] == pytest.approx(12.0)
+
+
+def test_infeasible_at_entry_counts_only_the_run_from_the_first_step():
+    from types import SimpleNamespace
+
+    from cavmerge.metrics import infeasible_at_entry
+
+    def rows(*flags):
+        return [SimpleNamespace(infeasible=f) for f in flags]
+
+    assert infeasible_at_entry(rows(True, True, False, True)) == 2
+    assert infeasible_at_entry(rows(False, True, True)) == 0
+    assert infeasible_at_entry(rows(True, True)) == 2
+    assert infeasible_at_entry([]) == 0

@@ -223,6 +223,7 @@ def test_table_has_the_papers_rows(local_sweep, capsys):
         "Ave. ½u²",
         "Ave. fuel consumption",
         "Total infeasibility",
+        "… of it from arrival",
         "Breaches",
         "Collisions",
     ):
