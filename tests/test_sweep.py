@@ -318,3 +318,10 @@ def test_shipped_studies_validate():
     inside = load_sweep(ROOT / "scenarios" / "paper_table_inside.toml")
     assert len(inside.cells) == 40 and inside.grid["seed"] == list(range(10))
     assert all(c.overrides["mpc.state_barriers"] == "inside" for c in inside.cells)
+    for name, over in (
+        ("paper_table_entry", {"sequencing": "fifo_entry"}),
+        ("paper_table_entry_inside", {"sequencing": "fifo_entry", "mpc.state_barriers": "inside"}),
+    ):
+        plan = load_sweep(ROOT / "scenarios" / f"{name}.toml")
+        assert len(plan.cells) == 50 and plan.grid["controller"] == table.grid["controller"]
+        assert all(c.overrides[k] == v for c in plan.cells for k, v in over.items())

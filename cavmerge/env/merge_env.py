@@ -22,7 +22,9 @@ origin (the CZ entry):
   it is ahead in the FIFO order) and after i_p (so it is the vehicle *immediately* ahead
   in the order, which makes it the ego's i_c), uniformly on the grid and at least
   ``merge_headway_min_s`` before the ego (1 s: at v0 >= 5 m/s it is then past δ = 3.74 m
-  into its road, and the ego enters inside the merge safe set); without i_p the ego
+  into its road, and the ego enters inside the merge safe set) -- or, with probability
+  ``p_close_ic`` (default 0), only 1..``close_ic_s``/0.2 steps before it, so that the ego
+  enters outside the merge safe set, the full study's hard case; without i_p the ego
   arrives U[``headway_s``] after i_c; the ego alone arrives at t = 0;
 * `reset` runs the simulation (neighbours only) until the ego has entered; the first
   observation is the ego's entry state. i_p / i_c are the core's: the slots follow the
@@ -164,6 +166,12 @@ class MergeEnvConfig:
     # i_c arrives at least this long before the ego: at v0 >= 5 m/s it is then >= 5 m into its road,
     # past delta = 3.74 m, so the ego enters inside the merge safe set (b_merge >= 0 at s = 0)
     merge_headway_min_s: float = 1.0
+    # probability that an existing i_c arrives instead only 1..round(close_ic_s / dt) steps before
+    # the ego, which then enters outside (or at the edge of) the merge safe set, as close arrivals
+    # on the two roads do in the full study; 0 (default) draws nothing, so earlier configs'
+    # episodes stay exactly as they were
+    p_close_ic: float = 0.0
+    close_ic_s: float = 0.6
     ego_lateral_offset_m: float = 0.3  # ego's lateral offset at entry ~ U[-x, x]
     ego_heading_offset_rad: float = 0.03  # ego's heading offset at entry ~ U[-x, x]
     human_speed_mps: tuple[float, float] = (9.0, 15.0)  # human desired speed (<= v_des)
@@ -189,6 +197,7 @@ class MergeEnvConfig:
             "infeasible_penalty",
             "termination_penalty",
             "merge_headway_min_s",
+            "close_ic_s",
             "ego_lateral_offset_m",
             "ego_heading_offset_rad",
             "neighbour_theta_spread",
@@ -479,6 +488,9 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         n_merge = max(1, math.ceil(cfg.merge_headway_min_s / dt - 1e-9))
         n_ego = int(rng.integers(n_min, n_max + 1)) if (has_ip or has_ic) else 0
         n_ic = int(rng.integers(1 if has_ip else 0, max(n_ego - n_merge, 1 if has_ip else 0) + 1))
+        if has_ic and cfg.p_close_ic > 0 and rng.random() < cfg.p_close_ic:
+            n_close = max(1, round(cfg.close_ic_s / dt))
+            n_ic = max(n_ego - int(rng.integers(1, n_close + 1)), 1 if has_ip else 0)
         neighbours = []
         for role, present, road, n_arr, kind, speed in (
             ("ip", has_ip, ego_road, 0, kinds[0], v0[1]),

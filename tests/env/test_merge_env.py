@@ -250,6 +250,19 @@ def test_episodes_are_randomised_and_neighbours_are_who_they_should_be(make_env)
     assert {("ip", "human"), ("ip", "mpc"), ("ic", "human"), ("ic", "mpc")} <= seen
 
 
+def test_close_ic_arrivals_put_the_ego_outside_the_merge_safe_set(make_env) -> None:
+    """``p_close_ic = 1``: i_c arrives 1..3 steps before the ego, so the ego often enters with
+    b_merge < 0 (never with the default p_close_ic = 0, test above), the full study's hard case."""
+    env = make_env(p_ip=0.0, p_ic=1.0, p_close_ic=1.0, close_ic_s=0.6)
+    outside = 0
+    for seed in range(12):
+        _, info = env.reset(seed=seed)
+        (ic,) = env.episode_plan.neighbours
+        assert 0.2 - 1e-9 <= env.episode_plan.ego_arrival_s - ic.arrival_s <= 0.6 + 1e-9
+        outside += info["safety"]["b_merge"] is not None and info["safety"]["b_merge"] < 0.0
+    assert outside >= 4
+
+
 def test_behaviour_policies_take_effect_in_sumo(make_env) -> None:
     # a human-driven i_p gets the episode's human parameters in SUMO
     env = make_env(p_ip=1.0, p_ic=0.0, p_human=1.0)
