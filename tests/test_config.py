@@ -124,3 +124,6 @@ def test_every_shipped_scenario_and_sweep_file_is_valid():
     )
     assert inside.mpc.state_barriers == "inside" and paper.mpc.state_barriers == "always"
     assert inside.model_copy(update={"name": paper.name, "mpc": paper.mpc}) == paper
+    entry = load_scenario(ROOT / "scenarios" / "paper_entry_inside.toml")
+    assert entry.sequencing == "fifo_entry" and entry.mpc == inside.mpc
+    assert entry.model_copy(update={"name": paper.name, "mpc": paper.mpc, "sequencing": "fifo"}) == paper
