@@ -15,10 +15,11 @@ Every metric comes from the real trajectories (`simulation.StepRow`, the content
 * infeasible steps, in total and per safety constraint (``solver`` when no solution);
   ``infeasible_at_entry`` counts those of them in the unbroken run of infeasible steps
   that begins at the vehicle's first step in the CZ (0 if its first solve is feasible):
-  an arrival that starts outside a safe set -- typically within δ of the vehicle from the
-  other road it must follow through MP -- cannot be made feasible at once by any θ, so
-  this part of the total measures the arrival process and the physics of the return
-  (braking), not the tuning of the controller;
+  mostly an arrival that starts outside a safe set (or just inside and closing fast),
+  typically within δ of the vehicle from the other road it must follow through MP, which
+  no θ makes feasible at once (at s = 0 the merge barrier's derivative does not depend on
+  the input): this part of the total measures the arrival process and the physics of the
+  return (braking) more than the tuning of the controller;
 * safety: min b_rear to the real i_p, b_merge interpolated to the MP crossing against
   the real i_c, min exact boundary margin [m], SUMO collisions. A breach is a value
   below -1e-6; ``breaches`` counts (vehicle, constraint) pairs that breached.

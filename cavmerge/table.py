@@ -11,7 +11,8 @@ order of ``cells.csv``. Only cells with status ``ok`` count; every such cell is 
   one number per controller; ``table.csv`` also has the sum over the runs.
 * … of it from arrival: the part of it in each vehicle's unbroken run of infeasible steps
   from its first step in the CZ (``infeasible_at_entry``, see `cavmerge.metrics`): an
-  arrival that starts outside a safe set, which no θ can make feasible at once.
+  arrival that starts outside (or just inside and closing on) a safe set, which no θ
+  makes feasible at once.
 * Breaches, collisions: summed over the runs (``table.csv`` also has mean and std).
 
 The std over runs is the sample standard deviation (ddof = 1; ``nan`` for one run).
