@@ -68,7 +68,7 @@ def one_run(job: tuple[int, str, float, float]) -> dict:
     seed, controller, gap_s, rate = job
     from cavmerge.config import load_scenario
     from cavmerge.cosim.demand import Arrival
-    from cavmerge.metrics import run_summary, vehicle_metrics
+    from cavmerge.experiment import summarise
     from cavmerge.simulation import BaselineController, MergeSimulation
 
     sc = load_scenario(SCENARIO, {"sequencing": "fifo_entry"})
@@ -77,9 +77,7 @@ def one_run(job: tuple[int, str, float, float]) -> dict:
     sim = MergeSimulation(sc, BaselineController(controller), seed, arrivals=arrivals, cap_table_v0=True)
     with sim:
         sim.run_to_end()
-    vehicles = vehicle_metrics(sim.finished[: sim.n_target], sim.rows, sim.dt)
-    s = run_summary(vehicles, sim.rows, controller, seed, 0.0)
-    s["collisions"] = len(sim.collision_pairs)
+    _, s = summarise(sim, controller, seed, 0.0)
     keys = ("infeasible_total", "infeasible_at_entry", "breaches", "collisions", "travel_time_s_mean",
             "half_u2_mean", "fuel_ml_mean", "n_vehicles")  # fmt: skip
     return {"seed": seed, "controller": controller, "gap_s": gap_s, **{k: s[k] for k in keys}}

@@ -153,6 +153,17 @@ def default_out_dir(sc: Scenario, controller: str, seed: int) -> Path:
     return Path("results") / f"{sc.name}-{controller}-seed{seed}"
 
 
+def summarise(
+    sim: MergeSimulation, controller: str, seed: int, wall_s: float
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-vehicle metrics (of the first ``n_target`` finished vehicles) and the run summary
+    of a finished simulation; collisions are SUMO's pairs of the whole run."""
+    vehicles = vehicle_metrics(sim.finished[: sim.n_target], sim.rows, sim.dt)
+    summary = run_summary(vehicles, sim.rows, controller, seed, wall_s)
+    summary["collisions"] = len(sim.collision_pairs)
+    return vehicles, summary
+
+
 def run_scenario(
     scenario: str | Path | Scenario,
     controller: str | None = None,
@@ -188,9 +199,7 @@ def run_scenario(
         sim.run_to_end(progress=bar)
     wall = time.perf_counter() - t0
 
-    vehicles = vehicle_metrics(sim.finished[: sim.n_target], sim.rows, sim.dt)
-    summary = run_summary(vehicles, sim.rows, ctrl_name, seed, wall)
-    summary["collisions"] = len(sim.collision_pairs)
+    vehicles, summary = summarise(sim, ctrl_name, seed, wall)
     atomic_write(out / "vehicles.csv", csv_text(VEHICLE_COLUMNS, vehicles))
     atomic_write(out / "summary.csv", csv_text(SUMMARY_COLUMNS, [summary]))
     if steps:
