@@ -9,8 +9,8 @@ Formulation (horizon N, step dt; stage h = 0..N-1):
   merge CBF, the left/right boundary HOCBFs (relative degree 2) and the two speed
   CBFs, against the neighbours' predicted states at stage h;
 * the barriers themselves, ``b_j(x_h) + s_j,h >= 0`` on the predicted states of stages
-  1..N-1 (rear-end, merge, boundaries; sharing the CBF slacks); with
-  ``state_barriers = "inside"`` the merge one only while ``b_merge(x_0) >= 0``;
+  1..N-1 (rear-end, merge, boundaries; sharing the CBF slacks), each only while it holds
+  at ``x_0`` (``state_barriers = "inside"``, the default; ``"always"``: at every stage);
 * CLFs (soft): ``Vdot + c V <= e`` for speed and heading;
 * cost ``sum_h w_a a^2 + w_phi phi^2 + w_ev e_v^2 + w_epsi e_psi^2 + w_lat offset^2
   + rho * sum_j s_j,h`` (+ ``1e-2 rho s^2`` for conditioning).
@@ -100,10 +100,11 @@ class MPCSettings:
     boundary_backoff_m: float = 0.1  # [m] the MPC's road boundaries lie this far inside the lane
     barrier_backoff: float = 0.05  # predicted b_rear [m^2/s^2] and b_merge [m] must be >= this
     fallback: str = "least_violation"  # on infeasibility; see FALLBACKS
-    # "always": every predicted-state barrier at every stage >= 1; "inside": the merge one only
-    # while b_merge(x_0) >= 0, so that an ego outside the merge safe set (a close arrival on the
-    # other road) returns at the rate its merge CBF gain sets (the paper's problem)
-    state_barriers: Literal["always", "inside"] = "always"
+    # "inside" (default): each predicted-state barrier b_j >= 0 (stages >= 1, the guard against
+    # the 0.2 s discretisation of the CBF condition) only while b_j(x_0) >= 0, so that an ego
+    # outside a safe set returns at the rate its CBF condition and class-K gain set (the
+    # paper's problem); "always": every predicted-state barrier at every stage >= 1
+    state_barriers: Literal["always", "inside"] = "inside"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -267,6 +268,23 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
     )
 
 
+def barrier_holds(b_now, backoff: float):
+    """0/1 per predicted-state barrier (rear, merge, left, right): does it hold at x_0?
+
+    ``b_now`` is `stage_function`'s ``barrier`` output at x_0 (rear and merge carry the
+    back-off ``-backoff``, a switched-off neighbour's row is 0, so it counts as holding).
+    Works on CasADi expressions and on NumPy arrays alike."""
+    if isinstance(b_now, ca.SX | ca.MX):
+        return ca.vertcat(
+            ca.if_else(b_now[0] + backoff >= 0, 1, 0),
+            ca.if_else(b_now[1] + backoff >= 0, 1, 0),
+            ca.if_else(b_now[2] >= 0, 1, 0),
+            ca.if_else(b_now[3] >= 0, 1, 0),
+        )
+    b = np.asarray(b_now, dtype=float).ravel()
+    return np.array([b[0] + backoff >= 0, b[1] + backoff >= 0, b[2] >= 0, b[3] >= 0], dtype=float)
+
+
 class _Problem:
     """The symbolic NLP, its index maps and compiled solvers (one per process and key)."""
 
@@ -321,12 +339,12 @@ class _Problem:
         # not buy rear-end or merge margin by leaving the lane
         w_sl = ca.DM([1.0, 1.0, settings.boundary_slack_factor, settings.boundary_slack_factor, 1.0, 1.0])
         # the barriers on the predicted states hold the ego inside the safe sets; with
-        # "inside", a merge barrier already negative at x_0 is switched off (row 0 + s >= 0)
-        # and the merge CBF condition alone governs the return (see MPCSettings.state_barriers)
+        # "inside", a barrier already negative at x_0 is switched off (row 0 + s >= 0) and its
+        # CBF condition alone governs the return (see MPCSettings.state_barriers)
         hold: ca.SX | None = None
         if settings.state_barriers == "inside":
             b_now = self.stage(x0, ca.DM.zeros(NU), ca.DM.zeros(NE), stage_p[0], th, road)[1]
-            hold = ca.vertcat(1, ca.if_else(b_now[1] + settings.barrier_backoff >= 0, 1, 0), 1, 1)
+            hold = barrier_holds(b_now, settings.barrier_backoff)
         cbf_first = None
         for h in range(N):
             uh, eh, sl = W[h][:NU], W[h][NU : NU + NE], W[h][NU + NE :]

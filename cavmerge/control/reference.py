@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from cavmerge.control.dynamics import NU, NX
-from cavmerge.control.mpc import MPC, NE, NPS
+from cavmerge.control.mpc import MPC, NE, NPS, barrier_holds
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 
@@ -58,10 +58,10 @@ def solve_reference(
     road_p = p[Theta.size() + NX : Theta.size() + NX + 2]
     stage_p = p[Theta.size() + NX + 2 :].reshape(N, NPS)
     lim = mpc.limits
-    hold_merge = True  # MPCSettings.state_barriers: "inside" drops predicted b_merge >= 0 outside
+    hold = np.ones(4)  # MPCSettings.state_barriers: "inside" drops a predicted b >= 0 that fails now
     if mpc.settings.state_barriers == "inside":
-        b_now = pb.stage(x0, np.zeros(NU), np.zeros(NE), stage_p[0], th, road_p)[1]
-        hold_merge = float(b_now[1]) + mpc.settings.barrier_backoff >= 0
+        b_now = np.asarray(pb.stage(x0, np.zeros(NU), np.zeros(NE), stage_p[0], th, road_p)[1]).ravel()
+        hold = barrier_holds(b_now, mpc.settings.barrier_backoff)
 
     opti = ca.Opti()
     X = opti.variable(NX, N + 1)
@@ -83,7 +83,7 @@ def solve_reference(
         for j, on in enumerate((rear_on, merge_on, True, True, True, True)):
             if on:
                 opti.subject_to(safety[j] >= 0)
-                if h >= 1 and j < 4 and (j != 1 or hold_merge):
+                if h >= 1 and j < 4 and hold[j] > 0.5:
                     opti.subject_to(barrier[j] >= 0)
         opti.subject_to(clf <= 0)
         J += cost
