@@ -67,9 +67,10 @@ def draw_table(seed: int, rate: float, n_per_road: int, gap_s: float) -> list[tu
 def one_run(job: tuple[int, str, float, float]) -> dict:
     seed, controller, gap_s, rate = job
     from cavmerge.config import load_scenario
+    from cavmerge.controllers import BaselineController
     from cavmerge.cosim.demand import Arrival
     from cavmerge.experiment import summarise
-    from cavmerge.simulation import BaselineController, MergeSimulation
+    from cavmerge.simulation import MergeSimulation
 
     sc = load_scenario(SCENARIO, {"sequencing": "fifo_entry"})
     table = draw_table(seed, rate, sc.demand.n_vehicles + 10, gap_s)

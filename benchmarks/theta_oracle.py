@@ -1,6 +1,6 @@
 """How far can ANY choice of θ cut the infeasible steps of the paper protocol? A greedy oracle.
 
-For each seed, two runs of `scenarios/paper.toml` (50 CAVs) with a baseline preset
+For each seed, two runs of a scenario (default `scenarios/paper.toml`, 50 CAVs) with a baseline preset
 (``--base``, default the best baseline of the paper protocol, moderately-aggressive):
 
 * ``base``: the preset as it is (exactly `cavmerge run ... --controller BASE`);
@@ -20,16 +20,17 @@ against its i_c, computed from what the controller sees) and more than DIST m be
 
 The oracle sees the step it is in, and picks per vehicle per step among ~30 θ, so it is
 a strong (not a strict: it is greedy) bound on what a θ policy -- the RL controller --
-can do about infeasibility with this MPC. The MPC option ``--state-barriers`` is the
-scenario's ``mpc.state_barriers`` ("always", the default, or "inside"); ``--sequencing``
-is its ``sequencing`` ("fifo", the default, "fifo_entry" or "sdf").
+can do about infeasibility with this MPC. ``--scenario`` (default ``scenarios/paper.toml``,
+the default protocol) and, overriding its keys, ``--entry`` (``entry.mode``),
+``--state-barriers`` (``mpc.state_barriers``) and ``--sequencing``.
 
 Each seed runs in its own process (libsumo: one simulation per process), ``--workers``
 at a time. Prints a row per seed, totals, and ONE line of JSON: the totals, the ratio
 oracle / base of the infeasible steps, and the issue's target ratio (0.5).
 
     .venv/bin/python benchmarks/theta_oracle.py [--seeds 0 1 2 ...] [--base moderately-aggressive]
-        [--state-barriers always] [--sequencing fifo] [--random 20] [--rule GAIN:DIST] [--workers 2]
+        [--scenario S] [--entry open] [--state-barriers always] [--sequencing fifo] [--random 20]
+        [--rule GAIN:DIST] [--workers 2]
 """
 
 from __future__ import annotations
@@ -101,39 +102,44 @@ class MergeGainRule:
         return out
 
 
-def one_seed(job: tuple[int, str, str, str, int, bool, tuple[float, float] | None]) -> dict:
-    seed, base_name, state_barriers, sequencing, n_random, use_oracle, rule = job
-    from cavmerge import experiment
-    from cavmerge.config import load_scenario
-    from cavmerge.control import mpc as mpc_mod
-    from cavmerge.experiment import run_scenario
+def oracle_mpc(sc, cands: list, counts: dict):
+    """The scenario's MPC, except that an infeasible solve is tried again with each candidate
+    θ in turn (every candidate from the same warm start) and the first feasible one kept."""
+    from cavmerge.control.mpc import MPC
 
-    sc = load_scenario(SCENARIO, {"mpc.state_barriers": state_barriers, "sequencing": sequencing})
-    counts = {"first_infeasible": 0, "rescued": 0}
-    if use_oracle and rule is not None:
-        experiment.make_controller = lambda *a, **k: MergeGainRule(base_name, *rule, sc)  # this worker only
-    elif use_oracle:
-        cands = candidates(base_name, n_random, sc.theta_bounds_params())
-        plain = mpc_mod.MPC.solve
-
+    class OracleMPC(MPC):
         def solve(self, key, x0, road, theta, ip=None, ic=None):
-            res = plain(self, key, x0, road, theta, ip, ic)
+            res = super().solve(key, x0, road, theta, ip, ic)
             if not res.infeasible:
                 return res
             counts["first_infeasible"] += 1
             warm = self._warm.get(key)
             for cand in cands:
-                self._warm[key] = warm  # every candidate starts from the preset solve's warm start
-                alt = plain(self, key, x0, road, cand, ip, ic)
+                self._warm[key] = warm
+                alt = super().solve(key, x0, road, cand, ip, ic)
                 if not alt.infeasible:
                     counts["rescued"] += 1
                     return alt
             self._warm[key] = warm
             return res
 
-        mpc_mod.MPC.solve = solve  # this worker process only
+    return OracleMPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
+
+
+def one_seed(job: tuple) -> dict:
+    scenario, seed, base_name, overrides, n_random, use_oracle, rule = job
+    from cavmerge.config import load_scenario
+    from cavmerge.experiment import run_scenario
+
+    sc = load_scenario(scenario, overrides)
+    counts = {"first_infeasible": 0, "rescued": 0}
+    controller, mpc = base_name, None
+    if use_oracle and rule is not None:
+        controller = MergeGainRule(base_name, *rule, sc)
+    elif use_oracle:
+        mpc = oracle_mpc(sc, candidates(base_name, n_random, sc.theta_bounds_params()), counts)
     with tempfile.TemporaryDirectory() as tmp:
-        s = run_scenario(sc, base_name, seed, Path(tmp) / "run").summary
+        s = run_scenario(sc, controller, seed, Path(tmp) / "run", mpc=mpc).summary
     keys = (
         "infeasible_total",
         "breaches",
@@ -149,8 +155,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     ap.add_argument("--base", default="moderately-aggressive")
-    ap.add_argument("--state-barriers", choices=["always", "inside"], default="always")
-    ap.add_argument("--sequencing", choices=["fifo", "fifo_entry", "sdf"], default="fifo")
+    ap.add_argument("--scenario", type=Path, default=SCENARIO, help="default: scenarios/paper.toml")
+    ap.add_argument("--state-barriers", choices=["always", "inside"], default=None)
+    ap.add_argument("--sequencing", choices=["fifo", "fifo_entry", "sdf"], default=None)
+    ap.add_argument("--entry", choices=["admission", "open", "fez"], default=None)
     ap.add_argument("--random", type=int, default=20)
     ap.add_argument("--rule", default=None, help="GAIN:DIST: a hand rule instead of the oracle")
     ap.add_argument("--workers", type=int, default=2)
@@ -163,8 +171,20 @@ def main() -> None:
             ap.error(f"--rule must be GAIN:DIST, got {args.rule!r}")
         rule = (gain, dist)
 
+    overrides = {
+        k: v
+        for k, v in (
+            ("mpc.state_barriers", args.state_barriers),
+            ("sequencing", args.sequencing),
+            ("entry.mode", args.entry),
+        )
+        if v is not None
+    }
+    from cavmerge.config import load_scenario
+
+    sc = load_scenario(args.scenario, overrides)
     jobs = [
-        (s, args.base, args.state_barriers, args.sequencing, args.random, second, rule)
+        (args.scenario.resolve(), s, args.base, overrides, args.random, second, rule)
         for s in args.seeds
         for second in (False, True)
     ]
@@ -173,8 +193,8 @@ def main() -> None:
     by = {(r["seed"], r["oracle"]): r for r in rows}
     second = f"rule {args.rule}" if rule else f"oracle, {args.random} random candidates"
     print(
-        f"base {args.base}, state_barriers {args.state_barriers}, sequencing {args.sequencing},"
-        f" second run: {second}"
+        f"base {args.base}, entry {sc.entry.mode}, state_barriers {sc.mpc.state_barriers}, sequencing"
+        f" {sc.sequencing}, second run: {second}"
     )
     print("seed  infeasible base -> second   (first-try infeasible, rescued)   breaches base/second")
     for s in args.seeds:
@@ -191,8 +211,9 @@ def main() -> None:
     out = {
         "base": args.base,
         "second": "rule " + args.rule if rule else "oracle",
-        "state_barriers": args.state_barriers,
-        "sequencing": args.sequencing,
+        "entry": sc.entry.mode,
+        "state_barriers": sc.mpc.state_barriers,
+        "sequencing": sc.sequencing,
         "seeds": len(args.seeds),
         "infeasible_per_run_base": total("infeasible_total", False) / n,
         "infeasible_per_run_oracle": total("infeasible_total", True) / n,

@@ -22,18 +22,19 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _controllers(_: argparse.Namespace) -> int:
-    from cavmerge.control.theta import PRESETS
+    from cavmerge import controllers
 
-    for name, theta in PRESETS.items():
-        print(f"{name:26s} baseline: fixed linear class-K, rear-end/merge alpha = {theta.alpha_rear:g}")
-    print(f"{'rl':26s} θ per CAV and step from a trained SAC policy (--policy, or the shipped one)")
+    for name in controllers.names():
+        print(f"{name:26s} {controllers.describe(name)}")
     return 0
 
 
 def _check(args: argparse.Namespace) -> int:
+    from cavmerge import controllers
     from cavmerge.config import load_scenario
 
     sc = load_scenario(args.scenario)
+    controllers.check_name(sc.controller, f"{args.scenario}: controller")
     print(json.dumps(sc.resolved(), indent=2))
     return 0
 

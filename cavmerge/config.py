@@ -139,9 +139,25 @@ class MPCConfig(_Model):
     heading_error_max_rad: float = Field(0.4, gt=0, lt=math.pi / 2, description="|psi - tangent| bound [rad]")
     fallback: Literal["least_violation", "shifted_previous", "brake"] = "least_violation"
     state_barriers: Literal["always", "inside"] = Field(
-        "always",
-        description="predicted b_merge >= 0 at stages >= 1 always, or only while b_merge >= 0 now",
+        "inside",
+        description="each predicted b >= 0 at stages >= 1 only while that b >= 0 now, or always",
     )
+
+
+class EntryConfig(_Model):
+    """SPEC §3: how a vehicle enters the CZ at its road's origin.
+
+    ``admission`` (default): inserted only when its entry state meets the contract -- inside
+    the rear-end and merge safe sets against its i_p and i_c, and the first-step CBF
+    conditions satisfiable for some θ within the bounds -- else it waits at the origin
+    (the wait counts in its travel time); ``open``: inserted as SUMO allows, no check (an
+    arrival may start outside a safe set; its v0 is capped to start inside the rear-end
+    safe set); ``fez``: a feasibility enforcement zone of ``fez_length_m`` before the
+    origin, where a longitudinal planner brings the vehicle into the contract (its time
+    there is reported apart)."""
+
+    mode: Literal["admission", "open", "fez"] = "admission"
+    fez_length_m: float = Field(60.0, gt=0, le=1000, description="length of the FEZ before each origin [m]")
 
 
 class ThetaBoundsConfig(_Model):
@@ -162,13 +178,16 @@ class Scenario(_Model):
     name: str = Field("scenario", min_length=1)
     seed: int = Field(0, ge=0, description="default seed (SUMO --seed and the run's RNG)")
     controller: str = Field("moderately-conservative", description="default controller name")
-    sequencing: Literal["fifo", "fifo_entry", "sdf"] = "fifo"
+    sequencing: Literal["fifo", "fifo_entry", "sdf"] = Field(
+        "fifo_entry", description="order through MP: FIFO by entry into the CZ, by scheduled arrival, or SDF"
+    )
     geometry: GeometryConfig = GeometryConfig()
     demand: DemandConfig = DemandConfig()
     vehicle: VehicleConfig = VehicleConfig()
     barriers: BarrierConfig = BarrierConfig()
     mpc: MPCConfig = MPCConfig()
     theta_bounds: ThetaBoundsConfig = ThetaBoundsConfig()
+    entry: EntryConfig = EntryConfig()
 
     def geometry_params(self) -> MergeGeometry:
         return self.geometry.to_geometry()

@@ -37,12 +37,14 @@ from typing import Any
 
 import numpy as np
 
-from cavmerge import __version__
+from cavmerge import __version__, controllers
 from cavmerge.config import Scenario, load_scenario
-from cavmerge.control.theta import PRESETS, Theta
+from cavmerge.control.theta import Theta
+from cavmerge.control.mpc import MPC
+from cavmerge.controllers import Controller
 from cavmerge.errors import ConfigError
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics
-from cavmerge.simulation import BaselineController, Controller, MergeSimulation, StepRow
+from cavmerge.simulation import MergeSimulation, StepRow
 
 log = logging.getLogger(__name__)
 
@@ -52,26 +54,6 @@ STEP_COLUMNS = (
     "b_rear", "b_merge", "b_left", "b_right", "fuel_sumo_mg", "collisions",
     *(f"theta_{n}" for n in Theta.names()),
 )  # fmt: skip
-
-
-def controller_names() -> list[str]:
-    return [*PRESETS, "rl"]
-
-
-def make_controller(
-    name: str, scenario: Scenario | None = None, policy: str | Path | None = None
-) -> Controller:
-    """The controller called ``name``: a baseline preset, or ``rl`` (θ per CAV per step
-    from a trained SAC policy: ``policy``, default the shipped one)."""
-    if name in PRESETS:
-        if policy is not None:
-            raise ConfigError("--policy is only for --controller rl")
-        return BaselineController(name)
-    if name == "rl":
-        from cavmerge.rl.controller import RLController  # torch only for this controller
-
-        return RLController(Path(policy) if policy is not None else None, scenario or Scenario())
-    raise ConfigError(f"unknown controller {name!r}; choose one of: {', '.join(controller_names())}")
 
 
 @dataclass(frozen=True)
@@ -166,23 +148,33 @@ def summarise(
 
 def run_scenario(
     scenario: str | Path | Scenario,
-    controller: str | None = None,
+    controller: str | Controller | None = None,
     seed: int | None = None,
     out_dir: str | Path | None = None,
     steps: bool = False,
     quiet: bool = True,
     command: Sequence[str] | None = None,
     policy: str | Path | None = None,
+    mpc: MPC | None = None,
 ) -> RunResult:
-    """Run one scenario to the end and write its run folder; returns the summary."""
-    source_text = ""
+    """Run one scenario to the end and write its run folder; returns the summary.
+
+    ``controller``: a registered name (`cavmerge.controllers`; default the scenario's) or a
+    controller object (anything with ``name`` and ``thetas(views)``); ``mpc``: the MPC-CBF
+    to solve with (default: the scenario's, built once per process)."""
+    source_text, source_path = "", ""
     if isinstance(scenario, Scenario):
         sc = scenario
     else:
         sc = load_scenario(scenario)
-        source_text = Path(scenario).read_text()
-    ctrl_name = controller or sc.controller
-    ctrl = make_controller(ctrl_name, sc, policy)
+        source_text, source_path = Path(scenario).read_text(), str(scenario)
+    if controller is None or isinstance(controller, str):
+        if controller is None:
+            controllers.check_name(sc.controller, f"{source_path or sc.name}: controller")
+        ctrl_name = controller or sc.controller
+        ctrl: Controller = controllers.make(ctrl_name, sc, policy)
+    else:
+        ctrl, ctrl_name = controller, controller.name
     seed = sc.seed if seed is None else int(seed)
     if seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {seed}")
@@ -191,7 +183,7 @@ def run_scenario(
         raise ConfigError(f"--out {out} exists and is not a folder")
 
     t0 = time.perf_counter()
-    sim = MergeSimulation(sc, ctrl, seed)
+    sim = MergeSimulation(sc, ctrl, seed, mpc=mpc)
     from tqdm import tqdm  # imported here: a progress bar only for runs
 
     with sim, tqdm(total=sim.n_target, desc="vehicles", unit="veh", disable=quiet, file=sys.stderr) as bar:

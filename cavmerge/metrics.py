@@ -20,9 +20,17 @@ Every metric comes from the real trajectories (`simulation.StepRow`, the content
   no θ makes feasible at once (at s = 0 the merge barrier's derivative does not depend on
   the input): this part of the total measures the arrival process and the physics of the
   return (braking) more than the tuning of the controller;
+* entry (SPEC §9): ``admission_wait_s`` (held at the origin by the admission,
+  ``entry.mode = "admission"``), ``fez_time_s`` (time in the feasibility enforcement
+  zone, ``"fez"``), ``unsafe_at_entry_<b>`` (1 if the first state in the CZ lies outside
+  the safe set of barrier b) and ``entry_contract_ok`` (the entry contract of
+  `control.entry` at that state: safe sets and first-step CBF conditions satisfiable);
 * safety: min b_rear to the real i_p, b_merge interpolated to the MP crossing against
-  the real i_c, min exact boundary margin [m], SUMO collisions. A breach is a value
-  below -1e-6; ``breaches`` counts (vehicle, constraint) pairs that breached.
+  the real i_c, min exact boundary margin [m], SUMO collisions, each over the states
+  from the vehicle's first state inside that barrier's safe set on (an arrival outside
+  a safe set is an entry effect, counted by ``unsafe_at_entry``, until it is inside). A
+  breach is a value below -1e-6; ``breaches`` counts (vehicle, constraint) pairs that
+  breached.
 
 Run summaries are over the CAVs (mean, std over vehicles; totals).
 """
@@ -42,11 +50,13 @@ from cavmerge.control.mpc import SAFETY
 POLY_OMEGA = (0.1569, 0.02450, -7.415e-4, 5.975e-5)  # (ref) cruise [mL/s, mL/m, mL s/m^2, mL s^2/m^3]
 POLY_R = (0.07224, 0.09681, 0.001075)  # (ref) acceleration term [mL s/m, mL s^2/m^2, mL s^3/m^3]
 BREACH_TOL = 1e-6
+ENTRY_BARRIERS = ("rear", "merge", "left", "right")  # step-row columns b_<name>
 
 VEHICLE_COLUMNS = (
     "vehicle_id", "road", "is_cav", "arrival_time_s", "depart_time_s", "mp_time_s", "exit_time_s",
     "travel_time_s", "time_to_merge_s", "half_u2", "fuel_ml", "fuel_sumo_mg", "infeasible_steps",
     *(f"infeasible_{c}" for c in (*SAFETY, "solver")), "infeasible_at_entry",
+    "admission_wait_s", "fez_time_s", *(f"unsafe_at_entry_{b}" for b in ENTRY_BARRIERS), "entry_contract_ok",
     "min_b_rear", "b_merge_at_mp", "min_boundary_margin_m", "collisions", "breaches", "steps",
 )  # fmt: skip
 
@@ -54,7 +64,8 @@ SUMMARY_COLUMNS = (
     "controller", "seed", "n_vehicles", "travel_time_s_mean", "travel_time_s_std", "time_to_merge_s_mean",
     "half_u2_mean", "half_u2_std", "fuel_ml_mean", "fuel_ml_std", "fuel_sumo_mg_mean", "fuel_sumo_mg_std",
     "infeasible_total", *(f"infeasible_{c}" for c in (*SAFETY, "solver")), "infeasible_at_entry",
-    "breaches", "collisions",
+    "admission_wait_s_mean", "admission_wait_s_max", "fez_time_s_mean", "unsafe_at_entry",
+    "entry_contract_violations", "breaches", "collisions",
     "min_b_rear", "min_b_merge_at_mp", "min_boundary_margin_m", "solve_ms_median", "solve_ms_p95",
     "wall_s",
 )  # fmt: skip
@@ -83,6 +94,33 @@ def merge_value_at_crossing(rows: Sequence[Any]) -> float:
             w = r0.d_mp_m / (r0.d_mp_m - r1.d_mp_m)
             return (1 - w) * r0.b_merge + w * r1.b_merge
     return math.nan
+
+
+def since_inside(values: Sequence[float]) -> list[float]:
+    """The values from the first one inside the safe set (>= -BREACH_TOL) on, NaNs dropped: a
+    breach counts only once the vehicle has been inside that barrier's safe set (an arrival
+    that starts outside is an entry effect, `unsafe_at_entry`, not a breach)."""
+    vals = [v for v in values if not math.isnan(v)]
+    for k, v in enumerate(vals):
+        if v >= -BREACH_TOL:
+            return vals[k:]
+    return []
+
+
+def merge_at_mp_since_inside(rows: Sequence[Any]) -> float:
+    """`merge_value_at_crossing`, or NaN if the vehicle was never inside the merge safe set
+    before MP (then its value at MP is an entry effect, not a breach)."""
+    before = [r.b_merge for r in rows if r.d_mp_m > 0]
+    return merge_value_at_crossing(rows) if since_inside(before) else math.nan
+
+
+def unsafe_at_entry(rows: Sequence[Any], barrier: str) -> int:
+    """1 if the first state in the CZ (first row, time order) lies outside the safe set of
+    ``b_<barrier>`` (NaN, no neighbour: inside), else 0."""
+    if not rows:
+        return 0
+    b = getattr(rows[0], f"b_{barrier}")
+    return int(not math.isnan(b) and b < -BREACH_TOL)
 
 
 def infeasible_at_entry(rows: Sequence[Any]) -> int:
@@ -125,9 +163,13 @@ def vehicle_metrics(vehicles: Sequence[Any], rows: Sequence[Any], dt: float) -> 
             "infeasible_steps": sum(1 for r in rs if r.infeasible),
             **{f"infeasible_{c}": n for c, n in inf.items()},
             "infeasible_at_entry": infeasible_at_entry(rs),
-            "min_b_rear": _min(r.b_rear for r in rs),
-            "b_merge_at_mp": merge_value_at_crossing(rs),
-            "min_boundary_margin_m": _min(min(r.b_left, r.b_right) for r in rs),
+            "admission_wait_s": veh.admission_wait_s,
+            "fez_time_s": veh.fez_time_s,
+            **{f"unsafe_at_entry_{b}": unsafe_at_entry(rs, b) for b in ENTRY_BARRIERS},
+            "entry_contract_ok": math.nan if veh.entry is None else int(veh.entry.ok),
+            "min_b_rear": _min(since_inside([r.b_rear for r in rs])),
+            "b_merge_at_mp": merge_at_mp_since_inside(rs),
+            "min_boundary_margin_m": _min(since_inside([min(r.b_left, r.b_right) for r in rs])),
             "collisions": sum(r.collisions for r in rs),
             "steps": len(rs),
         }
@@ -174,6 +216,11 @@ def run_summary(
         "infeasible_total": int(sum(col("infeasible_steps"))),
         **{f"infeasible_{c}": int(sum(col(f"infeasible_{c}"))) for c in (*SAFETY, "solver")},
         "infeasible_at_entry": int(sum(col("infeasible_at_entry"))),
+        "admission_wait_s_mean": _stat(col("admission_wait_s"), np.mean),
+        "admission_wait_s_max": _stat(col("admission_wait_s"), max),
+        "fez_time_s_mean": _stat(col("fez_time_s"), np.mean),
+        "unsafe_at_entry": int(sum(m[f"unsafe_at_entry_{b}"] for m in cav for b in ENTRY_BARRIERS)),
+        "entry_contract_violations": int(sum(1 for m in cav if m["entry_contract_ok"] == 0)),
         "breaches": int(sum(col("breaches"))),
         "collisions": int(sum(m["collisions"] for m in vehicle_rows)),
         "min_b_rear": _stat(col("min_b_rear"), min),

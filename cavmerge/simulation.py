@@ -46,20 +46,22 @@ from __future__ import annotations
 import logging
 import math
 import tempfile
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 
 from cavmerge.config import Scenario
 from cavmerge.control import barriers as bf
 from cavmerge.control.dynamics import plant_step
+from cavmerge.control.entry import EntryCheck, check_entry
 from cavmerge.control.geometry import RoadName, boundary_margins
 from cavmerge.control.mpc import MPC, MPCResult
 from cavmerge.control.prediction import MergeNeighbour, merge_neighbour, predict_states
-from cavmerge.control.theta import Theta, preset
+from cavmerge.controllers import Controller, VehicleView
+from cavmerge.cosim import fez
 from cavmerge.cosim.bridge import SumoBridge
 from cavmerge.cosim.demand import (
     Arrival,
@@ -69,6 +71,7 @@ from cavmerge.cosim.demand import (
     write_arrival_routes,
     write_poisson_routes,
 )
+from cavmerge.cosim.fez import FezVehicle
 from cavmerge.cosim.network import build_network
 from cavmerge.errors import ConfigError
 
@@ -82,44 +85,6 @@ SUMO_EXTRA_ARGS = (
     # route (we remove it there ourselves)
     "--no-warnings", "true",
 )  # fmt: skip
-
-
-@dataclass(frozen=True)
-class VehicleView:
-    """What a controller sees of one CAV at one step (the RL observation's raw values)."""
-
-    vid: str
-    road: RoadName
-    x: np.ndarray  # (4,) ego state (x, y, psi, v)
-    u_prev: np.ndarray  # (2,) previous input (a, phi)
-    ip: np.ndarray | None  # (4,) state of i_p, or None
-    ic: np.ndarray | None  # (4,) state of i_c, or None
-    ic_road: RoadName | None
-    time_s: float
-    ip_id: str | None = None  # SUMO id of i_p, or None
-    ic_id: str | None = None  # SUMO id of i_c, or None
-
-
-class Controller(Protocol):
-    """Gives every CAV its θ each step."""
-
-    name: str
-
-    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]: ...
-
-
-@dataclass
-class BaselineController:
-    """A fixed θ preset (the paper's fixed linear class-K baselines)."""
-
-    name: str
-    theta: Theta = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.theta = preset(self.name)
-
-    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
-        return [self.theta] * len(views)
 
 
 @dataclass
@@ -139,6 +104,25 @@ class Vehicle:
     exit_s: float | None = None  # CZ exit time (interpolated) [s]
     collisions: int = 0
     x_next: np.ndarray | None = None  # CAV: plant state at the end of the last step
+    admission_wait_s: float = 0.0  # [s] held at the origin by the entry admission
+    fez_time_s: float = math.nan  # [s] time in the feasibility enforcement zone (entry.mode "fez")
+    entry: EntryCheck | None = None  # the entry contract's values at its first state in the CZ
+
+
+@dataclass
+class Entrant:
+    """A vehicle due at its road's origin that is not in the CZ yet (waiting, or inserted
+    into SUMO and due to depart in its next step)."""
+
+    vid: str
+    road: RoadName
+    is_cav: bool
+    type_id: str
+    scheduled_s: float  # its Poisson / table arrival [s]
+    first_depart_s: float  # SUMO's first insertion [s]
+    v0_mps: float
+    lateral_offset_m: float | None = None
+    heading_offset_rad: float | None = None
 
 
 @dataclass
@@ -244,6 +228,14 @@ class MergeSimulation:
         self.perturb_input = perturb_input
         self.cap_table_v0 = cap_table_v0
         self._admit_pending = True  # the departures of the last SUMO step are still to take over
+        # entry admission: vehicles waiting at each origin (FIFO per road), and those inserted
+        # into SUMO that depart in its next step
+        self.waiting: dict[RoadName, deque[Entrant]] = {"main": deque(), "merge": deque()}
+        self._inserted: dict[str, Entrant] = {}
+        # entry.mode "fez": the vehicles in each road's feasibility enforcement zone
+        self.fez: dict[RoadName, list[FezVehicle]] = {"main": [], "merge": []}
+        self._fez_entrants: dict[str, Entrant] = {}
+        self.gain_max = scenario.theta_bounds.gains[1]
         # the last step's MPC results and applied inputs of the CAVs, by vehicle id
         self.last_results: dict[str, MPCResult] = {}
         self.last_inputs: dict[str, np.ndarray] = {}
@@ -323,39 +315,187 @@ class MergeSimulation:
         if self._admit_pending:
             self._admit_pending = False
             self._admit()
+            if self.sc.entry.mode == "admission":
+                self._release()
 
     def _admit(self) -> None:
         lo, hi = self.sc.demand.v0_min_mps, self.sc.demand.v0_max_mps
+        mode = self.sc.entry.mode
+        entering: list[tuple[Vehicle, Entrant]] = []
         for dep in self.bridge.departed():
-            v0 = float(self.rng.uniform(lo, hi)) if dep.v0_mps is None else float(dep.v0_mps)
-            x, y, psi, _ = self.bridge.pose(dep.vid)
-            s0 = self.geom.arc_length(dep.road, x, y)
-            if dep.lateral_offset_m or dep.heading_offset_rad:
-                px, py = self.geom.point(dep.road, s0)
-                h = self.geom.heading(dep.road, s0)
-                off = dep.lateral_offset_m or 0.0
-                x, y = px + off * math.sin(h), py - off * math.cos(h)
-                psi = h + (dep.heading_offset_rad or 0.0)
+            ent = self._inserted.pop(dep.vid, None)
+            if ent is None:  # a new arrival (one v0 draw per arrival, in SUMO's insertion order)
+                v0 = float(self.rng.uniform(lo, hi)) if dep.v0_mps is None else float(dep.v0_mps)
+                ent = Entrant(
+                    vid=dep.vid,
+                    road=dep.road,
+                    is_cav=dep.is_cav,
+                    type_id=dep.type_id,
+                    scheduled_s=dep.scheduled_s,
+                    first_depart_s=dep.depart_s,
+                    v0_mps=v0,
+                    lateral_offset_m=dep.lateral_offset_m,
+                    heading_offset_rad=dep.heading_offset_rad,
+                )
+                # a CAV under admission keeps its v0 and waits instead; any other arrival's v0
+                # is capped so that it starts inside the rear-end safe set
+                if not (mode == "admission" and ent.is_cav) and (dep.v0_mps is None or self.cap_table_v0):
+                    x, y, _, s0 = self._entry_pose(ent, self.bridge.pose(ent.vid))
+                    ent.v0_mps = min(v0, self._safe_arrival_speed(ent.road, x, y, s0))
+                if mode == "fez":  # it arrives at the start of the FEZ, not at the origin
+                    self.bridge.withdraw(ent.vid)
+                    self._enter_fez(ent)
+                    continue
+                queue = self.waiting[ent.road]
+                if mode == "admission" and queue:  # behind those already waiting on its road
+                    self.bridge.withdraw(ent.vid)
+                    queue.append(ent)
+                    continue
+            entering.append((self._entering_vehicle(ent, dep.depart_s, self.bridge.pose(ent.vid)), ent))
+        # in the order through MP, so that each entry is checked against all that are ahead of it
+        for veh, ent in sorted(entering, key=lambda pair: self._order_key(pair[0])):
+            ip, ic = self._neighbours_of(veh, [*self.vehicles.values(), veh])
+            veh.entry = self._contract(veh, ip, ic)
+            if mode == "admission" and not self._admissible(veh):  # wait, first in its road's queue
+                self.bridge.withdraw(veh.vid)
+                self.waiting[veh.road].appendleft(ent)
+                continue
+            self._fez_entrants.pop(veh.vid, None)
+            if veh.is_cav:
+                self.bridge.take_control(veh.vid, v_mps=float(veh.x[3]))
             else:
-                psi = self.geom.heading(dep.road, s0)
-            if dep.v0_mps is None or self.cap_table_v0:
-                v0 = min(v0, self._safe_arrival_speed(dep.road, x, y, s0))
-            veh = Vehicle(
-                vid=dep.vid,
-                road=dep.road,
-                is_cav=dep.is_cav,
-                arrival_s=dep.scheduled_s,
-                depart_s=dep.depart_s,
-                x=np.array([x, y, psi, v0]),
-                s_m=s0,
-                d_prev_m=self.geom.road(dep.road).arc_length_m - s0,
+                self.bridge.set_speed_now(veh.vid, float(veh.x[3]))
+                self.bridge.ignore_junction_priority(veh.vid)
+            self.vehicles[veh.vid] = veh
+
+    def _release(self) -> None:
+        """Insert the first waiting vehicle of each road whose entry now meets the contract
+        (it departs in the next SUMO step, where `_admit` checks it once more)."""
+        for road, queue in self.waiting.items():
+            if not queue or any(e.road == road for e in self._inserted.values()):
+                continue
+            ent = queue[0]
+            veh = self._entering_vehicle(ent, self.time_s)
+            veh.entry = self._contract(veh, *self._neighbours_of(veh, [*self.vehicles.values(), veh]))
+            if self._admissible(veh):
+                queue.popleft()
+                self.bridge.insert(ent.vid, road, ent.type_id, self.sc.demand.v0_min_mps)
+                self._inserted[ent.vid] = ent
+
+    # ------------------------------------------------------------------ FEZ
+    def _enter_fez(self, ent: Entrant) -> None:
+        self._fez_entrants[ent.vid] = ent
+        p0 = -self.sc.entry.fez_length_m
+        self.fez[ent.road].append(FezVehicle(ent.vid, ent.road, p0, ent.v0_mps, ent.v0_mps))
+
+    def _fez_leaders(self, f: FezVehicle) -> tuple[float, float, float, float]:
+        """(rear gap [m], its leader's speed, merge gap [m], its predecessor's speed) of FEZ
+        vehicle ``f`` (`cavmerge.cosim.fez`); ``inf`` gaps where there is no such vehicle."""
+        road, other = f.road, ("merge" if f.road == "main" else "main")
+
+        # (position along the road from its origin [m], speed) of every vehicle of a road
+        def on(r: str) -> list[tuple[float, float, str]]:
+            pts = [(v.s_m, float(v.x[3]), v.vid) for v in self.vehicles.values() if v.road == r]
+            pts += [(0.0, e.v0_mps, e.vid) for e in self._inserted.values() if e.road == r]
+            return pts + [(g.p_m, g.v_mps, g.vid) for g in self.fez[r] if g is not f]
+
+        ahead = [pv for pv in on(road) if pv[0] > f.p_m]
+        rear_gap, rear_v = math.inf, 0.0
+        if ahead:
+            pos, rear_v, _ = min(ahead)
+            rear_gap = pos - self.length_m - f.p_m
+        L_r, L_o = self.geom.road(road).arc_length_m, self.geom.road(other).arc_length_m
+        d_f = L_r - f.p_m
+        # the predecessor: nearest ahead by distance to MP; level with f, the one that comes
+        # first in the order through MP (ties by id, as the order key breaks them)
+        preds = [(L_o - pos, v) for pos, v, vid in on(other) if (L_o - pos, vid) < (d_f, f.vid)]
+        merge_gap, merge_v = math.inf, 0.0
+        if preds:
+            d_c, merge_v = max(preds)
+            merge_gap = d_f - d_c
+        return rear_gap, rear_v, merge_gap, merge_v
+
+    def _fez_step(self) -> None:
+        """Advance every FEZ vehicle by one step (inputs from the states now), then insert into
+        SUMO those that reached their origin (they appear in the CZ at the next state)."""
+        lim = self.limits
+        accel = {
+            f.vid: fez.acceleration(
+                f, *self._fez_leaders(f), self.barrier.delta_m, lim.a_min_mps2, lim.a_max_mps2
             )
-            if dep.is_cav:
-                self.bridge.take_control(dep.vid, v_mps=v0)
-            else:
-                self.bridge.set_speed_now(dep.vid, v0)
-                self.bridge.ignore_junction_priority(dep.vid)
-            self.vehicles[dep.vid] = veh
+            for fs in self.fez.values()
+            for f in fs
+        }
+        for road, fs in self.fez.items():
+            for f in list(fs):
+                fez.advance(f, accel[f.vid], self.dt, lim.v_max_mps)
+                if f.p_m >= 0.0:
+                    fs.remove(f)
+                    ent = self._fez_entrants[f.vid]
+                    ent.v0_mps = f.v_mps
+                    self.bridge.insert(
+                        f.vid, road, ent.type_id, self.sc.demand.v0_min_mps, depart_pos_m=f.p_m
+                    )
+                    self._inserted[f.vid] = ent
+
+    @staticmethod
+    def _admissible(veh: Vehicle) -> bool:
+        """Admission: a CAV enters when its entry meets the contract; a human driver (no CBF to
+        keep) as soon as it is first in its road's queue."""
+        return not veh.is_cav or (veh.entry is not None and veh.entry.ok)
+
+    def _entry_pose(
+        self, ent: Entrant, sumo_pose: tuple[float, float, float, float] | None = None
+    ) -> tuple[float, float, float, float]:
+        """(x, y, psi, s) of ``ent`` entering the CZ: at SUMO's departure pose if given (its
+        front bumper on the origin), else at the road's origin; on the lane centre with the
+        lane's heading, or moved by a table's lateral / heading offset."""
+        if sumo_pose is None:
+            s0 = 0.0
+            x, y = self.geom.point(ent.road, s0)
+        else:
+            x, y = sumo_pose[0], sumo_pose[1]
+            s0 = self.geom.arc_length(ent.road, x, y)
+        h = self.geom.heading(ent.road, s0)
+        if ent.lateral_offset_m or ent.heading_offset_rad:
+            px, py = self.geom.point(ent.road, s0)
+            off = ent.lateral_offset_m or 0.0
+            return px + off * math.sin(h), py - off * math.cos(h), h + (ent.heading_offset_rad or 0.0), s0
+        return x, y, h, s0
+
+    def _entering_vehicle(
+        self, ent: Entrant, now_s: float, sumo_pose: tuple[float, float, float, float] | None = None
+    ) -> Vehicle:
+        """``ent`` as a vehicle entering the CZ at ``now_s`` (its entry contract's values only
+        where `_release` asks for them: `_admit` checks a batch in the order through MP)."""
+        x, y, psi, s0 = self._entry_pose(ent, sumo_pose)
+        veh = Vehicle(
+            vid=ent.vid,
+            road=ent.road,
+            is_cav=ent.is_cav,
+            arrival_s=ent.scheduled_s,
+            depart_s=now_s,
+            x=np.array([x, y, psi, ent.v0_mps]),
+            s_m=s0,
+            d_prev_m=self.geom.road(ent.road).arc_length_m - s0,
+            admission_wait_s=now_s - ent.first_depart_s,
+        )
+        if ent.vid in self._fez_entrants:  # the CZ's metrics start at the origin; the FEZ is apart
+            veh.fez_time_s, veh.arrival_s, veh.admission_wait_s = now_s - ent.scheduled_s, now_s, 0.0
+        return veh
+
+    def _contract(self, veh: Vehicle, ip: Vehicle | None, ic: Vehicle | None) -> EntryCheck:
+        arc = self.geom.road(veh.road)
+        return check_entry(
+            veh.x,
+            arc.radius_m,
+            arc.arc_length_m,
+            self.limits,
+            self.barrier,
+            self.gain_max,
+            None if ip is None else self._rear_point(ip.road, ip.x),
+            None if ic is None else (self.geom.road(ic.road).arc_length_m - ic.s_m, float(ic.x[3])),
+        )
 
     def _safe_arrival_speed(self, road: RoadName, x: float, y: float, s0: float) -> float:
         """Highest speed [m/s] at which a new arrival starts inside the rear-end safe set.
@@ -441,20 +581,29 @@ class MergeSimulation:
     def _neighbours(self) -> dict[str, tuple[Vehicle | None, Vehicle | None]]:
         vs = list(self.vehicles.values())
         order = sorted(vs, key=self._order_key)
-        out: dict[str, tuple[Vehicle | None, Vehicle | None]] = {}
-        for k, ego in enumerate(order):
-            ip, best = None, math.inf
-            for other in vs:
-                if other is ego:
-                    continue
-                p = self._path_position(ego, other)
-                if p is not None and ego.s_m < p < best:
-                    ip, best = other, p
-            ic = None
-            if k > 0 and order[k - 1].road != ego.road and ego.d_prev_m > 0.0:
-                ic = order[k - 1]
-            out[ego.vid] = (ip, ic)
-        return out
+        return {ego.vid: self._ip_ic(ego, k, order, vs) for k, ego in enumerate(order)}
+
+    def _neighbours_of(self, ego: Vehicle, vs: Sequence[Vehicle]) -> tuple[Vehicle | None, Vehicle | None]:
+        """(i_p, i_c) of ``ego`` among ``vs`` (which holds ``ego``)."""
+        order = sorted(vs, key=self._order_key)
+        return self._ip_ic(ego, next(k for k, v in enumerate(order) if v is ego), order, vs)
+
+    def _ip_ic(
+        self, ego: Vehicle, k: int, order: Sequence[Vehicle], vs: Sequence[Vehicle]
+    ) -> tuple[Vehicle | None, Vehicle | None]:
+        """i_p: the nearest vehicle ahead on ``ego``'s path; i_c: ``order[k - 1]`` if it
+        comes from the other road and ``ego`` has not passed MP."""
+        ip, best = None, math.inf
+        for other in vs:
+            if other is ego:
+                continue
+            p = self._path_position(ego, other)
+            if p is not None and ego.s_m < p < best:
+                ip, best = other, p
+        ic = None
+        if k > 0 and order[k - 1].road != ego.road and ego.d_prev_m > 0.0:
+            ic = order[k - 1]
+        return ip, ic
 
     def _view(self, v: Vehicle, ip: Vehicle | None, ic: Vehicle | None) -> VehicleView:
         return VehicleView(
@@ -468,6 +617,8 @@ class MergeSimulation:
             time_s=self.time_s,
             ip_id=None if ip is None else ip.vid,
             ic_id=None if ic is None else ic.vid,
+            ip_rear=None if ip is None else self._rear_point(ip.road, ip.x),
+            ic_d_mp_m=None if ic is None else self.geom.road(ic.road).arc_length_m - ic.s_m,
         )
 
     def view(self, vid: str) -> VehicleView:
@@ -558,6 +709,8 @@ class MergeSimulation:
                 theta=theta,
             )
 
+        if self.sc.entry.mode == "fez":
+            self._fez_step()
         # plant: all CAVs in one solve_ivp call, then the poses to SUMO
         if cavs:
             X = np.stack([v.x for v in cavs])

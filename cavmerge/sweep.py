@@ -88,9 +88,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
+from cavmerge import controllers
 from cavmerge.config import Scenario, flatten_dotted, load_scenario, parse_scenario
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import atomic_write, controller_names, git_commit, versions
+from cavmerge.experiment import atomic_write, git_commit, versions
 from cavmerge.metrics import SUMMARY_COLUMNS
 
 log = logging.getLogger(__name__)
@@ -306,21 +307,15 @@ def load_sweep(path: str | Path) -> SweepPlan:
         both = sorted(set(a) & set(b))
         if both:
             raise ConfigError(f"{p}: key {both[0]!r} is in both {label}; give it once")
-    known = controller_names()
     named = [("grid.controller", v) for v in grid.get("controller", [])]
     named += [("zip.controller", v) for v in zipped.get("controller", [])]
     named += [("overrides.controller", fixed["controller"])] if "controller" in fixed else []
     for source, v in named:
-        if v not in known:
-            raise ConfigError(f"{p}: {source}: unknown controller {v!r}; choose from: {', '.join(known)}")
+        controllers.check_name(v, f"{p}: {source}")
 
     base_sc = load_scenario(base, fixed)
     if "controller" not in fixed and "controller" not in grid and "controller" not in zipped:
-        if base_sc.controller not in known:
-            raise ConfigError(
-                f"{base}: controller: unknown controller {base_sc.controller!r}; "
-                f"choose from: {', '.join(known)}"
-            )
+        controllers.check_name(base_sc.controller, f"{base}: controller")
     keys = (*grid, *zipped)
     labels = _labels(keys)
     axes: list[list[dict[str, Any]]] = [[{k: v} for v in vals] for k, vals in grid.items()]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from cavmerge.config import load_scenario
+from cavmerge.config import Scenario, load_scenario
 from cavmerge.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,20 +110,27 @@ def test_every_shipped_scenario_and_sweep_file_is_valid():
 
     from cavmerge.sweep import load_sweep
 
-    files = sorted((ROOT / "scenarios").glob("*.toml"))
-    assert len(files) >= 5
+    files = sorted((ROOT / "scenarios").rglob("*.toml"))
+    assert len(files) >= 10
     for f in files:
         data = tomllib.loads(f.read_text())
         if "grid" in data:
             assert load_sweep(f).cells, f.name
         else:
             load_scenario(f)
-    paper, inside = (
-        load_scenario(ROOT / "scenarios" / "paper.toml"),
-        load_scenario(ROOT / "scenarios" / "paper_inside.toml"),
-    )
-    assert inside.mpc.state_barriers == "inside" and paper.mpc.state_barriers == "always"
-    assert inside.model_copy(update={"name": paper.name, "mpc": paper.mpc}) == paper
-    entry = load_scenario(ROOT / "scenarios" / "paper_entry_inside.toml")
+    # the default protocol, in the code and stated in the paper scenario
+    paper = load_scenario(ROOT / "scenarios" / "paper.toml")
+    default = Scenario()
+    for sc in (paper, default):
+        assert (sc.entry.mode, sc.sequencing, sc.mpc.state_barriers) == ("admission", "fifo_entry", "inside")
+    # the old open-entry protocol differs from it only in those three keys (and the name)
+    old = load_scenario(ROOT / "scenarios" / "open" / "paper.toml")
+    assert (old.entry.mode, old.sequencing, old.mpc.state_barriers) == ("open", "fifo", "always")
+    same = {"name": paper.name, "entry": paper.entry, "sequencing": paper.sequencing, "mpc": paper.mpc}
+    assert old.model_copy(update=same) == paper
+    inside = load_scenario(ROOT / "scenarios" / "open" / "paper_inside.toml")
+    assert inside.mpc.state_barriers == "inside"
+    assert inside.model_copy(update={"name": old.name, "mpc": old.mpc}) == old
+    entry = load_scenario(ROOT / "scenarios" / "open" / "paper_entry_inside.toml")
     assert entry.sequencing == "fifo_entry" and entry.mpc == inside.mpc
-    assert entry.model_copy(update={"name": paper.name, "mpc": paper.mpc, "sequencing": "fifo"}) == paper
+    assert entry.model_copy(update={"name": old.name, "mpc": old.mpc, "sequencing": "fifo"}) == old

@@ -37,6 +37,12 @@ def run_cli(scenario, out, *extra, cwd=None):
     return p
 
 
+def from_inside(values):
+    """The values from the first one >= -1e-6 on."""
+    k = next((i for i, v in enumerate(values) if v >= -1e-6), len(values))
+    return values[k:]
+
+
 def read(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
@@ -122,10 +128,15 @@ def test_metrics_recomputed_from_steps_equal_vehicles(two_runs):
         lead = [*flags, False].index(False)  # the unbroken run from the first step
         assert int(veh["infeasible_at_entry"]) == lead <= int(veh["infeasible_steps"])
         assert int(veh["collisions"]) == sum(int(r["collisions"]) for r in rows)
-        b_rear = [float(r["b_rear"]) for r in rows if r["b_rear"] != "nan"]
+        # safety values count from the first state inside the safe set on (entries outside it are
+        # entry effects, unsafe_at_entry_*)
+        b_rear = from_inside([float(r["b_rear"]) for r in rows if r["b_rear"] != "nan"])
         assert (math.isnan(f["min_b_rear"]) and not b_rear) or f["min_b_rear"] == pytest.approx(min(b_rear))
-        margins = [min(float(r["b_left"]), float(r["b_right"])) for r in rows]
+        margins = from_inside([min(float(r["b_left"]), float(r["b_right"])) for r in rows])
         assert f["min_boundary_margin_m"] == pytest.approx(min(margins))
+        for b in ("rear", "merge", "left", "right"):
+            first = float(rows[0][f"b_{b}"])
+            assert int(veh[f"unsafe_at_entry_{b}"]) == int(first < -1e-6)
         # MP crossing: b_merge interpolated to d = 0 between the two samples around MP
         for r0, r1 in itertools.pairwise(rows):
             d0, d1 = float(r0["d_mp_m"]), float(r1["d_mp_m"])

@@ -309,19 +309,21 @@ def test_cell_ids_are_readable_and_deterministic(tmp_path):
 
 def test_shipped_studies_validate():
     table = load_sweep(ROOT / "scenarios" / "paper_table.toml")
-    assert len(table.cells) == 50 and table.grid["seed"] == list(range(10))
+    assert len(table.cells) == 60 and table.grid["seed"] == list(range(10))
     assert table.grid["controller"] == [
-        "conservative", "moderately-conservative", "moderately-aggressive", "aggressive", "rl",
+        "conservative", "moderately-conservative", "moderately-aggressive", "aggressive", "scheduled", "rl",
     ]  # fmt: skip
     rates = load_sweep(ROOT / "scenarios" / "rate_sweep.toml")
     assert len(rates.cells) == 4 * 4 * 3
-    inside = load_sweep(ROOT / "scenarios" / "paper_table_inside.toml")
+    old = load_sweep(ROOT / "scenarios" / "open" / "paper_table.toml")
+    assert len(old.cells) == 50 and old.grid["controller"] == [c for c in table.grid["controller"] if c != "scheduled"]
+    inside = load_sweep(ROOT / "scenarios" / "open" / "paper_table_inside.toml")
     assert len(inside.cells) == 40 and inside.grid["seed"] == list(range(10))
     assert all(c.overrides["mpc.state_barriers"] == "inside" for c in inside.cells)
     for name, over in (
         ("paper_table_entry", {"sequencing": "fifo_entry"}),
         ("paper_table_entry_inside", {"sequencing": "fifo_entry", "mpc.state_barriers": "inside"}),
     ):
-        plan = load_sweep(ROOT / "scenarios" / f"{name}.toml")
-        assert len(plan.cells) == 50 and plan.grid["controller"] == table.grid["controller"]
+        plan = load_sweep(ROOT / "scenarios" / "open" / f"{name}.toml")
+        assert len(plan.cells) == 50 and plan.grid["controller"] == old.grid["controller"]
         assert all(c.overrides[k] == v for c in plan.cells for k, v in over.items())

@@ -74,7 +74,7 @@ from pathlib import Path
 from typing import Literal
 
 from cavmerge.control.geometry import RoadName
-from cavmerge.cosim.demand import CAV_TYPE, PARAM_HEADING, PARAM_LATERAL, PARAM_V0
+from cavmerge.cosim.demand import CAV_TYPE, PARAM_HEADING, PARAM_LATERAL, PARAM_V0, route_id
 from cavmerge.cosim.network import EXIT_EDGE, road_of_edge
 from cavmerge.errors import CavmergeError, ConfigError
 
@@ -473,6 +473,34 @@ class SumoBridge:
         self._state.pop(vid, None)
         self._controlled.discard(vid)
         self._removed_pending.append(vid)
+
+    def withdraw(self, vid: str) -> str:
+        """Take ``vid`` out of the network as if it had not arrived yet (it waits outside the
+        CZ; no tripinfo, not reported as arrived); returns its type id for :meth:`insert`."""
+        self._get(vid)
+        type_id = str(libsumo.vehicle.getTypeID(vid))
+        libsumo.vehicle.unsubscribe(vid)
+        libsumo.vehicle.remove(vid, tc.REMOVE_VAPORIZED)
+        for book in (self._state, self._road, self._half_length, self._fuel_mg):
+            book.pop(vid, None)
+        self._controlled.discard(vid)
+        return type_id
+
+    def insert(
+        self, vid: str, road: RoadName, type_id: str, depart_speed_mps: float, depart_pos_m: float = 0.0
+    ) -> None:
+        """Insert ``vid`` (e.g. one taken out by :meth:`withdraw`) at ``depart_pos_m`` (front
+        bumper, default the origin) of ``road``'s route now; it departs in the next
+        :meth:`step` if SUMO finds room (SUMO checks the same-lane gap at
+        ``depart_speed_mps``) and then shows up in :meth:`departed`."""
+        self._require_running()
+        try:
+            libsumo.vehicle.add(
+                vid, route_id(road), typeID=type_id, depart="now", departLane="0",
+                departPos=repr(float(depart_pos_m)), departSpeed=repr(float(depart_speed_mps)),
+            )  # fmt: skip
+        except libsumo.TraCIException as exc:
+            raise SumoError(f"SUMO refused to insert {vid!r} on {road!r}: {exc}") from exc
 
     def _get(self, vid: str) -> dict[int, object]:
         self._require_running()

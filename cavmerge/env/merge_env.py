@@ -113,7 +113,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from cavmerge.config import Scenario, load_scenario
+from cavmerge.config import EntryConfig, Scenario, load_scenario
 from cavmerge.control.geometry import ROADS, RoadName, lane_points
 from cavmerge.control.mpc import MPC, MPCResult
 from cavmerge.control.theta import PRESETS, Theta, ThetaBounds
@@ -565,8 +565,10 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._tmp is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_env_")
         self.mpc.reset()  # no warm start carries over from the previous episode
+        # the episode's arrival table places the ego's entry itself (e.g. outside the merge safe
+        # set with p_close_ic): the core's entry admission would hold such an ego back
         sim = MergeSimulation(
-            self.scenario,
+            self.scenario.model_copy(update={"entry": EntryConfig(mode="open")}),
             self._ctrl,
             seed=plan.sumo_seed,
             work_dir=Path(self._tmp.name),

@@ -33,7 +33,10 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     repo = load_train_config(ROOT / "configs" / "train_sac_merge_speed.toml")
     assert stored.sac == repo.sac and stored.env_config() == repo.env_config() and stored.seed == repo.seed
     assert stored.train.total_steps == repo.train.total_steps
-    assert stored.load_scenario() == load_scenario(ROOT / "scenarios" / "paper.toml")
+    # trained under the old open-entry protocol (scenarios/open/paper.toml), before the
+    # default became admission at the CZ entry
+    old = load_scenario(ROOT / "scenarios" / "open" / "paper.toml")
+    assert stored.load_scenario() == old.model_copy(update={"name": "paper"})
     # it ran to the end, within the 2.5-h budget, and the curves cover the whole run
     info = json.loads((SHIPPED / "train.json").read_text())
     assert info["steps"] == repo.train.total_steps

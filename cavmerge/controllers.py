@@ -1,0 +1,204 @@
+"""Controllers: what gives every CAV its θ each step, and the one registry of their names.
+
+A controller implements `Controller` (a ``name`` and ``thetas(views) -> list[Theta]``,
+one θ per `VehicleView`). The registry maps a name to a factory
+``(scenario, policy) -> Controller``; `make` builds one, `check_name` is the one name
+check that ``run``, ``check``, ``sweep`` and the CLI use, and `register` adds a
+controller from outside the package (a research script, a test) without editing it::
+
+    from cavmerge import controllers
+    controllers.register("mine", lambda scenario, policy: MyController(scenario))
+
+Registered here: the four fixed baseline presets of the paper (`BaselineController`),
+``scheduled`` (`ScheduledController`, a state-dependent gain schedule without learning)
+and ``rl`` (θ from a trained SAC policy; torch is imported only when it is built).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from cavmerge.control.entry import check_entry
+from cavmerge.control.geometry import RoadName
+from cavmerge.control.theta import PRESETS, Theta, preset
+from cavmerge.errors import ConfigError
+
+if TYPE_CHECKING:
+    from cavmerge.config import Scenario
+
+
+@dataclass(frozen=True)
+class VehicleView:
+    """What a controller sees of one CAV at one step (the RL observation's raw values)."""
+
+    vid: str
+    road: RoadName
+    x: np.ndarray  # (4,) ego state (x, y, psi, v)
+    u_prev: np.ndarray  # (2,) previous input (a, phi)
+    ip: np.ndarray | None  # (4,) state of i_p, or None
+    ic: np.ndarray | None  # (4,) state of i_c, or None
+    ic_road: RoadName | None
+    time_s: float
+    ip_id: str | None = None  # SUMO id of i_p, or None
+    ic_id: str | None = None  # SUMO id of i_c, or None
+    # i_p's point in the rear-end barrier (rear bumper + clearance, lane heading), and i_c's
+    # distance to MP [m]: what the CBFs see (None if absent or not given)
+    ip_rear: np.ndarray | None = None
+    ic_d_mp_m: float | None = None
+
+
+class Controller(Protocol):
+    """Gives every CAV its θ each step."""
+
+    name: str
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]: ...
+
+
+@dataclass
+class BaselineController:
+    """A fixed θ preset (the paper's fixed linear class-K baselines)."""
+
+    name: str
+    theta: Theta = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.theta = preset(self.name)
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
+        return [self.theta] * len(views)
+
+
+class ScheduledController:
+    """A gain schedule: a smooth preset's θ, with the rear-end and merge gains raised only
+    when the current state needs it.
+
+    Per CAV and step, for the rear-end and the merge barrier with value ``b > 0`` and
+    derivative ``db`` at full braking (the best the input can do, `control.entry`), the
+    first-step CBF condition ``db + alpha b >= 0`` needs ``alpha >= -db / b``. The schedule
+    takes ``alpha = clip(max(alpha_base, factor * (-db / b)), lo, hi)``: the base preset's
+    gain while the condition holds with room, a larger one -- ``factor`` times the least
+    that makes the first step satisfiable -- while the ego closes on a neighbour, and the
+    upper bound when the ego is outside the safe set (``b <= 0``). The input weights stay
+    the base preset's. ``base`` and ``factor`` were chosen on the validation seeds
+    (docs/results.md); linear class-K functions only.
+    """
+
+    def __init__(self, scenario: Scenario, base: str = "conservative", factor: float = 2.0) -> None:
+        if scenario.barriers.class_k != "linear":
+            raise ConfigError("controller 'scheduled' needs barriers.class_k = 'linear'")
+        if not factor > 0:
+            raise ConfigError(f"controller 'scheduled': factor must be > 0, got {factor}")
+        self.name = "scheduled"
+        self.base = preset(base)
+        self.factor = float(factor)
+        self.lo, self.hi = scenario.theta_bounds.gains
+        self.geom = scenario.geometry_params()
+        self.limits = scenario.limits()
+        self.barrier = scenario.barrier_params()
+
+    def _gain(self, base: float, b: float, db: float) -> float:
+        if math.isnan(b):
+            return base
+        need = self.hi if b <= 0 else -db / b
+        return float(np.clip(max(base, self.factor * need), self.lo, self.hi))
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
+        out = []
+        for v in views:
+            ic = None if v.ic is None or v.ic_d_mp_m is None else (v.ic_d_mp_m, float(v.ic[3]))
+            if v.ip_rear is None and ic is None:
+                out.append(self.base)
+                continue
+            arc = self.geom.road(v.road)
+            # gain 0: the checks' "zeta" values are the barriers' derivatives at full braking
+            c = check_entry(
+                v.x, arc.radius_m, arc.arc_length_m, self.limits, self.barrier, 0.0, v.ip_rear, ic
+            )
+            out.append(
+                replace(
+                    self.base,
+                    alpha_rear=self._gain(self.base.alpha_rear, c.b_rear, c.zeta_rear),
+                    alpha_merge=self._gain(self.base.alpha_merge, c.b_merge, c.zeta_merge),
+                )
+            )
+        return out
+
+
+ControllerFactory = Callable[["Scenario", "Path | None"], Controller]
+
+
+@dataclass(frozen=True)
+class _Entry:
+    factory: ControllerFactory
+    description: str
+    takes_policy: bool
+
+
+_REGISTRY: dict[str, _Entry] = {}
+
+
+def register(
+    name: str, factory: ControllerFactory, description: str = "", *, takes_policy: bool = False
+) -> None:
+    """Register ``factory(scenario, policy) -> Controller`` under ``name`` (replaces an
+    earlier registration of the same name)."""
+    if not (isinstance(name, str) and name.strip() == name and name):
+        raise ValueError(f"a controller name must be a non-empty string without spaces, got {name!r}")
+    _REGISTRY[name] = _Entry(factory, description, takes_policy)
+
+
+def names() -> list[str]:
+    """The registered controller names, in registration order."""
+    return list(_REGISTRY)
+
+
+def describe(name: str) -> str:
+    check_name(name)
+    return _REGISTRY[name].description
+
+
+def check_name(name: object, where: str = "controller") -> str:
+    """``name`` if it is a registered controller, else a one-line `ConfigError` naming
+    ``where`` (a file and key, or a flag) and the choices."""
+    if not isinstance(name, str) or name not in _REGISTRY:
+        raise ConfigError(f"{where}: unknown controller {name!r}; choose one of: {', '.join(names())}")
+    return name
+
+
+def make(name: str, scenario: Scenario | None = None, policy: str | Path | None = None) -> Controller:
+    """The controller called ``name`` for ``scenario`` (default: the default scenario);
+    ``policy`` only for a controller that takes one (``rl``)."""
+    from cavmerge.config import Scenario
+
+    check_name(name, "--controller")
+    entry = _REGISTRY[name]
+    if policy is not None and not entry.takes_policy:
+        raise ConfigError(f"--policy is not used by controller {name!r} (only by: {_policy_takers()})")
+    return entry.factory(scenario or Scenario(), None if policy is None else Path(policy))
+
+
+def _policy_takers() -> str:
+    return ", ".join(n for n, e in _REGISTRY.items() if e.takes_policy)
+
+
+def _rl(scenario: Scenario, policy: Path | None) -> Controller:
+    from cavmerge.rl.controller import RLController  # torch only for this controller
+
+    return RLController(policy, scenario)
+
+
+for _name in PRESETS:
+    register(
+        _name,
+        lambda scenario, policy, _n=_name: BaselineController(_n),
+        f"fixed θ preset (rear-end and merge gain {PRESETS[_name].alpha_merge:g})",
+    )
+register("scheduled", lambda scenario, policy: ScheduledController(scenario), "state-dependent gain schedule")
+register("rl", _rl, "θ per CAV per step from a trained SAC policy", takes_policy=True)

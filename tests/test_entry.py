@@ -1,0 +1,262 @@
+"""The entry protocol (SPEC §3, §9): admission, open and FEZ entries, the entry contract,
+entry effects reported apart from breaches, and the generalised "inside" MPC problem."""
+
+import csv
+import math
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cavmerge.config import load_scenario
+from cavmerge.control import barriers as bf
+from cavmerge.control.dynamics import VehicleLimits
+from cavmerge.control.entry import check_entry
+from cavmerge.control.geometry import MergeGeometry
+from cavmerge.metrics import merge_at_mp_since_inside, since_inside, unsafe_at_entry, vehicle_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+GEOM = MergeGeometry()
+LIM = VehicleLimits()
+PRM = bf.BarrierParams()
+
+# two CAVs due at their origins at the same instant at the same speed: level with each other,
+# so the second in the order starts outside its merge safe set (b_merge = -delta)
+LEVEL = "time_s,road,v0_mps\n0.0,main,10\n0.0,merge,10\n"
+
+
+def read(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def run_table(tmp_path: Path, table: str, mode: str, name: str = "e", extra: str = "") -> Path:
+    folder = tmp_path / mode
+    folder.mkdir()
+    (folder / "arr.csv").write_text(table)
+    (folder / "s.toml").write_text(
+        f'name = "{name}"\ncontroller = "moderately-aggressive"\n{extra}'
+        f'[demand]\narrivals_csv = "arr.csv"\nn_vehicles = {table.count(chr(10)) - 1}\n'
+        f'[entry]\nmode = "{mode}"\n'
+    )
+    out = folder / "out"
+    p = subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "run", str(folder / "s.toml"), "--out", str(out), "--steps", "--quiet"],
+        capture_output=True, text=True, timeout=600, cwd=folder,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def level_runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("level")
+    return {mode: run_table(tmp, LEVEL, mode) for mode in ("admission", "open", "fez")}
+
+
+def by_road(out: Path) -> dict[str, dict]:
+    return {v["road"]: v for v in read(out / "vehicles.csv")}
+
+
+def test_a_close_arrival_waits_under_admission(level_runs):
+    veh = by_road(level_runs["admission"])
+    steps = read(level_runs["admission"] / "steps.csv")
+    waits = sorted(float(v["admission_wait_s"]) for v in veh.values())
+    assert waits[0] == 0.0 and waits[1] > 0.5  # the second in the order waited at its origin
+    late = max(veh.values(), key=lambda v: float(v["admission_wait_s"]))
+    # it entered when the contract held: inside both safe sets, nothing infeasible at entry
+    first = min((r for r in steps if r["vehicle_id"] == late["vehicle_id"]), key=lambda r: float(r["time_s"]))
+    assert float(first["b_merge"]) >= 0.0
+    assert float(first["time_s"]) == pytest.approx(float(late["depart_time_s"]))
+    assert (
+        float(late["depart_time_s"]) - float(late["arrival_time_s"]) >= float(late["admission_wait_s"]) - 1e-9
+    )
+    for v in veh.values():
+        assert v["entry_contract_ok"] == "1" and v["infeasible_at_entry"] == "0"
+        assert all(v[f"unsafe_at_entry_{b}"] == "0" for b in ("rear", "merge", "left", "right"))
+        # travel time counts from the scheduled arrival, so the wait is part of it
+        assert float(v["travel_time_s"]) == pytest.approx(
+            float(v["exit_time_s"]) - float(v["arrival_time_s"])
+        )
+    s = read(level_runs["admission"] / "summary.csv")[0]
+    assert float(s["admission_wait_s_max"]) == pytest.approx(waits[1])
+    assert float(s["admission_wait_s_mean"]) == pytest.approx(sum(waits) / 2)
+    assert s["entry_contract_violations"] == "0" and s["unsafe_at_entry"] == "0" and s["breaches"] == "0"
+
+
+def test_the_same_arrival_enters_unsafe_under_open_and_is_no_breach(level_runs):
+    veh = by_road(level_runs["open"])
+    assert all(float(v["admission_wait_s"]) == 0.0 for v in veh.values())
+    late = [v for v in veh.values() if v["unsafe_at_entry_merge"] == "1"]
+    assert len(late) == 1 and late[0]["entry_contract_ok"] == "0"
+    # it started outside its merge safe set: an entry effect, infeasible from its first step
+    assert int(late[0]["infeasible_at_entry"]) > 0
+    s = read(level_runs["open"] / "summary.csv")[0]
+    assert s["unsafe_at_entry"] == "1" and s["entry_contract_violations"] == "1"
+    assert int(s["infeasible_at_entry"]) == int(late[0]["infeasible_at_entry"])
+    # the first state outside the safe set is not a breach (breach counts after being inside)
+    steps = read(level_runs["open"] / "steps.csv")
+    rows = sorted(
+        (r for r in steps if r["vehicle_id"] == late[0]["vehicle_id"]), key=lambda r: float(r["time_s"])
+    )
+    assert float(rows[0]["b_merge"]) < 0
+    assert late[0]["breaches"] == "0"
+
+
+def test_the_fez_brings_the_close_arrival_into_the_contract(level_runs):
+    veh = by_road(level_runs["fez"])
+    for v in veh.values():
+        assert v["entry_contract_ok"] == "1" and v["unsafe_at_entry_merge"] == "0"
+        assert v["infeasible_at_entry"] == "0" and float(v["admission_wait_s"]) == 0.0
+        assert float(v["fez_time_s"]) > 0
+    # the FEZ separated the two: one of them took longer through it
+    fez = sorted(float(v["fez_time_s"]) for v in veh.values())
+    assert fez[1] > fez[0] + 0.3
+    # CZ metrics start at the CZ entry; the FEZ time is reported apart
+    for v in veh.values():
+        assert float(v["arrival_time_s"]) == pytest.approx(float(v["depart_time_s"]), abs=0.2 + 1e-9)
+    s = read(level_runs["fez"] / "summary.csv")[0]
+    assert float(s["fez_time_s_mean"]) == pytest.approx(sum(fez) / 2)
+    assert s["entry_contract_violations"] == "0"
+
+
+def test_the_contract_at_the_origin_is_the_merge_condition_without_the_input():
+    """At s = 0, Φ = 0: b_merge = d_i - d_c - δ and its derivative v_c - v_i - (φ_r / L) v_i²
+    (no input); the best first-step condition adds the largest gain times b."""
+    x = np.array([*GEOM.point("merge", 0.0), GEOM.heading("merge", 0.0), 12.0])
+    L, R = GEOM.merge.arc_length_m, GEOM.merge.radius_m
+    for d_c, v_c in ((L - 10.0, 9.0), (L - 4.0, 12.0), (L - 1.0, 15.0)):
+        c = check_entry(x, R, L, LIM, PRM, 5.0, None, (d_c, v_c))
+        b = L - d_c - PRM.delta_m
+        db = v_c - 12.0 - PRM.phi_r_s / L * 12.0**2
+        assert c.b_merge == pytest.approx(b, abs=1e-9)
+        assert c.zeta_merge == pytest.approx(db + 5.0 * b, abs=1e-9)
+        assert c.merge_ok == (b >= 0 and db + 5.0 * b >= 0)
+        assert math.isnan(c.b_rear) and c.rear_ok
+    # closing fast, just inside: only a large enough gain makes the first step satisfiable
+    c_lo = check_entry(x, R, L, LIM, PRM, 0.5, None, (L - 4.5, 6.0))
+    c_hi = check_entry(x, R, L, LIM, PRM, 20.0, None, (L - 4.5, 6.0))
+    assert c_lo.b_merge > 0 and not c_lo.merge_ok and c_hi.merge_ok
+
+
+def test_the_rear_contract_takes_full_braking_and_the_largest_gain():
+    x = np.array([*GEOM.point("main", 0.0), GEOM.heading("main", 0.0), 12.0])
+    for gap in (8.0, 15.0, 30.0):
+        lead = np.array([*GEOM.point("main", gap), GEOM.heading("main", gap), 10.0])
+        c = check_entry(x, GEOM.main.radius_m, GEOM.main.arc_length_m, LIM, PRM, 5.0, lead, None)
+        b = bf.rear_end(x, lead, PRM)
+        # d/dt of d_long²/a² - v²: closing at 2 m/s, and -2 v a with a = a_min
+        d_long = -float((x[0] - lead[0]) * np.cos(lead[2]) + (x[1] - lead[1]) * np.sin(lead[2]))
+        db = (
+            2 * d_long * (10.0 - 12.0 * np.cos(x[2] - lead[2])) / PRM.ellipse_a2_s2
+            - 2 * 12.0 * LIM.a_min_mps2
+        )
+        assert c.b_rear == pytest.approx(b, rel=1e-9)
+        assert c.zeta_rear == pytest.approx(db + 5.0 * b, rel=1e-6)
+        assert c.rear_ok == (b >= 0 and db + 5.0 * b >= 0)
+
+
+def rows_of(**cols):
+    n = len(next(iter(cols.values())))
+    base = dict(b_rear=[math.nan] * n, b_merge=[math.nan] * n, b_left=[1.0] * n, b_right=[1.0] * n)
+    base.update(cols)
+    return [SimpleNamespace(**{k: v[i] for k, v in base.items()}) for i in range(n)]
+
+
+def test_breaches_count_only_after_the_vehicle_was_inside():
+    assert since_inside([-3.0, -1.0, 2.0, -0.5, 1.0]) == [2.0, -0.5, 1.0]
+    assert since_inside([-3.0, -1.0]) == []
+    assert since_inside([math.nan, 0.0, -1.0]) == [0.0, -1.0]
+    # merge: never inside before MP -> no value at MP to judge; inside once -> judged
+    outside = rows_of(b_merge=[-4.0, -3.0, -2.0], d_mp_m=[1.0, 0.5, -0.5])
+    assert math.isnan(merge_at_mp_since_inside(outside))
+    once = rows_of(b_merge=[1.0, -3.0, -2.0], d_mp_m=[1.0, 0.5, -0.5])
+    assert merge_at_mp_since_inside(once) == pytest.approx(-3.0 + 0.5 * 1.0)
+    # a whole vehicle: starts outside the rear-end safe set, returns, stays: 0 breaches
+    veh = SimpleNamespace(
+        vid="a", road="main", is_cav=True, arrival_s=0.0, depart_s=0.0, mp_s=None, exit_s=None,
+        admission_wait_s=0.0, fez_time_s=math.nan, entry=None,
+    )  # fmt: skip
+
+    def metrics(b_rear):
+        rs = rows_of(b_rear=b_rear, d_mp_m=[5.0] * len(b_rear))
+        for k, r in enumerate(rs):
+            r.__dict__.update(
+                vehicle_id="a", time_s=0.2 * k, a_mps2=0.0, v_mps=10.0, fuel_sumo_mg=0.0,
+                infeasible=False, violated="", collisions=0,
+            )  # fmt: skip
+        return vehicle_metrics([veh], rs, 0.2)[0]
+
+    m = metrics([-5.0, -1.0, 0.5, 2.0])
+    assert m["breaches"] == 0 and m["unsafe_at_entry_rear"] == 1 and m["min_b_rear"] == 0.5
+    m = metrics([1.0, 3.0, -0.2, 2.0])  # inside, then out: a breach
+    assert m["breaches"] == 1 and m["unsafe_at_entry_rear"] == 0 and m["min_b_rear"] == -0.2
+
+
+def test_unsafe_at_entry_reads_the_first_state():
+    assert unsafe_at_entry(rows_of(b_merge=[-1.0, 2.0]), "merge") == 1
+    assert unsafe_at_entry(rows_of(b_merge=[2.0, -1.0]), "merge") == 0
+    assert unsafe_at_entry(rows_of(b_merge=[math.nan, -1.0]), "merge") == 0
+    assert unsafe_at_entry([], "rear") == 0
+
+
+def test_unsafe_at_entry_of_a_run_equals_its_steps(level_runs):
+    out = level_runs["open"]
+    steps = read(out / "steps.csv")
+    for v in read(out / "vehicles.csv"):
+        first = min(
+            (r for r in steps if r["vehicle_id"] == v["vehicle_id"]), key=lambda r: float(r["time_s"])
+        )
+        for b in ("rear", "merge", "left", "right"):
+            val = float(first[f"b_{b}"])
+            assert v[f"unsafe_at_entry_{b}"] == str(int(not math.isnan(val) and val < -1e-6))
+
+
+def test_inside_generalised_lets_the_rear_gain_decide_outside_the_rear_safe_set():
+    """An ego 6 m behind a leader at its own speed starts outside the rear-end safe set. With
+    the predicted-state barriers "always", no θ is feasible (b_rear >= 0 after 0.2 s is out of
+    reach); with "inside" (default) the rear-end CBF alone decides: a small gain is feasible,
+    a large one is not. The IPOPT reference agrees on every verdict."""
+    from cavmerge.control.mpc import MPC, MPCSettings
+    from cavmerge.control.prediction import predict_states
+    from cavmerge.control.reference import solve_reference
+    from cavmerge.control.theta import preset
+    from cavmerge.simulation import rear_bumper
+
+    s0 = 20.0
+    ego = np.array([*GEOM.point("main", s0), GEOM.heading("main", s0), 12.0])
+    lead = np.array([*GEOM.point("main", s0 + 9.4), GEOM.heading("main", s0 + 9.4), 12.0])
+    theta = preset("moderately-conservative")
+    slow, fast = replace(theta, alpha_rear=0.1), replace(theta, alpha_rear=5.0)
+    verdicts = {}
+    for mode in ("always", "inside"):
+        m = MPC(GEOM, LIM, PRM, MPCSettings(state_barriers=mode))
+        ip = rear_bumper(predict_states(GEOM, "main", lead, m.settings.horizon, 0.2), 3.4)
+        assert bf.rear_end(ego, ip[0], PRM) < 0
+        for label, th in (("slow", slow), ("fast", fast)):
+            m.reset()
+            r = m.solve("ego", ego, "main", th, ip=ip)
+            ref = solve_reference(m, ego, "main", th, ip=ip)
+            assert ref.success == (not r.infeasible), (mode, label, r.reason, ref.status)
+            verdicts[mode, label] = r.infeasible
+    assert verdicts == {
+        ("always", "slow"): True,
+        ("always", "fast"): True,
+        ("inside", "slow"): False,
+        ("inside", "fast"): True,
+    }
+
+
+def test_entry_modes_are_validated(tmp_path):
+    from cavmerge.errors import ConfigError
+
+    (tmp_path / "s.toml").write_text('[entry]\nmode = "later"\n')
+    with pytest.raises(ConfigError, match=r"entry\.mode"):
+        load_scenario(tmp_path / "s.toml")
+    (tmp_path / "s.toml").write_text("[entry]\nfez_length_m = -1\n")
+    with pytest.raises(ConfigError, match=r"entry\.fez_length_m"):
+        load_scenario(tmp_path / "s.toml")
