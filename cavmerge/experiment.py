@@ -39,8 +39,8 @@ import numpy as np
 
 from cavmerge import __version__, controllers
 from cavmerge.config import Scenario, load_scenario
-from cavmerge.control.theta import Theta
 from cavmerge.control.mpc import MPC
+from cavmerge.control.theta import Theta
 from cavmerge.controllers import Controller
 from cavmerge.errors import ConfigError
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics

@@ -33,5 +33,11 @@ __all__ = [
     "ThreeVehicleMergeEnv",
 ]
 
+from cavmerge.env.study_env import STUDY_ENV_ID, STUDY_REWARD_TERMS, StudyMergeEnv
+
+__all__ += ["STUDY_ENV_ID", "STUDY_REWARD_TERMS", "StudyMergeEnv"]
+
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="cavmerge.env.merge_env:ThreeVehicleMergeEnv")
+if STUDY_ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=STUDY_ENV_ID, entry_point="cavmerge.env.study_env:StudyMergeEnv")

@@ -183,6 +183,18 @@ class MergeEnvConfig:
     # observation scaling
     obs_margin_m: float = 5.0  # the CZ's bounding box widened by this on every side
     obs_heading_margin_rad: float = 0.5  # heading range widened by this on both sides
+    # where the episodes come from: "hand" (this env's drawn arrival tables, above) or "study"
+    # (`cavmerge.env.study_env.StudyMergeEnv`: the ego is one CAV of a full co-simulation run of
+    # the scenario on a training seed; the settings below, and the reward in the study's units)
+    episodes: Literal["hand", "study"] = "hand"
+    study_seeds: tuple[int, int] = (1000, 100_999)  # SUMO seeds of the training runs (inclusive)
+    study_behaviours: tuple[str, ...] = (  # the other CAVs' controller (registry names) ...
+        "conservative", "moderately-conservative", "moderately-aggressive", "aggressive", "scheduled",
+    )  # fmt: skip
+    p_self: float = 0.5  # ... or, with this probability, the policy being trained
+    w_half_u2: float = 1.0  # study reward: weight per m^2/s^3 of ½ a^2 dt
+    w_fuel: float = 0.5  # per mL of polynomial fuel
+    w_time: float = 0.5  # per s in the CZ
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1):
@@ -204,6 +216,17 @@ class MergeEnvConfig:
             "obs_margin_m",
             "obs_heading_margin_rad",
         ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
+        if self.episodes not in ("hand", "study"):
+            raise ConfigError(f"env.episodes must be 'hand' or 'study', got {self.episodes!r}")
+        _interval("study_seeds", self.study_seeds)
+        if not (self.study_behaviours and all(isinstance(b, str) for b in self.study_behaviours)):
+            raise ConfigError(
+                f"env.study_behaviours must be a non-empty list of names, got {self.study_behaviours}"
+            )
+        for name in ("w_half_u2", "w_fuel", "w_time"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")

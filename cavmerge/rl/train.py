@@ -96,7 +96,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from cavmerge.config import Scenario, flatten_dotted, load_scenario, read_toml
 from cavmerge.control.theta import PRESETS, preset
-from cavmerge.env import REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
+from cavmerge.env import MergeEnvConfig, StudyMergeEnv, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import atomic_write, git_commit, versions
 from cavmerge.sweep import scenario_toml
@@ -391,6 +391,8 @@ class EnvFactory:
     def __call__(self) -> Monitor:
         if self.ignore_sigint:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if self.config.episodes == "study":
+            return Monitor(StudyMergeEnv(self.scenario, config=self.config))
         return Monitor(ThreeVehicleMergeEnv(self.scenario, config=self.config))
 
 
@@ -470,10 +472,8 @@ class EnvStatsCallback(BaseCallback):
             model.safety_breaches += int(breach)
             self.logger.record_mean("mpc/infeasible_rate", float(infeasible))
             self.logger.record_mean("safety/breach_rate", float(breach))
-            terms = info.get("reward_terms", {})
-            for k in REWARD_TERMS:
-                if k in terms:
-                    self.logger.record_mean(f"reward/{k}", float(terms[k]))
+            for k, v in info.get("reward_terms", {}).items():
+                self.logger.record_mean(f"reward/{k}", float(v))
         self.logger.record("mpc/infeasible_steps", model.mpc_infeasible_steps)
         self.logger.record("safety/breaches", model.safety_breaches)
         return True
@@ -750,6 +750,10 @@ def train(
             )
             log.info("resumed from %s (step %d)", ckpt.model, ckpt.steps)
 
+        # study episodes: the other CAVs follow the policy being trained in a share of them
+        for e in train_env.envs:
+            if isinstance(e.unwrapped, StudyMergeEnv):
+                e.unwrapped.set_behaviour_policy(lambda obs, m=model: m.predict(obs, deterministic=True)[0])
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "scenario.toml", scenario_toml(scenario.resolved()))
         atomic_write(out / "config.toml", scenario_toml(cfg.resolved("scenario.toml")))

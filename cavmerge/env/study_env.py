@@ -1,0 +1,340 @@
+"""Episodes from the study itself (SPEC §7): the ego is one CAV of a full co-simulation run.
+
+`StudyMergeEnv` (``cavmerge/StudyMerge-v0``; ``[env] episodes = "study"`` in a training
+config) runs the scenario it is given -- by default the paper's, under the default entry
+protocol -- in the co-simulation core of `cavmerge run` (SUMO through libsumo, Poisson
+arrivals, admission at the CZ entry, FIFO by entry, the same MPC-CBF and plant). Each
+episode:
+
+* the episodes follow each other in one continuous study run: the ego is the next CAV to
+  enter the CZ once the previous ego has left, so every situation of the run (light
+  traffic at its start, the steady state later) is met as often as the study meets it;
+* a run starts with a training seed from ``study_seeds`` (disjoint from the validation
+  seeds 100-109 and the test seeds 0-9) and the behaviour of every CAV that is not the
+  ego: with probability ``p_self`` the policy being trained (deterministic; set by the
+  trainer with `set_behaviour_policy`, so that what the ego meets is shaped by upstream
+  vehicles that use the same policy, as in deployment), else one controller of
+  ``study_behaviours`` (registry names: the presets, ``scheduled``); it ends when its
+  ``demand.n_vehicles`` have left (or after a breach or a truncation), and the next
+  reset starts the next run;
+* the agent's action gives the ego's θ (`Theta.from_action`, the scenario's bounds) each
+  step, until it leaves the CZ (terminated), breaches (terminated, with
+  ``termination_penalty``) or has been in for ``max_episode_steps`` (truncated).
+
+Observation: the 14 values of `ObservationEncoder` (as `ThreeVehicleMergeEnv`; the ego's
+i_p and i_c are the core's). Reward in the study's units (`metrics`), per step of dt::
+
+    r = -(w_half_u2 * ½ a² dt + w_fuel * f_v(v, a) dt + w_time * dt)
+        - infeasible_penalty * [step infeasible] - termination_penalty * [breach]
+
+with ½u² in m²/s³, the polynomial fuel in mL and time in s, so that the episode return
+is minus a weighted sum of the ego's table metrics (½u², fuel, travel time in the CZ),
+its infeasible steps and its breaches. Every term is in ``info["reward_terms"]``.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from cavmerge import controllers
+from cavmerge.config import Scenario, load_scenario
+from cavmerge.control.mpc import MPC
+from cavmerge.control.theta import Theta
+from cavmerge.controllers import Controller, VehicleView
+from cavmerge.env.merge_env import (
+    OBS_NAMES,
+    MergeEnvConfig,
+    ObservationEncoder,
+    _check_free,
+    _claim,
+    _none_if_nan,
+    _release,
+)
+from cavmerge.errors import ConfigError
+from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
+from cavmerge.simulation import MergeSimulation
+
+STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
+STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "infeasibility", "termination")
+WAIT_LIMIT_S = 600.0  # [s] simulated time a reset may wait for the next CAV to enter
+
+PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (n, 14) -> actions (n, |θ|)
+
+
+class PolicyBehaviour:
+    """θ for CAVs from a policy function (the policy being trained), as `RLController` does."""
+
+    name = "self"
+
+    def __init__(self, predict: PolicyFn, encoder: ObservationEncoder, bounds: Any) -> None:
+        self.predict, self.encoder, self.bounds = predict, encoder, bounds
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
+        if not views:
+            return []
+        obs = np.stack([self.encoder.encode(v) for v in views])
+        return [Theta.from_action(a, self.bounds) for a in np.asarray(self.predict(obs))]
+
+
+class _StudyController:
+    """The agent's θ for the ego, the episode's behaviour controller for every other CAV."""
+
+    name = "rl-study-env"
+
+    def __init__(self, behaviour: Controller) -> None:
+        self.behaviour = behaviour
+        self.ego_id: str | None = None
+        self.ego_theta: Theta | None = None
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
+        others = [v for v in views if v.vid != self.ego_id]  # all of them between episodes
+        it = iter(self.behaviour.thetas(others))
+        out = []
+        for v in views:
+            if v.vid == self.ego_id:
+                if self.ego_theta is None:
+                    raise RuntimeError("StudyMergeEnv: the ego has no θ (step() sets it)")
+                out.append(self.ego_theta)
+            else:
+                out.append(next(it))
+        return out
+
+
+class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
+    """One CAV of a full co-simulation run of ``scenario`` is the ego (see the module doc)."""
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
+
+    def __init__(
+        self,
+        scenario: Scenario | str | Path | None = None,
+        config: MergeEnvConfig | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        super().__init__()
+        if render_mode is not None:
+            raise ConfigError(f"StudyMergeEnv has no render modes, got render_mode={render_mode!r}")
+        if scenario is None:
+            scenario = Scenario()
+        elif not isinstance(scenario, Scenario):
+            scenario = load_scenario(scenario)
+        self.scenario: Scenario = scenario
+        self.config: MergeEnvConfig = config or MergeEnvConfig(episodes="study")
+        cfg = self.config
+        for name in cfg.study_behaviours:
+            controllers.check_name(name, "env.study_behaviours")
+            if name == "rl":
+                raise ConfigError(
+                    "env.study_behaviours: 'rl' (a shipped policy) is not a behaviour; use p_self"
+                )
+        self.theta_bounds = scenario.theta_bounds_params()
+        self.dt = scenario.mpc.dt_s
+        self.encoder = ObservationEncoder.from_scenario(
+            scenario, cfg.obs_margin_m, cfg.obs_heading_margin_rad
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(Theta.size(),), dtype=np.float32)
+        self.observation_space = spaces.Box(-1.0, 1.0, shape=(len(OBS_NAMES),), dtype=np.float32)
+        self.mpc = MPC(
+            scenario.geometry_params(), scenario.limits(), scenario.barrier_params(), scenario.mpc_settings()
+        )
+        self._behaviours = {n: controllers.make(n, scenario) for n in cfg.study_behaviours}
+        self._self: PolicyBehaviour | None = None
+        self._tmp: tempfile.TemporaryDirectory | None = None
+        self._sim: MergeSimulation | None = None
+        self._ctrl: _StudyController | None = None
+        self._ego_id = ""
+        self._steps = 0
+        self._over = True
+        self._safety: dict[str, float] = {}
+        self.episode: dict[str, Any] = {}
+
+    def set_behaviour_policy(self, predict: PolicyFn | None) -> None:
+        """The policy that drives the other CAVs in a share ``p_self`` of the episodes."""
+        self._self = None if predict is None else PolicyBehaviour(predict, self.encoder, self.theta_bounds)
+
+    # ------------------------------------------------------------ episodes
+    def _new_run(self) -> None:
+        """Start the next study run: a training seed and the other CAVs' behaviour."""
+        self._close_sim()
+        _check_free(self)
+        cfg, rng = self.config, self.np_random
+        sumo_seed = int(rng.integers(cfg.study_seeds[0], cfg.study_seeds[1] + 1))
+        use_self = bool(rng.random() < cfg.p_self) and self._self is not None
+        name = "self" if use_self else cfg.study_behaviours[int(rng.integers(len(cfg.study_behaviours)))]
+        behaviour: Controller = self._self if use_self else self._behaviours[name]  # type: ignore[assignment]
+        self._ctrl = _StudyController(behaviour)
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_env_")
+        self.mpc.reset()
+        sim = MergeSimulation(
+            self.scenario, self._ctrl, seed=sumo_seed, work_dir=Path(self._tmp.name), mpc=self.mpc
+        )
+        sim.start()
+        self._sim = sim
+        _claim(self, sim)  # type: ignore[arg-type]
+        self._seen: set[str] = set()
+        self.run = {"sumo_seed": sumo_seed, "behaviour": name, "episodes": 0}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """The next episode: the next CAV to enter the CZ of the current run is the ego (a new
+        run when ``seed`` is given, at the first reset, or when the run has ended)."""
+        super().reset(seed=seed)
+        if seed is not None or self._sim is None:
+            self._new_run()
+        assert self._ctrl is not None
+        self._ctrl.ego_id = None
+        t_start = self._sim.time_s if self._sim is not None else 0.0
+        while True:
+            sim = self._sim
+            assert sim is not None
+            if sim.done:
+                self._new_run()
+                continue
+            sim.admit()
+            new = [v for v, veh in sim.vehicles.items() if veh.is_cav and v not in self._seen]
+            self._seen.update(sim.vehicles)
+            if new:
+                break
+            if sim.time_s > t_start + WAIT_LIMIT_S:
+                raise RuntimeError(f"StudyMergeEnv: no CAV entered within {WAIT_LIMIT_S} s")
+            sim.step()
+        self._ego_id = new[0]
+        self._ctrl.ego_id = self._ego_id
+        self._ctrl.ego_theta = None
+        self.run["episodes"] += 1
+        self._steps = 0
+        self._over = False
+        self._safety = sim.safety(self._ego_id)
+        self._prev_row = None
+        view = sim.view(self._ego_id)
+        self.episode = {
+            **self.run,
+            "ego_id": self._ego_id,
+            "admission_wait_s": sim.vehicles[self._ego_id].admission_wait_s,
+        }
+        info = {
+            "episode_plan": dict(self.episode),
+            "time_s": round(float(sim.time_s), 6),
+            "ip_id": view.ip_id,
+            "ic_id": view.ic_id,
+            "safety": {k: _none_if_nan(v) for k, v in self._safety.items()},
+        }
+        return self.encoder.encode(view), info
+
+    # ------------------------------------------------------------------ step
+    def step(self, action: np.ndarray):
+        if self._sim is None or self._over or self._ctrl is None:
+            raise RuntimeError("StudyMergeEnv.step() needs reset() first (and after every episode end)")
+        a = np.asarray(action, dtype=float).reshape(-1)
+        if a.shape != (Theta.size(),) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be {Theta.size()} finite values in [-1, 1], got {action!r}")
+        theta = Theta.from_action(a, self.theta_bounds)
+        self._ctrl.ego_theta = theta
+        sim, cfg = self._sim, self.config
+        ego = sim.vehicles[self._ego_id]
+        collisions_before = ego.collisions
+        n_rows = len(sim.rows)
+        sim.step()
+        sim.admit()
+        self._seen.update(sim.vehicles)  # an ego is a fresh entrant, not one that entered meanwhile
+        self._steps += 1
+        row = next(r for r in sim.rows[n_rows:] if r.vehicle_id == self._ego_id)
+        res = sim.last_results[self._ego_id]
+        reached_exit = ego.exit_s is not None
+        breached: list[str] = []
+        if ego.collisions > collisions_before:
+            breached.append("collision")
+        # a breach on the real trajectory, as the metrics count it (after having been inside)
+        if not reached_exit:
+            prev, self._safety = self._safety, sim.safety(self._ego_id)
+            now = self._safety
+            for b, key in (("rear", "b_rear"), ("left", "b_left"), ("right", "b_right")):
+                if now[key] < -BREACH_TOL and not (prev[key] < -BREACH_TOL):
+                    breached.append(b)
+            if self._prev_row is not None:
+                crossing = merge_value_at_crossing([self._prev_row, row])
+                if crossing < -BREACH_TOL and self._prev_row.b_merge >= -BREACH_TOL:
+                    breached.append("merge")
+        self._prev_row = row
+        breach = bool(breached)
+        infeasible = bool(res.infeasible)
+        dt = self.dt
+        a_applied, v_now = row.a_mps2, row.v_mps
+        raw = {
+            "half_u2": 0.5 * a_applied**2 * dt,
+            "fuel": fuel_rate_ml_s(v_now, a_applied) * dt,
+            "time": dt,
+            "infeasibility": float(infeasible),
+            "termination": float(breach),
+        }
+        weights = {
+            "half_u2": cfg.w_half_u2,
+            "fuel": cfg.w_fuel,
+            "time": cfg.w_time,
+            "infeasibility": cfg.infeasible_penalty,
+            "termination": cfg.termination_penalty,
+        }
+        terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
+        reward = float(sum(terms.values()))
+        terminated = bool(reached_exit or breach)
+        truncated = bool(not terminated and self._steps >= cfg.max_episode_steps)
+        self._over = terminated or truncated
+        if reached_exit:
+            x_end = ego.x_next if ego.x_next is not None else ego.x
+            view = VehicleView(
+                vid=self._ego_id, road=ego.road, x=x_end.copy(), u_prev=ego.u_prev.copy(), ip=None, ic=None,
+                ic_road=None, time_s=round(float(sim.time_s), 6),
+            )  # fmt: skip
+        else:
+            view = sim.view(self._ego_id)
+        info = {
+            "reward_terms": terms,
+            "reward_raw": raw,
+            "infeasible": infeasible,
+            "breach": breach,
+            "breached": tuple(breached),
+            "is_success": bool(reached_exit),
+            "mpc_status": res.status,
+            "theta": theta.as_dict(),
+            "time_s": round(float(sim.time_s), 6),
+            "step": self._steps,
+            "ip_id": view.ip_id,
+            "ic_id": view.ic_id,
+            "safety": {k: _none_if_nan(v) for k, v in self._safety.items()},
+        }
+        obs = self.encoder.encode(view)
+        if self._over:
+            self._ctrl.ego_id = None  # the run goes on; the next reset picks the next entrant
+            if not reached_exit:  # a breached or truncated ego stays in this run: start afresh
+                self._close_sim()
+        return obs, reward, terminated, truncated, info
+
+    @property
+    def simulation(self) -> MergeSimulation | None:
+        """The running study run (None before the first reset)."""
+        return self._sim
+
+    def _close_sim(self) -> None:
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+            _release(self)  # type: ignore[arg-type]
+
+    def close(self) -> None:
+        self._close_sim()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __del__(self) -> None:  # an env dropped without close() gives SUMO back
+        try:
+            self.close()
+        except Exception:
+            pass
