@@ -13,7 +13,12 @@ order of ``cells.csv``. Only cells with status ``ok`` count; every such cell is 
   from its first step in the CZ (``infeasible_at_entry``, see `cavmerge.metrics`): an
   arrival that starts outside (or just inside and closing on) a safe set, which no θ
   makes feasible at once.
-* Breaches, collisions: summed over the runs (``table.csv`` also has mean and std).
+* Ave. admission wait [s]: mean ± std over the runs of each run's mean wait at the origin
+  (``entry.mode = "admission"``; it is part of the travel time).
+* Entries outside a safe set, entry contract violations: summed over the runs (0 under
+  admission unless the contract failed; see `cavmerge.control.entry`).
+* Breaches, collisions: summed over the runs (``table.csv`` also has mean and std); a
+  breach counts only after the vehicle has been inside that barrier's safe set.
 
 The std over runs is the sample standard deviation (ddof = 1; ``nan`` for one run).
 ``--by KEY`` writes one block per value of a ``cells.csv`` column (e.g.
@@ -48,6 +53,9 @@ ITEMS: tuple[tuple[str, str, str, Shown], ...] = (
     ("fuel", "Ave. fuel consumption [mL]", "fuel_ml_mean", "mean_std"),
     ("infeasibility", "Total infeasibility [steps per run]", "infeasible_total", "mean_std"),
     ("infeasibility_at_entry", "… of it from arrival [steps per run]", "infeasible_at_entry", "mean_std"),
+    ("admission_wait", "Ave. admission wait [s]", "admission_wait_s_mean", "mean_std"),
+    ("unsafe_at_entry", "Entries outside a safe set [Σ over runs]", "unsafe_at_entry", "sum"),
+    ("contract_violations", "Entry contract violations [Σ over runs]", "entry_contract_violations", "sum"),
     ("breaches", "Breaches [Σ over runs]", "breaches", "sum"),
     ("collisions", "Collisions [Σ over runs]", "collisions", "sum"),
 )
