@@ -9,6 +9,12 @@ controller from outside the package (a research script, a test) without editing 
     from cavmerge import controllers
     controllers.register("mine", lambda scenario, policy: MyController(scenario))
 
+For the command line, name the modules that register controllers in the environment
+variable ``CAVMERGE_CONTROLLERS`` (comma-separated, importable from ``sys.path``, e.g.
+through ``PYTHONPATH``): they are imported the first time the registry is used, so
+``CAVMERGE_CONTROLLERS=my_ctrls cavmerge run SCENARIO --controller mine`` works without
+editing the package.
+
 Registered here: the four fixed baseline presets of the paper (`BaselineController`),
 ``scheduled`` (`ScheduledController`, a state-dependent gain schedule without learning)
 and ``rl`` (θ from a trained SAC policy; torch is imported only when it is built).
@@ -16,7 +22,9 @@ and ``rl`` (θ from a trained SAC policy; torch is imported only when it is buil
 
 from __future__ import annotations
 
+import importlib
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -154,8 +162,26 @@ def register(
     _REGISTRY[name] = _Entry(factory, description, takes_policy)
 
 
+_PLUGINS_LOADED = False
+PLUGINS_ENV = "CAVMERGE_CONTROLLERS"
+
+
+def _load_plugins() -> None:
+    """Import the modules named in ``$CAVMERGE_CONTROLLERS`` (once)."""
+    global _PLUGINS_LOADED
+    if _PLUGINS_LOADED:
+        return
+    _PLUGINS_LOADED = True
+    for module in filter(None, (m.strip() for m in os.environ.get(PLUGINS_ENV, "").split(","))):
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise ConfigError(f"${PLUGINS_ENV}: cannot import controller module {module!r}: {exc}") from None
+
+
 def names() -> list[str]:
     """The registered controller names, in registration order."""
+    _load_plugins()
     return list(_REGISTRY)
 
 
@@ -167,6 +193,7 @@ def describe(name: str) -> str:
 def check_name(name: object, where: str = "controller") -> str:
     """``name`` if it is a registered controller, else a one-line `ConfigError` naming
     ``where`` (a file and key, or a flag) and the choices."""
+    _load_plugins()
     if not isinstance(name, str) or name not in _REGISTRY:
         raise ConfigError(f"{where}: unknown controller {name!r}; choose one of: {', '.join(names())}")
     return name

@@ -260,3 +260,89 @@ def test_entry_modes_are_validated(tmp_path):
     (tmp_path / "s.toml").write_text("[entry]\nfez_length_m = -1\n")
     with pytest.raises(ConfigError, match=r"entry\.fez_length_m"):
         load_scenario(tmp_path / "s.toml")
+
+
+PLUGIN = '''
+from cavmerge import controllers
+from cavmerge.control.theta import preset
+
+
+class Half:
+    """Every CAV the moderately-aggressive θ, with half its merge gain."""
+
+    name = "half"
+
+    def thetas(self, views):
+        theta = preset("moderately-aggressive").replace(alpha_merge=1.5)
+        return [theta] * len(views)
+
+
+controllers.register("half", lambda scenario, policy: Half(), "a test controller")
+'''
+
+
+def test_a_controller_registered_outside_the_package_runs_through_the_cli(tmp_path):
+    import os
+
+    (tmp_path / "my_ctrls.py").write_text(PLUGIN)
+    env = {**os.environ, "CAVMERGE_CONTROLLERS": "my_ctrls"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tmp_path), env.get("PYTHONPATH", "")]))
+    listed = subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "controllers"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert listed.returncode == 0 and "half" in listed.stdout and "a test controller" in listed.stdout
+    out = tmp_path / "run"
+    p = subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "run", str(ROOT / "scenarios" / "tiny.toml"), "--controller", "half",
+         "--out", str(out), "--steps", "--quiet"],
+        capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    cav = [r for r in read(out / "steps.csv") if r["is_cav"] == "1"]
+    assert cav and {r["theta_alpha_merge"] for r in cav} == {"1.5"}
+    assert read(out / "summary.csv")[0]["controller"] == "half"
+    # an unknown name is one clean line, naming the flag
+    bad = subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "run", str(ROOT / "scenarios" / "tiny.toml"), "--controller", "nope"],
+        capture_output=True, text=True, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "nope" in bad.stderr
+
+
+def test_run_scenario_takes_a_controller_object(tmp_path):
+    from cavmerge.controllers import ScheduledController
+    from cavmerge.experiment import run_scenario
+
+    sc = load_scenario(ROOT / "scenarios" / "tiny.toml")
+    res = run_scenario(sc, ScheduledController(sc, "conservative", 2.0), 1, tmp_path / "r", steps=True)
+    assert res.summary["controller"] == "scheduled"
+    steps = read(tmp_path / "r" / "steps.csv")
+    gains = {float(r["theta_alpha_merge"]) for r in steps if r["is_cav"] == "1"}
+    assert min(gains) == 0.5  # the base preset's gain while there is room ...
+
+
+def test_the_schedule_raises_a_gain_only_when_the_state_needs_it():
+    from cavmerge.controllers import ScheduledController, VehicleView
+
+    sc = load_scenario(ROOT / "scenarios" / "paper.toml")
+    ctrl = ScheduledController(sc, "conservative", 2.0)
+    L = GEOM.merge.arc_length_m
+    x = np.array([*GEOM.point("merge", 10.0), GEOM.heading("merge", 10.0), 12.0])
+    ic = np.array([*GEOM.point("main", 30.0), GEOM.heading("main", 30.0), 12.0])
+
+    def view(ic_d):
+        return VehicleView("e", "merge", x, np.zeros(2), None, ic, "main", 0.0, ic_d_mp_m=ic_d)
+
+    far, close, outside = ctrl.thetas([view(L - 40.0), view(L - 10.0 - 5.6), view(L - 5.0)])
+    assert far.alpha_merge == 0.5  # plenty of room: the base gain
+    # just inside and closing (Φ v grows): a larger gain, factor x the least that makes step 1 feasible
+    b = bf.merge(x, L - 15.6, GEOM.merge.radius_m, L, PRM, np)
+    assert 0 < b < 1.0 and close.alpha_merge > 0.5
+    c = check_entry(x, GEOM.merge.radius_m, L, LIM, PRM, 0.0, None, (L - 15.6, 12.0))
+    assert close.alpha_merge == pytest.approx(min(5.0, 2.0 * -c.zeta_merge / c.b_merge))
+    assert outside.alpha_merge == 5.0  # outside the safe set: the upper bound
+    assert far.w_accel == close.w_accel == ctrl.base.w_accel
