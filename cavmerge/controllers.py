@@ -144,7 +144,7 @@ ControllerFactory = Callable[["Scenario", "Path | None"], Controller]
 
 @dataclass(frozen=True)
 class _Entry:
-    factory: ControllerFactory
+    factory: ControllerFactory | str
     description: str
     takes_policy: bool
 
@@ -153,10 +153,12 @@ _REGISTRY: dict[str, _Entry] = {}
 
 
 def register(
-    name: str, factory: ControllerFactory, description: str = "", *, takes_policy: bool = False
+    name: str, factory: ControllerFactory | str, description: str = "", *, takes_policy: bool = False
 ) -> None:
     """Register ``factory(scenario, policy) -> Controller`` under ``name`` (replaces an
-    earlier registration of the same name)."""
+    earlier registration of the same name). ``factory`` may also be an entry point
+    ``"module:attribute"`` (as Gymnasium's ``register`` takes one), imported only when the
+    controller is built, so that a heavy module (torch) loads only for its controller."""
     if not (isinstance(name, str) and name.strip() == name and name):
         raise ValueError(f"a controller name must be a non-empty string without spaces, got {name!r}")
     _REGISTRY[name] = _Entry(factory, description, takes_policy)
@@ -208,17 +210,15 @@ def make(name: str, scenario: Scenario | None = None, policy: str | Path | None 
     entry = _REGISTRY[name]
     if policy is not None and not entry.takes_policy:
         raise ConfigError(f"--policy is not used by controller {name!r} (only by: {_policy_takers()})")
-    return entry.factory(scenario or Scenario(), None if policy is None else Path(policy))
+    factory = entry.factory
+    if isinstance(factory, str):
+        module, _, attr = factory.partition(":")
+        factory = getattr(importlib.import_module(module), attr)
+    return factory(scenario or Scenario(), None if policy is None else Path(policy))
 
 
 def _policy_takers() -> str:
     return ", ".join(n for n, e in _REGISTRY.items() if e.takes_policy)
-
-
-def _rl(scenario: Scenario, policy: Path | None) -> Controller:
-    from cavmerge.rl.controller import RLController  # torch only for this controller
-
-    return RLController(policy, scenario)
 
 
 for _name in PRESETS:
@@ -228,4 +228,10 @@ for _name in PRESETS:
         f"fixed θ preset (rear-end and merge gain {PRESETS[_name].alpha_merge:g})",
     )
 register("scheduled", lambda scenario, policy: ScheduledController(scenario), "state-dependent gain schedule")
-register("rl", _rl, "θ per CAV per step from a trained SAC policy", takes_policy=True)
+# torch only for this controller (cavmerge.rl.controller.make_rl_controller)
+register(
+    "rl",
+    "cavmerge.rl.controller:make_rl_controller",
+    "θ per CAV per step from a trained SAC policy",
+    takes_policy=True,
+)

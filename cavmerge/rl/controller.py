@@ -132,3 +132,8 @@ class RLController:
 
     def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
         return [Theta.from_action(a, self.bounds) for a in self.actions(views)]
+
+
+def make_rl_controller(scenario: Scenario, policy: Path | None) -> RLController:
+    """The registry's factory of controller ``rl`` (`cavmerge.controllers`)."""
+    return RLController(policy, scenario)
