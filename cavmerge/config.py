@@ -13,7 +13,6 @@ key, the value and what is allowed.
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
@@ -25,6 +24,7 @@ from cavmerge.control.geometry import Arc, MergeGeometry
 from cavmerge.control.mpc import MPCSettings
 from cavmerge.control.theta import ThetaBounds
 from cavmerge.errors import ConfigError
+from cavmerge.io import read_toml
 
 
 class _Model(BaseModel):
@@ -217,17 +217,6 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", base_dir: Pat
             raise ConfigError(f"{source}: demand.arrivals_csv: file not found: {path}")
         sc = sc.model_copy(update={"demand": sc.demand.model_copy(update={"arrivals_csv": path})})
     return sc
-
-
-def read_toml(path: str | Path, what: str) -> dict[str, Any]:
-    """The mapping in a TOML file; a missing or unparsable file is a one-line `ConfigError`."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{what} not found: {p}")
-    try:
-        return tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
 
 
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:

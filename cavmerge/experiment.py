@@ -18,29 +18,27 @@ identical CSVs, except the wall-clock timing columns (``solve_ms``, ``solve_ms_*
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import logging
 import math
-import os
-import platform
-import subprocess
+import shutil
 import sys
-import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cavmerge import __version__
 from cavmerge.config import Scenario, load_scenario
 from cavmerge.control.theta import PRESETS, Theta
 from cavmerge.errors import ConfigError
+from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
+from cavmerge.io import atomic_write, check_output_dir, git_commit, remove_stale_temporaries, versions
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics
 from cavmerge.simulation import BaselineController, Controller, MergeSimulation, StepRow
 
@@ -101,52 +99,11 @@ def csv_text(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
-def atomic_write(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder + rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _step_dict(r: StepRow) -> dict[str, Any]:
     d = {c: getattr(r, c) for c in STEP_COLUMNS if not c.startswith("theta_")}
     for n in Theta.names():
         d[f"theta_{n}"] = r.theta.get(n, math.nan)
     return d
-
-
-def versions() -> dict[str, str]:
-    out = {"cavmerge": __version__, "python": platform.python_version()}
-    for pkg in ("eclipse-sumo", "libsumo", "casadi", "numpy", "scipy", "torch", "stable-baselines3"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            continue
-    return out
-
-
-def git_commit() -> str:
-    """Commit of the package's checkout (``+dirty`` if modified), or '' outside git."""
-    here = Path(__file__).resolve().parent
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True, timeout=10
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=here, capture_output=True, text=True, check=True, timeout=10,
-        ).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return ""
-    return sha + ("+dirty" if dirty else "")
 
 
 def default_out_dir(sc: Scenario, controller: str, seed: int) -> Path:
@@ -187,43 +144,77 @@ def run_scenario(
     if seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {seed}")
     out = Path(out_dir) if out_dir is not None else default_out_dir(sc, ctrl_name, seed)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out} exists and is not a folder")
+    check_output_dir(out)  # before any work: a run must not end in an unwritable folder
 
-    t0 = time.perf_counter()
-    sim = MergeSimulation(sc, ctrl, seed)
+    with deferred_sigint():  # Ctrl-C stops between two steps (see `cavmerge.interrupts`)
+        t0 = time.perf_counter()
+        sim = MergeSimulation(sc, ctrl, seed)
+        with sim, _progress(sim.n_target, quiet) as bar:
+            sim.run_to_end(progress=bar)
+        wall = time.perf_counter() - t0
+        raise_if_interrupted()
+
+        vehicles, summary = summarise(sim, ctrl_name, seed, wall)
+        meta = {
+            "command": list(command) if command is not None else None,
+            "scenario": sc.resolved(),
+            "controller": ctrl_name,
+            "policy": str(getattr(ctrl, "policy_path", "") or "") or None,
+            "seed": seed,
+            "steps_csv": steps,
+            "versions": versions(),
+            "git_commit": git_commit(),
+            "wall_s": wall,
+            "simulated_s": sim.time_s,
+            "vehicles_finished": len(vehicles),
+            "time_cap_reached": len(vehicles) < sim.n_target,
+        }
+        files = {
+            "vehicles.csv": csv_text(VEHICLE_COLUMNS, vehicles),
+            "summary.csv": csv_text(SUMMARY_COLUMNS, [summary]),
+        }
+        if steps:
+            files["steps.csv"] = csv_text(STEP_COLUMNS, [_step_dict(r) for r in sim.rows])
+        if source_text:
+            files["scenario.toml"] = source_text
+        files["run.json"] = json.dumps(meta, indent=2) + "\n"  # last: it marks a finished run
+        _write_run_folder(out, files)
+    return RunResult(out, summary, vehicles)
+
+
+@contextlib.contextmanager
+def _progress(total: int, quiet: bool) -> Iterator[Any]:
+    """A tqdm bar over the finished vehicles, or None when ``quiet``: no tqdm object at all,
+    since even a disabled one creates a multiprocessing lock, which a sweep worker that is
+    stopped by Ctrl-C would leave to the resource tracker (a "leaked semaphore" warning)."""
+    if quiet:
+        yield None
+        return
     from tqdm import tqdm  # imported here: a progress bar only for runs
 
-    with sim, tqdm(total=sim.n_target, desc="vehicles", unit="veh", disable=quiet, file=sys.stderr) as bar:
-        bar.total = sim.n_target
-        sim.run_to_end(progress=bar)
-    wall = time.perf_counter() - t0
+    with tqdm(total=total, desc="vehicles", unit="veh", file=sys.stderr) as bar:
+        yield bar
 
-    vehicles, summary = summarise(sim, ctrl_name, seed, wall)
-    atomic_write(out / "vehicles.csv", csv_text(VEHICLE_COLUMNS, vehicles))
-    atomic_write(out / "summary.csv", csv_text(SUMMARY_COLUMNS, [summary]))
-    if steps:
-        atomic_write(out / "steps.csv", csv_text(STEP_COLUMNS, [_step_dict(r) for r in sim.rows]))
-    else:  # a steps.csv of an earlier run in this folder would not belong to this one
+
+def _write_run_folder(out: Path, files: dict[str, str]) -> None:
+    """Write a run folder's files (``run.json`` last); a Ctrl-C meanwhile (SIGINT deferred)
+    takes them out again, and the folder too if this run created it."""
+    created = not out.exists()
+    (out / "run.json").unlink(missing_ok=True)  # the folder is not a finished run until the end
+    remove_stale_temporaries(out)  # of a run killed while writing here
+    if "steps.csv" not in files:  # a steps.csv of an earlier run in this folder would not belong
         (out / "steps.csv").unlink(missing_ok=True)
-    if source_text:
-        atomic_write(out / "scenario.toml", source_text)
-    meta = {
-        "command": list(command) if command is not None else None,
-        "scenario": sc.resolved(),
-        "controller": ctrl_name,
-        "policy": str(getattr(ctrl, "policy_path", "") or "") or None,
-        "seed": seed,
-        "steps_csv": steps,
-        "versions": versions(),
-        "git_commit": git_commit(),
-        "wall_s": wall,
-        "simulated_s": sim.time_s,
-        "vehicles_finished": len(vehicles),
-        "time_cap_reached": len(vehicles) < sim.n_target,
-    }
-    atomic_write(out / "run.json", json.dumps(meta, indent=2) + "\n")
-    return RunResult(out, summary, vehicles)
+    try:
+        for name, text in files.items():
+            atomic_write(out / name, text)
+        raise_if_interrupted()
+    except KeyboardInterrupt:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            for name in files:
+                (out / name).unlink(missing_ok=True)
+        raise
 
 
 def one_line(res: RunResult) -> str:

@@ -71,6 +71,7 @@ from cavmerge.cosim.demand import (
 )
 from cavmerge.cosim.network import build_network
 from cavmerge.errors import ConfigError
+from cavmerge.interrupts import raise_if_interrupted
 
 log = logging.getLogger(__name__)
 
@@ -309,6 +310,7 @@ class MergeSimulation:
         while not self.done:
             before = len(self.finished)
             self.step()
+            raise_if_interrupted()  # a Ctrl-C deferred during the step (`cavmerge.interrupts`)
             if progress is not None and len(self.finished) > before:
                 progress.update(min(len(self.finished), self.n_target) - before)  # type: ignore[attr-defined]
 

@@ -77,6 +77,7 @@ import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 import tomllib
 import traceback
@@ -90,7 +91,9 @@ from typing import Any, Literal
 
 from cavmerge.config import Scenario, flatten_dotted, load_scenario, parse_scenario
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import atomic_write, controller_names, git_commit, versions
+from cavmerge.experiment import controller_names
+from cavmerge.io import atomic_write, git_commit, read_toml, versions
+from cavmerge.io import toml_text as scenario_toml
 from cavmerge.metrics import SUMMARY_COLUMNS
 
 log = logging.getLogger(__name__)
@@ -221,56 +224,11 @@ def cell_id(values: dict[str, Any], labels: dict[str, str]) -> str:
     return text
 
 
-def _toml_value(v: Any, where: str) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # a JSON string is a valid TOML basic string
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x, where) for x in v) + "]"
-    raise TypeError(f"{where}: cannot write {type(v).__name__} {v!r} as TOML")
-
-
-def scenario_toml(resolved: dict[str, Any]) -> str:
-    """A TOML text of a resolved scenario (`Scenario.resolved`); ``None`` values are left out."""
-    lines: list[str] = []
-
-    def table(d: dict[str, Any], prefix: str) -> None:
-        subs = []
-        for k, v in d.items():
-            if v is None:
-                continue
-            if isinstance(v, dict):
-                subs.append((k, v))
-            else:
-                lines.append(f"{k} = {_toml_value(v, prefix + k)}")
-        for k, v in subs:
-            lines.append("")
-            lines.append(f"[{prefix}{k}]")
-            table(v, f"{prefix}{k}.")
-
-    table(resolved, "")
-    return "\n".join(lines) + "\n"
-
-
 def load_sweep(path: str | Path) -> SweepPlan:
     """Read and validate a sweep file and every cell's scenario (nothing is run or written)."""
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"sweep file not found: {p}")
-    text = p.read_text()
-    try:
-        data = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
+    data = read_toml(p, "sweep file")
+    text = p.read_text(encoding="utf-8")
     unknown = sorted(set(data) - set(SWEEP_KEYS))
     if unknown:
         raise ConfigError(f"{p}: unknown key {unknown[0]!r}; a sweep file has: {', '.join(SWEEP_KEYS)}")
@@ -627,6 +585,21 @@ def _thread_env() -> Iterator[None]:
                 os.environ[k] = v
 
 
+@contextlib.contextmanager
+def _workers_ignore_sigint() -> Iterator[None]:
+    """SIGINT ignored while worker processes are started: they inherit it through ``exec``,
+    so a Ctrl-C (sent to the whole process group) cannot hit one while it imports, before
+    `_pool_initializer` runs. The driver ignores it only for these few milliseconds."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def _run_local(tasks: list[CellTask], workers: int, on_done: OnDone) -> None:
     """At most ``workers`` cells in flight in a spawn process pool; a dead worker fails its cells."""
     pending = list(reversed(tasks))
@@ -641,7 +614,8 @@ def _run_local(tasks: list[CellTask], workers: int, on_done: OnDone) -> None:
             while (pending or inflight) and not broken:
                 while pending and len(inflight) < workers:
                     t = pending.pop()
-                    inflight[pool.submit(run_cell, t)] = t
+                    with _workers_ignore_sigint():  # a submit may start a worker process
+                        inflight[pool.submit(run_cell, t)] = t
                 done, _ = wait(inflight, return_when=FIRST_COMPLETED)
                 for fut in done:
                     t = inflight.pop(fut)
@@ -659,10 +633,12 @@ def _run_local(tasks: list[CellTask], workers: int, on_done: OnDone) -> None:
                 inflight.pop(fut)
                 on_done(outcome)
         except BaseException:  # interrupted (Ctrl-C): stop this pool's workers, keep what is written
-            pool.shutdown(wait=False, cancel_futures=True)
             for proc in set(multiprocessing.active_children()) - before:
                 proc.terminate()
                 proc.join(timeout=10)
+            # then join the pool's own thread and queues: an abandoned pool leaves its
+            # semaphores to the resource tracker, which warns about them at exit
+            pool.shutdown(wait=True, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
 

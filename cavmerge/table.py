@@ -34,7 +34,7 @@ from typing import Literal
 import numpy as np
 
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import atomic_write
+from cavmerge.io import atomic_write
 
 PAPER_ORDER = ("conservative", "moderately-conservative", "moderately-aggressive", "aggressive")
 

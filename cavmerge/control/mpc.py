@@ -66,6 +66,7 @@ from cavmerge.control.geometry import MergeGeometry, RoadName, Segment
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 from cavmerge.errors import ConfigError
+from cavmerge.io import atomic_save
 
 log = logging.getLogger(__name__)
 
@@ -152,10 +153,10 @@ class MPCResult:
 
 
 @contextlib.contextmanager
-def _scratch_dir() -> Iterator[None]:
-    """Run inside a fresh temporary directory (CasADi removes its JIT files at exit)."""
+def _working_dir(folder: str) -> Iterator[None]:
+    """Run inside ``folder`` (CasADi's JIT writes its C source into the working directory)."""
     old = os.getcwd()
-    os.chdir(tempfile.mkdtemp(prefix="cavmerge_jit_"))
+    os.chdir(folder)
     try:
         yield
     finally:
@@ -426,25 +427,45 @@ class _Problem:
                 "linsol_increased_accuracy": False,
             }
         t0 = time.perf_counter()
-        if opts.get("jit"):
-            opts["jit_serialize"] = "embed"  # the saved Function carries its compiled code
-            cached = self._load_cached(name, opts)
+        if not opts.get("jit"):
+            return ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
+        opts["jit_serialize"] = "link"  # the saved Function links the compiled library beside it
+        path = self._cache_path(name, opts)
+        if path is not None:
+            cached = self._load_cached(path)
             if cached is not None:
                 log.debug("loaded the compiled %s solver from the cache", name)
                 return cached
-        try:
-            with _scratch_dir():  # JIT writes its C source and objects into the CWD
-                solver = ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
-        except RuntimeError as exc:
-            if not opts.get("jit"):
-                raise
-            log.warning("JIT compilation failed (%s); building %s without JIT", exc, name)
-            for k in ("jit", "compiler", "jit_options", "jit_serialize"):
-                opts.pop(k)
-            return ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
+            try:
+                lib_dir: Path | None = path.with_suffix("")  # the compiled library lives here
+                lib_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:  # a read-only cache must not stop a run
+                log.warning("could not cache the compiled solver at %s (%s)", path, exc)
+                lib_dir = path = None
+        else:
+            lib_dir = None
+        # every file of the compilation goes to a scratch folder removed right after (the
+        # library is loaded by then), or, when cached, the library to ``lib_dir``
+        with tempfile.TemporaryDirectory(prefix="cavmerge_jit_") as scratch:
+            jit_opts = {**opts["jit_options"], "directory": str(lib_dir or scratch) + os.sep}
+            jit_opts["cleanup"] = False  # the scratch folder goes at once, the cached library stays
+            # CasADi's C source: removed at exit when cached (a loaded copy leaves an empty
+            # placeholder beside the library), else with the scratch folder
+            more = {"jit_options": jit_opts, "jit_cleanup": lib_dir is not None}
+            try:
+                with _working_dir(scratch):
+                    solver = ca.nlpsol(f"mpc_{name}", name, self.nlp, {**opts, **more})
+            except RuntimeError as exc:
+                log.warning("JIT compilation failed (%s); building %s without JIT", exc, name)
+                for k in ("jit", "compiler", "jit_options", "jit_serialize"):
+                    opts.pop(k)
+                return ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
         log.debug("built %s solver in %.2f s", name, time.perf_counter() - t0)
-        if opts.get("jit"):
-            self._save_cached(name, opts, solver)
+        if path is not None and lib_dir is not None:
+            for obj in lib_dir.glob("*.o"):  # a linked library's object file is not needed
+                if obj.with_suffix(".so").exists():
+                    obj.unlink(missing_ok=True)
+            self._save_cached(path, solver)
         return solver
 
     # --------------------------------------------------- compiled-solver cache
@@ -467,26 +488,20 @@ class _Problem:
         )
         return Path(base) / "jit" / f"mpc_{name}_{h.hexdigest()[:20]}.casadi"
 
-    def _load_cached(self, name: str, opts: dict) -> ca.Function | None:
-        path = self._cache_path(name, opts)
-        if path is None or not path.is_file():
+    @staticmethod
+    def _load_cached(path: Path) -> ca.Function | None:
+        if not path.is_file():
             return None
         try:
             return ca.Function.load(str(path))
-        except RuntimeError as exc:  # a corrupt or foreign file: rebuild and replace it
+        except RuntimeError as exc:  # a corrupt or foreign file, or its library gone: rebuild
             log.warning("ignoring unreadable solver cache %s (%s)", path, exc)
             return None
 
-    def _save_cached(self, name: str, opts: dict, solver: ca.Function) -> None:
-        path = self._cache_path(name, opts)
-        if path is None:
-            return
+    @staticmethod
+    def _save_cached(path: Path, solver: ca.Function) -> None:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-            os.close(fd)
-            solver.save(tmp)
-            os.replace(tmp, path)
+            atomic_save(lambda tmp: solver.save(str(tmp)), path)
         except (OSError, RuntimeError) as exc:  # a read-only home must not stop a run
             log.warning("could not cache the compiled solver at %s (%s)", path, exc)
 

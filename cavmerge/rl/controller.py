@@ -30,7 +30,7 @@ from cavmerge.config import Scenario
 from cavmerge.control.theta import Theta
 from cavmerge.env import OBS_NAMES, MergeEnvConfig, ObservationEncoder
 from cavmerge.errors import ConfigError
-from cavmerge.rl.train import DualRateSAC
+from cavmerge.rl.sac import DualRateSAC
 from cavmerge.simulation import VehicleView
 
 log = logging.getLogger(__name__)

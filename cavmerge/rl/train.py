@@ -79,7 +79,7 @@ import signal
 import sys
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -91,15 +91,16 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
-from cavmerge.config import Scenario, flatten_dotted, load_scenario, read_toml
+from cavmerge.config import Scenario, flatten_dotted, load_scenario
 from cavmerge.control.theta import PRESETS, preset
 from cavmerge.env import REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import atomic_write, git_commit, versions
-from cavmerge.sweep import scenario_toml
+from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
+from cavmerge.io import atomic_save, atomic_write, git_commit, read_toml, versions
+from cavmerge.io import toml_text as scenario_toml
+from cavmerge.rl.sac import DualRateSAC
 
 log = logging.getLogger(__name__)
 
@@ -324,59 +325,6 @@ def resolve_device(spec: str) -> torch.device:
 
 
 # -------------------------------------------------------------------- algorithm
-class DualRateSAC(SAC):
-    """SB3 SAC whose actor and critic optimisers keep their own constant learning rates.
-
-    ``actor_lr`` and ``critic_lr`` [1/update] are set on the two optimisers when the
-    model is built or loaded, and `_update_learning_rate` (which SB3 calls before every
-    batch of gradient steps, and which would otherwise overwrite both with the one
-    ``learning_rate`` schedule) sets them again; the schedule drives only the entropy
-    coefficient's optimiser. Both rates are attributes, saved in every checkpoint.
-    ``safety_breaches`` and ``mpc_infeasible_steps`` are running totals of the training
-    env (kept by `EnvStatsCallback`, saved with the model so a resumed run counts on).
-    """
-
-    def __init__(self, *args: Any, actor_lr: float = 1e-5, critic_lr: float = 1e-4, **kwargs: Any) -> None:
-        self.actor_lr = float(actor_lr)
-        self.critic_lr = float(critic_lr)
-        self.safety_breaches = 0
-        self.mpc_infeasible_steps = 0
-        self.observation_settings: dict[str, float] = {}  # the env's observation-scaling settings
-        super().__init__(*args, **kwargs)
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        self._apply_learning_rates()
-
-    def _apply_learning_rates(self) -> None:
-        update_learning_rate(self.actor.optimizer, self.actor_lr)
-        update_learning_rate(self.critic.optimizer, self.critic_lr)
-
-    def _update_learning_rate(self, optimizers: list[torch.optim.Optimizer] | torch.optim.Optimizer) -> None:
-        ent_lr = self.lr_schedule(self._current_progress_remaining)
-        for opt in optimizers if isinstance(optimizers, list) else [optimizers]:
-            if opt is self.actor.optimizer:
-                update_learning_rate(opt, self.actor_lr)
-            elif opt is self.critic.optimizer:
-                update_learning_rate(opt, self.critic_lr)
-            else:
-                update_learning_rate(opt, ent_lr)
-        self.logger.record("train/actor_learning_rate", self.actor_lr)
-        self.logger.record("train/critic_learning_rate", self.critic_lr)
-        self.logger.record("train/ent_coef_learning_rate", ent_lr)
-
-    def learning_rates(self) -> dict[str, float]:
-        """The rates the optimisers hold now (every param group must agree)."""
-        out = {}
-        for name, opt in (("actor", self.actor.optimizer), ("critic", self.critic.optimizer)):
-            rates = {float(g["lr"]) for g in opt.param_groups}
-            assert len(rates) == 1, f"{name} optimiser param groups disagree: {rates}"
-            out[name] = rates.pop()
-        if self.ent_coef_optimizer is not None:
-            out["ent_coef"] = float(self.ent_coef_optimizer.param_groups[0]["lr"])
-        return out
-
-
 @dataclass(frozen=True)
 class EnvFactory:
     """Builds one training/evaluation env (picklable, for `SubprocVecEnv`).
@@ -479,6 +427,15 @@ class EnvStatsCallback(BaseCallback):
         return True
 
 
+class StopOnInterrupt(BaseCallback):
+    """Raise the Ctrl-C that `deferred_sigint` held back, after the env step it arrived in
+    (CasADi would otherwise consume it inside an MPC solve and training would go on)."""
+
+    def _on_step(self) -> bool:
+        raise_if_interrupted()
+        return True
+
+
 class StepCheckpoints(CheckpointCallback):
     """Model + replay buffer at every multiple of ``save_freq`` env steps (counted from
     step 0, also across ``--resume``), atomically; keeps the newest ``keep``."""
@@ -500,8 +457,8 @@ class StepCheckpoints(CheckpointCallback):
         if self.last_saved_step == self.num_timesteps:
             return model_path
         buffer_path = Path(self._checkpoint_path("replay_buffer_", extension="pkl"))
-        _atomic_save(model.save_replay_buffer, buffer_path)
-        _atomic_save(model.save, model_path)  # the model's zip marks a complete checkpoint
+        atomic_save(model.save_replay_buffer, buffer_path)
+        atomic_save(model.save, model_path)  # the model's zip marks a complete checkpoint
         self.last_saved_step = self.num_timesteps
         log.info("checkpoint at step %d: %s", self.num_timesteps, model_path)
         for old in list_checkpoints(Path(self.save_path))[: -self.keep]:
@@ -602,17 +559,6 @@ def latest_checkpoint(run_dir: Path) -> Checkpoint:
             f"{CKPT_PREFIX}_replay_buffer_<N>_steps.pkl) in {folder}"
         )
     return found[-1]
-
-
-def _atomic_save(save: Callable[[Path], None], path: Path) -> None:
-    """``save(tmp)`` then rename ``tmp`` to ``path`` (same folder)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        save(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _check_resumable(cfg: TrainConfig, scenario: Scenario, run_dir: Path) -> None:
@@ -762,7 +708,7 @@ def train(
         checkpoints = StepCheckpoints(
             cfg.train.checkpoint_freq_steps, out / "checkpoints", cfg.train.keep_checkpoints
         )
-        callbacks: list[BaseCallback] = [EnvStatsCallback(), checkpoints]
+        callbacks: list[BaseCallback] = [StopOnInterrupt(), EnvStatsCallback(), checkpoints]
         if cfg.train.eval_freq_steps > 0:
             for var in THREAD_ENV:  # the eval env's process inherits them
                 os.environ.setdefault(var, str(cfg.torch_threads))
@@ -785,7 +731,7 @@ def train(
         t0 = time.perf_counter()
         interrupted = False
         try:
-            with warnings.catch_warnings():
+            with deferred_sigint(), warnings.catch_warnings():
                 # in-process training env, eval env in a subprocess (libsumo: one SUMO per process)
                 warnings.filterwarnings("ignore", message="Training and eval env are not of the same type")
                 model.learn(
@@ -801,7 +747,7 @@ def train(
         last = checkpoints.save(model)
         policy = out / "policy.zip"
         if not interrupted:
-            _atomic_save(model.save, policy)
+            atomic_save(model.save, policy)
         end = int(model.num_timesteps)
         _write_train_json(
             out,

@@ -1,0 +1,202 @@
+"""Files in and out: the one atomic writer, the one TOML reader and writer, provenance.
+
+Every file cavmerge writes goes through `atomic_write` (text) or `atomic_save` (a
+library's own ``save(path)``): the data goes to a temporary file in the target's folder
+and is renamed into place, so a reader (or a run killed half way) never sees half a
+file. The file gets the mode the user's umask gives a new file (``0666 & ~umask``, the
+mode ``open()`` would give it), not `tempfile.mkstemp`'s private ``0600``: results on a
+shared machine or cluster are readable by whoever the user lets read their files.
+
+`read_toml` is the one TOML reader (a missing or unparsable file is a one-line
+`ConfigError`), `toml_text` the one writer (of a resolved config: tables, numbers,
+strings, booleans, lists). `versions` and `git_commit` record what produced a result.
+
+This module imports nothing of cavmerge but `errors` and the version string, so every
+layer may use it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import tempfile
+import threading
+import tomllib
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from cavmerge import __version__
+from cavmerge.errors import ConfigError
+
+_UMASK_LOCK = threading.Lock()
+
+
+def file_mode() -> int:
+    """The mode a new file gets under this process's umask (``0666 & ~umask``)."""
+    with _UMASK_LOCK:  # os.umask can only be read by setting it
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return 0o666 & ~mask
+
+
+@contextmanager
+def _temporary_beside(path: Path, suffix: str = "") -> Iterator[Path]:
+    """A fresh temporary name in ``path``'s folder (``.NAME.XXXX.tmpSUFFIX``), removed
+    unless renamed away."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def atomic_write(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8, newlines as given) to ``path`` through a temporary file in the
+    same folder and a rename; the file's mode follows the umask. Returns ``path``."""
+    path = Path(path)
+    with _temporary_beside(path) as tmp:
+        with open(tmp, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, file_mode())
+        os.replace(tmp, path)
+    return path
+
+
+def atomic_save(save: Callable[[Path], None], path: str | Path) -> Path:
+    """``save(tmp)`` (a library's own writer, e.g. SB3's ``model.save``), then rename ``tmp``
+    to ``path``; the file's mode follows the umask. Returns ``path``.
+
+    ``tmp`` keeps ``path``'s suffix: some writers append one when it is missing."""
+    path = Path(path)
+    with _temporary_beside(path, path.suffix) as tmp:
+        save(tmp)
+        os.chmod(tmp, file_mode())
+        os.replace(tmp, path)
+    return path
+
+
+def remove_stale_temporaries(folder: Path) -> None:
+    """Remove the temporary files `atomic_write` leaves behind when a process is killed."""
+    if folder.is_dir():
+        for tmp in folder.glob(".*.tmp*"):
+            if tmp.is_file():
+                tmp.unlink(missing_ok=True)
+
+
+# ------------------------------------------------------------------------ TOML
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """The mapping in a TOML file; a missing or unparsable file is a one-line `ConfigError`
+    (``what`` names the file's role, e.g. ``"scenario file"``)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} {p} is a folder; give a TOML file")
+    if not p.is_file():
+        raise ConfigError(f"{what} not found: {p}")
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
+    except OSError as exc:
+        raise ConfigError(f"{what} {p} cannot be read: {exc.strerror or exc}") from None
+
+
+def _toml_value(v: Any, where: str) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # a JSON string is a valid TOML basic string
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x, where) for x in v) + "]"
+    raise TypeError(f"{where}: cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def toml_text(resolved: dict[str, Any]) -> str:
+    """A TOML text of a nested mapping (e.g. `Scenario.resolved`); ``None`` values are left out."""
+    lines: list[str] = []
+
+    def table(d: dict[str, Any], prefix: str) -> None:
+        subs = []
+        for k, v in d.items():
+            if v is None:
+                continue
+            if isinstance(v, dict):
+                subs.append((k, v))
+            else:
+                lines.append(f"{k} = {_toml_value(v, prefix + k)}")
+        for k, v in subs:
+            lines.append("")
+            lines.append(f"[{prefix}{k}]")
+            table(v, f"{prefix}{k}.")
+
+    table(resolved, "")
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------ provenance
+def versions() -> dict[str, str]:
+    """Versions of cavmerge, Python and the libraries a result depends on (where installed)."""
+    out = {"cavmerge": __version__, "python": platform.python_version()}
+    for pkg in ("eclipse-sumo", "libsumo", "casadi", "numpy", "scipy", "torch", "stable-baselines3"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def git_commit() -> str:
+    """Commit of the package's checkout (``+dirty`` if modified), or '' outside git."""
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here, capture_output=True, text=True, check=True, timeout=10,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return sha + ("+dirty" if dirty else "")
+
+
+def check_output_dir(path: str | Path, flag: str = "--out") -> Path:
+    """Refuse, before any work, an output folder that cannot be written: one that is a
+    file, lies under a file, or whose nearest existing folder is not writable (probed
+    with a real temporary file, so read-only mounts and ACLs count too). Returns ``path``."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{flag} {out}: exists and is not a folder")
+    probe_dir = out
+    while not probe_dir.exists():
+        parent = probe_dir.parent
+        if parent == probe_dir:
+            break
+        probe_dir = parent
+    if probe_dir.exists() and not probe_dir.is_dir():
+        raise ConfigError(f"{flag} {out}: {probe_dir} is a file, not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".cavmerge-probe-", dir=probe_dir)
+    except OSError as exc:
+        raise ConfigError(f"{flag} {out}: cannot write in {probe_dir} ({exc.strerror or exc})") from None
+    os.close(fd)
+    os.unlink(tmp)
+    return out
