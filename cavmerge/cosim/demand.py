@@ -44,8 +44,6 @@ from __future__ import annotations
 import csv
 import logging
 import math
-import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +52,7 @@ from xml.sax.saxutils import quoteattr
 from cavmerge.control.geometry import ROADS, RoadName
 from cavmerge.cosim.network import route_edges
 from cavmerge.errors import ConfigError
+from cavmerge.io import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -205,20 +204,6 @@ class Arrival:
             raise ConfigError(f"arrival v0_mps must be >= 0 m/s, got {self.v0_mps}")
 
 
-def _atomic_write(path: Path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _header(vtypes: VehicleTypes, cav_share: float | None) -> list[str]:
     lines = [
         '<?xml version="1.0" encoding="UTF-8"?>',
@@ -271,7 +256,7 @@ def write_poisson_routes(path: Path, demand: PoissonDemand, vtypes: VehicleTypes
 
     Vehicle ids are ``<road>.<k>`` (SUMO's flow naming), k = 0, 1, ... per road.
     """
-    return _atomic_write(Path(path), poisson_routes_xml(demand, vtypes))
+    return atomic_write(Path(path), poisson_routes_xml(demand, vtypes))
 
 
 def arrival_routes_xml(arrivals: Sequence[Arrival], vtypes: VehicleTypes | None = None) -> str:
@@ -312,7 +297,7 @@ def write_arrival_routes(path: Path, arrivals: Sequence[Arrival], vtypes: Vehicl
 
     Vehicle ids are ``arr<NNNNN>`` with NNNNN the row's index in ``arrivals``.
     """
-    return _atomic_write(Path(path), arrival_routes_xml(arrivals, vtypes))
+    return atomic_write(Path(path), arrival_routes_xml(arrivals, vtypes))
 
 
 def _parse_float(value: str | None, where: str, column: str) -> float:

@@ -1,9 +1,9 @@
 """The ``train`` subcommand: parses its arguments and calls `cavmerge.rl.train.train`.
 
-`add_train_parser` adds it to cavmerge's subcommands (``cavmerge train CONFIG ...``).
-``python -m cavmerge.rl.cli train CONFIG ...`` runs it alone, with the same exit codes
-as ``cavmerge``: 0 done, 2 bad input (one line on stderr), 130 interrupted (a
-checkpoint of the step reached is saved; ``--resume`` continues from it).
+`add_train_parser` adds it to cavmerge's subcommands (``cavmerge train CONFIG ...``;
+`cavmerge.cli` owns the exit codes: 0 done, 2 bad input (one line on stderr), 130
+interrupted (a checkpoint of the step reached is saved; ``--resume`` continues from it)).
+This module imports nothing of `cavmerge.cli`, so the two do not import each other.
 """
 
 from __future__ import annotations
@@ -63,14 +63,3 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
     return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m cavmerge.rl.cli train ...``: the same as ``cavmerge train ...``."""
-    from cavmerge.cli import main as cavmerge_main
-
-    return cavmerge_main(argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
