@@ -26,9 +26,14 @@ from cavmerge.control.theta import ThetaBounds
 from cavmerge.errors import ConfigError
 from cavmerge.io import read_toml
 
+SEED_MAX = 2**31 - 1  # SUMO's --seed is a C int
+
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, validate_default=True)
+    # strict: a TOML value must have the key's type ("yes", 0 or "0.3" are not a bool or a
+    # number; an integer is a float); paths and [lower, upper] pairs convert from TOML's
+    # strings and arrays (their fields say strict=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, validate_default=True)
 
 
 class ArcConfig(_Model):
@@ -73,7 +78,9 @@ class DemandConfig(_Model):
     v0_max_mps: float = Field(15.0, ge=0, description="[m/s]")
     cav_share: float = Field(1.0, ge=0, le=1, description="share of CAVs; the rest are human-driven")
     arrivals_csv: Path | None = Field(
-        None, description="explicit arrivals: time_s, road, v0_mps[, lateral_offset_m, heading_offset_rad]"
+        None,
+        strict=False,
+        description="explicit arrivals: time_s, road, v0_mps[, lateral_offset_m, heading_offset_rad]",
     )
     time_cap_s: float = Field(3600.0, gt=0, description="the run also ends at this simulated time [s]")
 
@@ -145,8 +152,12 @@ class MPCConfig(_Model):
 
 
 class ThetaBoundsConfig(_Model):
-    gains: tuple[float, float] = Field((0.1, 5.0), description="[lower, upper] of every class-K gain [1/s]")
-    weights: tuple[float, float] = Field((1e-4, 1.0), description="[lower, upper] of every weight [-]")
+    gains: tuple[float, float] = Field(
+        (0.1, 5.0), strict=False, description="[lower, upper] of every class-K gain [1/s]"
+    )
+    weights: tuple[float, float] = Field(
+        (1e-4, 1.0), strict=False, description="[lower, upper] of every weight [-]"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> ThetaBoundsConfig:
@@ -159,8 +170,13 @@ class ThetaBoundsConfig(_Model):
 class Scenario(_Model):
     """One scenario file."""
 
-    name: str = Field("scenario", min_length=1)
-    seed: int = Field(0, ge=0, description="default seed (SUMO --seed and the run's RNG)")
+    name: str = Field(
+        "scenario",
+        pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$",
+        max_length=100,
+        description="run name: letters, digits, _ . + - (a name, not a path: no / or ..)",
+    )
+    seed: int = Field(0, ge=0, le=SEED_MAX, description="default seed (SUMO --seed and the run's RNG)")
     controller: str = Field("moderately-conservative", description="default controller name")
     sequencing: Literal["fifo", "fifo_entry", "sdf"] = "fifo"
     geometry: GeometryConfig = GeometryConfig()
@@ -190,13 +206,22 @@ class Scenario(_Model):
         return self.model_dump(mode="json")
 
 
+_MESSAGES = {  # pydantic's error types whose words a TOML user reads better this way
+    "extra_forbidden": "unknown key",
+    "bool_type": "must be true or false",
+    "int_type": "must be an integer",
+    "float_type": "must be a number",
+    "string_type": "must be a string",
+}
+
+
 def _one_line(err: ValidationError) -> str:
     parts = []
     for e in err.errors():
         loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key"
+        msg = _MESSAGES.get(e["type"], e["msg"].removeprefix("Value error, "))
+        if e["type"] == "string_pattern_mismatch" and e["loc"] == ("name",):
+            msg = "must be a name of letters, digits, _ . + - (not a path)"
         got = e.get("input")
         shown = "" if e["type"] == "extra_forbidden" or isinstance(got, dict) else f" (got {got!r})"
         parts.append(f"{loc}: {msg}{shown}")
@@ -215,6 +240,9 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", base_dir: Pat
         path = path.resolve()
         if not path.is_file():
             raise ConfigError(f"{source}: demand.arrivals_csv: file not found: {path}")
+        from cavmerge.cosim.demand import load_arrivals_csv  # (no SUMO: the CSV's rows only)
+
+        load_arrivals_csv(path)  # every row now, as `run` will read them: `check` sees them too
         sc = sc.model_copy(update={"demand": sc.demand.model_copy(update={"arrivals_csv": path})})
     return sc
 

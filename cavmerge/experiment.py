@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from cavmerge.config import Scenario, load_scenario
+from cavmerge.config import SEED_MAX, Scenario, load_scenario
 from cavmerge.control.theta import PRESETS, Theta
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
@@ -141,8 +141,8 @@ def run_scenario(
     ctrl_name = controller or sc.controller
     ctrl = make_controller(ctrl_name, sc, policy)
     seed = sc.seed if seed is None else int(seed)
-    if seed < 0:
-        raise ConfigError(f"--seed must be >= 0, got {seed}")
+    if not 0 <= seed <= SEED_MAX:
+        raise ConfigError(f"--seed must be in [0, {SEED_MAX}] (SUMO's seed range), got {seed}")
     out = Path(out_dir) if out_dir is not None else default_out_dir(sc, ctrl_name, seed)
     check_output_dir(out)  # before any work: a run must not end in an unwritable folder
 
@@ -221,8 +221,9 @@ def one_line(res: RunResult) -> str:
     s = res.summary
     return (
         f"{s['controller']} seed {s['seed']}: {s['n_vehicles']} CAVs, travel "
-        f"{s['travel_time_s_mean']:.2f}±{s['travel_time_s_std']:.2f} s, ½u² {s['half_u2_mean']:.2f}, "
-        f"fuel {s['fuel_ml_mean']:.2f} mL, infeasible {s['infeasible_total']}, breaches {s['breaches']}, "
+        f"{s['travel_time_s_mean']:.2f}±{s['travel_time_s_std']:.2f} s (mean±sample std), "
+        f"½u² {s['half_u2_mean']:.2f} m²/s³, fuel {s['fuel_ml_mean']:.2f} mL, "
+        f"infeasible {s['infeasible_total']} steps, breaches {s['breaches']}, "
         f"collisions {s['collisions']}, solve {s['solve_ms_median']:.2f} ms median, "
         f"wall {s['wall_s']:.1f} s -> {res.out_dir}"
     )

@@ -24,7 +24,7 @@ Every metric comes from the real trajectories (`simulation.StepRow`, the content
   the real i_c, min exact boundary margin [m], SUMO collisions. A breach is a value
   below -1e-6; ``breaches`` counts (vehicle, constraint) pairs that breached.
 
-Run summaries are over the CAVs (mean, std over vehicles; totals).
+Run summaries are over the CAVs (mean, sample std (ddof 1) over vehicles; totals).
 """
 
 from __future__ import annotations
@@ -138,6 +138,11 @@ def vehicle_metrics(vehicles: Sequence[Any], rows: Sequence[Any], dt: float) -> 
     return out
 
 
+def sample_std(values: Sequence[float]) -> float:
+    """Sample standard deviation (ddof = 1, as `cavmerge table` over runs); nan for one value."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
+
+
 def _stat(values: Sequence[float], fn: Any) -> float:
     vals = [v for v in values if not math.isnan(v)]
     return float(fn(vals)) if vals else math.nan
@@ -163,14 +168,14 @@ def run_summary(
         "seed": seed,
         "n_vehicles": len(cav),
         "travel_time_s_mean": _stat(col("travel_time_s"), np.mean),
-        "travel_time_s_std": _stat(col("travel_time_s"), np.std),
+        "travel_time_s_std": _stat(col("travel_time_s"), sample_std),
         "time_to_merge_s_mean": _stat(col("time_to_merge_s"), np.mean),
         "half_u2_mean": _stat(col("half_u2"), np.mean),
-        "half_u2_std": _stat(col("half_u2"), np.std),
+        "half_u2_std": _stat(col("half_u2"), sample_std),
         "fuel_ml_mean": _stat(col("fuel_ml"), np.mean),
-        "fuel_ml_std": _stat(col("fuel_ml"), np.std),
+        "fuel_ml_std": _stat(col("fuel_ml"), sample_std),
         "fuel_sumo_mg_mean": _stat(col("fuel_sumo_mg"), np.mean),
-        "fuel_sumo_mg_std": _stat(col("fuel_sumo_mg"), np.std),
+        "fuel_sumo_mg_std": _stat(col("fuel_sumo_mg"), sample_std),
         "infeasible_total": int(sum(col("infeasible_steps"))),
         **{f"infeasible_{c}": int(sum(col(f"infeasible_{c}"))) for c in (*SAFETY, "solver")},
         "infeasible_at_entry": int(sum(col("infeasible_at_entry"))),

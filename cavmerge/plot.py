@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from cavmerge.errors import ConfigError
+from cavmerge.io import atomic_save, check_output_dir
 from cavmerge.table import ITEMS, controller_order, read_cells
 
 VEHICLE_WIDTH_M = 1.8  # drawn width of a vehicle [m] (the model has none)
@@ -80,6 +81,8 @@ def plot_folder(
     """Figures of a sweep folder (``cells.csv``) or a run folder (``steps.csv``); their paths."""
     d = Path(folder)
     out = Path(out_dir) if out_dir is not None else d
+    if d.is_dir():  # (a missing folder is reported below)
+        check_output_dir(out)
     if (d / "cells.csv").is_file():
         return [plot_sweep(d, out, x=x)]
     if (d / "steps.csv").is_file():
@@ -148,7 +151,7 @@ def plot_training(folder: Path, out: Path) -> Path:
     fig.tight_layout()
     out.mkdir(parents=True, exist_ok=True)
     path = out / "training.png"
-    fig.savefig(path, dpi=110)
+    atomic_save(lambda tmp: fig.savefig(tmp, dpi=110), path)
     plt.close(fig)
     return path
 
@@ -226,7 +229,7 @@ def plot_sweep(folder: Path, out: Path, x: str | None = None) -> Path:
     fig.suptitle(f"{meta.get('name', folder.name)}: mean ± std over runs (up to {n_runs} per point)")
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"metrics_vs_{re.sub(r'[^A-Za-z0-9_.-]+', '_', xname)}.png"
-    fig.savefig(path, dpi=DPI)
+    atomic_save(lambda tmp: fig.savefig(tmp, dpi=DPI), path)
     plt.close(fig)
     return path
 
@@ -297,6 +300,13 @@ def plot_run(
             f"--vehicles: no vehicle {unknown[0]!r} in steps.csv; ids: {', '.join(sorted(per)[:20])}"
         )
     t_snap = snapshot_time(per) if time_s is None else float(time_s)
+    if time_s is not None:
+        t_lo = min(float(rows[0]["time_s"]) for rows in per.values())
+        t_hi = max(float(rows[-1]["time_s"]) for rows in per.values())
+        if not t_lo <= t_snap <= t_hi:
+            raise ConfigError(
+                f"--time {time_s:g}: steps.csv covers {t_lo:g} s to {t_hi:g} s; give a time in it"
+            )
     title = f"{meta.get('controller', '')}, seed {meta.get('seed', '')} ({folder.name})"
     out.mkdir(parents=True, exist_ok=True)
     plt = _pyplot()
@@ -360,7 +370,7 @@ def _snapshot(
         f"{title}: t = {t:.1f} s, {shown} vehicles (blue CAV, grey human-driven, red infeasible at this step)"
     )
     ax.grid(alpha=0.2)
-    fig.savefig(path, dpi=DPI)
+    atomic_save(lambda tmp: fig.savefig(tmp, dpi=DPI), path)
     plt.close(fig)
     return path
 
@@ -387,7 +397,7 @@ def _inputs(plt: Any, per: dict, meta: dict, chosen: Sequence[str], title: str, 
     axes[0].legend(title="chosen", fontsize=8)
     axes[0].set_title(f"{title}: inputs of every CAV and their bounds (red dashes)")
     axes[1].set_xlabel("time [s]")
-    fig.savefig(path, dpi=DPI)
+    atomic_save(lambda tmp: fig.savefig(tmp, dpi=DPI), path)
     plt.close(fig)
     return path
 
@@ -409,7 +419,7 @@ def _cbf(plt: Any, per: dict, chosen: Sequence[str], title: str, path: Path) -> 
         ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"{title}: barrier values on the real trajectories (x: infeasible step; safe set b >= 0)")
-    fig.savefig(path, dpi=DPI)
+    atomic_save(lambda tmp: fig.savefig(tmp, dpi=DPI), path)
     plt.close(fig)
     return path
 
@@ -440,6 +450,6 @@ def _theta(plt: Any, per: dict, chosen: Sequence[str], title: str, path: Path) -
     for ax in axes[-1]:
         ax.set_xlabel("time [s]")
     fig.suptitle(f"{title}: θ over time")
-    fig.savefig(path, dpi=DPI)
+    atomic_save(lambda tmp: fig.savefig(tmp, dpi=DPI), path)
     plt.close(fig)
     return path

@@ -92,7 +92,7 @@ from typing import Any, Literal
 from cavmerge.config import Scenario, flatten_dotted, load_scenario, parse_scenario
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import controller_names
-from cavmerge.io import atomic_write, git_commit, read_toml, versions
+from cavmerge.io import atomic_write, check_output_dir, git_commit, read_toml, versions
 from cavmerge.io import toml_text as scenario_toml
 from cavmerge.metrics import SUMMARY_COLUMNS
 
@@ -201,7 +201,10 @@ def _slug(value: Any) -> str:
         text = str(value)
     else:
         text = json.dumps(value, separators=(",", ":"), sort_keys=True)
-    return re.sub(r"[^A-Za-z0-9._+-]+", "-", text).strip("-") or "-"
+    slug = re.sub(r"[^A-Za-z0-9._+-]+", "-", text).rstrip("-")
+    if not text.startswith("-"):  # a minus sign is kept: -5.0 and 5.0 are different cells
+        slug = slug.lstrip("-")
+    return slug or "-"
 
 
 def _short_hash(obj: Any, n: int = 8) -> str:
@@ -416,6 +419,13 @@ def _text(v: Any) -> str:
     return json.dumps(v, separators=(",", ":"))
 
 
+LOCK_FILE = ".sweep.lock"
+
+
+def _is_lock_or_temporary(p: Path) -> bool:
+    return p.is_file() and (p.name == LOCK_FILE or (p.name.startswith(".") and ".tmp" in p.name))
+
+
 class _SweepDir:
     """The output folder; the driver is its only writer (guarded by a lock file)."""
 
@@ -424,6 +434,15 @@ class _SweepDir:
         self.out = out
         self.columns = cells_columns(plan)
         self.rows: dict[str, dict[str, str]] = {}
+        self.resume = resume
+        self.inspect()
+
+    def inspect(self) -> None:
+        """Accept the folder (empty, new, or this sweep's) or refuse it; again under the lock.
+
+        A folder that holds only the lock file (and temporary files) is a sweep killed
+        before it wrote ``sweep.json``: it counts as empty."""
+        out, plan, resume = self.out, self.plan, self.resume
         meta_path = out / "sweep.json"
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} exists and is not a folder")
@@ -438,12 +457,14 @@ class _SweepDir:
                     "differs from this one); use a new --out folder"
                 )
             self.meta = old
-        elif resume:
-            raise ConfigError(f"--resume: {out} holds no sweep (no sweep.json); run without --resume")
-        elif out.is_dir() and any(out.iterdir()):
+        elif out.is_dir() and any(not _is_lock_or_temporary(p) for p in out.iterdir()):
+            if resume:
+                raise ConfigError(f"--resume: {out} holds no sweep (no sweep.json); run without --resume")
             raise ConfigError(
                 f"--out {out} is a folder that holds no sweep (no sweep.json); give an empty or new one"
             )
+        elif resume and not out.is_dir():
+            raise ConfigError(f"--resume: {out} holds no sweep (no such folder); run without --resume")
         else:
             self.meta = {}
         self._load_rows()
@@ -451,7 +472,7 @@ class _SweepDir:
     @contextlib.contextmanager
     def locked(self) -> Iterator[None]:
         self.out.mkdir(parents=True, exist_ok=True)
-        lock = open(self.out / ".sweep.lock", "w")  # held for the whole sweep
+        lock = open(self.out / LOCK_FILE, "w")  # held for the whole sweep
         try:
             try:
                 import fcntl
@@ -461,6 +482,7 @@ class _SweepDir:
                 pass
             except OSError:
                 raise ConfigError(f"--out {self.out}: another sweep is writing to this folder") from None
+            self.inspect()  # what a sweep that held the lock until now wrote counts
             yield
         finally:
             lock.close()
@@ -758,7 +780,7 @@ def run_sweep(
     if ray_address and backend != "ray":
         raise ConfigError("--ray-address needs --backend ray")
     plan = load_sweep(sweep)
-    out = Path(out_dir)
+    out = check_output_dir(out_dir)  # also a finished sweep: its sweep.json gets this invocation
     folder = _SweepDir(plan, out, resume)
     fail_ids = {s.strip() for s in os.environ.get(FAIL_CELL_ENV, "").split(",") if s.strip()}
     by_id = {c.cell_id: c for c in plan.cells}

@@ -34,7 +34,7 @@ from typing import Literal
 import numpy as np
 
 from cavmerge.errors import ConfigError
-from cavmerge.io import atomic_write
+from cavmerge.io import atomic_write, check_output_dir
 
 PAPER_ORDER = ("conservative", "moderately-conservative", "moderately-aggressive", "aggressive")
 
@@ -143,6 +143,7 @@ def write_table(sweep_dir: str | Path, by: str | None = None) -> list[Path]:
     """Write ``table.csv`` and ``table.md`` into the sweep folder; returns their paths."""
     d = Path(sweep_dir)
     rows, meta = read_cells(d)
+    check_output_dir(d, "sweep folder")
     controllers, table, failed = build_table(rows, by)
     labels = {item: label for item, label, _, _ in ITEMS}
     shown = {item: s for item, _, _, s in ITEMS}

@@ -1,0 +1,150 @@
+"""Ctrl-C stops: `run`, `train` and `sweep` in a real subprocess get SIGINT part-way.
+
+A run interrupted at any moment (before the simulation, early, late: most of a run's
+time is MPC solves, where CasADi used to swallow the signal) exits 130 and writes
+nothing; a training stops with a checkpoint of the step reached and says where it is;
+a sweep keeps its finished cells and prints no resource-tracker warning.
+"""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "scenarios" / "tiny.toml"
+
+
+class Watched:
+    """A CLI subprocess whose stderr is read as it comes (tqdm writes with '\\r')."""
+
+    def __init__(self, *args: str, cwd: Path | None = None) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "cavmerge.cli", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd or ROOT,
+        )  # fmt: skip
+        self.err = b""
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while chunk := self.proc.stderr.read1(4096):  # type: ignore[union-attr]
+            self.err += chunk
+
+    def progress(self) -> int:
+        """The last ``N`` of tqdm's ``N/TOTAL`` on stderr (-1 before the bar shows)."""
+        found = re.findall(rb"(\d+)/\d+ \[", self.err)
+        return int(found[-1]) if found else -1
+
+    def wait_for(self, n: int, timeout: float = 240) -> None:
+        deadline = time.monotonic() + timeout
+        while self.progress() < n:
+            assert self.proc.poll() is None, f"ended before {n}: {self.err.decode()[-500:]}"
+            assert time.monotonic() < deadline, f"no progress {n} in {timeout} s"
+            time.sleep(0.02)
+
+    def interrupt(self) -> tuple[int, str, str]:
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            rc = self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            pytest.fail(f"still running 60 s after SIGINT: {self.err.decode()[-500:]}")
+        out = self.proc.stdout.read().decode()  # type: ignore[union-attr]
+        self._reader.join(timeout=10)
+        return rc, out, self.err.decode()
+
+
+@pytest.fixture(scope="module")
+def long_tiny(tmp_path_factory) -> Path:
+    """tiny.toml with 25 vehicles: ~3 s of simulation, most of it MPC solves."""
+    path = tmp_path_factory.mktemp("scen") / "tiny25.toml"
+    path.write_text(TINY.read_text().replace("n_vehicles = 6", "n_vehicles = 25"))
+    return path
+
+
+@pytest.mark.parametrize("at_vehicle", [-1, 0, 3, 12, 22])
+def test_sigint_stops_a_run_and_writes_nothing(long_tiny, tmp_path, at_vehicle):
+    out = tmp_path / "run"
+    w = Watched("run", str(long_tiny), "--out", str(out))
+    if at_vehicle < 0:
+        time.sleep(0.3)  # before the simulation: importing, loading, building
+    else:
+        w.wait_for(at_vehicle)
+    rc, stdout, stderr = w.interrupt()
+    assert rc == 130, stderr[-800:]
+    assert "interrupted; nothing of this run was written" in stderr
+    assert "Traceback" not in stderr and stdout == ""
+    assert not out.exists() and not (out / "run.json").exists()
+
+
+TRAIN = """\
+name = "tiny"
+scenario = "{scenario}"
+seed = 3
+[train]
+total_steps = 100000
+eval_freq_steps = {eval_freq}
+eval_episodes = 1
+checkpoint_freq_steps = 100000
+log_interval_episodes = 1
+[sac]
+net_arch = [16, 16]
+batch_size = 16
+buffer_size = 2000
+learning_starts = 250
+[env]
+max_episode_steps = 40
+"""
+
+
+@pytest.mark.parametrize(("eval_freq", "at_step"), [(0, 100), (0, 300), (150, 200)])
+def test_sigint_stops_training_with_a_checkpoint_and_says_where(tmp_path, eval_freq, at_step):
+    """Before ``learning_starts`` (250) an env step is mostly MPC solves; after, also updates."""
+    cfg = tmp_path / "train.toml"
+    cfg.write_text(TRAIN.format(scenario=TINY.as_posix(), eval_freq=eval_freq))
+    out = tmp_path / "train"
+    w = Watched("train", str(cfg), "--out", str(out))
+    w.wait_for(at_step)
+    rc, _, stderr = w.interrupt()
+    assert rc == 130, stderr[-800:]
+    m = re.search(r"interrupted at step (\d+); checkpoint (\S+) saved, continue with --resume (\S+)", stderr)
+    assert m, stderr[-800:]
+    step, ckpt = int(m.group(1)), Path(m.group(2))
+    assert at_step <= step < 100_000 and ckpt.is_file() and ckpt.name == f"sac_{step}_steps.zip"
+    assert Path(m.group(3)) == out
+    info = json.loads((out / "train.json").read_text())
+    assert info["invocations"][-1]["interrupted"] is True and info["steps"] == step
+    assert not (out / "policy.zip").exists()
+    assert "Traceback" not in stderr
+
+
+SWEEP = """
+base = "{base}"
+[overrides]
+demand.n_vehicles = 3
+[grid]
+seed = [0, 1, 2, 3, 4, 5]
+"""
+
+
+def test_sigint_stops_a_sweep_without_warnings(tmp_path):
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(SWEEP.format(base=TINY.as_posix()))
+    out = tmp_path / "out"
+    w = Watched("sweep", str(sweep), "--out", str(out), "--workers", "2")
+    w.wait_for(1)
+    time.sleep(0.5)  # the next cells are in flight
+    rc, _, stderr = w.interrupt()
+    assert rc == 130, stderr[-800:]
+    lines = [ln for ln in re.split(r"[\r\n]", stderr) if ln.strip() and not re.search(r"cells:", ln)]
+    assert lines == ["cavmerge: interrupted; finished cells are kept, run the same command to resume"], lines
+    assert (out / "sweep.json").is_file() and not list(out.rglob(".*.tmp"))
