@@ -7,7 +7,6 @@ a sweep keeps its finished cells and prints no resource-tracker warning.
 """
 
 import json
-import os
 import re
 import signal
 import subprocess
