@@ -98,7 +98,7 @@ from cavmerge.control.theta import PRESETS, preset
 from cavmerge.env import REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
-from cavmerge.io import atomic_save, atomic_write, git_commit, read_toml, versions
+from cavmerge.io import atomic_save, atomic_write, check_output_dir, git_commit, read_toml, versions
 from cavmerge.io import toml_text as scenario_toml
 from cavmerge.rl.sac import DualRateSAC
 
@@ -679,8 +679,7 @@ def train(
                 f"--out {out} already holds a training run; continue it with --resume {out}, "
                 "or choose another --out"
             )
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out} exists and is not a folder")
+    check_output_dir(out)
     env_cfg = cfg.env_config()
     train_env = DummyVecEnv([EnvFactory(scenario, env_cfg)])  # the env's own checks raise ConfigError here
     eval_env: VecEnv | None = None
