@@ -32,8 +32,15 @@ def _controllers(_: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     from cavmerge.config import load_scenario
+    from cavmerge.errors import ConfigError
+    from cavmerge.experiment import controller_names
 
     sc = load_scenario(args.scenario)
+    if sc.controller not in controller_names():  # what `run` would refuse, `check` refuses
+        raise ConfigError(
+            f"{args.scenario}: controller: unknown controller {sc.controller!r}; "
+            f"choose one of: {', '.join(controller_names())}"
+        )
     print(json.dumps(sc.resolved(), indent=2))
     return 0
 

@@ -139,6 +139,11 @@ def run_scenario(
         sc = load_scenario(scenario)
         source_text = Path(scenario).read_text()
     ctrl_name = controller or sc.controller
+    if controller is None and ctrl_name not in controller_names():
+        raise ConfigError(
+            f"{scenario if not isinstance(scenario, Scenario) else sc.name}: controller: unknown controller "
+            f"{ctrl_name!r}; choose one of: {', '.join(controller_names())}"
+        )
     ctrl = make_controller(ctrl_name, sc, policy)
     seed = sc.seed if seed is None else int(seed)
     if not 0 <= seed <= SEED_MAX:

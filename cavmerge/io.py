@@ -21,6 +21,8 @@ import json
 import math
 import os
 import platform
+import re
+import shutil
 import subprocess
 import tempfile
 import threading
@@ -200,3 +202,28 @@ def check_output_dir(path: str | Path, flag: str = "--out") -> Path:
     os.close(fd)
     os.unlink(tmp)
     return out
+
+
+def temporary_dir(prefix: str) -> tempfile.TemporaryDirectory[str]:
+    """A `tempfile.TemporaryDirectory` named ``<prefix><pid>-XXXX``; first removes the
+    folders of this prefix whose process is gone (killed with SIGKILL, so it could not
+    clean up), so a killed run's scratch does not stay in the temp dir for good."""
+    base = Path(tempfile.gettempdir())
+    pattern = re.compile(rf"^{re.escape(prefix)}(\d+)-")
+    for entry in base.glob(f"{prefix}*"):
+        m = pattern.match(entry.name)
+        if m and entry.is_dir() and not _process_alive(int(m.group(1))):
+            shutil.rmtree(entry, ignore_errors=True)
+    return tempfile.TemporaryDirectory(prefix=f"{prefix}{os.getpid()}-")
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # another user's process, or cannot tell: keep its folder
+    return True

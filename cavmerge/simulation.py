@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import logging
 import math
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,6 +71,7 @@ from cavmerge.cosim.demand import (
 from cavmerge.cosim.network import build_network
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import raise_if_interrupted
+from cavmerge.io import temporary_dir
 
 log = logging.getLogger(__name__)
 
@@ -230,7 +230,7 @@ class MergeSimulation:
         self.length_m = scenario.vehicle.length_m + scenario.barriers.rear_clearance_m
         self.N = scenario.mpc.horizon
         self.rng = np.random.default_rng(self.seed)
-        self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_run_") if work_dir is None else None
+        self._tmp = temporary_dir("cavmerge_run_") if work_dir is None else None
         self.work_dir = Path(work_dir) if work_dir is not None else Path(self._tmp.name)
         self.bridge = SumoBridge()
         self.vehicles: dict[str, Vehicle] = {}

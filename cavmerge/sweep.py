@@ -76,7 +76,6 @@ import re
 import signal
 import socket
 import sys
-import tempfile
 import threading
 import time
 import tomllib
@@ -92,7 +91,7 @@ from typing import Any, Literal
 from cavmerge.config import Scenario, flatten_dotted, load_scenario, parse_scenario
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import controller_names
-from cavmerge.io import atomic_write, check_output_dir, git_commit, read_toml, versions
+from cavmerge.io import atomic_write, check_output_dir, git_commit, read_toml, temporary_dir, versions
 from cavmerge.io import toml_text as scenario_toml
 from cavmerge.metrics import SUMMARY_COLUMNS
 
@@ -363,7 +362,7 @@ def run_cell(task: CellTask) -> CellOutcome:
     try:
         if task.inject_failure:
             raise RuntimeError(f"test hook {FAIL_CELL_ENV} names this cell")
-        with tempfile.TemporaryDirectory(prefix="cavmerge_cell_") as tmp:
+        with temporary_dir("cavmerge_cell_") as tmp:
             scen = Path(tmp) / "scenario.toml"
             scen.write_text(task.scenario_toml)
             out = Path(tmp) / "run"

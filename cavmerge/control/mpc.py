@@ -49,7 +49,6 @@ import logging
 import os
 import platform
 import shutil
-import tempfile
 import time
 from collections.abc import Hashable, Iterator
 from dataclasses import dataclass, field, replace
@@ -66,7 +65,7 @@ from cavmerge.control.geometry import MergeGeometry, RoadName, Segment
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 from cavmerge.errors import ConfigError
-from cavmerge.io import atomic_save
+from cavmerge.io import atomic_save, temporary_dir
 
 log = logging.getLogger(__name__)
 
@@ -446,7 +445,7 @@ class _Problem:
             lib_dir = None
         # every file of the compilation goes to a scratch folder removed right after (the
         # library is loaded by then), or, when cached, the library to ``lib_dir``
-        with tempfile.TemporaryDirectory(prefix="cavmerge_jit_") as scratch:
+        with temporary_dir("cavmerge_jit_") as scratch:
             jit_opts = {**opts["jit_options"], "directory": str(lib_dir or scratch) + os.sep}
             jit_opts["cleanup"] = False  # the scratch folder goes at once, the cached library stays
             # CasADi's C source: removed at exit when cached (a loaded copy leaves an empty

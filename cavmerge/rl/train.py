@@ -75,6 +75,7 @@ import math
 import os
 import pickle
 import re
+import shutil
 import signal
 import sys
 import time
@@ -98,7 +99,15 @@ from cavmerge.control.theta import PRESETS, preset
 from cavmerge.env import REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
-from cavmerge.io import atomic_save, atomic_write, check_output_dir, git_commit, read_toml, versions
+from cavmerge.io import (
+    atomic_save,
+    atomic_write,
+    check_output_dir,
+    git_commit,
+    read_toml,
+    remove_stale_temporaries,
+    versions,
+)
 from cavmerge.io import toml_text as scenario_toml
 from cavmerge.rl.sac import DualRateSAC
 
@@ -674,7 +683,7 @@ def train(
             )
     else:
         out = Path(out_dir) if out_dir is not None else default_out_dir(cfg)
-        if (out / "config.toml").exists():
+        if (out / "config.toml").exists() and list_checkpoints(out / "checkpoints"):
             raise ConfigError(
                 f"--out {out} already holds a training run; continue it with --resume {out}, "
                 "or choose another --out"
@@ -695,6 +704,13 @@ def train(
             )
             log.info("resumed from %s (step %d)", ckpt.model, ckpt.steps)
 
+        if ckpt is None:  # a run stopped before its first checkpoint left nothing to continue
+            for name in ("progress.csv", "train.json", "command.txt"):
+                (out / name).unlink(missing_ok=True)
+            for name in ("tb", "eval"):
+                shutil.rmtree(out / name, ignore_errors=True)
+        for folder in (out, out / "checkpoints", out / "eval"):  # of a process killed while saving
+            remove_stale_temporaries(folder)
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "scenario.toml", scenario_toml(scenario.resolved()))
         atomic_write(out / "config.toml", scenario_toml(cfg.resolved("scenario.toml")))
