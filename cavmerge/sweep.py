@@ -76,7 +76,7 @@ import re
 import signal
 import socket
 import sys
-import tempfile
+import threading
 import time
 import tomllib
 import traceback
@@ -91,7 +91,8 @@ from typing import Any, Literal
 from cavmerge import controllers
 from cavmerge.config import Scenario, flatten_dotted, load_scenario, parse_scenario
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import atomic_write, git_commit, versions
+from cavmerge.io import atomic_write, check_output_dir, git_commit, read_toml, temporary_dir, versions
+from cavmerge.io import toml_text as scenario_toml
 from cavmerge.metrics import SUMMARY_COLUMNS
 
 log = logging.getLogger(__name__)
@@ -199,7 +200,10 @@ def _slug(value: Any) -> str:
         text = str(value)
     else:
         text = json.dumps(value, separators=(",", ":"), sort_keys=True)
-    return re.sub(r"[^A-Za-z0-9._+-]+", "-", text).strip("-") or "-"
+    slug = re.sub(r"[^A-Za-z0-9._+-]+", "-", text).rstrip("-")
+    if not text.startswith("-"):  # a minus sign is kept: -5.0 and 5.0 are different cells
+        slug = slug.lstrip("-")
+    return slug or "-"
 
 
 def _short_hash(obj: Any, n: int = 8) -> str:
@@ -222,56 +226,11 @@ def cell_id(values: dict[str, Any], labels: dict[str, str]) -> str:
     return text
 
 
-def _toml_value(v: Any, where: str) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # a JSON string is a valid TOML basic string
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x, where) for x in v) + "]"
-    raise TypeError(f"{where}: cannot write {type(v).__name__} {v!r} as TOML")
-
-
-def scenario_toml(resolved: dict[str, Any]) -> str:
-    """A TOML text of a resolved scenario (`Scenario.resolved`); ``None`` values are left out."""
-    lines: list[str] = []
-
-    def table(d: dict[str, Any], prefix: str) -> None:
-        subs = []
-        for k, v in d.items():
-            if v is None:
-                continue
-            if isinstance(v, dict):
-                subs.append((k, v))
-            else:
-                lines.append(f"{k} = {_toml_value(v, prefix + k)}")
-        for k, v in subs:
-            lines.append("")
-            lines.append(f"[{prefix}{k}]")
-            table(v, f"{prefix}{k}.")
-
-    table(resolved, "")
-    return "\n".join(lines) + "\n"
-
-
 def load_sweep(path: str | Path) -> SweepPlan:
     """Read and validate a sweep file and every cell's scenario (nothing is run or written)."""
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"sweep file not found: {p}")
-    text = p.read_text()
-    try:
-        data = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
+    data = read_toml(p, "sweep file")
+    text = p.read_text(encoding="utf-8")
     unknown = sorted(set(data) - set(SWEEP_KEYS))
     if unknown:
         raise ConfigError(f"{p}: unknown key {unknown[0]!r}; a sweep file has: {', '.join(SWEEP_KEYS)}")
@@ -397,7 +356,7 @@ def run_cell(task: CellTask) -> CellOutcome:
     try:
         if task.inject_failure:
             raise RuntimeError(f"test hook {FAIL_CELL_ENV} names this cell")
-        with tempfile.TemporaryDirectory(prefix="cavmerge_cell_") as tmp:
+        with temporary_dir("cavmerge_cell_") as tmp:
             scen = Path(tmp) / "scenario.toml"
             scen.write_text(task.scenario_toml)
             out = Path(tmp) / "run"
@@ -453,6 +412,13 @@ def _text(v: Any) -> str:
     return json.dumps(v, separators=(",", ":"))
 
 
+LOCK_FILE = ".sweep.lock"
+
+
+def _is_lock_or_temporary(p: Path) -> bool:
+    return p.is_file() and (p.name == LOCK_FILE or (p.name.startswith(".") and ".tmp" in p.name))
+
+
 class _SweepDir:
     """The output folder; the driver is its only writer (guarded by a lock file)."""
 
@@ -461,6 +427,15 @@ class _SweepDir:
         self.out = out
         self.columns = cells_columns(plan)
         self.rows: dict[str, dict[str, str]] = {}
+        self.resume = resume
+        self.inspect()
+
+    def inspect(self) -> None:
+        """Accept the folder (empty, new, or this sweep's) or refuse it; again under the lock.
+
+        A folder that holds only the lock file (and temporary files) is a sweep killed
+        before it wrote ``sweep.json``: it counts as empty."""
+        out, plan, resume = self.out, self.plan, self.resume
         meta_path = out / "sweep.json"
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} exists and is not a folder")
@@ -475,12 +450,14 @@ class _SweepDir:
                     "differs from this one); use a new --out folder"
                 )
             self.meta = old
-        elif resume:
-            raise ConfigError(f"--resume: {out} holds no sweep (no sweep.json); run without --resume")
-        elif out.is_dir() and any(out.iterdir()):
+        elif out.is_dir() and any(not _is_lock_or_temporary(p) for p in out.iterdir()):
+            if resume:
+                raise ConfigError(f"--resume: {out} holds no sweep (no sweep.json); run without --resume")
             raise ConfigError(
                 f"--out {out} is a folder that holds no sweep (no sweep.json); give an empty or new one"
             )
+        elif resume and not out.is_dir():
+            raise ConfigError(f"--resume: {out} holds no sweep (no such folder); run without --resume")
         else:
             self.meta = {}
         self._load_rows()
@@ -488,7 +465,7 @@ class _SweepDir:
     @contextlib.contextmanager
     def locked(self) -> Iterator[None]:
         self.out.mkdir(parents=True, exist_ok=True)
-        lock = open(self.out / ".sweep.lock", "w")  # held for the whole sweep
+        lock = open(self.out / LOCK_FILE, "w")  # held for the whole sweep
         try:
             try:
                 import fcntl
@@ -498,6 +475,7 @@ class _SweepDir:
                 pass
             except OSError:
                 raise ConfigError(f"--out {self.out}: another sweep is writing to this folder") from None
+            self.inspect()  # what a sweep that held the lock until now wrote counts
             yield
         finally:
             lock.close()
@@ -622,6 +600,21 @@ def _thread_env() -> Iterator[None]:
                 os.environ[k] = v
 
 
+@contextlib.contextmanager
+def _workers_ignore_sigint() -> Iterator[None]:
+    """SIGINT ignored while worker processes are started: they inherit it through ``exec``,
+    so a Ctrl-C (sent to the whole process group) cannot hit one while it imports, before
+    `_pool_initializer` runs. The driver ignores it only for these few milliseconds."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def _run_local(tasks: list[CellTask], workers: int, on_done: OnDone) -> None:
     """At most ``workers`` cells in flight in a spawn process pool; a dead worker fails its cells."""
     pending = list(reversed(tasks))
@@ -636,7 +629,8 @@ def _run_local(tasks: list[CellTask], workers: int, on_done: OnDone) -> None:
             while (pending or inflight) and not broken:
                 while pending and len(inflight) < workers:
                     t = pending.pop()
-                    inflight[pool.submit(run_cell, t)] = t
+                    with _workers_ignore_sigint():  # a submit may start a worker process
+                        inflight[pool.submit(run_cell, t)] = t
                 done, _ = wait(inflight, return_when=FIRST_COMPLETED)
                 for fut in done:
                     t = inflight.pop(fut)
@@ -654,10 +648,12 @@ def _run_local(tasks: list[CellTask], workers: int, on_done: OnDone) -> None:
                 inflight.pop(fut)
                 on_done(outcome)
         except BaseException:  # interrupted (Ctrl-C): stop this pool's workers, keep what is written
-            pool.shutdown(wait=False, cancel_futures=True)
             for proc in set(multiprocessing.active_children()) - before:
                 proc.terminate()
                 proc.join(timeout=10)
+            # then join the pool's own thread and queues: an abandoned pool leaves its
+            # semaphores to the resource tracker, which warns about them at exit
+            pool.shutdown(wait=True, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
 
@@ -777,7 +773,7 @@ def run_sweep(
     if ray_address and backend != "ray":
         raise ConfigError("--ray-address needs --backend ray")
     plan = load_sweep(sweep)
-    out = Path(out_dir)
+    out = check_output_dir(out_dir)  # also a finished sweep: its sweep.json gets this invocation
     folder = _SweepDir(plan, out, resume)
     fail_ids = {s.strip() for s in os.environ.get(FAIL_CELL_ENV, "").split(",") if s.strip()}
     by_id = {c.cell_id: c for c in plan.cells}
