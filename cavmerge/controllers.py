@@ -94,11 +94,12 @@ class ScheduledController:
     gain while the condition holds with room, a larger one -- ``factor`` times the least
     that makes the first step satisfiable -- while the ego closes on a neighbour, and the
     upper bound when the ego is outside the safe set (``b <= 0``). The input weights stay
-    the base preset's. ``base`` and ``factor`` were chosen on the validation seeds
-    (docs/results.md); linear class-K functions only.
+    the base preset's. ``base`` = conservative and ``factor`` = 1.5 were chosen on the
+    validation seeds 100-109 among {conservative, moderately-conservative} x {1, 1.5, 2, 3}
+    (``benchmarks/tune_scheduled.py``, docs/results.md); linear class-K functions only.
     """
 
-    def __init__(self, scenario: Scenario, base: str = "conservative", factor: float = 2.0) -> None:
+    def __init__(self, scenario: Scenario, base: str = "conservative", factor: float = 1.5) -> None:
         if scenario.barriers.class_k != "linear":
             raise ConfigError("controller 'scheduled' needs barriers.class_k = 'linear'")
         if not factor > 0:
