@@ -97,10 +97,20 @@ def summarise(
     sim: MergeSimulation, controller: str, seed: int, wall_s: float
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Per-vehicle metrics (of the first ``n_target`` finished vehicles) and the run summary
-    of a finished simulation; collisions are SUMO's pairs of the whole run."""
+    of a finished simulation; collisions are SUMO's pairs of the whole run.
+
+    The summary's means are over those finished vehicles; what happened to every other CAV
+    that entered (finished after them, or still in the CZ at the end) is counted apart
+    (``cavs_not_counted``, ``infeasible_not_counted``, ``breaches_not_counted``), so that no
+    infeasible step or breach of a run is missing from its summary."""
     vehicles = vehicle_metrics(sim.finished[: sim.n_target], sim.rows, sim.dt)
     summary = run_summary(vehicles, sim.rows, controller, seed, wall_s)
     summary["collisions"] = len(sim.collision_pairs)
+    rest = [v for v in (*sim.finished[sim.n_target :], *sim.vehicles.values()) if v.is_cav]
+    others = vehicle_metrics(rest, sim.rows, sim.dt)
+    summary["cavs_not_counted"] = len(others)
+    summary["infeasible_not_counted"] = int(sum(m["infeasible_steps"] for m in others))
+    summary["breaches_not_counted"] = int(sum(m["breaches"] for m in others))
     return vehicles, summary
 
 

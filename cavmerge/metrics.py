@@ -66,6 +66,7 @@ SUMMARY_COLUMNS = (
     "infeasible_total", *(f"infeasible_{c}" for c in (*SAFETY, "solver")), "infeasible_at_entry",
     "admission_wait_s_mean", "admission_wait_s_max", "fez_time_s_mean", "unsafe_at_entry",
     "entry_contract_violations", "breaches", "collisions",
+    "cavs_not_counted", "infeasible_not_counted", "breaches_not_counted",
     "min_b_rear", "min_b_merge_at_mp", "min_boundary_margin_m", "solve_ms_median", "solve_ms_p95",
     "wall_s",
 )  # fmt: skip
@@ -227,6 +228,11 @@ def run_summary(
         "unsafe_at_entry": int(sum(m[f"unsafe_at_entry_{b}"] for m in cav for b in ENTRY_BARRIERS)),
         "entry_contract_violations": int(sum(1 for m in cav if m["entry_contract_ok"] == 0)),
         "breaches": int(sum(col("breaches"))),
+        # filled by `experiment.summarise`: the CAVs that entered but are not among the first
+        # n_vehicles to finish (0 here: a summary of given vehicle rows only)
+        "cavs_not_counted": 0,
+        "infeasible_not_counted": 0,
+        "breaches_not_counted": 0,
         "collisions": int(sum(m["collisions"] for m in vehicle_rows)),
         "min_b_rear": _stat(col("min_b_rear"), min),
         "min_b_merge_at_mp": _stat(col("b_merge_at_mp"), min),

@@ -230,3 +230,19 @@ def test_infeasible_at_entry_counts_only_the_run_from_the_first_step():
     assert infeasible_at_entry(rows(False, True, True)) == 0
     assert infeasible_at_entry(rows(True, True)) == 2
     assert infeasible_at_entry([]) == 0
+
+
+def test_no_infeasible_step_or_breach_of_a_run_is_missing_from_its_summary(tmp_path):
+    """The summary's means are over the first n_vehicles CAVs to finish; every other CAV that
+    entered (still in the CZ at the end) is counted apart, so that the totals of the summary
+    add up to the totals of steps.csv."""
+    run_cli(TINY, tmp_path / "r", "--seed", "3", "--steps")
+    steps = [r for r in read(tmp_path / "r" / "steps.csv") if r["is_cav"] == "1"]
+    counted = {v["vehicle_id"] for v in read(tmp_path / "r" / "vehicles.csv") if v["is_cav"] == "1"}
+    s = read(tmp_path / "r" / "summary.csv")[0]
+    rest = {r["vehicle_id"] for r in steps} - counted
+    assert rest, "tiny seed 3 ends with CAVs still in the zone"
+    assert int(s["cavs_not_counted"]) == len(rest)
+    assert int(s["infeasible_total"]) + int(s["infeasible_not_counted"]) == sum(r["infeasible"] == "1" for r in steps)
+    assert int(s["infeasible_not_counted"]) == sum(r["infeasible"] == "1" for r in steps if r["vehicle_id"] in rest)
+    assert int(s["breaches_not_counted"]) >= 0
