@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from typing import NoReturn
 
@@ -157,5 +158,18 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``cavmerge`` command: `main`, then exit with its code. After a Ctrl-C (130) the
+    process ends at once (``os._exit``, the output flushed, everything already unwound): a C
+    extension interrupted in its import (CasADi) can otherwise make the interpreter die by
+    SIGINT during its shutdown, whatever code main returned."""
+    rc = main()
+    if rc == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
