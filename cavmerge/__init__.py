@@ -1,3 +1,24 @@
-"""cavmerge: RL-tuned MPC-CBF control of connected and automated vehicles at a merge."""
+"""cavmerge: RL-tuned MPC-CBF control of connected and automated vehicles at a merge.
+
+The Python API (`cavmerge.api`, loaded on first use so that ``import cavmerge`` stays
+light): `run_scenario`, `load_run`, `load_sweep`, `Run`.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+__all__ = ["Run", "load_run", "load_sweep", "run_scenario"]
+
+if TYPE_CHECKING:
+    from cavmerge.api import Run, load_run, load_sweep, run_scenario
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        from cavmerge import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'cavmerge' has no attribute {name!r}")

@@ -39,19 +39,21 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cavmerge.experiment import one_line, run_scenario
+    from cavmerge.api import run_scenario, summary_line
 
-    res = run_scenario(
+    run = run_scenario(
         args.scenario,
         controller=args.controller,
         seed=args.seed,
-        out_dir=args.out,
+        out=args.out,
         steps=args.steps,
-        quiet=args.quiet,
+        progress=not args.quiet,
         command=sys.argv,
         policy=args.policy,
+        gui=args.gui,
+        sumo_backend=args.sumo_backend,
     )
-    print(one_line(res))
+    print(summary_line(run.summary_row, run.folder))
     return 0
 
 
@@ -90,7 +92,10 @@ def _table(args: argparse.Namespace) -> int:
 def _plot(args: argparse.Namespace) -> int:
     from cavmerge.plot import plot_folder
 
-    for path in plot_folder(args.dir, x=args.x, time_s=args.time, vehicles=args.vehicles, out_dir=args.out):
+    for path in plot_folder(
+        args.dir, x=args.x, time_s=args.time, vehicles=args.vehicles, out_dir=args.out,
+        animate=args.animate, stride=args.stride,
+    ):  # fmt: skip
         print(path)
     return 0
 
@@ -111,6 +116,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", action="store_true", help="also write steps.csv (one row per vehicle-step)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--policy", help="policy file for --controller rl (default: the shipped policy)")
+    run.add_argument(
+        "--gui", action="store_true", help="watch the run in sumo-gui (TraCI; CAVs coloured by MPC state)"
+    )
+    run.add_argument(
+        "--sumo-backend",
+        choices=("libsumo", "traci"),
+        help="how SUMO runs (default libsumo; --gui: traci)",
+    )
     run.set_defaults(func=_run)
     swp = sub.add_parser("sweep", help="run a grid of scenarios (a sweep file) in parallel into one folder")
     swp.add_argument("sweep", help="sweep file (TOML): base scenario, [overrides], [grid], [zip]")
@@ -136,6 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     plt.add_argument("--time", type=float, help="run: time of the snapshot [s] (default: see README)")
     plt.add_argument("--vehicles", help="run: vehicle ids for the CBF and theta panels, comma separated")
     plt.add_argument("--out", help="folder for the PNGs (default: DIR)")
+    plt.add_argument(
+        "--animate", action="store_true", help="run: an animated GIF of the run (and MP4 where ffmpeg is)"
+    )
+    plt.add_argument("--stride", type=int, default=1, help="--animate: one frame every N steps (default 1)")
     plt.set_defaults(func=_plot)
     add_train_parser(sub)
     return p

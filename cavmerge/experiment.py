@@ -18,8 +18,6 @@ identical CSVs, except the wall-clock timing columns (``solve_ms``, ``solve_ms_*
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import logging
 import math
@@ -30,16 +28,17 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+import pandas as pd
 
 from cavmerge import __version__
 from cavmerge.config import Scenario, load_scenario
 from cavmerge.control.theta import PRESETS, Theta
+from cavmerge.cosim.bridge import BACKENDS, Backend, SumoBridge
 from cavmerge.errors import ConfigError
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics
 from cavmerge.simulation import BaselineController, Controller, MergeSimulation, StepRow
@@ -52,6 +51,25 @@ STEP_COLUMNS = (
     "b_rear", "b_merge", "b_left", "b_right", "fuel_sumo_mg", "collisions",
     *(f"theta_{n}" for n in Theta.names()),
 )  # fmt: skip
+
+
+# what a vehicle's MPC did in a step, as sumo-gui and the animation colour it
+STATE_RGB: dict[str, tuple[int, int, int]] = {
+    "feasible": (31, 119, 180),  # blue: the MPC-CBF solved with every constraint
+    "infeasible": (214, 39, 40),  # red: no solution with hard constraints; least violation applied
+    "fallback": (255, 127, 14),  # orange: no solution at all; a fallback input (brake, ...) applied
+    "human": (150, 150, 150),  # grey: driven by SUMO
+}
+
+
+def vehicle_state(is_cav: bool, infeasible: bool, fallback: str) -> str:
+    """``feasible``, ``infeasible``, ``fallback`` or ``human`` (see `STATE_RGB`) of one
+    vehicle-step (the ``is_cav``, ``infeasible`` and ``fallback`` of steps.csv)."""
+    if not is_cav:
+        return "human"
+    if fallback and fallback != "least_violation":
+        return "fallback"
+    return "infeasible" if infeasible else "feasible"
 
 
 def controller_names() -> list[str]:
@@ -79,26 +97,45 @@ class RunResult:
     out_dir: Path
     summary: dict[str, Any]
     vehicles: list[dict[str, Any]]
+    # the run's tables as written (``vehicles``, ``summary``; ``steps`` also when not written)
+    frames: dict[str, pd.DataFrame] = field(default_factory=dict, repr=False)
 
 
-def _fmt(v: Any) -> str:
-    """Deterministic text: shortest round-trip floats, 0/1 for booleans."""
-    if isinstance(v, bool | np.bool_):
-        return str(int(v))
-    if isinstance(v, float | np.floating):
-        return "nan" if math.isnan(v) else repr(float(v))
-    if isinstance(v, np.integer):
-        return str(int(v))
-    return str(v)
+def frame(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> pd.DataFrame:
+    """A table of ``rows`` with exactly ``columns`` (in that order); booleans become 0/1
+    integers, as the CSV holds them."""
+    df = pd.DataFrame.from_records(list(rows), columns=list(columns)) if rows else _empty(columns)
+    flags = [c for c in df.columns if df[c].dtype == bool]
+    return df.astype(dict.fromkeys(flags, "int64")) if flags else df
 
 
-def csv_text(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(columns)
-    for r in rows:
-        w.writerow([_fmt(r[c]) for c in columns])
-    return buf.getvalue()
+def _empty(columns: Sequence[str]) -> pd.DataFrame:
+    return pd.DataFrame({c: pd.Series(dtype=object) for c in columns})
+
+
+def csv_text(df: pd.DataFrame) -> str:
+    """The CSV text of a table: a header line, ``\\n`` line ends, floats as their shortest
+    round-trip text (Python's ``repr``), ``nan`` for NaN, no index."""
+    return df.to_csv(index=False, lineterminator="\n", na_rep="nan")
+
+
+def read_table(path: str | Path) -> pd.DataFrame:
+    """A CSV written by cavmerge as a DataFrame: ``nan`` is NaN, an empty field stays ``""``
+    (ids such as ``ip_id`` are empty when there is none), numbers are parsed."""
+    return pd.read_csv(path, keep_default_na=False, na_values=["nan"])
+
+
+def steps_frame(rows: Sequence[StepRow]) -> pd.DataFrame:
+    """One row per vehicle-step (`STEP_COLUMNS`); θ is NaN for a vehicle without one."""
+    if not rows:
+        return _empty(STEP_COLUMNS)
+    plain = [c for c in STEP_COLUMNS if not c.startswith("theta_")]
+    cols: dict[str, list[Any]] = {c: [getattr(r, c) for r in rows] for c in plain}
+    for n in Theta.names():
+        cols[f"theta_{n}"] = [r.theta.get(n, math.nan) for r in rows]
+    df = pd.DataFrame(cols, columns=list(STEP_COLUMNS))
+    flags = [c for c in df.columns if df[c].dtype == bool]
+    return df.astype(dict.fromkeys(flags, "int64"))
 
 
 def atomic_write(path: Path, text: str) -> None:
@@ -116,16 +153,10 @@ def atomic_write(path: Path, text: str) -> None:
         raise
 
 
-def _step_dict(r: StepRow) -> dict[str, Any]:
-    d = {c: getattr(r, c) for c in STEP_COLUMNS if not c.startswith("theta_")}
-    for n in Theta.names():
-        d[f"theta_{n}"] = r.theta.get(n, math.nan)
-    return d
-
-
 def versions() -> dict[str, str]:
     out = {"cavmerge": __version__, "python": platform.python_version()}
-    for pkg in ("eclipse-sumo", "libsumo", "casadi", "numpy", "scipy", "torch", "stable-baselines3"):
+    for pkg in ("eclipse-sumo", "libsumo", "casadi", "numpy", "scipy", "pandas", "torch",
+                "stable-baselines3"):  # fmt: skip
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -173,8 +204,19 @@ def run_scenario(
     quiet: bool = True,
     command: Sequence[str] | None = None,
     policy: str | Path | None = None,
+    gui: bool = False,
+    sumo_backend: Backend | None = None,
 ) -> RunResult:
-    """Run one scenario to the end and write its run folder; returns the summary."""
+    """Run one scenario to the end and write its run folder; returns the summary.
+
+    ``gui``: watch it in sumo-gui (TraCI), the CAVs coloured by `vehicle_state`;
+    ``sumo_backend``: ``"libsumo"`` (default without ``gui``) or ``"traci"``.
+    """
+    backend = sumo_backend or ("traci" if gui else "libsumo")
+    if backend not in BACKENDS:
+        raise ConfigError(f"--sumo-backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if gui and backend != "traci":
+        raise ConfigError("--gui runs sumo-gui over TraCI: drop --sumo-backend libsumo")
     source_text = ""
     if isinstance(scenario, Scenario):
         sc = scenario
@@ -191,19 +233,29 @@ def run_scenario(
         raise ConfigError(f"--out {out} exists and is not a folder")
 
     t0 = time.perf_counter()
-    sim = MergeSimulation(sc, ctrl, seed)
+    sim = MergeSimulation(sc, ctrl, seed, bridge=SumoBridge(backend=backend, gui=gui))
     from tqdm import tqdm  # imported here: a progress bar only for runs
 
+    # the one-off solver build (JIT compile, or load from the cache) is a phase of its own,
+    # so that the vehicles bar's rate and ETA measure the run alone
+    with tqdm(total=1, desc="MPC build", unit="solver", disable=quiet, file=sys.stderr) as bar:
+        sim.mpc.problem.solver(sim.mpc.settings.solver)
+        bar.update(1)
     with sim, tqdm(total=sim.n_target, desc="vehicles", unit="veh", disable=quiet, file=sys.stderr) as bar:
         bar.total = sim.n_target
-        sim.run_to_end(progress=bar)
+        sim.run_to_end(progress=bar, on_step=_Colours(sim) if gui else None)
     wall = time.perf_counter() - t0
 
     vehicles, summary = summarise(sim, ctrl_name, seed, wall)
-    atomic_write(out / "vehicles.csv", csv_text(VEHICLE_COLUMNS, vehicles))
-    atomic_write(out / "summary.csv", csv_text(SUMMARY_COLUMNS, [summary]))
+    frames = {
+        "vehicles": frame(VEHICLE_COLUMNS, vehicles),
+        "summary": frame(SUMMARY_COLUMNS, [summary]),
+        "steps": steps_frame(sim.rows),
+    }
+    atomic_write(out / "vehicles.csv", csv_text(frames["vehicles"]))
+    atomic_write(out / "summary.csv", csv_text(frames["summary"]))
     if steps:
-        atomic_write(out / "steps.csv", csv_text(STEP_COLUMNS, [_step_dict(r) for r in sim.rows]))
+        atomic_write(out / "steps.csv", csv_text(frames["steps"]))
     else:  # a steps.csv of an earlier run in this folder would not belong to this one
         (out / "steps.csv").unlink(missing_ok=True)
     if source_text:
@@ -215,6 +267,7 @@ def run_scenario(
         "policy": str(getattr(ctrl, "policy_path", "") or "") or None,
         "seed": seed,
         "steps_csv": steps,
+        "sumo_backend": backend,
         "versions": versions(),
         "git_commit": git_commit(),
         "wall_s": wall,
@@ -223,15 +276,22 @@ def run_scenario(
         "time_cap_reached": len(vehicles) < sim.n_target,
     }
     atomic_write(out / "run.json", json.dumps(meta, indent=2) + "\n")
-    return RunResult(out, summary, vehicles)
+    return RunResult(out, summary, vehicles, frames)
 
 
-def one_line(res: RunResult) -> str:
-    s = res.summary
-    return (
-        f"{s['controller']} seed {s['seed']}: {s['n_vehicles']} CAVs, travel "
-        f"{s['travel_time_s_mean']:.2f}±{s['travel_time_s_std']:.2f} s, ½u² {s['half_u2_mean']:.2f}, "
-        f"fuel {s['fuel_ml_mean']:.2f} mL, infeasible {s['infeasible_total']}, breaches {s['breaches']}, "
-        f"collisions {s['collisions']}, solve {s['solve_ms_median']:.2f} ms median, "
-        f"wall {s['wall_s']:.1f} s -> {res.out_dir}"
-    )
+class _Colours:
+    """Colours the vehicles in sumo-gui by `vehicle_state` after every step (sends only changes)."""
+
+    def __init__(self, sim: MergeSimulation) -> None:
+        self.sim = sim
+        self.shown: dict[str, str] = {}
+
+    def __call__(self) -> None:
+        for vid, veh in self.sim.vehicles.items():
+            res = self.sim.last_results.get(vid)
+            if veh.is_cav and res is None:
+                continue  # admitted in this step: no solve yet
+            state = vehicle_state(veh.is_cav, bool(res and res.infeasible), (res and res.fallback) or "")
+            if self.shown.get(vid) != state:
+                self.sim.bridge.set_colour(vid, (*STATE_RGB[state], 255))
+                self.shown[vid] = state

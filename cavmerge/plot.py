@@ -40,9 +40,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from cavmerge.errors import ConfigError
-from cavmerge.table import ITEMS, controller_order, read_cells
+from cavmerge.table import ITEMS, controller_order, numeric, read_cells
 
 VEHICLE_WIDTH_M = 1.8  # drawn width of a vehicle [m] (the model has none)
 TRAIL_S = 3.0  # track drawn behind each vehicle in the snapshot [s]
@@ -76,10 +77,21 @@ def plot_folder(
     time_s: float | None = None,
     vehicles: str | Sequence[str] | None = None,
     out_dir: str | Path | None = None,
+    animate: bool = False,
+    stride: int = 1,
 ) -> list[Path]:
-    """Figures of a sweep folder (``cells.csv``) or a run folder (``steps.csv``); their paths."""
+    """Figures of a sweep folder (``cells.csv``) or a run folder (``steps.csv``); their paths.
+
+    ``animate``: instead, the animation of a run folder (`cavmerge.animate`, ``stride``:
+    one frame every N recorded steps)."""
     d = Path(folder)
     out = Path(out_dir) if out_dir is not None else d
+    if animate:
+        if (d / "cells.csv").is_file() or (d / "progress.csv").is_file():
+            raise ConfigError(f"--animate: {d} is not a run folder; give a run folder with steps.csv")
+        from cavmerge.animate import animate_run
+
+        return animate_run(d, out, stride=stride)
     if (d / "cells.csv").is_file():
         return [plot_sweep(d, out, x=x)]
     if (d / "steps.csv").is_file():
@@ -168,61 +180,60 @@ def _base_value(meta: dict, key: str) -> float:
     return float(node) if isinstance(node, int | float) else math.nan
 
 
-def sweep_x(rows: Sequence[dict[str, str]], meta: dict, x: str | None) -> tuple[str, str, list[float]]:
-    """``(name, axis label, values)`` of the x axis per row."""
+def sweep_x(cells: pd.DataFrame, meta: dict, x: str | None) -> tuple[str, str, pd.Series]:
+    """``(name, axis label, values)`` of the x axis per row of a text cells.csv."""
     if x is None or x == "rate_total_vps":
-        vals = []
-        for r in rows:
-            parts = [_fnum(r[k]) if k in r else _base_value(meta, k) for k in RATE_KEYS]
-            vals.append(sum(parts))
-        return "rate_total_vps", "total arrival rate, main + merging road [veh/s]", vals
-    if not rows or x not in rows[0]:
-        cols = ", ".join(c for c in (rows[0] if rows else {}) if c not in ("cell_id", "status", "error"))
+        parts = [
+            numeric(cells, [k])[k] if k in cells.columns else pd.Series(_base_value(meta, k), cells.index)
+            for k in RATE_KEYS
+        ]
+        return "rate_total_vps", "total arrival rate, main + merging road [veh/s]", parts[0] + parts[1]
+    if x not in cells.columns:
+        cols = ", ".join(c for c in cells.columns if c not in ("cell_id", "status", "error"))
         raise ConfigError(f"--x {x!r}: not a column of cells.csv; choose rate_total_vps or one of: {cols}")
-    vals = [_fnum(r[x]) for r in rows]
-    if all(math.isnan(v) for v in vals):
+    vals = numeric(cells, [x])[x]
+    if vals.isna().all():
         raise ConfigError(f"--x {x!r}: the column is not numeric")
     return x, x, vals
 
 
 def plot_sweep(folder: Path, out: Path, x: str | None = None) -> Path:
     """``metrics_vs_<x>.png``: each metric against ``x``, a line per controller, error bars."""
-    rows, meta = read_cells(folder)
-    ok = [r for r in rows if r.get("status") == "ok"]
-    if not ok:
+    cells, meta = read_cells(folder)
+    ok = cells[cells["status"] == "ok"]
+    if ok.empty:
         raise ConfigError(f"{folder}: cells.csv has no finished (status ok) cell yet")
     xname, xlabel, xs = sweep_x(ok, meta, x)
     skip = {"seed", "controller", xname, *(RATE_KEYS if xname == "rate_total_vps" else ())}
-    other = [k for k in meta.get("keys", []) if k not in skip and k in ok[0]]
-    ctrl_rank = {c: i for i, c in enumerate(controller_order([r["controller"] for r in ok]))}
-
-    def series_of(r: dict[str, str]) -> tuple:
-        return (ctrl_rank[r["controller"]], r["controller"], *(r[k] for k in other))
-
-    groups: dict[tuple, dict[float, list[dict[str, str]]]] = defaultdict(lambda: defaultdict(list))
-    for r, xv in zip(ok, xs, strict=True):
-        groups[series_of(r)][xv].append(r)
+    other = [k for k in meta.get("keys", []) if k not in skip and k in ok.columns]
+    rank = {c: i for i, c in enumerate(controller_order(ok["controller"]))}
+    metrics = [col for col, _ in SWEEP_METRICS]
+    data = numeric(ok, metrics).assign(
+        _rank=ok["controller"].map(rank), controller=ok["controller"], **{k: ok[k] for k in other}, _x=xs
+    )
+    series_keys = ["_rank", "controller", *other]
+    by_point = data.groupby([*series_keys, "_x"], sort=True)[metrics]
+    mean = by_point.mean()
+    std = by_point.std(ddof=1).fillna(0.0)  # one run at a point: no error bar
     plt = _pyplot()
     fig, axes = plt.subplots(2, 3, figsize=(15, 8), constrained_layout=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    series = mean.index.droplevel("_x").unique()
     for ax, (col, label) in zip(axes.flat, SWEEP_METRICS, strict=True):
-        for i, key in enumerate(sorted(groups)):
-            pts = sorted(groups[key].items())
-            xv = [p for p, _ in pts]
-            vals = [[v for v in (_fnum(r[col]) for r in rs) if not math.isnan(v)] for _, rs in pts]
-            mean = [np.mean(v) if v else math.nan for v in vals]
-            std = [np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in vals]
+        for i, key in enumerate(series):
+            m, sd = mean.loc[key, col], std.loc[key, col]
             name = ", ".join(
                 [key[1], *(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in zip(other, key[2:], strict=True))]
             )
             ax.errorbar(
-                xv, mean, yerr=std, marker="o", capsize=3, label=name, color=colours[i % len(colours)]
-            )
+                m.index, m.to_numpy(), yerr=sd.to_numpy(), marker="o", capsize=3, label=name,
+                color=colours[i % len(colours)],
+            )  # fmt: skip
         ax.set_xlabel(xlabel)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes.flat[0].legend(fontsize=8)
-    n_runs = max(len(rs) for g in groups.values() for rs in g.values())
+    n_runs = int(by_point.size().max())
     fig.suptitle(f"{meta.get('name', folder.name)}: mean ± std over runs (up to {n_runs} per point)")
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"metrics_vs_{re.sub(r'[^A-Za-z0-9_.-]+', '_', xname)}.png"

@@ -201,7 +201,8 @@ class MergeSimulation:
       the plant (e.g. actuation noise); the result is clipped to the control box and
       is what the plant integrates and the step rows record;
     * ``cap_table_v0``: also cap a table arrival's v0 at the safe arrival speed (as
-      Poisson arrivals are), so that no arrival starts outside the rear-end safe set.
+      Poisson arrivals are), so that no arrival starts outside the rear-end safe set;
+    * ``bridge``: the (not yet started) `SumoBridge` to run SUMO with (default: libsumo).
     """
 
     def __init__(
@@ -216,6 +217,7 @@ class MergeSimulation:
         vehicle_types: VehicleTypes | None = None,
         perturb_input: InputPerturbation | None = None,
         cap_table_v0: bool = False,
+        bridge: SumoBridge | None = None,
     ) -> None:
         self.sc = scenario
         self.controller = controller
@@ -231,7 +233,7 @@ class MergeSimulation:
         self.rng = np.random.default_rng(self.seed)
         self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_run_") if work_dir is None else None
         self.work_dir = Path(work_dir) if work_dir is not None else Path(self._tmp.name)
-        self.bridge = SumoBridge()
+        self.bridge = bridge if bridge is not None else SumoBridge()  # e.g. SumoBridge("front", "traci")
         self.vehicles: dict[str, Vehicle] = {}
         self.finished: list[Vehicle] = []
         self.rows: list[StepRow] = []
@@ -304,11 +306,14 @@ class MergeSimulation:
     def done(self) -> bool:
         return len(self.finished) >= self.n_target or self.time_s >= self.sc.demand.time_cap_s
 
-    def run_to_end(self, progress: object | None = None) -> None:
-        """Step until N vehicles have left the CZ or the time cap; ``progress``: a tqdm bar."""
+    def run_to_end(self, progress: object | None = None, on_step: Callable[[], None] | None = None) -> None:
+        """Step until N vehicles have left the CZ or the time cap; ``progress``: a tqdm bar;
+        ``on_step``: called after every step (e.g. to colour the vehicles in sumo-gui)."""
         while not self.done:
             before = len(self.finished)
             self.step()
+            if on_step is not None:
+                on_step()
             if progress is not None and len(self.finished) > before:
                 progress.update(min(len(self.finished), self.n_target) - before)  # type: ignore[attr-defined]
 

@@ -63,7 +63,6 @@ separated) makes those cells raise inside their worker, to test the failure path
 from __future__ import annotations
 
 import contextlib
-import csv
 import hashlib
 import io
 import itertools
@@ -88,9 +87,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
+import pandas as pd
+
 from cavmerge.config import Scenario, flatten_dotted, load_scenario, parse_scenario
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import atomic_write, controller_names, git_commit, versions
+from cavmerge.experiment import atomic_write, controller_names, csv_text, git_commit, versions
 from cavmerge.metrics import SUMMARY_COLUMNS
 
 log = logging.getLogger(__name__)
@@ -433,18 +434,14 @@ def cells_columns(plan: SweepPlan) -> list[str]:
     return head + [c for c in SUMMARY_COLUMNS if c not in head]
 
 
-def read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+def read_csv(path: Path | io.StringIO) -> list[dict[str, str]]:
+    """The rows of a CSV as text, every field as written (an empty one as ``""``)."""
+    return pd.read_csv(path, dtype=str, keep_default_na=False).to_dict("records")
 
 
 def _csv(columns: Sequence[str], rows: Sequence[dict[str, str]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(columns)
-    for r in rows:
-        w.writerow([r.get(c, "nan") for c in columns])
-    return buf.getvalue()
+    table = pd.DataFrame.from_records(list(rows), columns=list(columns)).fillna("nan")
+    return csv_text(table)
 
 
 def _text(v: Any) -> str:
@@ -596,7 +593,7 @@ class _SweepDir:
 
 
 def read_csv_text(text: str) -> list[dict[str, str]]:
-    return list(csv.DictReader(io.StringIO(text)))
+    return read_csv(io.StringIO(text))
 
 
 def _ray_version() -> dict[str, str]:

@@ -23,20 +23,19 @@ stat, <controllers>`` with stat ``mean``, ``std``, ``sum`` and ``n`` (runs).
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
+import pandas as pd
 
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import atomic_write
+from cavmerge.experiment import atomic_write, csv_text
 
 PAPER_ORDER = ("conservative", "moderately-conservative", "moderately-aggressive", "aggressive")
+STATS = ("mean", "std", "sum", "n")
 
 Shown = Literal["mean_std", "sum"]
 
@@ -53,40 +52,29 @@ ITEMS: tuple[tuple[str, str, str, Shown], ...] = (
 )
 
 
-def read_cells(sweep_dir: str | Path) -> tuple[list[dict[str, str]], dict]:
-    """The rows of ``cells.csv`` and the content of ``sweep.json`` ({} if absent)."""
+def read_cells(sweep_dir: str | Path) -> tuple[pd.DataFrame, dict]:
+    """``cells.csv`` as text (every field as written, an empty one as ``""``) and the content
+    of ``sweep.json`` ({} if absent). `cavmerge.load_sweep` gives the typed table."""
     d = Path(sweep_dir)
     path = d / "cells.csv"
     if not path.is_file():
         raise ConfigError(f"{d}: no cells.csv; give a sweep folder (cavmerge sweep SWEEP.toml --out DIR)")
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    cells = pd.read_csv(path, dtype=str, keep_default_na=False)
     meta_path = d / "sweep.json"
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    return rows, meta
+    return cells, meta
 
 
-def controller_order(names: Sequence[str]) -> list[str]:
+def controller_order(names: Iterable[str]) -> list[str]:
     """The paper's baselines first (in its order), then the others in order of appearance."""
     seen = list(dict.fromkeys(names))
     return [c for c in PAPER_ORDER if c in seen] + [c for c in seen if c not in PAPER_ORDER]
 
 
-def _floats(rows: Sequence[dict[str, str]], col: str) -> list[float]:
-    vals = [float(r[col]) for r in rows if r.get(col) not in (None, "")]
-    return [v for v in vals if not math.isnan(v)]
-
-
-def stats(values: Sequence[float]) -> dict[str, float]:
-    """mean, sample std (ddof 1; nan for one value), sum and n of the non-nan values."""
-    v = np.asarray(values, dtype=float)
-    n = len(v)
-    return {
-        "mean": float(v.mean()) if n else math.nan,
-        "std": float(v.std(ddof=1)) if n > 1 else math.nan,
-        "sum": float(v.sum()) if n else math.nan,
-        "n": float(n),
-    }
+def numeric(cells: pd.DataFrame, columns: Iterable[str]) -> pd.DataFrame:
+    """Those columns of a text table as floats (``""``, ``nan``, non-numbers and a column
+    the table lacks: NaN)."""
+    return cells.reindex(columns=list(columns)).apply(pd.to_numeric, errors="coerce").astype(float)
 
 
 def _group_key(value: str) -> tuple[int, float, str]:
@@ -96,66 +84,80 @@ def _group_key(value: str) -> tuple[int, float, str]:
         return (1, 0.0, value)
 
 
-def _num(v: float) -> str:
-    return "nan" if math.isnan(v) else repr(float(v))
-
-
-def _cell_text(s: dict[str, float], shown: Shown) -> str:
-    if s["n"] == 0:
+def _cell_text(mean: float, std: float, total: float, n: float, shown: Shown) -> str:
+    if n == 0:
         return "–"
     if shown == "sum":
-        return f"{s['sum']:g}"
-    if math.isnan(s["std"]):
-        return f"{s['mean']:.2f}"
-    return f"{s['mean']:.2f} ± {s['std']:.2f}"
+        return f"{total:g}"
+    if math.isnan(std):
+        return f"{mean:.2f}"
+    return f"{mean:.2f} ± {std:.2f}"
 
 
-def build_table(
-    rows: Sequence[dict[str, str]], by: str | None = None
-) -> tuple[list[str], dict[str, dict[str, dict[str, dict[str, float]]]], dict[str, dict[str, int]]]:
-    """``(controllers, {group: {item: {controller: stats}}}, {group: {controller: failed}})``."""
-    if rows and by is not None and by not in rows[0]:
-        cols = [c for c in rows[0] if c not in ("status", "error", "cell_id")]
+def build_table(cells: pd.DataFrame, by: str | None = None) -> tuple[list[str], pd.DataFrame, pd.DataFrame]:
+    """``(controllers, table, failed)`` of a text ``cells.csv`` (`read_cells`).
+
+    ``table``: index ``(group, item, stat)`` (group ``""`` without ``by``; stat in `STATS`),
+    one column per controller; over the ok cells of each (group, controller), NaN values
+    left out: mean, sample std (ddof 1), sum (NaN when no value) and n.
+    ``failed``: index group, one column per controller, the cells not ok.
+    """
+    if len(cells) and by is not None and by not in cells.columns:
+        cols = [c for c in cells.columns if c not in ("status", "error", "cell_id")]
         raise ConfigError(f"--by {by!r}: not a column of cells.csv; choose one of: {', '.join(cols[:12])} …")
-    ok = [r for r in rows if r.get("status") == "ok"]
-    if not ok:
+    ok_mask = cells["status"] == "ok" if len(cells) else pd.Series(dtype=bool)
+    if not ok_mask.any():
         raise ConfigError("cells.csv has no finished (status ok) cell yet")
-    controllers = controller_order([r["controller"] for r in rows])
-    groups = sorted({r[by] for r in rows} if by else {""}, key=_group_key)
-    out: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
-    failed: dict[str, dict[str, int]] = {}
-    for g in groups:
-        grows = [r for r in ok if by is None or r[by] == g]
-        out[g] = {
-            item: {c: stats(_floats([r for r in grows if r["controller"] == c], col)) for c in controllers}
-            for item, _, col, _ in ITEMS
-        }
-        failed[g] = {
-            c: sum(
-                r.get("status") != "ok" and r["controller"] == c and (by is None or r[by] == g) for r in rows
-            )
-            for c in controllers
-        }
-    return controllers, out, failed
+    controllers = controller_order(cells["controller"])
+    group = cells[by] if by else pd.Series("", index=cells.index)
+    groups = sorted(set(group), key=_group_key)
+    item_of = {col: item for item, _, col, _ in ITEMS}
+    values = numeric(cells, item_of).rename(columns=item_of)
+    by_cell = values[ok_mask].groupby([group[ok_mask].rename("group"), cells["controller"][ok_mask]])
+    agg = pd.concat(
+        {
+            "mean": by_cell.mean(),
+            "std": by_cell.std(ddof=1),
+            "sum": by_cell.sum(min_count=1),
+            "n": by_cell.count().astype(float),
+        },
+        names=["stat"],
+    )  # index (stat, group, controller), one column per item
+    long = (
+        agg.rename_axis(columns="item")
+        .melt(ignore_index=False)
+        .reset_index()
+        .pivot(index=["group", "item", "stat"], columns="controller", values="value")
+    )
+    items = list(item_of.values())
+    full = pd.MultiIndex.from_product([groups, items, STATS], names=["group", "item", "stat"])
+    table = long.reindex(index=full, columns=controllers)
+    n_rows = table.index.get_level_values("stat") == "n"
+    table.loc[n_rows] = table.loc[n_rows].fillna(0.0)
+    failed = (
+        cells[~ok_mask]
+        .groupby([group[~ok_mask].rename("group"), "controller"])
+        .size()
+        .unstack("controller")
+        .reindex(index=groups, columns=controllers)
+        .fillna(0)
+        .astype(int)
+    )
+    return controllers, table.astype(float), failed
 
 
 def write_table(sweep_dir: str | Path, by: str | None = None) -> list[Path]:
     """Write ``table.csv`` and ``table.md`` into the sweep folder; returns their paths."""
     d = Path(sweep_dir)
-    rows, meta = read_cells(d)
-    controllers, table, failed = build_table(rows, by)
+    cells, meta = read_cells(d)
+    controllers, table, failed = build_table(cells, by)
     labels = {item: label for item, label, _, _ in ITEMS}
     shown = {item: s for item, _, _, s in ITEMS}
 
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow([*([by] if by else []), "item", "stat", *controllers])
-    for g, items in table.items():
-        for item, per in items.items():
-            for stat in ("mean", "std", "sum", "n"):
-                w.writerow([*([g] if by else []), item, stat, *(_num(per[c][stat]) for c in controllers)])
+    tidy = table.rename_axis(columns=None).reset_index()
+    tidy = tidy.rename(columns={"group": by}) if by else tidy.drop(columns="group")
     csv_path = d / "table.csv"
-    atomic_write(csv_path, buf.getvalue())
+    atomic_write(csv_path, csv_text(tidy))
 
     name = meta.get("name", d.name)
     lines = [
@@ -168,19 +170,20 @@ def write_table(sweep_dir: str | Path, by: str | None = None) -> list[Path]:
         "first step in the CZ (`infeasible_at_entry`). "
         "Breaches and collisions: summed over the runs. Only cells with status ok count.",
     ]
-    for g, items in table.items():
+    for g, per_group in table.groupby(level="group", sort=False):
         lines.append("")
         if by:
             lines += [f"## {by} = {g}", ""]
         lines.append("| Item | " + " | ".join(controllers) + " |")
         lines.append("|---" * (len(controllers) + 1) + "|")
-        for item, per in items.items():
-            cells = [_cell_text(per[c], shown[item]) for c in controllers]
-            lines.append(f"| {labels[item]} | " + " | ".join(cells) + " |")
-        n_runs = [f"{int(items['travel_time'][c]['n'])}" for c in controllers]
+        for item in labels:
+            st = per_group.xs(item, level="item").droplevel("group")
+            cells_md = [_cell_text(*(st.at[k, c] for k in STATS), shown[item]) for c in controllers]
+            lines.append(f"| {labels[item]} | " + " | ".join(cells_md) + " |")
+        n_runs = per_group.xs(("travel_time", "n"), level=("item", "stat")).iloc[0]
         runs = [
-            n + (f" ({failed[g][c]} failed)" if failed[g][c] else "")
-            for n, c in zip(n_runs, controllers, strict=True)
+            f"{int(n_runs[c])}" + (f" ({failed.at[g, c]} failed)" if failed.at[g, c] else "")
+            for c in controllers
         ]
         lines.append("| Runs | " + " | ".join(runs) + " |")
     md_path = d / "table.md"

@@ -1,4 +1,11 @@
-"""The co-simulation bridge: one SUMO simulation through libsumo (SPEC §3, §9).
+"""The co-simulation bridge: one SUMO simulation through libsumo or TraCI (SPEC §3, §9).
+
+Backends (``SumoBridge(backend=...)``): ``"libsumo"`` (default) runs SUMO inside this
+process; ``"traci"`` starts the ``sumo`` binary of the eclipse-sumo wheel (or
+``sumo-gui`` with ``gui=True``) and drives it over a TraCI socket. Both take the same
+commands in the same order, so a run gives the same CSVs with either (checked by
+``tests/cosim/test_traci_backend.py``); TraCI is slower (a socket round trip per
+command) and is what the GUI needs, since libsumo has none.
 
 :class:`SumoBridge` is the only object above ``cosim`` that talks to SUMO. It starts
 SUMO, steps it, reports departures, arrivals and collisions, hands vehicles over to
@@ -66,11 +73,15 @@ bridge of this process is running.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import math
+import subprocess
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 from typing import Literal
 
 from cavmerge.control.geometry import RoadName
@@ -97,7 +108,12 @@ _SUBSCRIBED_VARS = (
     tc.VAR_ROAD_ID,
 )
 
-_ACTIVE: SumoBridge | None = None  # the bridge that owns this process's libsumo simulation
+_ACTIVE: SumoBridge | None = None  # the bridge that owns this process's SUMO simulation
+
+Backend = Literal["libsumo", "traci"]
+BACKENDS: tuple[Backend, ...] = ("libsumo", "traci")
+# sumo-gui: start at once, close at the end, a delay per step [ms] so that a person can follow
+GUI_ARGS = ("--start", "true", "--quit-on-end", "true", "--delay", "50", "--window-size", "1200,700")
 
 
 class SumoError(CavmergeError):
@@ -149,22 +165,56 @@ def sumo_angle_to_psi(angle_deg: float) -> float:
     return math.radians(90.0 - angle_deg) % (2.0 * math.pi)
 
 
-def _param_float(vid: str, key: str) -> float | None:
-    text = libsumo.vehicle.getParameter(vid, key)
-    return float(text) if text else None
+def sumo_binary(gui: bool = False) -> str:
+    """Path of the ``sumo`` (or ``sumo-gui``) binary of the eclipse-sumo wheel, else on PATH."""
+    import shutil
+
+    name = "sumo-gui" if gui else "sumo"
+    try:
+        import sumo  # the eclipse-sumo wheel
+
+        path = Path(sumo.SUMO_HOME) / "bin" / name
+        if path.is_file():
+            return str(path)
+    except ImportError:  # pragma: no cover - eclipse-sumo is a dependency
+        pass
+    found = shutil.which(name)
+    if found is None:
+        raise ConfigError(f"{name} not found: install eclipse-sumo (pip install eclipse-sumo)")
+    return found
+
+
+def _api(backend: Backend) -> ModuleType:
+    if backend == "libsumo":
+        return libsumo
+    import traci  # ships with eclipse-sumo (package 'traci')
+
+    return traci
 
 
 class SumoBridge:
     """One running SUMO simulation (libsumo), its vehicles and their fuel.
 
     ``reference`` picks the point :meth:`set_pose`/:meth:`pose` speak about: SUMO's
-    ``"front"`` bumper (default) or the body ``"centre"``.
+    ``"front"`` bumper (default) or the body ``"centre"``. ``backend``: ``"libsumo"``
+    (in process) or ``"traci"`` (the ``sumo`` binary over a socket); ``gui=True``
+    (TraCI only) starts ``sumo-gui`` instead, with `GUI_ARGS`.
     """
 
-    def __init__(self, reference: Literal["front", "centre"] = "front") -> None:
+    def __init__(
+        self, reference: Literal["front", "centre"] = "front", backend: Backend = "libsumo", gui: bool = False
+    ) -> None:
         if reference not in ("front", "centre"):
             raise ConfigError(f"reference must be 'front' or 'centre', got {reference!r}")
+        if backend not in BACKENDS:
+            raise ConfigError(f"SUMO backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if gui and backend != "traci":
+            raise ConfigError("the SUMO GUI runs over TraCI: use backend 'traci' (libsumo has no GUI)")
         self.reference = reference
+        self.backend = backend
+        self.gui = gui
+        self._sumo = _api(backend)
+        self._errors: tuple[type[Exception], ...] = (self._sumo.TraCIException, self._sumo.FatalTraCIError)
         self._running = False
         self._step_length = DEFAULT_STEP_LENGTH_S
         self._time = 0.0
@@ -209,7 +259,7 @@ class SumoBridge:
         if not step_length > 0:
             raise ConfigError(f"step_length must be > 0 s, got {step_length}")
         args = [
-            "sumo",
+            sumo_binary(self.gui) if self.backend == "traci" else "sumo",
             "--net-file", str(net_file),
             "--route-files", str(route_file),
             "--step-length", repr(float(step_length)),
@@ -223,15 +273,22 @@ class SumoBridge:
             Path(tripinfo_file).parent.mkdir(parents=True, exist_ok=True)
             args += ["--tripinfo-output", str(tripinfo_file)]
         args += [str(a) for a in extra_args]
-        log.info("starting SUMO: %s", " ".join(args))
+        if self.gui:
+            args += list(GUI_ARGS)
+        log.info("starting SUMO (%s): %s", self.backend, " ".join(args))
         try:
-            libsumo.start(args)
-        except (libsumo.TraCIException, libsumo.FatalTraCIError) as exc:
+            if self.backend == "traci":  # its connection retries print to stdout: keep them off it
+                with contextlib.redirect_stdout(io.StringIO()) as said:
+                    self._sumo.start(args, stdout=subprocess.DEVNULL)
+                log.debug("traci.start: %s", said.getvalue().strip())
+            else:
+                self._sumo.start(args)
+        except (*self._errors, OSError) as exc:
             raise SumoError(f"SUMO could not start ({' '.join(args)}): {exc}") from exc
         _ACTIVE = self
         self._running = True
-        self._step_length = float(libsumo.simulation.getDeltaT())
-        self._time = float(libsumo.simulation.getTime())
+        self._step_length = float(self._sumo.simulation.getDeltaT())
+        self._time = float(self._sumo.simulation.getTime())
         self._reset_state()
 
     def close(self) -> None:
@@ -241,9 +298,14 @@ class SumoBridge:
             return
         try:
             # a move ordered but not executed yet can crash the next start: flush it
-            libsumo.simulationStep()
+            self._sumo.simulationStep()
+        except self._errors as exc:  # TraCI: the user closed sumo-gui
+            log.warning("SUMO ended before close (%s)", exc)
         finally:
-            libsumo.close()
+            try:
+                self._sumo.close()
+            except self._errors:  # TraCI: the connection is already gone
+                pass
             self._running = False
             _ACTIVE = None
             log.info("SUMO closed")
@@ -287,12 +349,12 @@ class SumoBridge:
     def step(self) -> None:
         """Advance SUMO by one step and refresh departures, arrivals, poses, fuel, collisions."""
         self._require_running()
-        libsumo.simulationStep()
-        self._time = float(libsumo.simulation.getTime()) - self._step_length
-        new_ids = list(libsumo.simulation.getDepartedIDList())
+        self._sumo.simulationStep()
+        self._time = float(self._sumo.simulation.getTime()) - self._step_length
+        new_ids = list(self._sumo.simulation.getDepartedIDList())
         for vid in new_ids:
-            libsumo.vehicle.subscribe(vid, _SUBSCRIBED_VARS)  # evaluated at once
-        self._state = {vid: dict(res) for vid, res in libsumo.vehicle.getAllSubscriptionResults().items()}
+            self._sumo.vehicle.subscribe(vid, _SUBSCRIBED_VARS)  # evaluated at once
+        self._state = {vid: dict(res) for vid, res in self._sumo.vehicle.getAllSubscriptionResults().items()}
         new = set(new_ids)
         for vid, res in self._state.items():
             if vid not in new:  # the emission device does not count the insertion step
@@ -300,20 +362,20 @@ class SumoBridge:
                     self._step_length
                 )
         self._departed = [self._departure(vid) for vid in new_ids]
-        sumo_arrived = [v for v in libsumo.simulation.getArrivedIDList() if v not in self._removed_pending]
+        sumo_arrived = [v for v in self._sumo.simulation.getArrivedIDList() if v not in self._removed_pending]
         self._arrived = self._removed_pending + sumo_arrived
         self._removed_pending = []
         for vid in sumo_arrived:
             self._controlled.discard(vid)
         self._collisions = [
             Collision(c.collider, c.victim, c.type, c.lane, float(c.pos), self._time)
-            for c in libsumo.simulation.getCollisions()
+            for c in self._sumo.simulation.getCollisions()
         ]
         if self._collisions:
             log.debug("t=%.2f s: %d collision(s) reported by SUMO", self._time, len(self._collisions))
 
     def _departure(self, vid: str) -> Departure:
-        first_edge = libsumo.vehicle.getRoute(vid)[0]
+        first_edge = self._sumo.vehicle.getRoute(vid)[0]
         road = road_of_edge(first_edge)
         if road is None:
             raise SumoError(
@@ -321,11 +383,11 @@ class SumoBridge:
                 "'merge' (write the route file with cavmerge.cosim.demand)"
             )
         self._road[vid] = road
-        self._half_length[vid] = 0.5 * float(libsumo.vehicle.getLength(vid))
+        self._half_length[vid] = 0.5 * float(self._sumo.vehicle.getLength(vid))
         self._fuel_mg[vid] = 0.0
-        depart = float(libsumo.vehicle.getDeparture(vid))
-        delay = float(libsumo.vehicle.getDepartDelay(vid))
-        type_id = libsumo.vehicle.getTypeID(vid)
+        depart = float(self._sumo.vehicle.getDeparture(vid))
+        delay = float(self._sumo.vehicle.getDepartDelay(vid))
+        type_id = self._sumo.vehicle.getTypeID(vid)
         return Departure(
             vid=vid,
             road=road,
@@ -333,10 +395,14 @@ class SumoBridge:
             scheduled_s=depart - delay,
             type_id=type_id,
             is_cav=type_id == CAV_TYPE,
-            v0_mps=_param_float(vid, PARAM_V0),
-            lateral_offset_m=_param_float(vid, PARAM_LATERAL),
-            heading_offset_rad=_param_float(vid, PARAM_HEADING),
+            v0_mps=self._param_float(vid, PARAM_V0),
+            lateral_offset_m=self._param_float(vid, PARAM_LATERAL),
+            heading_offset_rad=self._param_float(vid, PARAM_HEADING),
         )
+
+    def _param_float(self, vid: str, key: str) -> float | None:
+        text = self._sumo.vehicle.getParameter(vid, key)
+        return float(text) if text else None
 
     def departed(self) -> list[Departure]:
         """Vehicles inserted in the last step, in SUMO's insertion order."""
@@ -375,8 +441,8 @@ class SumoBridge:
         acceleration is measured from it and not from the insertion speed.
         """
         self._get(vid)
-        libsumo.vehicle.setSpeedMode(vid, 0)
-        libsumo.vehicle.setLaneChangeMode(vid, 0)
+        self._sumo.vehicle.setSpeedMode(vid, 0)
+        self._sumo.vehicle.setLaneChangeMode(vid, 0)
         self._controlled.add(vid)
         if v_mps is not None:
             self.set_speed_now(vid, v_mps)
@@ -388,7 +454,7 @@ class SumoBridge:
         priority (main before merge) and the CAVs' FIFO order through MP can wait on each
         other for ever; the CAVs yield to human drivers through their merge barrier."""
         self._get(vid)
-        libsumo.vehicle.setSpeedMode(vid, 23)
+        self._sumo.vehicle.setSpeedMode(vid, 23)
 
     def is_controlled(self, vid: str) -> bool:
         return vid in self._controlled
@@ -403,7 +469,7 @@ class SumoBridge:
         self._get(vid)
         if not (math.isfinite(v_mps) and v_mps >= 0):
             raise ConfigError(f"speed for {vid!r} must be a finite number >= 0 m/s, got {v_mps}")
-        libsumo.vehicle.setPreviousSpeed(vid, float(v_mps), 0.0)
+        self._sumo.vehicle.setPreviousSpeed(vid, float(v_mps), 0.0)
         self._state[vid][tc.VAR_SPEED] = float(v_mps)
         self._state[vid][tc.VAR_ACCELERATION] = 0.0
 
@@ -427,9 +493,9 @@ class SumoBridge:
             fx, fy = x + h * math.cos(psi_rad), y + h * math.sin(psi_rad)
         edge_hint = self._road[vid] if fx >= 0.0 else EXIT_EDGE
         try:
-            libsumo.vehicle.moveToXY(vid, edge_hint, 0, fx, fy, psi_to_sumo_angle(psi_rad), 2)
-            libsumo.vehicle.setSpeed(vid, float(v_mps))
-        except libsumo.TraCIException as exc:
+            self._sumo.vehicle.moveToXY(vid, edge_hint, 0, fx, fy, psi_to_sumo_angle(psi_rad), 2)
+            self._sumo.vehicle.setSpeed(vid, float(v_mps))
+        except self._sumo.TraCIException as exc:
             raise SumoError(f"SUMO refused the pose of {vid!r} at ({fx:.3f}, {fy:.3f}) m: {exc}") from exc
 
     def pose(self, vid: str) -> tuple[float, float, float, float]:
@@ -461,6 +527,11 @@ class SumoBridge:
         """Fuel of every vehicle of this simulation so far [mg]."""
         return sum(self._fuel_mg.values())
 
+    def set_colour(self, vid: str, rgba: tuple[int, int, int, int]) -> None:
+        """Colour of ``vid`` in sumo-gui (0-255 per channel); no effect on the simulation."""
+        self._get(vid)
+        self._sumo.vehicle.setColor(vid, rgba)
+
     def remove(self, vid: str) -> None:
         """Take ``vid`` out of the network now (it has left the CZ); reported as arrived.
 
@@ -468,8 +539,8 @@ class SumoBridge:
         tripinfo counts it as an arrival. It shows up in the next :meth:`arrived`.
         """
         self._get(vid)
-        libsumo.vehicle.unsubscribe(vid)
-        libsumo.vehicle.remove(vid, tc.REMOVE_ARRIVED)
+        self._sumo.vehicle.unsubscribe(vid)
+        self._sumo.vehicle.remove(vid, tc.REMOVE_ARRIVED)
         self._state.pop(vid, None)
         self._controlled.discard(vid)
         self._removed_pending.append(vid)
