@@ -38,7 +38,7 @@ import pandas as pd
 from cavmerge import __version__
 from cavmerge.config import Scenario, load_scenario
 from cavmerge.control.theta import PRESETS, Theta
-from cavmerge.cosim.bridge import BACKENDS, Backend, SumoBridge
+from cavmerge.cosim.bridge import BACKENDS, Backend, SumoBridge, SumoError
 from cavmerge.errors import ConfigError
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics
 from cavmerge.simulation import BaselineController, Controller, MergeSimulation, StepRow
@@ -243,7 +243,12 @@ def run_scenario(
         bar.update(1)
     with sim, tqdm(total=sim.n_target, desc="vehicles", unit="veh", disable=quiet, file=sys.stderr) as bar:
         bar.total = sim.n_target
-        sim.run_to_end(progress=bar, on_step=_Colours(sim) if gui else None)
+        try:
+            sim.run_to_end(progress=bar, on_step=_Colours(sim) if gui else None)
+        except sim.bridge.lost_errors as exc:
+            raise SumoError(
+                f"SUMO ended at t = {sim.time_s:.1f} s ({exc}): was sumo-gui closed? Nothing was written"
+            ) from None
     wall = time.perf_counter() - t0
 
     vehicles, summary = summarise(sim, ctrl_name, seed, wall)

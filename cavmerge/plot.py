@@ -30,7 +30,6 @@ the most vehicles in the control zone.
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import re
@@ -131,8 +130,7 @@ def _smooth(y: np.ndarray, n: int) -> np.ndarray:
 
 def plot_training(folder: Path, out: Path) -> Path:
     """Training curves of a ``cavmerge train`` folder (from its progress.csv) -> training.png."""
-    with (folder / "progress.csv").open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    rows = _text_rows(folder / "progress.csv")
     if not rows:
         raise ConfigError(f"{folder / 'progress.csv'} has no rows yet")
     steps = _col(rows, "time/total_timesteps")
@@ -243,15 +241,16 @@ def plot_sweep(folder: Path, out: Path, x: str | None = None) -> Path:
 
 
 # --------------------------------------------------------------------- runs
+def _text_rows(path: Path) -> list[dict[str, str]]:
+    """The rows of a CSV, every field as its text (an empty one as ``""``)."""
+    return pd.read_csv(path, dtype=str, keep_default_na=False).to_dict("records")
+
+
 def _read_steps(path: Path) -> dict[str, list[dict[str, str]]]:
-    """steps.csv rows per vehicle, in time order."""
-    per: dict[str, list[dict[str, str]]] = defaultdict(list)
-    with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            per[r["vehicle_id"]].append(r)
-    for rows in per.values():
-        rows.sort(key=lambda r: float(r["time_s"]))
-    return dict(per)
+    """steps.csv rows (as text) per vehicle, in time order."""
+    steps = pd.read_csv(path, dtype=str, keep_default_na=False)
+    steps = steps.iloc[np.argsort(steps["time_s"].astype(float).to_numpy(), kind="stable")]
+    return {str(vid): g.to_dict("records") for vid, g in steps.groupby("vehicle_id", sort=False)}
 
 
 def _col(rows: Sequence[dict[str, str]], name: str) -> np.ndarray:

@@ -2,6 +2,8 @@
 vehicles drawn in their state's colour."""
 
 import math
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +44,18 @@ def test_gif_has_one_frame_per_step_or_stride(run_dir, tmp_path, stride):
         assert gif.info["duration"] == 100 * stride  # 0.2 s steps at twice real time
         gif.seek(gif.n_frames // 2)
         assert gif.size[0] == 960
+
+
+@pytest.mark.skipif(shutil.which("ffprobe") is None, reason="needs ffmpeg (apt-get install ffmpeg)")
+def test_mp4_has_the_frames_of_the_gif(run_dir, tmp_path):
+    assert cli.main(["plot", str(run_dir), "--animate", "--stride", "2", "--out", str(tmp_path)]) == 0
+    p = subprocess.run(
+        ["ffprobe", "-v", "error", "-count_frames", "-show_entries", "stream=nb_read_frames",
+         "-of", "csv=p=0", str(tmp_path / "run.mp4")],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    with Image.open(tmp_path / "run.gif") as gif:
+        assert int(p.stdout.strip()) == gif.n_frames > 10
 
 
 def test_frames_show_each_vehicle_in_its_state_colour(run_dir):

@@ -215,6 +215,10 @@ class SumoBridge:
         self.gui = gui
         self._sumo = _api(backend)
         self._errors: tuple[type[Exception], ...] = (self._sumo.TraCIException, self._sumo.FatalTraCIError)
+        # what any call raises once SUMO has gone (TraCI: the user closed sumo-gui); libsumo: none
+        self.lost_errors: tuple[type[Exception], ...] = (
+            (self._sumo.FatalTraCIError,) if backend == "traci" else ()
+        )
         self._running = False
         self._step_length = DEFAULT_STEP_LENGTH_S
         self._time = 0.0
@@ -300,7 +304,7 @@ class SumoBridge:
             # a move ordered but not executed yet can crash the next start: flush it
             self._sumo.simulationStep()
         except self._errors as exc:  # TraCI: the user closed sumo-gui
-            log.warning("SUMO ended before close (%s)", exc)
+            log.info("SUMO ended before close (%s)", exc)
         finally:
             try:
                 self._sumo.close()

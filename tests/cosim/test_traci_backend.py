@@ -2,6 +2,8 @@
 CSVs of libsumo on the tiny scenario; the GUI needs TraCI."""
 
 import csv
+import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -50,3 +52,24 @@ def test_the_gui_needs_traci_and_the_binaries_ship(tmp_path):
     )  # fmt: skip
     assert p.returncode == 2 and "--gui" in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.skipif(
+    shutil.which("xvfb-run") is None, reason="needs Xvfb (apt-get install xvfb) for a display"
+)
+def test_gui_under_a_virtual_display_gives_the_csvs_of_libsumo(tmp_path):
+    """`cavmerge run --gui`: sumo-gui on an Xvfb display, the CAVs driven and coloured over
+    TraCI; the run folder is the headless one's."""
+    cmd = [sys.executable, "-m", "cavmerge.cli", "run", str(TINY), "--steps", "--quiet", "--seed", "5"]
+    p = subprocess.run(
+        ["xvfb-run", "-a", "-s", "-screen 0 1280x800x24", *cmd, "--gui", "--out", str(tmp_path / "gui")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    subprocess.run([*cmd, "--out", str(tmp_path / "headless")], check=True, capture_output=True, timeout=300)
+    for name in ("vehicles.csv", "steps.csv"):
+        a, b = read(tmp_path / "headless" / name), read(tmp_path / "gui" / name)
+        assert [{k: v for k, v in x.items() if k not in TIMING} for x in a] == [
+            {k: v for k, v in y.items() if k not in TIMING} for y in b
+        ]
+    assert json.loads((tmp_path / "gui" / "run.json").read_text())["sumo_backend"] == "traci"
