@@ -217,6 +217,11 @@ def run_scenario(
         raise ConfigError(f"--sumo-backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if gui and backend != "traci":
         raise ConfigError("--gui runs sumo-gui over TraCI: drop --sumo-backend libsumo")
+    if gui and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        raise ConfigError(
+            "--gui needs a display and DISPLAY is not set; without one, record the run with --steps "
+            "and animate it (cavmerge plot RUN --animate), or use a virtual display (xvfb-run)"
+        )
     source_text = ""
     if isinstance(scenario, Scenario):
         sc = scenario

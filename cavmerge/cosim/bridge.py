@@ -78,6 +78,7 @@ import io
 import logging
 import math
 import subprocess
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,6 +114,7 @@ _ACTIVE: SumoBridge | None = None  # the bridge that owns this process's SUMO si
 Backend = Literal["libsumo", "traci"]
 BACKENDS: tuple[Backend, ...] = ("libsumo", "traci")
 # sumo-gui: start at once, close at the end, a delay per step [ms] so that a person can follow
+TRACI_RETRIES = 10  # traci.start: connection attempts (1 s apart), and restarts of a SUMO that quit
 GUI_ARGS = ("--start", "true", "--quit-on-end", "true", "--delay", "50", "--window-size", "1200,700")
 
 
@@ -281,9 +283,10 @@ class SumoBridge:
             args += list(GUI_ARGS)
         log.info("starting SUMO (%s): %s", self.backend, " ".join(args))
         try:
-            if self.backend == "traci":  # its connection retries print to stdout: keep them off it
-                with contextlib.redirect_stdout(io.StringIO()) as said:
-                    self._sumo.start(args, stdout=subprocess.DEVNULL)
+            if self.backend == "traci":  # its connection retries print and warn: keep them off the screen
+                with contextlib.redirect_stdout(io.StringIO()) as said, warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    self._sumo.start(args, stdout=subprocess.DEVNULL, numRetries=TRACI_RETRIES)
                 log.debug("traci.start: %s", said.getvalue().strip())
             else:
                 self._sumo.start(args)

@@ -3,6 +3,7 @@ CSVs of libsumo on the tiny scenario; the GUI needs TraCI."""
 
 import csv
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -52,6 +53,14 @@ def test_the_gui_needs_traci_and_the_binaries_ship(tmp_path):
     )  # fmt: skip
     assert p.returncode == 2 and "--gui" in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+    if sys.platform.startswith("linux"):  # no display: one line that names the way out, before any work
+        env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+        p = subprocess.run(
+            [sys.executable, "-m", "cavmerge.cli", "run", str(TINY), "--gui", "--out", str(tmp_path / "x")],
+            capture_output=True, text=True, timeout=120, env=env,
+        )  # fmt: skip
+        assert p.returncode == 2 and "DISPLAY is not set" in p.stderr and "--animate" in p.stderr
+        assert len(p.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists()
 
 
 @pytest.mark.skipif(
