@@ -112,7 +112,9 @@ def load_run(folder: str | Path) -> Run:
 
 
 def load_sweep(folder: str | Path, level: SweepLevel = "cells") -> pd.DataFrame:
-    """A sweep folder as one table, ready for ``groupby`` over its grid keys.
+    """A sweep folder (the ``--out`` of ``cavmerge sweep``) as one table, ready for
+    ``groupby`` over its grid keys. (`cavmerge.sweep.load_sweep` is another thing: it
+    reads and validates a sweep *file*.)
 
     ``level="cells"``: ``cells.csv`` (one row per cell: id, grid keys, status, error,
     summary), the grid columns holding the values of the sweep file (from
