@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -191,23 +192,35 @@ def animate_run(folder: str | Path, out_dir: str | Path | None = None, stride: i
     out.mkdir(parents=True, exist_ok=True)
     ms = max(20, round(1000 * frame_dt / speed / 10) * 10)  # GIF delays are in 10 ms
     gif = out / "run.gif"
-    frames[0].save(gif, save_all=True, append_images=frames[1:], duration=ms, loop=0)
+    tmp = out / ".run.gif.tmp"  # written under a temporary name, then renamed: never a half file
+    try:
+        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=ms, loop=0)
+        os.replace(tmp, gif)
+    finally:
+        tmp.unlink(missing_ok=True)
     paths = [gif]
     ffmpeg = shutil.which("ffmpeg")
     if ffmpeg is None:
         log.info("no ffmpeg on PATH: run.mp4 not written")
         return paths
-    mp4 = out / "run.mp4"
+    mp4, tmp = out / "run.mp4", out / ".run.mp4.tmp"
     w, h = frames[0].size
     cmd = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
-           "-r", f"{1000 / ms:g}", "-i", "-", "-pix_fmt", "yuv420p", "-c:v", "libx264", str(mp4)]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE)
-    assert proc.stdin is not None
-    for f in frames:
-        proc.stdin.write(f.convert("RGB").tobytes())
-    proc.stdin.close()
-    if proc.wait() != 0:
-        log.warning("ffmpeg failed (exit %d): run.mp4 not written", proc.returncode)
-        mp4.unlink(missing_ok=True)
-        return paths
+           "-r", f"{1000 / ms:g}", "-i", "-", "-pix_fmt", "yuv420p", "-c:v", "libx264", "-f", "mp4",
+           str(tmp)]  # fmt: skip
+    try:
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE)
+        assert proc.stdin is not None
+        try:
+            for f in frames:
+                proc.stdin.write(f.convert("RGB").tobytes())
+        finally:
+            proc.stdin.close()
+            proc.wait()
+        if proc.returncode != 0:
+            log.warning("ffmpeg failed (exit %d): run.mp4 not written", proc.returncode)
+            return paths
+        os.replace(tmp, mp4)
+    finally:
+        tmp.unlink(missing_ok=True)
     return [*paths, mp4]
