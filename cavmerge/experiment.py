@@ -19,31 +19,41 @@ identical CSVs, except the wall-clock timing columns (``solve_ms``, ``solve_ms_*
 from __future__ import annotations
 
 import contextlib
-import csv
-import io
 import json
 import logging
 import math
+import os
 import shutil
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+import pandas as pd
 
 from cavmerge import controllers
 from cavmerge.config import SEED_MAX, Scenario, load_scenario
 from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import Theta
 from cavmerge.controllers import Controller
+from cavmerge.cosim.bridge import BACKENDS, Backend, SumoBridge, SumoError
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
-from cavmerge.io import atomic_write, check_output_dir, git_commit, remove_stale_temporaries, versions
+from cavmerge.io import (
+    atomic_write,
+    check_output_dir,
+    csv_text,
+    empty_frame,
+    frame,
+    git_commit,
+    remove_stale_temporaries,
+    versions,
+)
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics
 from cavmerge.simulation import MergeSimulation, StepRow
+from cavmerge.visual import STATE_RGB, vehicle_state
 
 log = logging.getLogger(__name__)
 
@@ -60,33 +70,21 @@ class RunResult:
     out_dir: Path
     summary: dict[str, Any]
     vehicles: list[dict[str, Any]]
+    # the run's tables as written (``vehicles``, ``summary``; ``steps`` also when not written)
+    frames: dict[str, pd.DataFrame] = field(default_factory=dict, repr=False)
 
 
-def _fmt(v: Any) -> str:
-    """Deterministic text: shortest round-trip floats, 0/1 for booleans."""
-    if isinstance(v, bool | np.bool_):
-        return str(int(v))
-    if isinstance(v, float | np.floating):
-        return "nan" if math.isnan(v) else repr(float(v))
-    if isinstance(v, np.integer):
-        return str(int(v))
-    return str(v)
-
-
-def csv_text(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(columns)
-    for r in rows:
-        w.writerow([_fmt(r[c]) for c in columns])
-    return buf.getvalue()
-
-
-def _step_dict(r: StepRow) -> dict[str, Any]:
-    d = {c: getattr(r, c) for c in STEP_COLUMNS if not c.startswith("theta_")}
+def steps_frame(rows: Sequence[StepRow]) -> pd.DataFrame:
+    """One row per vehicle-step (`STEP_COLUMNS`); θ is NaN for a vehicle without one."""
+    if not rows:
+        return empty_frame(STEP_COLUMNS)
+    plain = [c for c in STEP_COLUMNS if not c.startswith("theta_")]
+    cols: dict[str, list[Any]] = {c: [getattr(r, c) for r in rows] for c in plain}
     for n in Theta.names():
-        d[f"theta_{n}"] = r.theta.get(n, math.nan)
-    return d
+        cols[f"theta_{n}"] = [r.theta.get(n, math.nan) for r in rows]
+    df = pd.DataFrame(cols, columns=list(STEP_COLUMNS))
+    flags = [c for c in df.columns if df[c].dtype == bool]
+    return df.astype(dict.fromkeys(flags, "int64"))
 
 
 def default_out_dir(sc: Scenario, controller: str, seed: int) -> Path:
@@ -124,12 +122,26 @@ def run_scenario(
     command: Sequence[str] | None = None,
     policy: str | Path | None = None,
     mpc: MPC | None = None,
+    gui: bool = False,
+    sumo_backend: Backend | None = None,
 ) -> RunResult:
     """Run one scenario to the end and write its run folder; returns the summary.
 
     ``controller``: a registered name (`cavmerge.controllers`; default the scenario's) or a
     controller object (anything with ``name`` and ``thetas(views)``); ``mpc``: the MPC-CBF
-    to solve with (default: the scenario's, built once per process)."""
+    to solve with (default: the scenario's, built once per process); ``gui``: watch it in
+    sumo-gui (TraCI), the CAVs coloured by `vehicle_state`; ``sumo_backend``:
+    ``"libsumo"`` (default without ``gui``) or ``"traci"``."""
+    backend = sumo_backend or ("traci" if gui else "libsumo")
+    if backend not in BACKENDS:
+        raise ConfigError(f"--sumo-backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if gui and backend != "traci":
+        raise ConfigError("--gui runs sumo-gui over TraCI: drop --sumo-backend libsumo")
+    if gui and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        raise ConfigError(
+            "--gui needs a display and DISPLAY is not set; without one, record the run with --steps "
+            "and animate it (cavmerge plot RUN --animate), or use a virtual display (xvfb-run)"
+        )
     source_text, source_path = "", ""
     if isinstance(scenario, Scenario):
         sc = scenario
@@ -151,9 +163,20 @@ def run_scenario(
 
     with deferred_sigint():  # Ctrl-C stops between two steps (see `cavmerge.interrupts`)
         t0 = time.perf_counter()
-        sim = MergeSimulation(sc, ctrl, seed, mpc=mpc)
-        with sim, _progress(sim.n_target, quiet) as bar:
-            sim.run_to_end(progress=bar)
+        sim = MergeSimulation(sc, ctrl, seed, mpc=mpc, bridge=SumoBridge(backend=backend, gui=gui))
+        # the one-off solver build (JIT compile, or load from the cache) is a phase of its own,
+        # so that the vehicles bar's rate and ETA measure the run alone
+        with _progress(1, quiet, "MPC build", "solver") as bar:
+            sim.mpc.problem.solver(sim.mpc.settings.solver)
+            if bar is not None:
+                bar.update(1)
+        with sim, _progress(sim.n_target, quiet, "vehicles", "veh") as bar:
+            try:
+                sim.run_to_end(progress=bar, on_step=_Colours(sim) if gui else None)
+            except sim.bridge.lost_errors as exc:
+                raise SumoError(
+                    f"SUMO ended at t = {sim.time_s:.1f} s ({exc}): was sumo-gui closed? Nothing was written"
+                ) from None
         wall = time.perf_counter() - t0
         raise_if_interrupted()
 
@@ -165,6 +188,7 @@ def run_scenario(
             "policy": str(getattr(ctrl, "policy_path", "") or "") or None,
             "seed": seed,
             "steps_csv": steps,
+            "sumo_backend": backend,
             "versions": versions(),
             "git_commit": git_commit(),
             "wall_s": wall,
@@ -172,22 +196,24 @@ def run_scenario(
             "vehicles_finished": len(vehicles),
             "time_cap_reached": len(vehicles) < sim.n_target,
         }
-        files = {
-            "vehicles.csv": csv_text(VEHICLE_COLUMNS, vehicles),
-            "summary.csv": csv_text(SUMMARY_COLUMNS, [summary]),
+        frames = {
+            "vehicles": frame(VEHICLE_COLUMNS, vehicles),
+            "summary": frame(SUMMARY_COLUMNS, [summary]),
+            "steps": steps_frame(sim.rows),
         }
+        files = {"vehicles.csv": csv_text(frames["vehicles"]), "summary.csv": csv_text(frames["summary"])}
         if steps:
-            files["steps.csv"] = csv_text(STEP_COLUMNS, [_step_dict(r) for r in sim.rows])
+            files["steps.csv"] = csv_text(frames["steps"])
         if source_text:
             files["scenario.toml"] = source_text
         files["run.json"] = json.dumps(meta, indent=2) + "\n"  # last: it marks a finished run
         _write_run_folder(out, files)
-    return RunResult(out, summary, vehicles)
+    return RunResult(out, summary, vehicles, frames)
 
 
 @contextlib.contextmanager
-def _progress(total: int, quiet: bool) -> Iterator[Any]:
-    """A tqdm bar over the finished vehicles, or None when ``quiet``: no tqdm object at all,
+def _progress(total: int, quiet: bool, desc: str, unit: str) -> Iterator[Any]:
+    """A tqdm bar (``desc``, counting ``unit``), or None when ``quiet``: no tqdm object at all,
     since even a disabled one creates a multiprocessing lock, which a sweep worker that is
     stopped by Ctrl-C would leave to the resource tracker (a "leaked semaphore" warning)."""
     if quiet:
@@ -195,7 +221,7 @@ def _progress(total: int, quiet: bool) -> Iterator[Any]:
         return
     from tqdm import tqdm  # imported here: a progress bar only for runs
 
-    with tqdm(total=total, desc="vehicles", unit="veh", file=sys.stderr) as bar:
+    with tqdm(total=total, desc=desc, unit=unit, file=sys.stderr) as bar:
         yield bar
 
 
@@ -220,13 +246,19 @@ def _write_run_folder(out: Path, files: dict[str, str]) -> None:
         raise
 
 
-def one_line(res: RunResult) -> str:
-    s = res.summary
-    return (
-        f"{s['controller']} seed {s['seed']}: {s['n_vehicles']} CAVs, travel "
-        f"{s['travel_time_s_mean']:.2f}±{s['travel_time_s_std']:.2f} s (mean±sample std), "
-        f"½u² {s['half_u2_mean']:.2f} m²/s³, fuel {s['fuel_ml_mean']:.2f} mL, "
-        f"infeasible {s['infeasible_total']} steps, breaches {s['breaches']}, "
-        f"collisions {s['collisions']}, solve {s['solve_ms_median']:.2f} ms median, "
-        f"wall {s['wall_s']:.1f} s -> {res.out_dir}"
-    )
+class _Colours:
+    """Colours the vehicles in sumo-gui by `vehicle_state` after every step (sends only changes)."""
+
+    def __init__(self, sim: MergeSimulation) -> None:
+        self.sim = sim
+        self.shown: dict[str, str] = {}
+
+    def __call__(self) -> None:
+        for vid, veh in self.sim.vehicles.items():
+            res = self.sim.last_results.get(vid)
+            if veh.is_cav and res is None:
+                continue  # admitted in this step: no solve yet
+            state = vehicle_state(veh.is_cav, bool(res and res.infeasible), (res and res.fallback) or "")
+            if self.shown.get(vid) != state:
+                self.sim.bridge.set_colour(vid, (*STATE_RGB[state], 255))
+                self.shown[vid] = state

@@ -27,14 +27,17 @@ import subprocess
 import tempfile
 import threading
 import tomllib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cavmerge import __version__
 from cavmerge.errors import ConfigError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 _UMASK_LOCK = threading.Lock()
 
@@ -93,6 +96,38 @@ def remove_stale_temporaries(folder: Path) -> None:
         for tmp in folder.glob(".*.tmp*"):
             if tmp.is_file():
                 tmp.unlink(missing_ok=True)
+
+
+# ------------------------------------------------------------------- CSV tables
+# pandas is imported inside these functions: the modules that only write text stay light
+def frame(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> pd.DataFrame:
+    """A table of ``rows`` with exactly ``columns`` (in that order); booleans become 0/1
+    integers, as the CSV holds them."""
+    import pandas as pd
+
+    df = pd.DataFrame.from_records(list(rows), columns=list(columns)) if rows else empty_frame(columns)
+    flags = [c for c in df.columns if df[c].dtype == bool]
+    return df.astype(dict.fromkeys(flags, "int64")) if flags else df
+
+
+def empty_frame(columns: Sequence[str]) -> pd.DataFrame:
+    import pandas as pd
+
+    return pd.DataFrame({c: pd.Series(dtype=object) for c in columns})
+
+
+def csv_text(df: pd.DataFrame) -> str:
+    """The CSV text of a table: a header line, ``\\n`` line ends, floats as their shortest
+    round-trip text (Python's ``repr``), ``nan`` for NaN, no index."""
+    return df.to_csv(index=False, lineterminator="\n", na_rep="nan")
+
+
+def read_table(path: str | Path) -> pd.DataFrame:
+    """A CSV written by cavmerge as a DataFrame: ``nan`` is NaN, an empty field stays ``""``
+    (ids such as ``ip_id`` are empty when there is none), numbers are parsed."""
+    import pandas as pd
+
+    return pd.read_csv(path, keep_default_na=False, na_values=["nan"])
 
 
 # ------------------------------------------------------------------------ TOML
@@ -156,7 +191,16 @@ def toml_text(resolved: dict[str, Any]) -> str:
 def versions() -> dict[str, str]:
     """Versions of cavmerge, Python and the libraries a result depends on (where installed)."""
     out = {"cavmerge": __version__, "python": platform.python_version()}
-    for pkg in ("eclipse-sumo", "libsumo", "casadi", "numpy", "scipy", "torch", "stable-baselines3"):
+    for pkg in (
+        "eclipse-sumo",
+        "libsumo",
+        "casadi",
+        "numpy",
+        "scipy",
+        "pandas",
+        "torch",
+        "stable-baselines3",
+    ):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:

@@ -243,6 +243,10 @@ def test_no_infeasible_step_or_breach_of_a_run_is_missing_from_its_summary(tmp_p
     rest = {r["vehicle_id"] for r in steps} - counted
     assert rest, "tiny seed 3 ends with CAVs still in the zone"
     assert int(s["cavs_not_counted"]) == len(rest)
-    assert int(s["infeasible_total"]) + int(s["infeasible_not_counted"]) == sum(r["infeasible"] == "1" for r in steps)
-    assert int(s["infeasible_not_counted"]) == sum(r["infeasible"] == "1" for r in steps if r["vehicle_id"] in rest)
+    assert int(s["infeasible_total"]) + int(s["infeasible_not_counted"]) == sum(
+        r["infeasible"] == "1" for r in steps
+    )
+    assert int(s["infeasible_not_counted"]) == sum(
+        r["infeasible"] == "1" for r in steps if r["vehicle_id"] in rest
+    )
     assert int(s["breaches_not_counted"]) >= 0

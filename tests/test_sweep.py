@@ -316,7 +316,9 @@ def test_shipped_studies_validate():
     rates = load_sweep(ROOT / "scenarios" / "rate_sweep.toml")
     assert len(rates.cells) == 4 * 4 * 3
     old = load_sweep(ROOT / "scenarios" / "open" / "paper_table.toml")
-    assert len(old.cells) == 50 and old.grid["controller"] == [c for c in table.grid["controller"] if c != "scheduled"]
+    assert len(old.cells) == 50 and old.grid["controller"] == [
+        c for c in table.grid["controller"] if c != "scheduled"
+    ]
     inside = load_sweep(ROOT / "scenarios" / "open" / "paper_table_inside.toml")
     assert len(inside.cells) == 40 and inside.grid["seed"] == list(range(10))
     assert all(c.overrides["mpc.state_barriers"] == "inside" for c in inside.cells)
