@@ -12,7 +12,7 @@ import sumolib
 
 from cavmerge.control.geometry import ROADS, Arc, MergeGeometry, RoadName
 from cavmerge.cosim import network
-from cavmerge.cosim.network import build_network, network_hash, route_edges
+from cavmerge.cosim.network import build_network, check_repo_net, network_hash, route_edges
 
 SHAPE_TOL_M = 0.05  # [m] SPEC §1
 
@@ -68,18 +68,20 @@ def test_route_edges() -> None:
     assert route_edges("merge") == ["merge", "exit"]
 
 
+COMMITTED_NET = network.REPO_NET_DIR / network.NET_FILE
+
+
 @pytest.mark.parametrize("road", ROADS)
-def test_default_net_matches_centreline(road: RoadName) -> None:
+def test_committed_net_matches_centreline(road: RoadName) -> None:
     geom = MergeGeometry()
-    net_file = build_network(geom)
-    assert net_file == network.REPO_NET_DIR / network.NET_FILE
-    err = shape_error(geom, net_file, road)
+    err = shape_error(geom, COMMITTED_NET, road)
     assert err < SHAPE_TOL_M, f"{road}: max shape error {err:.4f} m"
 
 
-def test_default_net_layout() -> None:
+def test_committed_net_layout() -> None:
     geom = MergeGeometry()
-    net = sumolib.net.readNet(str(build_network(geom)), withInternal=True)
+    assert build_network(geom) == COMMITTED_NET  # a current sumo_net/ is used as it is
+    net = sumolib.net.readNet(str(COMMITTED_NET), withInternal=True)
     assert tuple(net.getLocationOffset()) == (0.0, 0.0)  # --offset.disable-normalization
     for edge_id in network.EDGE_IDS:
         edge = net.getEdge(edge_id)
@@ -92,21 +94,50 @@ def test_default_net_layout() -> None:
     assert record["hash"] == network_hash(geom)  # the committed net is the generated one
 
 
-def _body(net_file: Path) -> str:
-    """The net without netconvert's header comment (which holds the generation date)."""
-    text = net_file.read_text()
-    return text[text.index("-->") + 3 :]
+def _snapshot(folder: Path) -> dict[str, tuple[int, bytes]]:
+    return {f.name: (f.stat().st_mtime_ns, f.read_bytes()) for f in sorted(folder.iterdir())}
 
 
-def test_committed_net_is_the_generator_output(tmp_path: Path) -> None:
-    """sumo_net/ holds exactly what build_network writes: never hand-edited."""
+def test_committed_net_is_the_generator_output() -> None:
+    """sumo_net/ holds exactly what the generator writes (checked, never rewritten)."""
+    before = _snapshot(network.REPO_NET_DIR)
+    assert check_repo_net() == []
+    assert _snapshot(network.REPO_NET_DIR) == before
+
+
+def test_a_hand_edited_net_is_reported(tmp_path: Path) -> None:
+    copy = tmp_path / "sumo_net"
+    copy.mkdir()
+    for name in (network.NODES_FILE, network.EDGES_FILE, network.NET_FILE, network.PARAMS_FILE):
+        (copy / name).write_bytes((network.REPO_NET_DIR / name).read_bytes())
+    assert check_repo_net(copy) == []
+    edges = copy / network.EDGES_FILE
+    edges.write_text(edges.read_text().replace('priority="1"', 'priority="3"'))
+    (copy / network.NET_FILE).write_text((copy / network.NET_FILE).read_text() + "<!-- edit -->\n")
+    problems = check_repo_net(copy)
+    assert [p.split(": ")[0] for p in problems] == [str(edges), str(copy / network.NET_FILE)]
+
+
+def test_a_stale_committed_net_is_caught_and_not_rewritten(tmp_path: Path, monkeypatch) -> None:
+    """With the generator changed, the check fails and build_network leaves sumo_net/ alone."""
+    before = _snapshot(network.REPO_NET_DIR)
+    monkeypatch.setattr(network, "GENERATOR_VERSION", network.GENERATOR_VERSION + 1)
+    problems = check_repo_net()
+    assert problems and "hash" in problems[0] and network.PARAMS_FILE in problems[0]
     geom = MergeGeometry()
-    committed = build_network(geom)
-    fresh = tmp_path / "fresh"
-    network._write_net(geom, fresh, network_hash(geom))
-    assert _body(fresh / network.NET_FILE) == _body(committed)
-    for name in (network.NODES_FILE, network.EDGES_FILE, network.PARAMS_FILE):
-        assert (fresh / name).read_text() == (committed.parent / name).read_text(), name
+    net_file = build_network(geom, cache_dir=tmp_path)  # the stale one is not used
+    assert net_file == tmp_path / network_hash(geom) / network.NET_FILE
+    record = json.loads((net_file.parent / network.PARAMS_FILE).read_text())
+    assert record["params"]["generator_version"] == network.GENERATOR_VERSION
+    assert _snapshot(network.REPO_NET_DIR) == before
+
+
+def test_check_command_exit_status(capsys, monkeypatch) -> None:
+    assert network.main(["--check"]) == 0
+    assert "generator's output" in capsys.readouterr().out
+    monkeypatch.setattr(network, "GENERATOR_VERSION", network.GENERATOR_VERSION + 1)
+    assert network.main(["--check"]) == 1
+    assert "stale" in capsys.readouterr().out
 
 
 def test_other_geometry_gets_its_own_cached_net(tmp_path: Path) -> None:
