@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -31,7 +32,7 @@ SUMMARY_REQUIRED = (
 def run_cli(scenario, out, *extra, cwd=None):
     p = subprocess.run(
         [sys.executable, "-m", "cavmerge.cli", "run", str(scenario), "--out", str(out), "--quiet", *extra],
-        capture_output=True, text=True, timeout=600, cwd=cwd,
+        capture_output=True, text=True, timeout=600, cwd=cwd or tempfile.gettempdir(),
     )  # fmt: skip
     assert p.returncode == 0, p.stderr
     return p

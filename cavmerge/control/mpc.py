@@ -472,7 +472,8 @@ class _Problem:
         if path is None or not path.is_file():
             return None
         try:
-            return ca.Function.load(str(path))
+            with _scratch_dir():  # loading writes the embedded C source (jit_tmp*.c) into the CWD
+                return ca.Function.load(str(path))
         except RuntimeError as exc:  # a corrupt or foreign file: rebuild and replace it
             log.warning("ignoring unreadable solver cache %s (%s)", path, exc)
             return None

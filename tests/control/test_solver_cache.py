@@ -1,5 +1,6 @@
 """The compiled-solver cache: a second process loads the JIT-compiled solver instead of
-compiling it again, gets the same solutions, and a corrupt cache file is rebuilt."""
+compiling it again, gets the same solutions, and a corrupt cache file is rebuilt; neither
+building nor loading leaves files (jit_tmp*.c) in the working directory."""
 
 import json
 import os
@@ -18,6 +19,8 @@ SCRIPT = textwrap.dedent(
     m = MPC(); g = m.geometry
     x = np.array([*g.point("merge", 0.0), g.heading("merge", 0.0), 9.0])
     us = [m.solve("v", x, "merge", preset("aggressive")).u.tolist() for _ in range(3)]
+    import os
+    print(json.dumps(sorted(os.listdir("."))))  # what the solver left in the CWD (must be nothing)
     print(json.dumps([c for u in us for c in u]))
     """
 )
@@ -25,9 +28,17 @@ SCRIPT = textwrap.dedent(
 
 def run(cache_dir):
     env = dict(os.environ, CAVMERGE_CACHE_DIR=str(cache_dir))
-    p = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=300)
+    cwd = cache_dir / "cwd"
+    cwd.mkdir(exist_ok=True)
+    p = subprocess.run(
+        [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=300, cwd=cwd
+    )
     assert p.returncode == 0, p.stderr
-    return json.loads(p.stdout.strip().splitlines()[-1]), p.stderr
+    *_, left, us = p.stdout.strip().splitlines()
+    # building or loading the JIT solver writes jit_tmp*.c only inside a scratch folder
+    assert json.loads(left) == [], left
+    assert list(cwd.iterdir()) == []
+    return json.loads(us), p.stderr
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ import json
 import shutil
 import subprocess
 import sys
+import tempfile
 import zipfile
 from pathlib import Path
 
@@ -72,7 +73,7 @@ max_episode_steps = 55   # with random actions episodes last ~45-60 steps: exits
 def train_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "cavmerge.cli", "train", *args],
-        capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+        capture_output=True, text=True, timeout=timeout, cwd=tempfile.gettempdir(),
     )  # fmt: skip
 
 

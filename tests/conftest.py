@@ -1,0 +1,100 @@
+"""Suite-wide checks: the tests leave the repository as they found it, and run in any order.
+
+* Repository guard: `git status` (untracked and ignored files included) is taken when
+  the session starts and again when it ends; any entry that appeared -- a rewritten
+  committed file, a ``jit_tmp*.c`` of CasADi, a stray output folder -- fails the run
+  (exit status 1, the entries listed). Byte-code caches are the only exception.
+  Skipped where the tests do not run from a git checkout.
+* ``--random-order SEED``: shuffles the modules, and the tests inside each module, with
+  ``random.Random(SEED)`` (module-scoped fixtures stay shared), to show that no test
+  depends on another's state. docs/testing.md says how it is run.
+* Hypothesis: no example database (it would be written into the repository), fixed
+  seeds (``derandomize``), so a run is repeatable; no per-example deadline (the first
+  CasADi call of a process is slow).
+"""
+
+from __future__ import annotations
+
+import random
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from hypothesis import settings
+
+ROOT = Path(__file__).resolve().parents[1]
+_IGNORED_PARTS = ("__pycache__/", ".pytest_cache/", ".ruff_cache/")
+_STATUS_KEY = pytest.StashKey[set[str] | None]()
+
+settings.register_profile("cavmerge", database=None, derandomize=True, deadline=None, max_examples=60)
+settings.load_profile("cavmerge")
+
+
+def _repo_status() -> set[str] | None:
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        return None
+    p = subprocess.run(
+        ["git", "status", "--porcelain", "--ignored=matching", "--untracked-files=all"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if p.returncode != 0:
+        return None
+    return {line for line in p.stdout.splitlines() if not any(part in line for part in _IGNORED_PARTS)}
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--random-order",
+        type=int,
+        default=None,
+        metavar="SEED",
+        help="shuffle test modules and the tests inside each module with this seed",
+    )
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    session.config.stash[_STATUS_KEY] = _repo_status()
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    seed = config.getoption("--random-order")
+    if seed is None:
+        return
+    rng = random.Random(seed)
+    modules: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        modules.setdefault(item.nodeid.split("::")[0], []).append(item)
+    order = list(modules)
+    rng.shuffle(order)
+    items[:] = []
+    for name in order:
+        group = modules[name]
+        rng.shuffle(group)
+        items.extend(group)
+
+
+def pytest_report_header(config: pytest.Config) -> str | None:
+    seed = config.getoption("--random-order")
+    return None if seed is None else f"random order: --random-order {seed}"
+
+
+def new_repo_entries(before: set[str] | None) -> list[str]:
+    """`git status` entries that were not there when the session started."""
+    after = _repo_status()
+    if before is None or after is None:
+        return []
+    return sorted(after - before)
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    entries = new_repo_entries(session.config.stash.get(_STATUS_KEY, None))
+    if entries:
+        reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+        lines = ["the tests changed the repository (git status entries new since the start):", *entries]
+        if reporter is not None:
+            reporter.write_line("\n".join(lines), red=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
