@@ -56,8 +56,9 @@ The driver is the only writer: a worker runs its cell in a temporary folder and 
 the files back, so on a Ray cluster only the driver's file system needs ``DIR`` (every
 node needs cavmerge installed, and any ``demand.arrivals_csv`` at the same path).
 
-Test hook: the environment variable ``CAVMERGE_SWEEP_FAIL_CELL`` (cell ids, comma
-separated) makes those cells raise inside their worker, to test the failure path.
+``run_sweep(..., cell_runner=...)`` takes the function that runs one cell in a worker
+(default `run_cell`; it must be picklable, i.e. defined at module level), so a test can
+make chosen cells fail without any hook in this module.
 """
 
 from __future__ import annotations
@@ -97,7 +98,6 @@ log = logging.getLogger(__name__)
 
 Backend = Literal["local", "ray"]
 
-FAIL_CELL_ENV = "CAVMERGE_SWEEP_FAIL_CELL"  # test hook: these cell ids raise in their worker
 SWEEP_KEYS = ("base", "name", "overrides", "grid", "zip")
 STATUS_COLUMNS = ("status", "error", "cell_wall_s")
 TIMING_COLUMNS = frozenset({"solve_ms_median", "solve_ms_p95", "wall_s", "cell_wall_s"})
@@ -147,7 +147,6 @@ class CellTask:
     scenario_toml: str
     steps: bool
     command: list[str] | None
-    inject_failure: bool = False  # the test hook (`FAIL_CELL_ENV`)
 
 
 @dataclass(frozen=True)
@@ -400,8 +399,6 @@ def run_cell(task: CellTask) -> CellOutcome:
     limit_threads()
     t0 = time.perf_counter()
     try:
-        if task.inject_failure:
-            raise RuntimeError(f"test hook {FAIL_CELL_ENV} names this cell")
         with tempfile.TemporaryDirectory(prefix="cavmerge_cell_") as tmp:
             scen = Path(tmp) / "scenario.toml"
             scen.write_text(task.scenario_toml)
@@ -610,6 +607,7 @@ def _ray_version() -> dict[str, str]:
 
 # ----------------------------------------------------------------- the backends
 OnDone = Callable[[CellOutcome], None]
+CellRunner = Callable[[CellTask], CellOutcome]  # runs one cell in a worker (default `run_cell`)
 
 
 @contextlib.contextmanager
@@ -627,7 +625,9 @@ def _thread_env() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _run_local(tasks: list[CellTask], workers: int, on_done: OnDone) -> None:
+def _run_local(
+    tasks: list[CellTask], workers: int, on_done: OnDone, runner: CellRunner | None = None
+) -> None:
     """At most ``workers`` cells in flight in a spawn process pool; a dead worker fails its cells."""
     pending = list(reversed(tasks))
     ctx = multiprocessing.get_context("spawn")
@@ -641,7 +641,7 @@ def _run_local(tasks: list[CellTask], workers: int, on_done: OnDone) -> None:
             while (pending or inflight) and not broken:
                 while pending and len(inflight) < workers:
                     t = pending.pop()
-                    inflight[pool.submit(run_cell, t)] = t
+                    inflight[pool.submit(runner or run_cell, t)] = t
                 done, _ = wait(inflight, return_when=FIRST_COMPLETED)
                 for fut in done:
                     t = inflight.pop(fut)
@@ -697,7 +697,9 @@ class _RaySession:
 
 
 @contextlib.contextmanager
-def _ray_session(workers: int | None, address: str | None) -> Iterator[_RaySession]:
+def _ray_session(
+    workers: int | None, address: str | None, runner: CellRunner | None = None
+) -> Iterator[_RaySession]:
     """Connect to (or start) Ray; shut down on exit what was started here."""
     try:
         import ray
@@ -725,7 +727,7 @@ def _ray_session(workers: int | None, address: str | None) -> Iterator[_RaySessi
                 ray.init(num_cpus=workers, **init)
     try:
         limit = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        yield _RaySession(ray.remote(**opts)(run_cell), limit)
+        yield _RaySession(ray.remote(**opts)(runner or run_cell), limit)
     finally:
         if started:
             ray.shutdown()
@@ -767,12 +769,14 @@ def run_sweep(
     steps: bool = False,
     quiet: bool = False,
     command: Sequence[str] | None = None,
+    cell_runner: CellRunner | None = None,
 ) -> SweepResult:
     """Run every unfinished cell of a sweep file into ``out_dir``; returns the counts.
 
     ``workers``: cells in flight at once (default: the CPUs of this machine; on a Ray
     cluster, its CPUs). ``backend``: ``"local"`` (spawn process pool) or ``"ray"``
     (``ray_address``: an existing cluster, else a local Ray with ``workers`` CPUs).
+    ``cell_runner``: runs one `CellTask` in a worker (default `run_cell`).
     """
     t0 = time.perf_counter()
     if backend not in ("local", "ray"):
@@ -784,21 +788,21 @@ def run_sweep(
     plan = load_sweep(sweep)
     out = Path(out_dir)
     folder = _SweepDir(plan, out, resume)
-    fail_ids = {s.strip() for s in os.environ.get(FAIL_CELL_ENV, "").split(",") if s.strip()}
     by_id = {c.cell_id: c for c in plan.cells}
     n_cpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     n_workers = workers or (None if (backend == "ray" and ray_address) else n_cpu)
     todo = [c for c in plan.cells if not folder.finished(c.cell_id)]
     # Ray is connected (or started) before anything is written: a wrong address writes nothing
     use_ray = backend == "ray" and bool(todo)
-    with _ray_session(n_workers, ray_address) if use_ray else contextlib.nullcontext() as session:
+    session_cm = _ray_session(n_workers, ray_address, cell_runner) if use_ray else contextlib.nullcontext()
+    with session_cm as session:
         with folder.locked():
             folder.start(command, backend, n_workers or (session.limit if session else 0))
             todo = [c for c in plan.cells if not folder.finished(c.cell_id)]
             n_skipped = len(plan.cells) - len(todo)
             log.info("sweep %s: %d cells, %d finished before", plan.name, len(plan.cells), n_skipped)
             argv = list(command) if command is not None else None
-            tasks = [CellTask(c.cell_id, c.scenario_toml, steps, argv, c.cell_id in fail_ids) for c in todo]
+            tasks = [CellTask(c.cell_id, c.scenario_toml, steps, argv) for c in todo]
             from tqdm import tqdm
 
             bar = tqdm(
@@ -820,7 +824,7 @@ def run_sweep(
                 if tasks and session is not None:
                     _run_ray(tasks, session, on_done)
                 elif tasks:
-                    _run_local(tasks, min(n_workers or 1, len(tasks)), on_done)
+                    _run_local(tasks, min(n_workers or 1, len(tasks)), on_done, cell_runner)
     n_ok = sum(folder.finished(c.cell_id) for c in plan.cells)
     n_failed = sum(folder.rows.get(c.cell_id, {}).get("status") == "failed" for c in plan.cells)
     return SweepResult(out, len(plan.cells), n_skipped, n_ok, n_failed, time.perf_counter() - t0)

@@ -5,12 +5,17 @@ reference: the Ray backend and a SIGKILLed-then-resumed sweep must give the same
 and values (timing columns aside).
 """
 
+import contextlib
 import csv
+import dataclasses
+import functools
+import io
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
 from pathlib import Path
@@ -18,8 +23,9 @@ from pathlib import Path
 import pytest
 
 from cavmerge import cli
+from cavmerge import sweep as sweep_mod
 from cavmerge.config import parse_scenario
-from cavmerge.sweep import FAIL_CELL_ENV, TIMING_COLUMNS, load_sweep
+from cavmerge.sweep import TIMING_COLUMNS, CellTask, load_sweep, run_cell
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"
@@ -51,7 +57,7 @@ def write_sweep(folder: Path, text: str = SWEEP, name: str = "small.toml") -> Pa
 def sweep_cli(*args, env=None, check=True, timeout=600, cwd=None):
     p = subprocess.run(
         [sys.executable, "-m", "cavmerge.cli", "sweep", *map(str, args), "--quiet"],
-        capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd,
+        capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd or tempfile.gettempdir(),
     )  # fmt: skip
     if check:
         assert p.returncode == 0, p.stderr
@@ -121,11 +127,12 @@ def test_local_sweep_writes_one_row_and_folder_per_cell(local_sweep):
 def test_rerun_skips_finished_cells(local_sweep):
     sweep, out, _ = local_sweep
     before = (out / "cells.csv").read_text()
+    n_before = len(json.loads((out / "sweep.json").read_text())["invocations"])
     # the same sweep, named by another path (relative, from its folder)
     p = sweep_cli(sweep.name, "--out", out, "--resume", cwd=sweep.parent)
     assert "8 cells (8 finished before): 8 ok" in p.stdout
     assert (out / "cells.csv").read_text() == before
-    assert len(json.loads((out / "sweep.json").read_text())["invocations"]) == 2
+    assert len(json.loads((out / "sweep.json").read_text())["invocations"]) == n_before + 1
 
 
 def test_ray_backend_gives_the_same_numbers(local_sweep, tmp_path):
@@ -142,7 +149,7 @@ def test_sigkilled_sweep_resumes_to_the_uninterrupted_result(local_sweep, tmp_pa
     out = tmp_path / "killed"
     proc = subprocess.Popen(
         [sys.executable, "-m", "cavmerge.cli", "sweep", str(sweep), "--out", str(out), "--workers", "1", "--quiet"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, cwd=tmp_path,
     )  # fmt: skip
     n_rows, deadline = 0, time.monotonic() + 300
     try:
@@ -178,23 +185,39 @@ seed = [0, 1]
 """
 
 
+BROKEN_TOML = "[demand\n"  # what the failing cell's worker gets instead of its scenario
+
+
+def fail_seed_1(task: CellTask):
+    """A cell runner (picklable: module level) whose cell seed=1 fails inside `run_cell`."""
+    if task.cell_id == "seed=1":
+        task = dataclasses.replace(task, scenario_toml=BROKEN_TOML)
+    return run_cell(task)
+
+
 @pytest.fixture(scope="module")
 def failed_sweep(tmp_path_factory):
-    """A 2-cell sweep whose cell seed=1 raises (test hook), with steps.csv."""
+    """A 2-cell sweep whose cell seed=1 fails in its worker (injected runner), with steps.csv."""
     base = tmp_path_factory.mktemp("fail")
     sweep = write_sweep(base, FAIL_SWEEP, "fail.toml")
-    env = {**os.environ, FAIL_CELL_ENV: "seed=1"}
-    p = sweep_cli(sweep, "--out", base / "out", "--steps", env=env, check=False)
-    return sweep, base / "out", p
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sweep_mod, "run_sweep", functools.partial(sweep_mod.run_sweep, cell_runner=fail_seed_1))
+    stdout = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(stdout):
+            code = cli.main(["sweep", str(sweep), "--out", str(base / "out"), "--steps", "--quiet"])
+    finally:
+        mp.undo()
+    return sweep, base / "out", (code, stdout.getvalue())
 
 
 def test_a_failing_cell_is_recorded_and_the_others_finish(failed_sweep):
-    _, out, p = failed_sweep
-    assert p.returncode == 1, p.stderr
-    assert "1 ok, 1 failed" in p.stdout
+    _, out, (code, stdout) = failed_sweep
+    assert code == 1
+    assert "1 ok, 1 failed" in stdout
     rows = {r["cell_id"]: r for r in read(out / "cells.csv")}
     assert rows["seed=0"]["status"] == "ok" and rows["seed=1"]["status"] == "failed"
-    assert FAIL_CELL_ENV in rows["seed=1"]["error"] and "\n" not in rows["seed=1"]["error"]
+    assert "TOML" in rows["seed=1"]["error"] and "\n" not in rows["seed=1"]["error"]
     assert rows["seed=1"]["travel_time_s_mean"] == "nan" and rows["seed=1"]["seed"] == "1"
     assert (out / "cells" / "seed=1" / "error.txt").is_file()
     assert not (out / "cells" / "seed=1" / "run.json").exists()
