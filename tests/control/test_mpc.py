@@ -139,8 +139,10 @@ def test_solver_failure_is_data_not_an_exception(mpc):
     assert np.all(np.isfinite(r.u)) and np.all(r.u >= LIM.u_lower) and np.all(r.u <= LIM.u_upper)
 
 
-def test_absent_neighbour_is_switched_off_exactly(mpc):
-    """A neighbour far away changes the problem; an absent one does not exist for it."""
+def test_absent_neighbour_has_no_constraint_and_a_far_one_does_not_bind(mpc):
+    """An absent neighbour's barrier is switched off (NaN, zero slack); a lead 40 m ahead
+    is in the problem (finite b_rear > 0) and leaves the input unchanged up to the
+    solver's acceptable tolerance (2e-2)."""
     road = "main"
     ego = start(road, 20.0, 12.0)
     mpc.reset()
@@ -170,11 +172,12 @@ def _golden_run(mpc):
 
 
 def test_golden_closed_loop_steps(mpc):
-    """A few closed-loop steps of two vehicles against a stored run (regenerate with
-    CAVMERGE_UPDATE_GOLDEN=1 after an intended change, and say why in the commit)."""
-    rows = _golden_run(mpc)
+    """A few closed-loop steps of two vehicles against a stored run. The test only reads the
+    golden file; after an intended change regenerate it with
+    ``python -m tests.control.regenerate_golden`` and say why in the commit."""
     if os.environ.get("CAVMERGE_UPDATE_GOLDEN"):
-        GOLDEN.write_text(json.dumps(rows, indent=1) + "\n")
+        pytest.fail("the golden test never rewrites its file: run python -m tests.control.regenerate_golden")
+    rows = _golden_run(mpc)
     golden = json.loads(GOLDEN.read_text())
     assert len(rows) == len(golden)
     for got, want in zip(rows, golden, strict=True):
