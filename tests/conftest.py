@@ -8,7 +8,8 @@
 * ``--random-order SEED``: shuffles the modules, and the tests inside each module, with
   ``random.Random(SEED)`` (module-scoped fixtures stay shared), to show that no test
   depends on another's state. docs/testing.md says how it is run.
-* Hypothesis: no example database (it would be written into the repository), fixed
+* Hypothesis: no example database and its folder in the temporary directory (not
+  ``./.hypothesis`` in the repository), fixed
   seeds (``derandomize``), so a run is repeatable; no per-example deadline (the first
   CasADi call of a process is slow).
 """
@@ -18,15 +19,18 @@ from __future__ import annotations
 import random
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import pytest
 from hypothesis import settings
+from hypothesis.configuration import set_hypothesis_home_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 _IGNORED_PARTS = ("__pycache__/", ".pytest_cache/", ".ruff_cache/")
 _STATUS_KEY = pytest.StashKey[set[str] | None]()
 
+set_hypothesis_home_dir(Path(tempfile.gettempdir()) / "cavmerge_hypothesis")  # not ./.hypothesis
 settings.register_profile("cavmerge", database=None, derandomize=True, deadline=None, max_examples=60)
 settings.load_profile("cavmerge")
 
