@@ -1,0 +1,249 @@
+"""The metrics of SPEC §9 on hand-made vehicle-steps: exact values, NaN handling, breaches,
+the run summary, and additivity over a run split in two (hypothesis).
+
+Rows are plain records with the fields `metrics` reads (the content of steps.csv); the
+end-to-end check against real runs is `tests/test_run.py`."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from cavmerge import metrics
+from cavmerge.control.mpc import SAFETY
+
+DT = 0.2
+NAN = math.nan
+
+
+def row(vid="a", t=0.0, v=10.0, a=0.0, infeasible=False, violated="", **kw):
+    base = dict(
+        vehicle_id=vid, time_s=t, v_mps=v, a_mps2=a, infeasible=infeasible, violated=violated,
+        fuel_sumo_mg=0.0, b_rear=NAN, b_merge=NAN, b_left=2.0, b_right=2.0, collisions=0,
+        d_mp_m=50.0, solve_ms=1.0,
+    )  # fmt: skip
+    base.update(kw)
+    return SimpleNamespace(**base)
+
+
+def vehicle(vid="a", road="main", is_cav=True, arrival=1.0, depart=1.5, mp=8.0, exit_=12.0):
+    return SimpleNamespace(
+        vid=vid, road=road, is_cav=is_cav, arrival_s=arrival, depart_s=depart, mp_s=mp, exit_s=exit_
+    )
+
+
+def one(rows, veh=None):
+    (m,) = metrics.vehicle_metrics([veh or vehicle()], rows, DT)
+    return m
+
+
+# ------------------------------------------------------------------- fuel
+def test_fuel_rate_values():
+    # Kamal polynomial, (ref) coefficients written out: cruise always, accel term for a > 0
+    cruise = 0.1569 + 0.02450 * 10 - 7.415e-4 * 100 + 5.975e-5 * 1000
+    accel = (0.07224 + 0.09681 * 10 + 0.001075 * 100) * 1.5
+    assert metrics.fuel_rate_ml_s(10.0, 1.5) == pytest.approx(cruise + accel, rel=1e-12)
+    assert metrics.fuel_rate_ml_s(10.0, -2.0) == pytest.approx(cruise, rel=1e-12)
+    assert metrics.fuel_rate_ml_s(10.0, 0.0) == pytest.approx(cruise, rel=1e-12)
+    assert metrics.fuel_rate_ml_s(0.0, 0.0) == pytest.approx(0.1569, rel=1e-12)
+    assert metrics.fuel_rate_ml_s(0.0, 2.0) == pytest.approx(0.1569 + 0.07224 * 2.0, rel=1e-12)
+
+
+# ---------------------------------------------------------- one vehicle
+def test_vehicle_values():
+    rows = [
+        row(t=0.0, v=10.0, a=1.0, fuel_sumo_mg=5.0, b_rear=30.0, b_left=1.0, b_right=3.0),
+        row(t=0.2, v=10.2, a=-2.0, fuel_sumo_mg=7.0, b_rear=20.0, b_left=2.0, b_right=0.5, collisions=1),
+        row(t=0.4, v=9.8, a=0.0, fuel_sumo_mg=1.0, b_rear=NAN, b_left=4.0, b_right=4.0),
+    ]
+    m = one(rows)
+    assert m["vehicle_id"] == "a" and m["road"] == "main" and m["is_cav"] == 1
+    assert (m["arrival_time_s"], m["depart_time_s"], m["mp_time_s"], m["exit_time_s"]) == (
+        1.0,
+        1.5,
+        8.0,
+        12.0,
+    )
+    assert m["travel_time_s"] == 11.0 and m["time_to_merge_s"] == 7.0
+    assert m["half_u2"] == pytest.approx(0.5 * (1 + 4 + 0) * DT)
+    want_fuel = sum(metrics.fuel_rate_ml_s(r.v_mps, r.a_mps2) for r in rows) * DT
+    assert m["fuel_ml"] == pytest.approx(want_fuel)
+    assert m["fuel_sumo_mg"] == 13.0 and m["collisions"] == 1 and m["steps"] == 3
+    assert m["min_b_rear"] == 20.0 and m["min_boundary_margin_m"] == 0.5
+    assert math.isnan(m["b_merge_at_mp"]) and m["breaches"] == 0 and m["infeasible_steps"] == 0
+    assert set(m) == set(metrics.VEHICLE_COLUMNS)
+
+
+def test_unfinished_vehicle_has_nan_times_and_no_rows_give_nan_minima():
+    m = one([], vehicle(mp=None, exit_=None))
+    assert math.isnan(m["travel_time_s"]) and math.isnan(m["time_to_merge_s"])
+    assert math.isnan(m["mp_time_s"]) and math.isnan(m["exit_time_s"])
+    assert math.isnan(m["min_b_rear"]) and math.isnan(m["min_boundary_margin_m"])
+    assert m["steps"] == 0 and m["half_u2"] == 0 and m["breaches"] == 0
+
+
+def test_rows_are_taken_in_time_order_and_by_vehicle():
+    rows = [
+        row(t=0.4, infeasible=False),
+        row(t=0.0, infeasible=True, violated="merge"),
+        row("b", t=0.0, infeasible=True, violated="rear"),
+        row(t=0.2, infeasible=True, violated="rear|merge"),
+    ]
+    a, b = metrics.vehicle_metrics([vehicle("a"), vehicle("b")], rows, DT)
+    assert a["infeasible_steps"] == 2 and a["infeasible_at_entry"] == 2
+    assert a["infeasible_merge"] == 2 and a["infeasible_rear"] == 1 and a["infeasible_solver"] == 0
+    assert b["infeasible_steps"] == 1 and b["infeasible_rear"] == 1 and b["steps"] == 1
+
+
+def test_infeasible_counts_and_the_run_at_entry():
+    rows = [
+        row(t=0.0, infeasible=True, violated=""),  # no solution at all
+        row(t=0.2, infeasible=True, violated="rear"),
+        row(t=0.4, infeasible=False),
+        row(t=0.6, infeasible=True, violated="left|v_max"),
+    ]
+    m = one(rows)
+    assert m["infeasible_steps"] == 3 and m["infeasible_at_entry"] == 2
+    assert m["infeasible_solver"] == 1 and m["infeasible_rear"] == 1
+    assert m["infeasible_left"] == 1 and m["infeasible_v_max"] == 1 and m["infeasible_merge"] == 0
+    assert metrics.infeasible_at_entry([row(infeasible=False), row(infeasible=True)]) == 0
+    assert metrics.infeasible_at_entry([]) == 0
+
+
+def test_merge_value_interpolated_to_mp():
+    rows = [
+        row(t=0.0, d_mp_m=5.0, b_merge=1.0),
+        row(t=0.2, d_mp_m=2.0, b_merge=3.0),
+        row(t=0.4, d_mp_m=-1.0, b_merge=6.0),
+    ]
+    # between d = 2 and d = -1: w = 2/3, b = 3 + 2/3 (6 - 3) = 5
+    assert metrics.merge_value_at_crossing(rows) == pytest.approx(5.0)
+    exact = [row(d_mp_m=1.0, b_merge=2.0), row(d_mp_m=0.0, b_merge=4.0)]
+    assert metrics.merge_value_at_crossing(exact) == pytest.approx(4.0)
+    assert math.isnan(
+        metrics.merge_value_at_crossing([row(d_mp_m=1.0, b_merge=NAN), row(d_mp_m=-1.0, b_merge=2.0)])
+    )
+    assert math.isnan(
+        metrics.merge_value_at_crossing([row(d_mp_m=1.0, b_merge=2.0), row(d_mp_m=-1.0, b_merge=NAN)])
+    )
+    assert math.isnan(metrics.merge_value_at_crossing([row(d_mp_m=3.0), row(d_mp_m=1.0)]))  # never crosses
+    assert math.isnan(
+        metrics.merge_value_at_crossing([row(d_mp_m=0.0, b_merge=1.0), row(d_mp_m=-1.0, b_merge=1.0)])
+    )
+    m = one([row(t=0.0, d_mp_m=2.0, b_merge=3.0), row(t=0.2, d_mp_m=-1.0, b_merge=6.0)])
+    assert m["b_merge_at_mp"] == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize(
+    ("kw", "breaches"),
+    [
+        (dict(b_rear=-1e-6), 0),
+        (dict(b_rear=-2e-6), 1),
+        (dict(b_left=-2e-6), 1),
+        (dict(b_right=-2e-6, b_rear=-1.0), 2),
+    ],
+)
+def test_breaches_count_constraints_below_the_tolerance(kw, breaches):
+    assert metrics.BREACH_TOL == 1e-6
+    assert one([row(**kw), row(t=0.2)])["breaches"] == breaches
+
+
+def test_a_merge_breach_counts():
+    m = one([row(t=0.0, d_mp_m=1.0, b_merge=-1.0), row(t=0.2, d_mp_m=-1.0, b_merge=-1.0)])
+    assert m["b_merge_at_mp"] == pytest.approx(-1.0) and m["breaches"] == 1
+
+
+# ------------------------------------------------------------ run summary
+def test_run_summary_values():
+    vehs = [
+        vehicle("a", exit_=12.0),
+        vehicle("b", arrival=2.0, exit_=17.0, mp=None),
+        vehicle("h", is_cav=False),
+    ]
+    rows = [
+        row("a", t=0.0, a=1.0, solve_ms=1.0, b_rear=4.0, infeasible=True, violated="rear", collisions=0),
+        row("a", t=0.2, a=0.0, solve_ms=3.0, d_mp_m=1.0, b_merge=2.0),
+        row("a", t=0.4, a=0.0, solve_ms=NAN, d_mp_m=-1.0, b_merge=0.0),
+        row("b", t=0.0, a=2.0, solve_ms=5.0, b_rear=-1.0, b_left=0.3, infeasible=True, violated=""),
+        row("b", t=0.2, a=2.0, solve_ms=7.0),
+        row("h", t=0.0, a=3.0, solve_ms=100.0, collisions=1, b_rear=-50.0),
+    ]
+    vm = metrics.vehicle_metrics(vehs, rows, DT)
+    s = metrics.run_summary(vm, rows, "aggressive", 7, 12.5)
+    assert list(s) == list(metrics.SUMMARY_COLUMNS)
+    assert (s["controller"], s["seed"], s["n_vehicles"], s["wall_s"]) == ("aggressive", 7, 2, 12.5)
+    assert s["travel_time_s_mean"] == pytest.approx(13.0) and s["travel_time_s_std"] == pytest.approx(2.0)
+    assert s["time_to_merge_s_mean"] == pytest.approx(7.0)  # b never reached MP: left out
+    hu = [0.5 * 1 * DT, 0.5 * 8 * DT]
+    assert s["half_u2_mean"] == pytest.approx(np.mean(hu)) and s["half_u2_std"] == pytest.approx(np.std(hu))
+    fuel = [m["fuel_ml"] for m in vm[:2]]
+    assert s["fuel_ml_mean"] == pytest.approx(np.mean(fuel)) and s["fuel_ml_std"] == pytest.approx(
+        np.std(fuel)
+    )
+    assert s["fuel_sumo_mg_mean"] == 0.0 and s["fuel_sumo_mg_std"] == 0.0
+    assert s["infeasible_total"] == 2 and s["infeasible_rear"] == 1 and s["infeasible_solver"] == 1
+    assert s["infeasible_at_entry"] == 2 and s["breaches"] == 1
+    assert s["collisions"] == 1  # every vehicle's collisions count, not only the CAVs'
+    assert s["min_b_rear"] == -1.0 and s["min_b_merge_at_mp"] == pytest.approx(1.0)
+    assert s["min_boundary_margin_m"] == pytest.approx(0.3)
+    assert s["solve_ms_median"] == pytest.approx(4.0)  # CAV rows only, NaN left out
+    assert s["solve_ms_p95"] == pytest.approx(np.percentile([1.0, 3.0, 5.0, 7.0], 95))
+    assert all(
+        isinstance(s[k], int) for k in ("infeasible_total", "breaches", "collisions", "infeasible_at_entry")
+    )
+
+
+def test_run_summary_without_cavs_is_nan():
+    vm = metrics.vehicle_metrics([vehicle("h", is_cav=False)], [row("h")], DT)
+    s = metrics.run_summary(vm, [row("h")], "conservative", 0, 1.0)
+    assert s["n_vehicles"] == 0 and s["infeasible_total"] == 0
+    assert all(
+        math.isnan(s[k]) for k in ("travel_time_s_mean", "fuel_ml_mean", "solve_ms_median", "min_b_rear")
+    )
+
+
+# ------------------------------------------------------ additivity (hypothesis)
+step = st.fixed_dictionaries(
+    {
+        "v": st.floats(0.0, 20.0),
+        "a": st.floats(-5.0, 4.0),
+        "fuel_sumo_mg": st.floats(0.0, 100.0),
+        "b_rear": st.one_of(st.just(NAN), st.floats(-5.0, 50.0)),
+        "b_left": st.floats(-1.0, 3.0),
+        "b_right": st.floats(-1.0, 3.0),
+        "collisions": st.integers(0, 1),
+        "violated": st.sampled_from([None, "", "rear", "merge|left", "v_min"]),
+    }
+)
+
+ADDITIVE = (
+    "half_u2", "fuel_ml", "fuel_sumo_mg", "infeasible_steps", "collisions", "steps",
+    *(f"infeasible_{c}" for c in (*SAFETY, "solver")),
+)  # fmt: skip
+
+
+@given(steps=st.lists(step, min_size=2, max_size=30), cut=st.integers(1, 29))
+def test_metrics_add_up_over_a_run_split_in_two(steps, cut):
+    cut = min(cut, len(steps) - 1)
+    rows = [
+        row(
+            t=k * DT, v=s["v"], a=s["a"], fuel_sumo_mg=s["fuel_sumo_mg"], b_rear=s["b_rear"], b_left=s["b_left"],
+            b_right=s["b_right"], collisions=s["collisions"], infeasible=s["violated"] is not None,
+            violated=s["violated"] or "",
+        )
+        for k, s in enumerate(steps)
+    ]  # fmt: skip
+    whole, first, second = one(rows), one(rows[:cut]), one(rows[cut:])
+    for k in ADDITIVE:
+        assert whole[k] == pytest.approx(first[k] + second[k], rel=1e-12, abs=1e-12), k
+    for k in ("min_b_rear", "min_boundary_margin_m"):
+        parts = [p[k] for p in (first, second) if not math.isnan(p[k])]
+        assert (math.isnan(whole[k]) and not parts) or whole[k] == min(parts), k
+    assert whole["infeasible_at_entry"] == (
+        first["infeasible_at_entry"] + second["infeasible_at_entry"]
+        if first["infeasible_at_entry"] == cut
+        else first["infeasible_at_entry"]
+    )
