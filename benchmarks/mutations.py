@@ -50,7 +50,7 @@ TESTS = [
     "tests/control/test_dynamics.py",
     "tests/control/test_geometry.py",
     "tests/control/test_theta.py",
-    "tests/control/test_prediction.py",
+    "tests/control/test_model_values.py",
     "tests/control/test_properties.py",
     "tests/control/test_stage_function.py",
     "tests/test_metrics.py",

@@ -50,6 +50,7 @@ def test_fuel_rate_values():
     assert metrics.fuel_rate_ml_s(10.0, 0.0) == pytest.approx(cruise, rel=1e-12)
     assert metrics.fuel_rate_ml_s(0.0, 0.0) == pytest.approx(0.1569, rel=1e-12)
     assert metrics.fuel_rate_ml_s(0.0, 2.0) == pytest.approx(0.1569 + 0.07224 * 2.0, rel=1e-12)
+    assert metrics.fuel_rate_ml_s(0.0, 0.5) == pytest.approx(0.1569 + 0.07224 * 0.5, rel=1e-12)
 
 
 # ---------------------------------------------------------- one vehicle

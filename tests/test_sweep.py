@@ -20,6 +20,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cavmerge import cli
@@ -267,11 +268,56 @@ def test_table_has_the_papers_rows(local_sweep, capsys):
     assert "--by 'nope'" in capsys.readouterr().err
 
 
-def test_plot_sweep_and_run_folders(local_sweep, failed_sweep, tmp_path):
+def _plotted_lines(monkeypatch):
+    """Record, for every figure saved, each axes' y label and its labelled lines' data."""
+    from matplotlib.figure import Figure
+
+    saved = {}
+    real = Figure.savefig
+
+    def spy(fig, path, *args, **kwargs):
+        saved[Path(path).name] = {
+            ax.get_ylabel(): {
+                ln.get_label(): (list(ln.get_xdata()), list(ln.get_ydata()))
+                for ln in ax.get_lines()
+                if not ln.get_label().startswith("_")
+            }
+            for ax in fig.axes
+        }
+        return real(fig, path, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", spy)
+    return saved
+
+
+def test_plot_sweep_and_run_folders(local_sweep, failed_sweep, tmp_path, monkeypatch):
+    from matplotlib.image import imread
+
+    from cavmerge.plot import SWEEP_METRICS
+
     _, out, _ = local_sweep
+    saved = _plotted_lines(monkeypatch)
     assert cli.main(["plot", str(out), "--out", str(tmp_path / "s")]) == 0
     png = tmp_path / "s" / "metrics_vs_rate_total_vps.png"
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    image = imread(png)
+    assert image.ndim == 3 and image.shape[0] > 400 and image.shape[1] > 800
+    assert len(np.unique(image.reshape(-1, image.shape[2]), axis=0)) > 50  # not a blank canvas
+    # every panel plots, per controller, the mean over seeds of cells.csv's column at each total rate
+    cells = read(out / "cells.csv")
+    panels = saved[png.name]
+    for col, label in SWEEP_METRICS:
+        for ctrl in ("aggressive", "conservative"):
+            by_rate = {}
+            for r in cells:
+                if r["controller"] == ctrl:
+                    rate = float(r["demand.rate_main_vps"]) + float(r["demand.rate_merge_vps"])
+                    by_rate.setdefault(rate, []).append(float(r[col]))
+            xs, ys = panels[label][ctrl]
+            assert xs == pytest.approx(sorted(by_rate)), (col, ctrl)
+            assert ys == pytest.approx([np.mean(by_rate[x]) for x in sorted(by_rate)], nan_ok=True), (
+                col,
+                ctrl,
+            )
     assert cli.main(["plot", str(out), "--x", "seed", "--out", str(tmp_path / "s")]) == 0
     assert (tmp_path / "s" / "metrics_vs_seed.png").is_file()
     _, fout, _ = failed_sweep
@@ -279,6 +325,17 @@ def test_plot_sweep_and_run_folders(local_sweep, failed_sweep, tmp_path):
     assert cli.main(["plot", str(cell), "--out", str(tmp_path / "r")]) == 0
     for name in ("snapshot.png", "inputs.png", "cbf.png", "theta.png"):
         assert (tmp_path / "r" / name).stat().st_size > 20_000, name
+    # the barrier panels plot steps.csv's values of the chosen CAVs against time
+    from cavmerge.plot import CBF_COLUMNS
+
+    steps = read(cell / "steps.csv")
+    for col, label in CBF_COLUMNS:
+        lines = saved["cbf.png"][label]
+        assert lines, label
+        for vid, (xs, ys) in lines.items():
+            rows = [r for r in steps if r["vehicle_id"] == vid]
+            assert xs == pytest.approx([float(r["time_s"]) for r in rows]), (label, vid)
+            assert ys == pytest.approx([float(r[col]) for r in rows], nan_ok=True), (label, vid)
     assert cli.main(["plot", str(out / "cells" / read(out / "cells.csv")[0]["cell_id"])]) == 2  # no steps.csv
 
 

@@ -229,8 +229,13 @@ def test_boundary_hocbf_value_hand_expanded():
 
 def test_relative_degree_of_a_barrier_without_input_raises():
     x, u, motion = ego_motion()
-    with pytest.raises(ValueError, match="within 2 derivatives"):
+    with pytest.raises(ValueError, match="input does not appear within 2 derivatives"):
         bf.relative_degree(x[0] * 0 + 1.0, motion, u, max_degree=2)
+    with pytest.raises(ValueError, match="within 6 derivatives"):  # the default cap
+        bf.relative_degree(x[0] * 0 + 1.0, motion, u)
+    assert bf.relative_degree(x[0], motion, u, max_degree=2) == 2  # the cap itself is reached
+    with pytest.raises(ValueError, match="within 1 derivatives"):  # and not passed
+        bf.relative_degree(x[0], motion, u, max_degree=1)
 
 
 # ------------------------------------------------------------- class K
@@ -249,17 +254,20 @@ def test_class_k_values_and_odd_symmetry():
     [
         (dict(ellipse_a2_s2=0.0), "ellipse"),
         (dict(ellipse_b2_s2=-1.0), "ellipse"),
+        (dict(ellipse_b2_s2=0.0), "ellipse"),
+        (dict(ellipse_a2_s2=0.0, ellipse_b2_s2=0.0), "ellipse"),
         (dict(phi_r_s=-0.1), "phi_r_s"),
         (dict(delta_m=-1.0), "delta_m"),
         (dict(rear_frame="polar"), "rear_frame"),
     ],
 )
 def test_barrier_params_are_validated(kwargs, key):
-    with pytest.raises(ConfigError, match=key):
+    with pytest.raises(ConfigError, match=rf"^barriers\.{key}"):
         bf.BarrierParams(**kwargs)
 
 
 def test_barrier_params_accept_the_bounds():
+    bf.BarrierParams(ellipse_a2_s2=0.5, ellipse_b2_s2=0.5, phi_r_s=0.5, delta_m=0.5)
     p = bf.BarrierParams(phi_r_s=0.0, delta_m=0.0, class_k="cubic", rear_frame="xy")
     assert (p.phi_r_s, p.delta_m, p.class_k, p.rear_frame) == (0.0, 0.0, "cubic", "xy")
     assert bf.BarrierParams().ellipse_a2_s2 == 1.5 and bf.BarrierParams().ellipse_b2_s2 == 1.0

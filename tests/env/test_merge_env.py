@@ -192,11 +192,21 @@ def test_a_real_breach_terminates_with_the_penalties(make_env) -> None:
 def test_observations_inside_bounds_and_scaled_from_the_state(make_env) -> None:
     env = make_env()
     enc = env.encoder
+    action = action_of(env, "moderately-aggressive")
     for seed in (0, 1):
-        obs, _, _infos, _, _ = run_episode(env, seed=seed, action=action_of(env, "moderately-aggressive"))
-        assert obs.dtype == np.float32
-        assert np.all(obs >= -1.0) and np.all(obs <= 1.0)
-        assert all(env.observation_space.contains(o) for o in obs)
+        # the raw values, before the encoder's clipping (and its NaN -> 0), are finite and in the box
+        obs, _ = env.reset(seed=seed)
+        observations, raws, done = [obs], [enc.raw(env._view)], False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(action)
+            observations.append(obs)
+            raws.append(enc.raw(env._view))
+            done = terminated or truncated
+        raws = np.array(raws)
+        assert np.isfinite(raws).all()
+        assert np.all(raws >= enc.low) and np.all(raws <= enc.high), (raws.min(axis=0), raws.max(axis=0))
+        assert all(o.dtype == np.float32 and env.observation_space.contains(o) for o in observations)
+        np.testing.assert_allclose(observations, 2 * (raws - enc.low) / (enc.high - enc.low) - 1, atol=1e-6)
     # the first observation is the ego's entry state, affinely scaled
     obs0, _info = env.reset(seed=7)
     ego = env.simulation.vehicles[env.episode_plan.vehicle_id(0)]

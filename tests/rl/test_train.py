@@ -33,6 +33,7 @@ from cavmerge.control.theta import Theta
 from cavmerge.cosim import bridge as bridge_mod
 from cavmerge.env import MergeEnvConfig
 from cavmerge.errors import ConfigError
+from cavmerge.rl import controller as controller_mod
 from cavmerge.rl.controller import DEFAULT_POLICY, RLController, load_policy
 from cavmerge.rl.train import (
     DualRateSAC,
@@ -241,34 +242,53 @@ def test_rl_controller_gives_theta_inside_the_bounds(trained: Path) -> None:
     ]  # fmt: skip
     thetas = ctrl.thetas(views)
     assert len(thetas) == 3 and all(isinstance(t, Theta) for t in thetas)
-    for t in thetas:
-        arr = t.to_array()
-        assert np.all(arr >= lo - 1e-12) and np.all(arr <= hi + 1e-12)
+    raw_actions = ctrl.actions(views)  # before Theta.from_action's clipping
+    assert np.isfinite(raw_actions).all() and np.all(np.abs(raw_actions) <= 1.0)
     # one batched prediction equals the per-CAV ones (to float32 rounding), is deterministic, and
     # goes through Theta.from_action
     batch = np.array([t.to_array() for t in thetas])
     single = np.array([ctrl.thetas([v])[0].to_array() for v in views])
     np.testing.assert_allclose(single, batch, rtol=1e-5)
     assert ctrl.thetas(views) == thetas
-    actions, _ = ctrl.trained.policy.predict(
-        np.stack([ctrl.encoder.encode(v) for v in views]), deterministic=True
-    )
-    assert thetas == [Theta.from_action(a, sc.theta_bounds_params()) for a in actions]
+    # expected by another path: the policy file loaded afresh, the observation scaled by hand,
+    # the actor's mean action squashed by tanh, the affine map written out
+    from stable_baselines3 import SAC
+
+    fresh = SAC.load(trained / "policy.zip", device="cpu")
+    enc = ctrl.encoder
+    for view, theta in zip(views, thetas, strict=True):
+        ip = enc.virtual if view.ip is None else view.ip
+        ic = enc.virtual if view.ic is None else view.ic
+        raw = np.concatenate([view.x, view.u_prev, ip, ic])
+        obs = np.clip(2 * (raw - enc.low) / (enc.high - enc.low) - 1, -1, 1).astype(np.float32)
+        with torch.no_grad():
+            mean = fresh.actor.get_action_dist_params(torch.as_tensor(obs[None]))[0]
+        a = torch.tanh(mean).numpy()[0]
+        np.testing.assert_allclose(theta.to_array(), lo + (a + 1) / 2 * (hi - lo), rtol=1e-5, atol=1e-7)
     assert ctrl.thetas([]) == []
 
-    # in the co-simulation: every CAV of every step gets its θ from the policy
+    # in the co-simulation: every CAV of every step gets the θ the policy gave for its view
+    given: dict[tuple[str, float], Theta] = {}
+    policy_thetas = ctrl.thetas
+
+    def recording(vs):
+        out = policy_thetas(vs)
+        given.update({(v.vid, round(v.time_s, 6)): t for v, t in zip(vs, out, strict=True)})
+        return out
+
+    ctrl.thetas = recording
     with MergeSimulation(sc, ctrl, seed=2) as sim:
         for _ in range(40):
             sim.step()
     cav_rows = [r for r in sim.rows if r.is_cav and r.theta]
     assert len({r.vehicle_id for r in cav_rows}) >= 2
     for r in cav_rows:
-        arr = Theta(**r.theta).to_array()
-        assert np.all(arr >= lo - 1e-12) and np.all(arr <= hi + 1e-12)
+        assert Theta(**r.theta) == given[r.vehicle_id, round(r.time_s, 6)], (r.vehicle_id, r.time_s)
+    assert len({tuple(r.theta.values()) for r in cav_rows}) > 1  # it reacts to the observation
     assert bridge_mod._ACTIVE is None
 
 
-def test_missing_or_corrupt_policy_is_a_one_line_config_error(tmp_path: Path) -> None:
+def test_missing_or_corrupt_policy_is_a_one_line_config_error(tmp_path: Path, monkeypatch) -> None:
     sc = Scenario()
     with pytest.raises(ConfigError, match="policy file not found") as e:
         load_policy(tmp_path / "nope.zip")
@@ -284,9 +304,11 @@ def test_missing_or_corrupt_policy_is_a_one_line_config_error(tmp_path: Path) ->
     with pytest.raises(ConfigError, match="cannot be loaded") as e:
         load_policy(other)
     assert "\n" not in str(e.value)
-    if not DEFAULT_POLICY.is_file():
-        with pytest.raises(ConfigError, match="no trained policy ships"):
-            RLController(None, sc)
+    assert DEFAULT_POLICY.is_file()  # a policy ships; without one, the controller says so
+    monkeypatch.setattr(controller_mod, "DEFAULT_POLICY", tmp_path / "not_shipped.zip")
+    with pytest.raises(ConfigError, match="no trained policy ships") as e:
+        RLController(None, sc)
+    assert "\n" not in str(e.value)
 
 
 def test_config_errors_name_the_key(tmp_path: Path) -> None:
@@ -330,7 +352,7 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
     assert MergeEnvConfig().max_episode_steps == 150  # the env's defaults are the config's defaults
     for f in sorted((ROOT / "configs").glob("*.toml")):  # every shipped training config is valid
         c = load_train_config(f)
-        assert c.env_config() is not None and c.load_scenario() is not None, f.name
+        assert isinstance(c.env_config(), MergeEnvConfig) and isinstance(c.load_scenario(), Scenario), f.name
 
 
 def test_run_with_the_trained_policy_through_the_cli(trained: Path, tmp_path: Path) -> None:
@@ -359,9 +381,10 @@ def test_plot_draws_the_training_curves_of_a_training_folder(trained: Path, tmp_
         assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
-def test_init_theta_starts_the_actor_at_a_baseline_and_it_still_learns(tmp_path: Path) -> None:
+def test_init_theta_starts_the_actor_at_a_baseline_and_sac_updates_it(tmp_path: Path) -> None:
     """``[sac] init_theta``: the fresh actor's deterministic θ is the preset's for any
-    observation (to the affine map's 1e-2), and one real SAC update moves the actor."""
+    observation (to the affine map's 1e-2), and the initialisation does not freeze it: SAC's
+    gradient updates run (one per step) and change the actor's parameters."""
     from cavmerge.control.theta import preset
 
     cfg = parse_train_config(
@@ -379,6 +402,7 @@ def test_init_theta_starts_the_actor_at_a_baseline_and_it_still_learns(tmp_path:
             assert np.allclose(Theta.from_action(a, bounds).to_array(), want, rtol=2e-2, atol=1e-3)
         before = [p.detach().clone() for p in model.actor.parameters()]
         model.learn(total_timesteps=16)
+        assert model._n_updates == 16  # learning_starts = 0, one gradient step per env step
         moved = any(not torch.equal(b, p) for b, p in zip(before, model.actor.parameters(), strict=True))
         assert moved
     finally:
