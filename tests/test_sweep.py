@@ -276,14 +276,15 @@ def _plotted_lines(monkeypatch):
     real = Figure.savefig
 
     def spy(fig, path, *args, **kwargs):
-        saved[Path(path).name] = {
-            ax.get_ylabel(): {
-                ln.get_label(): (list(ln.get_xdata()), list(ln.get_ydata()))
-                for ln in ax.get_lines()
-                if not ln.get_label().startswith("_")
+        panels = {}
+        for ax in fig.axes:
+            lines = {ln.get_label(): ln for ln in ax.get_lines() if not ln.get_label().startswith("_")}
+            # errorbar: the label is on the container, the data line is its first line
+            lines.update({c.get_label(): c.lines[0] for c in ax.containers if hasattr(c, "has_yerr")})
+            panels[ax.get_ylabel()] = {
+                k: (list(ln.get_xdata()), list(ln.get_ydata())) for k, ln in lines.items()
             }
-            for ax in fig.axes
-        }
+        saved[Path(path).name] = panels
         return real(fig, path, *args, **kwargs)
 
     monkeypatch.setattr(Figure, "savefig", spy)

@@ -227,7 +227,7 @@ def test_actor_and_critic_rates_survive_updates_and_a_checkpoint_load(trained: P
     assert bridge_mod._ACTIVE is None
 
 
-def test_rl_controller_gives_theta_inside_the_bounds(trained: Path) -> None:
+def test_rl_controller_gives_the_policys_theta(trained: Path) -> None:
     sc = load_scenario(TINY_SCENARIO)
     ctrl = RLController(trained / "policy.zip", sc)
     assert ctrl.name == "rl"
