@@ -39,10 +39,15 @@ MODULES = {
         "cavmerge/control/geometry.py",
         "cavmerge/control/prediction.py",
         "cavmerge/control/theta.py",
+        "cavmerge/control/mpc.py",  # its formulas only: see ONLY_FUNCTIONS
         "cavmerge/metrics.py",
     ],
 }
-MODULES["all"] = [*MODULES["control"], "cavmerge/control/mpc.py"]
+# In these files only the named top-level functions are mutated (the rest is marked
+# ``# pragma: no mutate`` in the temporary copy): mpc.py's NLP assembly, solver calls,
+# warm start and fallbacks need real MPC solves, which the closed-loop tests
+# (tests/control/test_mpc.py, ~1 min) cover, too slow to repeat per mutant.
+ONLY_FUNCTIONS = {"cavmerge/control/mpc.py": ("stage_function", "barrier_holds")}
 
 TESTS = [
     "tests/control/test_barriers.py",
@@ -73,6 +78,28 @@ def _config(targets: list[str], tests: list[str]) -> str:
     )
 
 
+def _restrict(path: Path, functions: tuple[str, ...]) -> None:
+    """Mark every top-level block of ``path`` except ``functions`` as not to be mutated."""
+    out: list[str] = []
+    off, header = False, True
+    for line in path.read_text().splitlines():
+        if header and line.startswith(("from ", "import ")):
+            header = False
+        top = not header and line[:1] not in ("", " ", "\t", ")", "]", "}", "#", '"', "'")
+        if top:
+            keep = any(line.startswith(f"def {f}(") for f in functions)
+            if keep and off:
+                out.append("# pragma: no mutate end")
+                off = False
+            elif not keep and not off:
+                out.append("# pragma: no mutate start")
+                off = True
+        out.append(line)
+    if off:
+        out.append("# pragma: no mutate end")
+    path.write_text("\n".join(out) + "\n")
+
+
 def _statuses(work: Path) -> dict[str, str]:
     """mutant name -> status, from `mutmut results --all true`."""
     p = subprocess.run(
@@ -96,7 +123,7 @@ def _module_of(mutant: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--modules", nargs="+", default=["control"], help="'control', 'all' or source paths")
+    ap.add_argument("--modules", nargs="+", default=["control"], help="'control' or source paths")
     ap.add_argument("--max-children", type=int, default=2)
     ap.add_argument("--time-limit-s", type=float, default=3000.0)
     ap.add_argument("--survivors", type=Path, default=None, help="write the surviving mutants' diffs here")
@@ -110,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         shutil.copytree(ROOT / "cavmerge", work / "cavmerge", ignore=shutil.ignore_patterns("__pycache__"))
         shutil.copytree(ROOT / "tests", work / "tests", ignore=shutil.ignore_patterns("__pycache__"))
+        for rel, functions in ONLY_FUNCTIONS.items():
+            if rel in targets:
+                _restrict(work / rel, functions)
         tests = [t for t in TESTS if (ROOT / t).is_file()]
         (work / "pyproject.toml").write_text((ROOT / "pyproject.toml").read_text() + _config(targets, tests))
         env = {

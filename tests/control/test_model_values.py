@@ -104,8 +104,17 @@ def test_vehicle_limits_ranges(kwargs, ok):
     if ok:
         VehicleLimits(**kwargs)
     else:
-        with pytest.raises(ConfigError, match=r"vehicle\b.*(l_f_m|a_min_mps2|steer_max_rad|v_min_mps)"):
+        with pytest.raises(
+            ConfigError, match=r"^vehicle(\.| needs )(l_f_m|a_min_mps2|steer_max_rad|0 <= v_min_mps)"
+        ):
             VehicleLimits(**kwargs)
+
+
+def test_integer_inputs_are_integrated_as_floats():
+    # a stop inside the step: the state is written into a float array, not truncated to ints
+    x = plant_step([0, 0, 0, 1], [-5, 0], 0.3, LIM)
+    assert x.dtype == float and x == pytest.approx([0.1, 0.0, 0.0, 0.0], abs=1e-12)
+    assert Theta(*range(1, 14)).to_array().dtype == float
 
 
 def test_vehicle_limits_values():
@@ -135,7 +144,9 @@ def test_segment_coefficients_and_backoff():
     r_in, r_out = 100.0 - h, 100.0 + h
     assert seg.kind == "arc" and seg.is_line == 0.0 and seg.radius_m == 100.0
     assert seg.left == pytest.approx((1 / (2 * r_in), 0.0, -100.0 / r_in, (100.0**2 - r_in**2) / (2 * r_in)))
-    assert seg.right == pytest.approx((-1 / (2 * r_out), 0.0, 100.0 / r_out, (r_out**2 - 100.0**2) / (2 * r_out)))
+    assert seg.right == pytest.approx(
+        (-1 / (2 * r_out), 0.0, 100.0 / r_out, (r_out**2 - 100.0**2) / (2 * r_out))
+    )
     # on the centre line both boundaries are ~h away; at MP itself the exit's lines apply
     x, y = GEOM.point("merge", 50.0)
     assert quadric(seg.left, x, y) == pytest.approx(h, abs=h**2 / (2 * r_in))
@@ -202,6 +213,8 @@ def test_geometry_ranges(kwargs, ok):
 
 
 def test_geometry_messages():
+    with pytest.raises(ConfigError, match=r"^geometry\.lane_width_m must be > 0 m, got 0.0"):
+        MergeGeometry(lane_width_m=0.0)
     with pytest.raises(ConfigError, match=r"must exceed half the usable lane width \(2.5 m\)"):
         MergeGeometry(merge=Arc(2.5, 1.0))
     with pytest.raises(ConfigError, match=r"must differ \(equal radii put both roads on one circle\)"):
@@ -266,7 +279,9 @@ def test_theta_bounds_ranges(kwargs, ok):
     if ok:
         ThetaBounds(**kwargs)
     else:
-        with pytest.raises(ConfigError, match=r"theta bounds\.(gains|weights|alpha_rear) must satisfy 0 < lower"):
+        with pytest.raises(
+            ConfigError, match=r"theta bounds\.(gains|weights|alpha_rear) must satisfy 0 < lower"
+        ):
             ThetaBounds(**kwargs)
 
 
