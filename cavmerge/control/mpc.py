@@ -43,26 +43,21 @@ a C compiler is present.
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import logging
-import os
-import platform
-import shutil
-import tempfile
 import time
-from collections.abc import Hashable, Iterator
+from collections.abc import Hashable
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from pathlib import Path
 from typing import Literal
 
 import casadi as ca
 import numpy as np
 
 from cavmerge.control import barriers as bf
+from cavmerge.control import solver_cache
 from cavmerge.control.dynamics import NU, NX, VehicleLimits, drift_and_input_matrix, rk4_step
 from cavmerge.control.geometry import MergeGeometry, RoadName, Segment
+from cavmerge.control.params import STAGE, Layout, pack, problem_layout
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 from cavmerge.errors import ConfigError
@@ -73,7 +68,7 @@ SAFETY = ("rear", "merge", "left", "right", "v_min", "v_max")
 NS = len(SAFETY)
 NE = 2  # CLF relaxations (e_v, e_psi)
 NW = NU + NE + NS  # per-stage "input" block
-NPS = 18  # per-stage parameters
+NPS = STAGE.size  # per-stage parameters (named in `params.STAGE`)
 FALLBACKS = ("least_violation", "shifted_previous", "brake")  # configurable; "creep" is automatic
 SolverName = Literal["fatrop", "ipopt"]
 
@@ -151,21 +146,6 @@ class MPCResult:
     plan_u: np.ndarray = field(repr=False)  # (N, 2) planned inputs
 
 
-@contextlib.contextmanager
-def _scratch_dir() -> Iterator[None]:
-    """Run inside a fresh temporary directory (CasADi removes its JIT files at exit)."""
-    old = os.getcwd()
-    os.chdir(tempfile.mkdtemp(prefix="cavmerge_jit_"))
-    try:
-        yield
-    finally:
-        os.chdir(old)
-
-
-def _has_compiler() -> bool:
-    return shutil.which("gcc") is not None or shutil.which("cc") is not None
-
-
 CBF_NAMES = (
     "b_rear",
     "b_merge",
@@ -183,7 +163,7 @@ CBF_NAMES = (
 def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: MPCSettings) -> ca.Function:
     """One stage of the MPC-CBF as a CasADi Function (built once, used symbolically).
 
-    Inputs ``(x[4], u[2], e[2], p_stage[18], theta[13], road[2])``; outputs
+    Inputs ``(x[4], u[2], e[2], p_stage[18] (`params.STAGE`), theta[13], road[2])``; outputs
     ``safety[6]`` (CBF/HOCBF conditions, ``>= 0`` required; 0 when switched off),
     ``barrier[4]`` (the barriers b_rear, b_merge, b_left, b_right themselves, ``>= 0``
     required on the predicted states of stages 1..N-1), ``heading_error`` (psi minus the
@@ -200,8 +180,9 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
     road = ca.SX.sym("road", 2)
     T = dict(zip(Theta.names(), ca.vertsplit(th), strict=True))
     road_r, road_l = road[0], road[1]
-    xp_, rear_on, d_c, v_c, merge_on = p[0:4], p[4], p[5], p[6], p[7]
-    left, right, seg_line, seg_r = p[8:12], p[12:16], p[16], p[17]
+    P = STAGE.unpack(p)
+    xp_, rear_on, d_c, v_c, merge_on = P["ip"], P["rear_on"], P["d_c"], P["v_c"], P["merge_on"]
+    left, right, seg_line, seg_r = P["left"], P["right"], P["seg_line"], P["seg_r"]
 
     f_sym, g_sym = drift_and_input_matrix(xh, limits.wheelbase_m)
     ego = (xh, f_sym + ca.mtimes(g_sym, uh))
@@ -300,7 +281,9 @@ class _Problem:
         x0 = ca.SX.sym("x0", NX)
         road = ca.SX.sym("road", 2)
         stage_p = [ca.SX.sym(f"p{h}", NPS) for h in range(N)]
-        P = ca.vertcat(th, x0, road, *stage_p)
+        P = ca.vertcat(th, x0, road, *stage_p)  # the layout of `params.problem_layout`
+        self.layout: Layout = problem_layout(N)
+        assert P.numel() == self.layout.size
 
         X = [ca.SX.sym(f"x{h}", NX) for h in range(N + 1)]
         W = [ca.SX.sym(f"w{h}", NW) for h in range(N)]
@@ -402,8 +385,8 @@ class _Problem:
         opts: dict = {"print_time": False, "error_on_fail": False}
         # only the primary solver is JIT-compiled: the retry solver is rarely used and
         # building it without JIT takes 0.1 s instead of ~7 s in the middle of a run
-        if s.jit and name == s.solver and _has_compiler():
-            opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O3"], "verbose": False})
+        if s.jit and name == s.solver and solver_cache.has_compiler():
+            opts.update(solver_cache.jit_options())
         if name == "ipopt":
             opts["ipopt"] = {
                 "print_level": 0,
@@ -425,70 +408,8 @@ class _Problem:
                 # and changed no verdict on the benchmark's 500 steps
                 "linsol_increased_accuracy": False,
             }
-        t0 = time.perf_counter()
-        if opts.get("jit"):
-            opts["jit_serialize"] = "embed"  # the saved Function carries its compiled code
-            cached = self._load_cached(name, opts)
-            if cached is not None:
-                log.debug("loaded the compiled %s solver from the cache", name)
-                return cached
-        try:
-            with _scratch_dir():  # JIT writes its C source and objects into the CWD
-                solver = ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
-        except RuntimeError as exc:
-            if not opts.get("jit"):
-                raise
-            log.warning("JIT compilation failed (%s); building %s without JIT", exc, name)
-            for k in ("jit", "compiler", "jit_options", "jit_serialize"):
-                opts.pop(k)
-            return ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
-        log.debug("built %s solver in %.2f s", name, time.perf_counter() - t0)
-        if opts.get("jit"):
-            self._save_cached(name, opts, solver)
-        return solver
-
-    # --------------------------------------------------- compiled-solver cache
-    def _cache_path(self, name: str, opts: dict) -> Path | None:
-        """Cache file of this exact NLP + solver options + CasADi version, or None if off.
-
-        The key hashes the serialised NLP itself, so any change of the formulation, the
-        settings or the limits gets its own entry. ``CAVMERGE_JIT_CACHE=0`` turns it off;
-        the folder is ``$CAVMERGE_CACHE_DIR/jit`` or ``~/.cache/cavmerge/jit``.
-        """
-        if os.environ.get("CAVMERGE_JIT_CACHE", "1") == "0":
-            return None
         nlp_fun = ca.Function("nlp", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"], self.nlp["g"]])
-        h = hashlib.sha256()
-        h.update(nlp_fun.serialize().encode())
-        h.update(repr(sorted((k, repr(v)) for k, v in opts.items())).encode())
-        h.update(f"{ca.__version__}|{name}|{platform.machine()}|{platform.python_version()}".encode())
-        base = os.environ.get("CAVMERGE_CACHE_DIR") or os.path.join(
-            os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "cavmerge"
-        )
-        return Path(base) / "jit" / f"mpc_{name}_{h.hexdigest()[:20]}.casadi"
-
-    def _load_cached(self, name: str, opts: dict) -> ca.Function | None:
-        path = self._cache_path(name, opts)
-        if path is None or not path.is_file():
-            return None
-        try:
-            return ca.Function.load(str(path))
-        except RuntimeError as exc:  # a corrupt or foreign file: rebuild and replace it
-            log.warning("ignoring unreadable solver cache %s (%s)", path, exc)
-            return None
-
-    def _save_cached(self, name: str, opts: dict, solver: ca.Function) -> None:
-        path = self._cache_path(name, opts)
-        if path is None:
-            return
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-            os.close(fd)
-            solver.save(tmp)
-            os.replace(tmp, path)
-        except (OSError, RuntimeError) as exc:  # a read-only home must not stop a run
-            log.warning("could not cache the compiled solver at %s (%s)", path, exc)
+        return solver_cache.build(name, nlp_fun, opts, lambda o: ca.nlpsol(f"mpc_{name}", name, self.nlp, o))
 
 
 @lru_cache(maxsize=8)
@@ -590,12 +511,12 @@ class MPC:
         N = pb.N
         geom = self.geometry
         arc = geom.road(road)
-        stages = np.zeros((N, NPS))
+        stages = np.zeros((N, STAGE.size))
         if ip is not None:
-            stages[:, 0:4] = ip[:N]
-            stages[:, 4] = 1.0
-        else:
-            stages[:, 0:4] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
+            stages[:, STAGE["ip"]] = ip[:N]
+            stages[:, STAGE["rear_on"]] = 1.0
+        else:  # a placeholder 100 m behind (its CBF row is switched off)
+            stages[:, STAGE["ip"]] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
         # arc length of the point one step back and of the guess's states 0..N-1
         dx, dy = _step_back(x0, self.settings.dt_s)
         s_prev = geom.arc_length(road, x0[0] - dx, x0[1] - dy)
@@ -606,15 +527,15 @@ class MPC:
             # merge CBF on until the first sample at or past MP (so the crossing itself
             # lies inside a constrained interval): the previous stage is still before MP
             if ic is not None and s_prev < arc.arc_length_m:
-                row[5], row[6], row[7] = ic.d_m[h], ic.v_mps[h], 1.0
+                row[STAGE["d_c"]], row[STAGE["v_c"]], row[STAGE["merge_on"]] = ic.d_m[h], ic.v_mps[h], 1.0
             seg = self._segment(road, s_h)
-            row[8:12] = seg.left
-            row[12:16] = seg.right
-            row[16] = seg.is_line
-            row[17] = seg.radius_m
+            row[STAGE["left"]] = seg.left
+            row[STAGE["right"]] = seg.right
+            row[STAGE["seg_line"]] = seg.is_line
+            row[STAGE["seg_r"]] = seg.radius_m
             s_prev = s_h
-        return np.concatenate(
-            [theta.to_array(), np.asarray(x0, float), [arc.radius_m, arc.arc_length_m], stages.ravel()]
+        return pack(
+            pb.layout, theta=theta.to_array(), x0=x0, road=[arc.radius_m, arc.arc_length_m], stages=stages
         )
 
     # ----------------------------------------------------------------- solve

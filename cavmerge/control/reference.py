@@ -19,7 +19,8 @@ import casadi as ca
 import numpy as np
 
 from cavmerge.control.dynamics import NU, NX
-from cavmerge.control.mpc import MPC, NE, NPS, barrier_holds
+from cavmerge.control.mpc import MPC, NE, barrier_holds
+from cavmerge.control.params import STAGE, stages
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 
@@ -54,9 +55,8 @@ def solve_reference(
     if guess is None:
         guess = mpc._initial_guess(object(), road, x0)
     p = mpc.parameters(x0, road, theta, ip, ic, guess)
-    th = p[: Theta.size()]
-    road_p = p[Theta.size() + NX : Theta.size() + NX + 2]
-    stage_p = p[Theta.size() + NX + 2 :].reshape(N, NPS)
+    th, road_p = p[pb.layout["theta"]], p[pb.layout["road"]]
+    stage_p = stages(p, N)
     lim = mpc.limits
     hold = np.ones(4)  # MPCSettings.state_barriers: "inside" drops a predicted b >= 0 that fails now
     if mpc.settings.state_barriers == "inside":
@@ -79,7 +79,7 @@ def solve_reference(
         if h >= 1:
             psi_max = mpc.settings.heading_error_max_rad
             opti.subject_to(opti.bounded(-psi_max, heading_error, psi_max))
-        rear_on, merge_on = stage_p[h][4] > 0, stage_p[h][7] > 0
+        rear_on, merge_on = stage_p[h][STAGE["rear_on"]] > 0, stage_p[h][STAGE["merge_on"]] > 0
         for j, on in enumerate((rear_on, merge_on, True, True, True, True)):
             if on:
                 opti.subject_to(safety[j] >= 0)
