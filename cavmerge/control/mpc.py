@@ -363,22 +363,38 @@ class _Problem:
         self.lbx, self.ubx = lbx, ubx
         self.settings = settings
         self._solvers: dict[str, ca.Function] = {}
+        self._calls: dict[str, _BufferedCall] = {}
 
     def solver(self, name: SolverName) -> ca.Function:
-        """``(x_init, p) -> [x; g(x); cbf(x)]``: the solver with its bounds fixed, in one call.
+        """``(x_init, p) -> [x; g(x); cbf(x); violation]``: the solver with its bounds fixed.
 
         Wrapping saves the per-call conversion of four bound vectors and a second call for
-        the check; ``.stats()`` of the wrapper is the inner solver's.
+        the check: ``violation`` is the largest bound or constraint violation of the
+        solution (for our own check in `MPC.solve`, computed in the same call); ``.stats()`` of the
+        wrapper is the inner solver's.
         """
         if name not in self._solvers:
             inner = self._build(name)
             x_init = ca.MX.sym("x_init", self.nv)
             p = ca.MX.sym("p", self.nlp["p"].numel())
             sol = inner(x0=x_init, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
-            g, cbf = self.post_fun(sol["x"], p)
+            x = sol["x"]
+            g, cbf = self.post_fun(x, p)
+            # at most one of (lo - z, z - hi) is positive; an infinite bound gives -inf
+            violation = ca.fmax(
+                ca.mmax(ca.fmax(ca.DM(self.lbg) - g, g - ca.DM(self.ubg))),
+                ca.mmax(ca.fmax(ca.DM(self.lbx) - x, x - ca.DM(self.ubx))),
+            )
             # one output vector: one conversion to NumPy per call
-            self._solvers[name] = ca.Function(f"solve_{name}", [x_init, p], [ca.vertcat(sol["x"], g, cbf)])
+            out = ca.vertcat(x, g, cbf, violation)
+            self._solvers[name] = ca.Function(f"solve_{name}", [x_init, p], [out])
         return self._solvers[name]
+
+    def call(self, name: SolverName) -> _BufferedCall:
+        """`solver` ``name`` called through NumPy buffers (no CasADi matrices per call)."""
+        if name not in self._calls:
+            self._calls[name] = _BufferedCall(self.solver(name))
+        return self._calls[name]
 
     def _build(self, name: SolverName) -> ca.Function:
         s = self.settings
@@ -397,7 +413,7 @@ class _Problem:
             }
         else:
             opts.update(structure_detection="auto", equality=self.equality, debug=False)
-            # fatrop's return_flag 2 ("acceptable") is accepted, then checked by `_verify`
+            # fatrop's return_flag 2 ("acceptable") is accepted, then checked by our own check (`MPC.solve`)
             opts["fatrop"] = {
                 "print_level": 0,
                 "max_iter": s.fatrop_max_iter,
@@ -410,6 +426,35 @@ class _Problem:
             }
         nlp_fun = ca.Function("nlp", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"], self.nlp["g"]])
         return solver_cache.build(name, nlp_fun, opts, lambda o: ca.nlpsol(f"mpc_{name}", name, self.nlp, o))
+
+
+class _BufferedCall:
+    """A CasADi Function of dense vectors evaluated in place through NumPy arrays.
+
+    ``Function.buffer`` binds the inputs and the output to fixed memory, so a call
+    copies two NumPy vectors in and one out, instead of building CasADi matrices from
+    them and back (~0.06-0.1 ms of the ~1.3 ms solve, `benchmarks/mpc_solve.py`).
+    """
+
+    def __init__(self, fun: ca.Function) -> None:
+        self.fun = fun
+        self._args = [np.zeros(fun.numel_in(i)) for i in range(fun.n_in())]
+        self._out = np.zeros(fun.numel_out(0))
+        self._buf, self._eval = fun.buffer()
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        self._buf.set_res(0, memoryview(self._out))
+
+    def __call__(self, *args: np.ndarray) -> np.ndarray:
+        """The output vector (a fresh copy) for these inputs."""
+        for dst, src in zip(self._args, args, strict=True):
+            dst[:] = src
+        self._eval()
+        return self._out.copy()
+
+    def stats(self) -> dict:
+        """The statistics of the last call (the buffer's own memory, not ``fun.stats()``)."""
+        return self._buf.stats()
 
 
 @lru_cache(maxsize=8)
@@ -568,16 +613,17 @@ class MPC:
             order, status = [], "invalid_input:non-finite state or parameters"
         for i, name in enumerate(order):
             x_init = guess if i == 0 else self._initial_guess(object(), road, x0)
-            solve = pb.solver(name)
-            out = solve(x_init, p).full().ravel()
-            v, g_val, cbf_val = out[: pb.nv], out[pb.nv : pb.nv + pb.ng], out[pb.nv + pb.ng :]
+            solve = pb.call(name)
+            out = solve(x_init, p)
+            n = pb.nv + pb.ng
+            v, cbf_val, violation = out[: pb.nv], out[n:-1], out[-1]
             st = solve.stats()
             iterations += int(st.get("iter_count", 0))
             status = _status(name, st)
-            if _converged(st):
-                if self._verify(v, g_val):
-                    accepted = (v, cbf_val, status, name)
-                    break
+            # our own check: finite, every constraint and bound met to verify_tol
+            if _converged(st) and violation <= self.settings.verify_tol and np.isfinite(out[:n]).all():
+                accepted = (v, cbf_val, status, name)
+                break
         solve_ms = (time.perf_counter() - t0) * 1e3
         res = self._result(key, road, x0, accepted, status, iterations, solve_ms)
         return self._unstick(road, x0, res)
@@ -609,16 +655,6 @@ class MPC:
             return res  # not heading into the boundary: a real stop (queue, merge), keep it
         u = np.array([min(0.5, self.limits.a_max_mps2), turn * self.limits.steer_max_rad])
         return replace(res, u=self.limits.clip_input(u), fallback="creep")
-
-    def _verify(self, v: np.ndarray, g: np.ndarray) -> bool:
-        """Our own check: finite, and every constraint and bound met to ``verify_tol``."""
-        pb = self.problem
-        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(g))):
-            return False
-        tol = self.settings.verify_tol
-        viol_g = np.maximum(pb.lbg - g, 0.0) + np.maximum(g - pb.ubg, 0.0)
-        viol_x = np.maximum(pb.lbx - v, 0.0) + np.maximum(v - pb.ubx, 0.0)
-        return float(max(viol_g.max(), viol_x.max())) <= tol
 
     def _result(
         self,

@@ -215,3 +215,28 @@ def test_state_barriers_inside_lets_the_merge_gain_decide_outside_the_safe_set()
         ("inside", "slow"): False,
         ("inside", "fast"): True,
     }
+
+
+def test_buffered_solver_call_equals_the_plain_call(mpc):
+    """`_Problem.call` (NumPy buffers) returns the plain call's numbers and its own stats."""
+    name = mpc.settings.solver
+    plain, buffered = mpc.problem.solver(name), mpc.problem.call(name)
+    cases = []
+    for road, s, lead in (("merge", 30.0, 45.0), ("main", 0.0, None)):
+        x0 = start(road, s, 12.0)
+        guess = mpc._initial_guess(object(), road, x0)
+        ip = (
+            None
+            if lead is None
+            else predict_states(GEOM, road, start(road, lead, 8.0), mpc.settings.horizon, DT)
+        )
+        cases.append((guess, mpc.parameters(x0, road, THETA, ip, None, guess)))
+    for guess, p in cases:
+        want = plain(guess, p).full().ravel()
+        want_stats = plain.stats()
+        got = buffered(guess, p)
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        assert np.array_equal(got[~np.isnan(got)], want[~np.isnan(want)])
+        # the buffer's stats are those of its own last call
+        assert buffered.stats()["iter_count"] == want_stats["iter_count"] > 0
+        assert buffered.stats()["return_status"] == want_stats["return_status"]
