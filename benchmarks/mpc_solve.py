@@ -6,29 +6,38 @@ step like an RL policy's action, a random walk in [-1, 1]^13). At each step the 
 problem is solved twice, in this process:
 
 * ours: `cavmerge.control.mpc.MPC.solve` (NLP built once, fatrop+JIT, warm start);
+  with ``--solvers fatrop,ipopt`` one `MPC` per primary solver (``mpc.solver``), each
+  solving the same problem of every step, side by side, warm-started from its own
+  previous solution; the first one drives the plant;
 * reference: a fresh ``casadi.Opti`` with hard CBFs and default IPOPT, rebuilt every
   step, seeded with the same initial guess (`cavmerge.control.reference`).
 
 The plant (solve_ivp) is driven by our input. The closed loop runs first with our
-MPC alone (timed as a controller runs), recording every step's problem; the reference
-then solves each recorded step (so its garbage does not pollute our timings). Prints
-median / p95 of both (the full call, parameter set-up included), the ratio, the
-feasibility verdicts and where they differ, then ONE line of JSON.
+MPC(s) alone (timed as a controller runs), recording every step's problem; the
+reference then solves each recorded step (so its garbage does not pollute our
+timings). Prints median / p95 of both (the full call, parameter set-up included), the
+ratio, the feasibility verdicts and where they differ, then ONE line of JSON. Per
+solver also: the Python overhead of a call (the full call minus the solver loop that
+`MPCResult.solve_ms` times: parameters, warm start, result), the share of steps that
+left the primary solver (its solution not accepted: the retry solver or a failure),
+the verdicts that differ from the reference's, and the load average (``uptime``) at
+the start and at the end (the machine is shared; compare only numbers of one run).
 
-    python benchmarks/mpc_solve.py [--steps 500] [--seed 0]
+    python benchmarks/mpc_solve.py [--steps 500] [--seed 0] [--solvers fatrop,ipopt]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
 
 from cavmerge.control.dynamics import VehicleLimits, plant_step
 from cavmerge.control.geometry import MergeGeometry
-from cavmerge.control.mpc import MPC
+from cavmerge.control.mpc import MPC, MPCSettings
 from cavmerge.control.prediction import MergeNeighbour, predict_along_lane, predict_distance_to_mp
 from cavmerge.control.reference import solve_reference
 from cavmerge.control.theta import Theta
@@ -38,18 +47,29 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--solvers", default="fatrop", help="comma-separated mpc.solver values; the first drives")
     args = ap.parse_args()
+    names = [n.strip() for n in args.solvers.split(",") if n.strip()]
+    for n in names:
+        if n not in ("fatrop", "ipopt"):
+            ap.error(f"--solvers: unknown solver {n!r} (fatrop, ipopt)")
+    if len(set(names)) != len(names) or not names:
+        ap.error(f"--solvers: give each solver once, got {args.solvers!r}")
+    load_start = os.getloadavg()[0]
 
     rng = np.random.default_rng(args.seed)
     geom = MergeGeometry()
     lim = VehicleLimits()
-    mpc = MPC(geom, lim)
+    mpcs = {n: MPC(geom, lim, settings=MPCSettings(solver=n)) for n in names}
+    mpc = mpcs[names[0]]
     t0 = time.perf_counter()
-    mpc.problem.solver(mpc.settings.solver)
-    print(f"built + compiled the MPC once in {time.perf_counter() - t0:.1f} s")
+    for m in mpcs.values():
+        m.problem.solver(m.settings.solver)
+    print(f"built + compiled the MPC(s) once in {time.perf_counter() - t0:.1f} s")
     N, dt = mpc.settings.horizon, mpc.settings.dt_s
 
     ours_ms: list[float] = []
+    side: dict[str, list[tuple[float, object]]] = {n: [] for n in names}  # (wall ms, result)
     recorded: list = []
     merges_active = 0
     action = np.zeros(Theta.size())
@@ -78,9 +98,12 @@ def main() -> None:
                 ic = MergeNeighbour(d, v)
                 merges_active += 1
             guess = mpc._initial_guess(key, road, x)
-            c0 = time.perf_counter()
-            res = mpc.solve(key, x, road, theta, ip, ic)
-            ours_ms.append((time.perf_counter() - c0) * 1e3)
+            for n, m in mpcs.items():
+                c0 = time.perf_counter()
+                r = m.solve(key, x, road, theta, ip, ic)
+                side[n].append(((time.perf_counter() - c0) * 1e3, r))
+            ours_ms.append(side[names[0]][-1][0])
+            res = side[names[0]][-1][1]
             recorded.append((x.copy(), road, theta, ip, ic, guess, res))
             x = plant_step(x, res.u, dt, lim)
             a_lead = brake_a if brake_t <= t < brake_t + 2.0 else 0.0
@@ -90,7 +113,8 @@ def main() -> None:
             s_c += v_c * dt
             if geom.arc_length(road, x[0], x[1]) >= geom.total_length(road):
                 break
-        mpc.reset(key)
+        for m in mpcs.values():
+            m.reset(key)
         episode += 1
 
     print(f"closed loop done; solving the {len(recorded)} steps the reference way ...")
@@ -107,6 +131,21 @@ def main() -> None:
     ours = np.array(ours_ms)
     ref = np.array(ref_ms)
     n = len(ours)
+    per_solver = {}
+    for name, rows in side.items():
+        wall = np.array([w for w, _ in rows])
+        inner = np.array([r.solve_ms for _, r in rows])
+        left = sum(r.solver != name for _, r in rows)
+        differ = sum(r.infeasible != ri for (_, r), ri in zip(rows, ref_inf, strict=True))
+        per_solver[name] = {
+            "median_ms": round(float(np.median(wall)), 3),
+            "p95_ms": round(float(np.percentile(wall, 95)), 3),
+            "python_overhead_median_ms": round(float(np.median(wall - inner)), 3),
+            "left_primary_share": round(left / n, 4),
+            "infeasible": int(sum(r.infeasible for _, r in rows)),
+            "verdict_mismatch": int(differ),
+            "iterations_median": float(np.median([r.iterations for _, r in rows])),
+        }
     out = {
         "steps": n,
         "median_ms": round(float(np.median(ours)), 3),
@@ -119,6 +158,9 @@ def main() -> None:
         "verdict_mismatch": len(mismatches),
         "merge_active_steps": merges_active,
         "episodes": episode,
+        "solvers": per_solver,
+        "load_avg_start": round(load_start, 2),
+        "load_avg_end": round(os.getloadavg()[0], 2),
     }
     print(f"steps: {n} in {episode} episodes, merge constraint active in {merges_active}")
     print(f"ours      : median {out['median_ms']:.3f} ms  p95 {out['p95_ms']:.3f} ms")
@@ -130,6 +172,14 @@ def main() -> None:
     )
     for step, ours_s, ref_s in mismatches[:10]:
         print(f"  step {step}: ours {ours_s!r} reference {ref_s!r}")
+    for name, st in per_solver.items():
+        print(
+            f"{name:8s}: median {st['median_ms']:.3f} ms  p95 {st['p95_ms']:.3f} ms  "
+            f"python overhead {st['python_overhead_median_ms']:.3f} ms  "
+            f"left the primary solver {100 * st['left_primary_share']:.1f}%  "
+            f"verdicts differ from the reference {st['verdict_mismatch']}"
+        )
+    print(f"load average: {out['load_avg_start']} at the start, {out['load_avg_end']} at the end")
     print(json.dumps(out))
 
 
