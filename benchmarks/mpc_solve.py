@@ -43,38 +43,24 @@ from cavmerge.control.reference import solve_reference
 from cavmerge.control.theta import Theta
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--solvers", default="fatrop", help="comma-separated mpc.solver values; the first drives")
-    args = ap.parse_args()
-    names = [n.strip() for n in args.solvers.split(",") if n.strip()]
-    for n in names:
-        if n not in ("fatrop", "ipopt"):
-            ap.error(f"--solvers: unknown solver {n!r} (fatrop, ipopt)")
-    if len(set(names)) != len(names) or not names:
-        ap.error(f"--solvers: give each solver once, got {args.solvers!r}")
-    load_start = os.getloadavg()[0]
+def closed_loop(mpcs: dict[str, MPC], steps: int, seed: int) -> tuple[dict, list, int, int]:
+    """The benchmark's closed loop: ``steps`` steps, every MPC of ``mpcs`` solving each one.
 
-    rng = np.random.default_rng(args.seed)
-    geom = MergeGeometry()
-    lim = VehicleLimits()
-    mpcs = {n: MPC(geom, lim, settings=MPCSettings(solver=n)) for n in names}
-    mpc = mpcs[names[0]]
-    t0 = time.perf_counter()
-    for m in mpcs.values():
-        m.problem.solver(m.settings.solver)
-    print(f"built + compiled the MPC(s) once in {time.perf_counter() - t0:.1f} s")
+    The first MPC drives the plant. Returns ``(side, recorded, merges_active, episodes)``:
+    ``side[name]`` the (wall ms, `MPCResult`) of every step, ``recorded`` every step's
+    problem ``(x, road, theta, ip, ic, guess, result of the first)``.
+    """
+    rng = np.random.default_rng(seed)
+    first = next(iter(mpcs))
+    mpc = mpcs[first]
+    geom, lim = mpc.geometry, mpc.limits
     N, dt = mpc.settings.horizon, mpc.settings.dt_s
-
-    ours_ms: list[float] = []
-    side: dict[str, list[tuple[float, object]]] = {n: [] for n in names}  # (wall ms, result)
+    side: dict[str, list[tuple[float, object]]] = {n: [] for n in mpcs}  # (wall ms, result)
     recorded: list = []
     merges_active = 0
     action = np.zeros(Theta.size())
     episode = 0
-    while len(ours_ms) < args.steps:
+    while len(recorded) < steps:
         road = ("merge", "main")[episode % 2]
         other = "main" if road == "merge" else "merge"
         key = ("ego", episode)
@@ -85,7 +71,7 @@ def main() -> None:
         s_c = geom.road(other).arc_length_m - (geom.road(road).arc_length_m - rng.uniform(-2, 12))
         v_c = rng.uniform(10, 14)
         for k in range(90):
-            if len(ours_ms) >= args.steps:
+            if len(recorded) >= steps:
                 break
             t = k * dt
             action = np.clip(action + rng.normal(0.0, 0.3, Theta.size()), -1, 1)
@@ -102,8 +88,7 @@ def main() -> None:
                 c0 = time.perf_counter()
                 r = m.solve(key, x, road, theta, ip, ic)
                 side[n].append(((time.perf_counter() - c0) * 1e3, r))
-            ours_ms.append(side[names[0]][-1][0])
-            res = side[names[0]][-1][1]
+            res = side[first][-1][1]
             recorded.append((x.copy(), road, theta, ip, ic, guess, res))
             x = plant_step(x, res.u, dt, lim)
             a_lead = brake_a if brake_t <= t < brake_t + 2.0 else 0.0
@@ -116,6 +101,35 @@ def main() -> None:
         for m in mpcs.values():
             m.reset(key)
         episode += 1
+
+    return side, recorded, merges_active, episode
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--solvers", default="fatrop", help="comma-separated mpc.solver values; the first drives")
+    args = ap.parse_args()
+    names = [n.strip() for n in args.solvers.split(",") if n.strip()]
+    for n in names:
+        if n not in ("fatrop", "ipopt"):
+            ap.error(f"--solvers: unknown solver {n!r} (fatrop, ipopt)")
+    if len(set(names)) != len(names) or not names:
+        ap.error(f"--solvers: give each solver once, got {args.solvers!r}")
+    load_start = os.getloadavg()[0]
+
+    geom = MergeGeometry()
+    lim = VehicleLimits()
+    mpcs = {n: MPC(geom, lim, settings=MPCSettings(solver=n)) for n in names}
+    mpc = mpcs[names[0]]
+    t0 = time.perf_counter()
+    for m in mpcs.values():
+        m.problem.solver(m.settings.solver)
+    print(f"built + compiled the MPC(s) once in {time.perf_counter() - t0:.1f} s")
+
+    side, recorded, merges_active, episode = closed_loop(mpcs, args.steps, args.seed)
+    ours_ms = [w for w, _ in side[names[0]]]
 
     print(f"closed loop done; solving the {len(recorded)} steps the reference way ...")
     ref_ms, ours_inf, ref_inf = [], [], []
