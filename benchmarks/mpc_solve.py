@@ -21,7 +21,9 @@ solver also: the Python overhead of a call (the full call minus the solver loop 
 `MPCResult.solve_ms` times: parameters, warm start, result), the share of steps that
 left the primary solver (its solution not accepted: the retry solver or a failure),
 the verdicts that differ from the reference's, and the load average (``uptime``) at
-the start and at the end (the machine is shared; compare only numbers of one run).
+the start and at the end (the machine is shared; compare only numbers of one run). And
+the first solver's call alone on the recorded problems, plain (CasADi matrices in and
+out) against through NumPy buffers as `MPC.solve` calls it (alternating the order).
 
     python benchmarks/mpc_solve.py [--steps 500] [--seed 0] [--solvers fatrop,ipopt]
 """
@@ -131,6 +133,19 @@ def main() -> None:
     side, recorded, merges_active, episode = closed_loop(mpcs, args.steps, args.seed)
     ours_ms = [w for w, _ in side[names[0]]]
 
+    # the solver call alone, plain (CasADi matrices in and out) vs through NumPy buffers
+    # (what MPC.solve uses), on the recorded problems, the order alternating step by step
+    pb = mpc.problem
+    plain, buffered = pb.solver(names[0]), pb.call(names[0])
+    call_ms: dict[str, list[float]] = {"plain": [], "buffered": []}
+    for step, (x, road, theta, ip, ic, guess, _) in enumerate(recorded):
+        p = mpc.parameters(x, road, theta, ip, ic, guess)
+        order = [("plain", plain), ("buffered", buffered)]
+        for label, fn in order if step % 2 == 0 else order[::-1]:
+            c0 = time.perf_counter()
+            _ = fn(guess, p).full() if label == "plain" else fn(guess, p)
+            call_ms[label].append((time.perf_counter() - c0) * 1e3)
+
     print(f"closed loop done; solving the {len(recorded)} steps the reference way ...")
     ref_ms, ours_inf, ref_inf = [], [], []
     mismatches: list[tuple[int, str, str]] = []
@@ -173,6 +188,11 @@ def main() -> None:
         "merge_active_steps": merges_active,
         "episodes": episode,
         "solvers": per_solver,
+        "call_plain_median_ms": round(float(np.median(call_ms["plain"])), 3),
+        "call_buffered_median_ms": round(float(np.median(call_ms["buffered"])), 3),
+        "call_saving_median_ms": round(
+            float(np.median(np.subtract(call_ms["plain"], call_ms["buffered"]))), 3
+        ),
         "load_avg_start": round(load_start, 2),
         "load_avg_end": round(os.getloadavg()[0], 2),
     }
@@ -193,6 +213,10 @@ def main() -> None:
             f"left the primary solver {100 * st['left_primary_share']:.1f}%  "
             f"verdicts differ from the reference {st['verdict_mismatch']}"
         )
+    print(
+        f"{names[0]} solver call alone: plain {out['call_plain_median_ms']:.3f} ms, through NumPy buffers "
+        f"{out['call_buffered_median_ms']:.3f} ms (median saving {out['call_saving_median_ms']:.3f} ms)"
+    )
     print(f"load average: {out['load_avg_start']} at the start, {out['load_avg_end']} at the end")
     print(json.dumps(out))
 
