@@ -47,3 +47,53 @@ def test_second_process_loads_the_compiled_solver(tmp_path):
     assert "ignoring unreadable solver cache" in err3
     assert third == pytest.approx(first, abs=1e-9)
     assert files[0].stat().st_size > 1000  # replaced by a good one
+
+
+def _square():
+    import casadi as ca
+
+    x = ca.SX.sym("x")
+    return ca.Function("sq", [x], [x**2])
+
+
+def test_cache_key_follows_the_problem_and_the_options(tmp_path, monkeypatch):
+    import casadi as ca
+
+    from cavmerge.control import solver_cache
+
+    monkeypatch.setenv("CAVMERGE_CACHE_DIR", str(tmp_path))
+    x = ca.SX.sym("x")
+    cube = ca.Function("sq", [x], [x**3])
+    a = solver_cache.cache_path(_square(), "fatrop", {"jit": True})
+    assert a is not None and a.parent == tmp_path / "jit" and a.name.startswith("mpc_fatrop_")
+    assert solver_cache.cache_path(_square(), "fatrop", {"jit": True}) == a  # deterministic
+    assert solver_cache.cache_path(cube, "fatrop", {"jit": True}) != a  # another problem
+    assert solver_cache.cache_path(_square(), "fatrop", {"jit": True, "tol": 1e-6}) != a  # other options
+    assert solver_cache.cache_path(_square(), "ipopt", {"jit": True}) != a
+    monkeypatch.setenv("CAVMERGE_JIT_CACHE", "0")
+    assert solver_cache.cache_path(_square(), "fatrop", {"jit": True}) is None
+
+
+def test_build_without_jit_never_touches_the_cache(tmp_path, monkeypatch):
+    from cavmerge.control import solver_cache
+
+    monkeypatch.setenv("CAVMERGE_CACHE_DIR", str(tmp_path))
+    calls = []
+
+    def make(opts):
+        calls.append(opts)
+        return _square()
+
+    f = solver_cache.build("fatrop", _square(), {"print_time": False}, make)
+    assert float(f(3.0)) == 9.0 and calls == [{"print_time": False}]
+    assert not (tmp_path / "jit").exists()
+
+
+def test_unreadable_cache_file_is_ignored(tmp_path, caplog):
+    from cavmerge.control import solver_cache
+
+    bad = tmp_path / "bad.casadi"
+    bad.write_bytes(b"not a casadi file")
+    assert solver_cache.load(bad) is None
+    assert "ignoring unreadable solver cache" in caplog.text
+    assert solver_cache.load(tmp_path / "missing.casadi") is None and solver_cache.load(None) is None
