@@ -433,7 +433,8 @@ class _BufferedCall:
 
     ``Function.buffer`` binds the inputs and the output to fixed memory, so a call
     copies two NumPy vectors in and one out, instead of building CasADi matrices from
-    them and back (~0.06-0.1 ms of the ~1.3 ms solve, `benchmarks/mpc_solve.py`).
+    them and back (~0.06-0.13 ms of the ~1.3 ms solve, `benchmarks/mpc_solve.py`).
+    One memory per Function: not for concurrent calls from several threads.
     """
 
     def __init__(self, fun: ca.Function) -> None:
