@@ -43,29 +43,24 @@ a C compiler is present.
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import logging
-import os
-import platform
-import shutil
 import time
-from collections.abc import Hashable, Iterator
+from collections.abc import Hashable
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from pathlib import Path
 from typing import Literal
 
 import casadi as ca
 import numpy as np
 
 from cavmerge.control import barriers as bf
+from cavmerge.control import solver_cache
 from cavmerge.control.dynamics import NU, NX, VehicleLimits, drift_and_input_matrix, rk4_step
 from cavmerge.control.geometry import MergeGeometry, RoadName, Segment
+from cavmerge.control.params import STAGE, Layout, pack, problem_layout
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 from cavmerge.errors import ConfigError
-from cavmerge.io import atomic_save, temporary_dir
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +68,7 @@ SAFETY = ("rear", "merge", "left", "right", "v_min", "v_max")
 NS = len(SAFETY)
 NE = 2  # CLF relaxations (e_v, e_psi)
 NW = NU + NE + NS  # per-stage "input" block
-NPS = 18  # per-stage parameters
+NPS = STAGE.size  # per-stage parameters (named in `params.STAGE`)
 FALLBACKS = ("least_violation", "shifted_previous", "brake")  # configurable; "creep" is automatic
 SolverName = Literal["fatrop", "ipopt"]
 
@@ -151,21 +146,6 @@ class MPCResult:
     plan_u: np.ndarray = field(repr=False)  # (N, 2) planned inputs
 
 
-@contextlib.contextmanager
-def _working_dir(folder: str) -> Iterator[None]:
-    """Run inside ``folder`` (CasADi's JIT writes its C source into the working directory)."""
-    old = os.getcwd()
-    os.chdir(folder)
-    try:
-        yield
-    finally:
-        os.chdir(old)
-
-
-def _has_compiler() -> bool:
-    return shutil.which("gcc") is not None or shutil.which("cc") is not None
-
-
 CBF_NAMES = (
     "b_rear",
     "b_merge",
@@ -183,7 +163,7 @@ CBF_NAMES = (
 def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: MPCSettings) -> ca.Function:
     """One stage of the MPC-CBF as a CasADi Function (built once, used symbolically).
 
-    Inputs ``(x[4], u[2], e[2], p_stage[18], theta[13], road[2])``; outputs
+    Inputs ``(x[4], u[2], e[2], p_stage[18] (`params.STAGE`), theta[13], road[2])``; outputs
     ``safety[6]`` (CBF/HOCBF conditions, ``>= 0`` required; 0 when switched off),
     ``barrier[4]`` (the barriers b_rear, b_merge, b_left, b_right themselves, ``>= 0``
     required on the predicted states of stages 1..N-1), ``heading_error`` (psi minus the
@@ -200,8 +180,9 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
     road = ca.SX.sym("road", 2)
     T = dict(zip(Theta.names(), ca.vertsplit(th), strict=True))
     road_r, road_l = road[0], road[1]
-    xp_, rear_on, d_c, v_c, merge_on = p[0:4], p[4], p[5], p[6], p[7]
-    left, right, seg_line, seg_r = p[8:12], p[12:16], p[16], p[17]
+    P = STAGE.unpack(p)
+    xp_, rear_on, d_c, v_c, merge_on = P["ip"], P["rear_on"], P["d_c"], P["v_c"], P["merge_on"]
+    left, right, seg_line, seg_r = P["left"], P["right"], P["seg_line"], P["seg_r"]
 
     f_sym, g_sym = drift_and_input_matrix(xh, limits.wheelbase_m)
     ego = (xh, f_sym + ca.mtimes(g_sym, uh))
@@ -300,7 +281,9 @@ class _Problem:
         x0 = ca.SX.sym("x0", NX)
         road = ca.SX.sym("road", 2)
         stage_p = [ca.SX.sym(f"p{h}", NPS) for h in range(N)]
-        P = ca.vertcat(th, x0, road, *stage_p)
+        P = ca.vertcat(th, x0, road, *stage_p)  # the layout of `params.problem_layout`
+        self.layout: Layout = problem_layout(N)
+        assert P.numel() == self.layout.size
 
         X = [ca.SX.sym(f"x{h}", NX) for h in range(N + 1)]
         W = [ca.SX.sym(f"w{h}", NW) for h in range(N)]
@@ -380,30 +363,46 @@ class _Problem:
         self.lbx, self.ubx = lbx, ubx
         self.settings = settings
         self._solvers: dict[str, ca.Function] = {}
+        self._calls: dict[str, _BufferedCall] = {}
 
     def solver(self, name: SolverName) -> ca.Function:
-        """``(x_init, p) -> [x; g(x); cbf(x)]``: the solver with its bounds fixed, in one call.
+        """``(x_init, p) -> [x; g(x); cbf(x); violation]``: the solver with its bounds fixed.
 
         Wrapping saves the per-call conversion of four bound vectors and a second call for
-        the check; ``.stats()`` of the wrapper is the inner solver's.
+        the check: ``violation`` is the largest bound or constraint violation of the
+        solution (for our own check in `MPC.solve`, computed in the same call); ``.stats()`` of the
+        wrapper is the inner solver's.
         """
         if name not in self._solvers:
             inner = self._build(name)
             x_init = ca.MX.sym("x_init", self.nv)
             p = ca.MX.sym("p", self.nlp["p"].numel())
             sol = inner(x0=x_init, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
-            g, cbf = self.post_fun(sol["x"], p)
+            x = sol["x"]
+            g, cbf = self.post_fun(x, p)
+            # at most one of (lo - z, z - hi) is positive; an infinite bound gives -inf
+            violation = ca.fmax(
+                ca.mmax(ca.fmax(ca.DM(self.lbg) - g, g - ca.DM(self.ubg))),
+                ca.mmax(ca.fmax(ca.DM(self.lbx) - x, x - ca.DM(self.ubx))),
+            )
             # one output vector: one conversion to NumPy per call
-            self._solvers[name] = ca.Function(f"solve_{name}", [x_init, p], [ca.vertcat(sol["x"], g, cbf)])
+            out = ca.vertcat(x, g, cbf, violation)
+            self._solvers[name] = ca.Function(f"solve_{name}", [x_init, p], [out])
         return self._solvers[name]
+
+    def call(self, name: SolverName) -> _BufferedCall:
+        """`solver` ``name`` called through NumPy buffers (no CasADi matrices per call)."""
+        if name not in self._calls:
+            self._calls[name] = _BufferedCall(self.solver(name))
+        return self._calls[name]
 
     def _build(self, name: SolverName) -> ca.Function:
         s = self.settings
         opts: dict = {"print_time": False, "error_on_fail": False}
         # only the primary solver is JIT-compiled: the retry solver is rarely used and
         # building it without JIT takes 0.1 s instead of ~7 s in the middle of a run
-        if s.jit and name == s.solver and _has_compiler():
-            opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O3"], "verbose": False})
+        if s.jit and name == s.solver and solver_cache.has_compiler():
+            opts.update(solver_cache.jit_options())
         if name == "ipopt":
             opts["ipopt"] = {
                 "print_level": 0,
@@ -414,7 +413,7 @@ class _Problem:
             }
         else:
             opts.update(structure_detection="auto", equality=self.equality, debug=False)
-            # fatrop's return_flag 2 ("acceptable") is accepted, then checked by `_verify`
+            # fatrop's return_flag 2 ("acceptable") is accepted, then checked by our own check (`MPC.solve`)
             opts["fatrop"] = {
                 "print_level": 0,
                 "max_iter": s.fatrop_max_iter,
@@ -425,84 +424,38 @@ class _Problem:
                 # and changed no verdict on the benchmark's 500 steps
                 "linsol_increased_accuracy": False,
             }
-        t0 = time.perf_counter()
-        if not opts.get("jit"):
-            return ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
-        opts["jit_serialize"] = "link"  # the saved Function links the compiled library beside it
-        path = self._cache_path(name, opts)
-        if path is not None:
-            cached = self._load_cached(path)
-            if cached is not None:
-                log.debug("loaded the compiled %s solver from the cache", name)
-                return cached
-            try:
-                lib_dir: Path | None = path.with_suffix("")  # the compiled library lives here
-                lib_dir.mkdir(parents=True, exist_ok=True)
-            except OSError as exc:  # a read-only cache must not stop a run
-                log.warning("could not cache the compiled solver at %s (%s)", path, exc)
-                lib_dir = path = None
-        else:
-            lib_dir = None
-        # every file of the compilation goes to a scratch folder removed right after (the
-        # library is loaded by then), or, when cached, the library to ``lib_dir``
-        with temporary_dir("cavmerge_jit_") as scratch:
-            jit_opts = {**opts["jit_options"], "directory": str(lib_dir or scratch) + os.sep}
-            jit_opts["cleanup"] = False  # the scratch folder goes at once, the cached library stays
-            # CasADi's C source: removed at exit when cached (a loaded copy leaves an empty
-            # placeholder beside the library), else with the scratch folder
-            more = {"jit_options": jit_opts, "jit_cleanup": lib_dir is not None}
-            try:
-                with _working_dir(scratch):
-                    solver = ca.nlpsol(f"mpc_{name}", name, self.nlp, {**opts, **more})
-            except RuntimeError as exc:
-                log.warning("JIT compilation failed (%s); building %s without JIT", exc, name)
-                for k in ("jit", "compiler", "jit_options", "jit_serialize"):
-                    opts.pop(k)
-                return ca.nlpsol(f"mpc_{name}", name, self.nlp, opts)
-        log.debug("built %s solver in %.2f s", name, time.perf_counter() - t0)
-        if path is not None and lib_dir is not None:
-            for obj in lib_dir.glob("*.o"):  # a linked library's object file is not needed
-                if obj.with_suffix(".so").exists():
-                    obj.unlink(missing_ok=True)
-            self._save_cached(path, solver)
-        return solver
-
-    # --------------------------------------------------- compiled-solver cache
-    def _cache_path(self, name: str, opts: dict) -> Path | None:
-        """Cache file of this exact NLP + solver options + CasADi version, or None if off.
-
-        The key hashes the serialised NLP itself, so any change of the formulation, the
-        settings or the limits gets its own entry. ``CAVMERGE_JIT_CACHE=0`` turns it off;
-        the folder is ``$CAVMERGE_CACHE_DIR/jit`` or ``~/.cache/cavmerge/jit``.
-        """
-        if os.environ.get("CAVMERGE_JIT_CACHE", "1") == "0":
-            return None
         nlp_fun = ca.Function("nlp", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"], self.nlp["g"]])
-        h = hashlib.sha256()
-        h.update(nlp_fun.serialize().encode())
-        h.update(repr(sorted((k, repr(v)) for k, v in opts.items())).encode())
-        h.update(f"{ca.__version__}|{name}|{platform.machine()}|{platform.python_version()}".encode())
-        base = os.environ.get("CAVMERGE_CACHE_DIR") or os.path.join(
-            os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "cavmerge"
-        )
-        return Path(base) / "jit" / f"mpc_{name}_{h.hexdigest()[:20]}.casadi"
+        return solver_cache.build(name, nlp_fun, opts, lambda o: ca.nlpsol(f"mpc_{name}", name, self.nlp, o))
 
-    @staticmethod
-    def _load_cached(path: Path) -> ca.Function | None:
-        if not path.is_file():
-            return None
-        try:
-            return ca.Function.load(str(path))
-        except RuntimeError as exc:  # a corrupt or foreign file, or its library gone: rebuild
-            log.warning("ignoring unreadable solver cache %s (%s)", path, exc)
-            return None
 
-    @staticmethod
-    def _save_cached(path: Path, solver: ca.Function) -> None:
-        try:
-            atomic_save(lambda tmp: solver.save(str(tmp)), path)
-        except (OSError, RuntimeError) as exc:  # a read-only home must not stop a run
-            log.warning("could not cache the compiled solver at %s (%s)", path, exc)
+class _BufferedCall:
+    """A CasADi Function of dense vectors evaluated in place through NumPy arrays.
+
+    ``Function.buffer`` binds the inputs and the output to fixed memory, so a call
+    copies two NumPy vectors in and one out, instead of building CasADi matrices from
+    them and back (~0.06-0.13 ms of the ~1.3 ms solve, `benchmarks/mpc_solve.py`).
+    One memory per Function: not for concurrent calls from several threads.
+    """
+
+    def __init__(self, fun: ca.Function) -> None:
+        self.fun = fun
+        self._args = [np.zeros(fun.numel_in(i)) for i in range(fun.n_in())]
+        self._out = np.zeros(fun.numel_out(0))
+        self._buf, self._eval = fun.buffer()
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        self._buf.set_res(0, memoryview(self._out))
+
+    def __call__(self, *args: np.ndarray) -> np.ndarray:
+        """The output vector (a fresh copy) for these inputs."""
+        for dst, src in zip(self._args, args, strict=True):
+            dst[:] = src
+        self._eval()
+        return self._out.copy()
+
+    def stats(self) -> dict:
+        """The statistics of the last call (the buffer's own memory, not ``fun.stats()``)."""
+        return self._buf.stats()
 
 
 @lru_cache(maxsize=8)
@@ -604,12 +557,12 @@ class MPC:
         N = pb.N
         geom = self.geometry
         arc = geom.road(road)
-        stages = np.zeros((N, NPS))
+        stages = np.zeros((N, STAGE.size))
         if ip is not None:
-            stages[:, 0:4] = ip[:N]
-            stages[:, 4] = 1.0
-        else:
-            stages[:, 0:4] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
+            stages[:, STAGE["ip"]] = ip[:N]
+            stages[:, STAGE["rear_on"]] = 1.0
+        else:  # a placeholder 100 m behind (its CBF row is switched off)
+            stages[:, STAGE["ip"]] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
         # arc length of the point one step back and of the guess's states 0..N-1
         dx, dy = _step_back(x0, self.settings.dt_s)
         s_prev = geom.arc_length(road, x0[0] - dx, x0[1] - dy)
@@ -620,15 +573,15 @@ class MPC:
             # merge CBF on until the first sample at or past MP (so the crossing itself
             # lies inside a constrained interval): the previous stage is still before MP
             if ic is not None and s_prev < arc.arc_length_m:
-                row[5], row[6], row[7] = ic.d_m[h], ic.v_mps[h], 1.0
+                row[STAGE["d_c"]], row[STAGE["v_c"]], row[STAGE["merge_on"]] = ic.d_m[h], ic.v_mps[h], 1.0
             seg = self._segment(road, s_h)
-            row[8:12] = seg.left
-            row[12:16] = seg.right
-            row[16] = seg.is_line
-            row[17] = seg.radius_m
+            row[STAGE["left"]] = seg.left
+            row[STAGE["right"]] = seg.right
+            row[STAGE["seg_line"]] = seg.is_line
+            row[STAGE["seg_r"]] = seg.radius_m
             s_prev = s_h
-        return np.concatenate(
-            [theta.to_array(), np.asarray(x0, float), [arc.radius_m, arc.arc_length_m], stages.ravel()]
+        return pack(
+            pb.layout, theta=theta.to_array(), x0=x0, road=[arc.radius_m, arc.arc_length_m], stages=stages
         )
 
     # ----------------------------------------------------------------- solve
@@ -661,16 +614,17 @@ class MPC:
             order, status = [], "invalid_input:non-finite state or parameters"
         for i, name in enumerate(order):
             x_init = guess if i == 0 else self._initial_guess(object(), road, x0)
-            solve = pb.solver(name)
-            out = solve(x_init, p).full().ravel()
-            v, g_val, cbf_val = out[: pb.nv], out[pb.nv : pb.nv + pb.ng], out[pb.nv + pb.ng :]
+            solve = pb.call(name)
+            out = solve(x_init, p)
+            n = pb.nv + pb.ng
+            v, cbf_val, violation = out[: pb.nv], out[n:-1], out[-1]
             st = solve.stats()
             iterations += int(st.get("iter_count", 0))
             status = _status(name, st)
-            if _converged(st):
-                if self._verify(v, g_val):
-                    accepted = (v, cbf_val, status, name)
-                    break
+            # our own check: finite, every constraint and bound met to verify_tol
+            if _converged(st) and violation <= self.settings.verify_tol and np.isfinite(out[:n]).all():
+                accepted = (v, cbf_val, status, name)
+                break
         solve_ms = (time.perf_counter() - t0) * 1e3
         res = self._result(key, road, x0, accepted, status, iterations, solve_ms)
         return self._unstick(road, x0, res)
@@ -702,16 +656,6 @@ class MPC:
             return res  # not heading into the boundary: a real stop (queue, merge), keep it
         u = np.array([min(0.5, self.limits.a_max_mps2), turn * self.limits.steer_max_rad])
         return replace(res, u=self.limits.clip_input(u), fallback="creep")
-
-    def _verify(self, v: np.ndarray, g: np.ndarray) -> bool:
-        """Our own check: finite, and every constraint and bound met to ``verify_tol``."""
-        pb = self.problem
-        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(g))):
-            return False
-        tol = self.settings.verify_tol
-        viol_g = np.maximum(pb.lbg - g, 0.0) + np.maximum(g - pb.ubg, 0.0)
-        viol_x = np.maximum(pb.lbx - v, 0.0) + np.maximum(v - pb.ubx, 0.0)
-        return float(max(viol_g.max(), viol_x.max())) <= tol
 
     def _result(
         self,

@@ -28,7 +28,8 @@ import numpy as np
 
 from cavmerge.control.barriers import BarrierParams
 from cavmerge.control.dynamics import NU, NX, VehicleLimits
-from cavmerge.control.mpc import MPC, NPS, MPCSettings
+from cavmerge.control.mpc import MPC, MPCSettings
+from cavmerge.control.params import STAGE, stages
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 
@@ -66,8 +67,9 @@ def stage_terms(
 ) -> dict[str, Any]:
     """Every constraint and cost term of one stage, by hand (CasADi MX/SX/DM or floats).
 
-    ``row`` is one per-stage parameter row of `MPC.parameters` (18 numbers: i_p's state,
-    rear on/off, d_c, v_c, merge on/off, left and right quadrics, is_line, radius),
+    ``row`` is one per-stage parameter row of `MPC.parameters` (its fields named by
+    `params.STAGE`: i_p's state, rear on/off, d_c, v_c, merge on/off, left and right
+    quadrics, is_line, radius),
     ``theta`` the 13 θ values, ``road`` (radius, arc length) of the ego's road.
     Returns the CBF/HOCBF conditions (``>= 0``, already multiplied by their on/off
     flag), the barriers themselves (rear and merge less the back-off), the heading
@@ -84,7 +86,8 @@ def stage_terms(
     fam = prm.class_k
 
     # rear end: b1 = D^2 / a_e^2 - v^2 (lane) or dx^2 / a_e^2 + dy^2 / b_e^2 - v^2 (xy)
-    lx, ly, lpsi, lv = row[0], row[1], row[2], row[3]
+    ip = row[STAGE["ip"]]
+    lx, ly, lpsi, lv = ip[0], ip[1], ip[2], ip[3]
     dx, dy = px - lx, py - ly
     dxd, dyd = xd - lv * ca.cos(lpsi), yd - lv * ca.sin(lpsi)  # the leader keeps its heading
     if prm.rear_frame == "xy":
@@ -99,7 +102,7 @@ def stage_terms(
 
     # merge: b2 = d_i - d_c - phi_r (L - d_i) / L v - delta, d_i = R atan2(x, R - y)
     R, L = road[0], road[1]
-    d_c, v_c = row[5], row[6]
+    d_c, v_c = row[STAGE["d_c"]], row[STAGE["v_c"]]
     q = R - py
     d_i = R * ca.atan2(px, q)
     d_i_dot = R * (xd * q + px * yd) / (px * px + q * q)
@@ -117,15 +120,18 @@ def stage_terms(
         z1d = bdd + _d_alpha(fam, p1, b) * bd
         return b, z1d + _alpha(fam, p2, z1)
 
-    b_left, z_left = boundary(row[8], row[9], row[10], row[11], th["alpha1_left"], th["alpha2_left"])
-    b_right, z_right = boundary(row[12], row[13], row[14], row[15], th["alpha1_right"], th["alpha2_right"])
+    left, right = row[STAGE["left"]], row[STAGE["right"]]
+    b_left, z_left = boundary(left[0], left[1], left[2], left[3], th["alpha1_left"], th["alpha2_left"])
+    b_right, z_right = boundary(
+        right[0], right[1], right[2], right[3], th["alpha1_right"], th["alpha2_right"]
+    )
 
     # speed bounds: vdot = a
     z_vmin = a + _alpha(fam, th["alpha_speed"], v - limits.v_min_mps)
     z_vmax = -a + _alpha(fam, th["alpha_speed"], limits.v_max_mps - v)
 
     # CLFs: V_v = (v - v_des)^2, V_psi = (psi - psi_ref)^2, psi_ref = tangent + atan(offset / la)
-    is_line, rad = row[16], row[17]
+    is_line, rad = row[STAGE["seg_line"]], row[STAGE["seg_r"]]
     la = settings.heading_lookahead_m
     qa = rad - py
     rho = ca.sqrt(px * px + qa * qa)
@@ -140,7 +146,7 @@ def stage_terms(
     clf_v = 2 * err_v * a + th["c_v"] * err_v**2 - e[0]
     clf_psi = 2 * err_psi * (psid - psi_ref_dot) + th["c_psi"] * err_psi**2 - e[1]
 
-    rear_on, merge_on = row[4], row[7]
+    rear_on, merge_on = row[STAGE["rear_on"]], row[STAGE["merge_on"]]
     eps = settings.barrier_backoff
     cost = (
         th["w_accel"] * a * a
@@ -201,9 +207,8 @@ def solve_reference(
     if guess is None:
         guess = mpc._initial_guess(object(), road, x0)
     p = mpc.parameters(x0, road, theta, ip, ic, guess)
-    th = p[: Theta.size()]
-    road_p = p[Theta.size() + NX : Theta.size() + NX + 2]
-    stage_p = p[Theta.size() + NX + 2 :].reshape(N, NPS)
+    th, road_p = p[pb.layout["theta"]], p[pb.layout["road"]]
+    stage_p = stages(p, N)
     lim, st = mpc.limits, mpc.settings
 
     def terms(x: Any, u: Any, e: Any, h: int) -> dict[str, Any]:
@@ -230,7 +235,7 @@ def solve_reference(
         if h >= 1:
             psi_max = st.heading_error_max_rad
             opti.subject_to(opti.bounded(-psi_max, t["heading_error"], psi_max))
-        rear_on, merge_on = stage_p[h][4] > 0, stage_p[h][7] > 0
+        rear_on, merge_on = stage_p[h][STAGE["rear_on"]] > 0, stage_p[h][STAGE["merge_on"]] > 0
         for j, on in enumerate((rear_on, merge_on, True, True, True, True)):
             if on:
                 opti.subject_to(t["safety"][j] >= 0)
