@@ -42,7 +42,10 @@ cells and runs the rest, failed ones included. ``cells.csv`` is rewritten atomic
 (temporary file + rename) after every cell, in grid order and with one row per cell, so
 a sweep killed at any point and resumed ends with the same rows and values as an
 uninterrupted one (timing columns aside). A folder holding a different sweep (another
-grid or a changed base scenario) is refused.
+grid or a changed base scenario) is refused; one holding only the lock file (a sweep
+killed before it wrote ``sweep.json``) counts as empty. The folder is inspected again
+once the lock is held, so of two sweeps started at once the second is told that another
+sweep is writing.
 
 Parallelism: libsumo runs one simulation per process, so every cell runs in a worker
 *process*, never a thread. Backend ``local``: a `concurrent.futures.ProcessPoolExecutor`

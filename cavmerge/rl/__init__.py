@@ -5,7 +5,8 @@ imported by the rest of the package at import time (the CLI and `experiment` imp
 `cavmerge.rl.train` / `cavmerge.rl.controller` only when they are asked to train or to
 run the ``rl`` controller), so ``cavmerge run`` with a baseline never pays for torch.
 
-* `cavmerge.rl.train`      -- the training config (TOML), `train`, `DualRateSAC`;
+* `cavmerge.rl.train`      -- the training config (TOML), `train`;
+* `cavmerge.rl.sac`        -- `DualRateSAC` (SB3's SAC with an actor and a critic learning rate);
 * `cavmerge.rl.controller` -- `RLController` (a `simulation.Controller`), `load_policy`;
 * `cavmerge.rl.cli`        -- the ``train`` subcommand (`add_train_parser`).
 """
