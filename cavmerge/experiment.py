@@ -151,7 +151,9 @@ def run_scenario(
     out = Path(out_dir) if out_dir is not None else default_out_dir(sc, ctrl_name, seed)
     check_output_dir(out)  # before any work: a run must not end in an unwritable folder
 
-    with deferred_sigint():  # Ctrl-C stops between two steps (see `cavmerge.interrupts`)
+    # Ctrl-C stops between two steps (see `cavmerge.interrupts`); once the folder is
+    # complete (its writer's last check), a Ctrl-C comes too late to undo the run
+    with deferred_sigint(raise_pending=False):
         t0 = time.perf_counter()
         sim = MergeSimulation(sc, ctrl, seed)
         with sim, _progress(sim.n_target, quiet) as bar:

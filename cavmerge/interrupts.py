@@ -29,11 +29,12 @@ def _record(signum: int, frame: FrameType | None) -> None:
 
 
 @contextmanager
-def deferred_sigint() -> Iterator[None]:
+def deferred_sigint(raise_pending: bool = True) -> Iterator[None]:
     """SIGINT sets a flag instead of raising; `raise_if_interrupted` raises it.
 
     A SIGINT still pending when the block ends is raised there as `KeyboardInterrupt`
-    (unless the block already ends with an exception)."""
+    (unless the block already ends with an exception), or, with ``raise_pending=False``
+    (the block's own last check decided), dropped."""
     global _depth
     installed = False
     old = None
@@ -50,7 +51,10 @@ def deferred_sigint() -> Iterator[None]:
         _depth -= 1
         if installed:
             signal.signal(signal.SIGINT, old)
-    raise_if_interrupted()
+    if raise_pending:
+        raise_if_interrupted()
+    else:
+        _pending.clear()
 
 
 def interrupted() -> bool:
