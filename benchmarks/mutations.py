@@ -148,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             "OMP_NUM_THREADS": "1",
             "OPENBLAS_NUM_THREADS": "1",
             "CAVMERGE_JIT_CACHE": "0",
+            "CAVMERGE_HYPOTHESIS_PROFILE": "mutation",  # 12 examples per property, not 60
         }
         cmd = [
             "nice",

@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import os
 import random
 import shutil
 import subprocess
@@ -32,7 +33,9 @@ _STATUS_KEY = pytest.StashKey[set[str] | None]()
 
 set_hypothesis_home_dir(Path(tempfile.gettempdir()) / "cavmerge_hypothesis")  # not ./.hypothesis
 settings.register_profile("cavmerge", database=None, derandomize=True, deadline=None, max_examples=60)
-settings.load_profile("cavmerge")
+# fewer examples per property for benchmarks/mutations.py, which runs the tests once per mutant
+settings.register_profile("mutation", parent=settings.get_profile("cavmerge"), max_examples=12)
+settings.load_profile(os.environ.get("CAVMERGE_HYPOTHESIS_PROFILE", "cavmerge"))
 
 
 def _repo_status() -> set[str] | None:

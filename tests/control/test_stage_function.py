@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cavmerge.control.barriers import CLASS_K, BarrierParams
@@ -22,13 +22,22 @@ from cavmerge.control.theta import Theta, ThetaBounds
 GEOM = MergeGeometry()
 LIM = VehicleLimits()
 SETTINGS = MPCSettings()
-_STAGES = {}
 
 
-def stage(prm):
-    if prm not in _STAGES:
-        _STAGES[prm] = stage_function(LIM, prm, SETTINGS)
-    return _STAGES[prm]
+@pytest.fixture()
+def stage():
+    """``stage(prm)``: `stage_function` for ``prm``, built once per test (not per example).
+
+    Deliberately not cached across tests: a cache filled by one test would hide a changed
+    `stage_function` from the next one (and from mutation testing)."""
+    built = {}
+
+    def get(prm):
+        if prm not in built:
+            built[prm] = stage_function(LIM, prm, SETTINGS)
+        return built[prm]
+
+    return get
 
 
 def _row(road, s_seg, lead, rear_on, d_c, v_c, merge_on):
@@ -71,7 +80,7 @@ def _inputs(c):
     return x, np.array(c["u"]), np.array(c["e"]), row, theta, np.array([arc.radius_m, arc.arc_length_m])
 
 
-def _compare(prm, c):
+def _compare(stage, prm, c):
     x, u, e, row, theta, road = _inputs(c)
     safety, barrier, heading_error, clf, cost, _ = (
         np.asarray(o).ravel() for o in stage(prm)(x, u, e, row, theta, road)
@@ -96,20 +105,24 @@ def _compare(prm, c):
 
 
 @pytest.mark.parametrize("frame", ["lane", "xy"])
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(c=case)
-def test_stage_equals_the_hand_expanded_reference(frame, c):
+def test_stage_equals_the_hand_expanded_reference(stage, frame, c):
     _compare(
-        BarrierParams(rear_frame=frame, ellipse_a2_s2=1.7, ellipse_b2_s2=0.8, phi_r_s=1.1, delta_m=3.0), c
+        stage,
+        BarrierParams(rear_frame=frame, ellipse_a2_s2=1.7, ellipse_b2_s2=0.8, phi_r_s=1.1, delta_m=3.0),
+        c,
     )
 
 
 @pytest.mark.parametrize("family", sorted(set(CLASS_K) - {"linear"}))
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(c=case)
-def test_stage_equals_the_reference_for_every_class_k(family, c):
-    _compare(BarrierParams(class_k=family), c)
+def test_stage_equals_the_reference_for_every_class_k(stage, family, c):
+    _compare(stage, BarrierParams(class_k=family), c)
 
 
-def test_switched_off_neighbours_leave_zero_rows_and_nan_values():
+def test_switched_off_neighbours_leave_zero_rows_and_nan_values(stage):
     prm = BarrierParams()
     c = dict(
         road="merge", s=30.0, offset=0.3, dpsi=0.05, v=9.0, u=(0.5, 0.1), e=(0.0, 0.0), lead_gap=10.0,
