@@ -193,7 +193,7 @@ SWEEP_BAD = {
     "grid not a list": 'base = "{base}"\n[grid]\nseed = 3\n',
     "empty list": 'base = "{base}"\n[grid]\nseed = []\n',
     "value twice": 'base = "{base}"\n[grid]\nseed = [1, 1]\n',
-    "zip lengths": 'base = "{base}"\n[zip]\ndemand.rate_main_vps = [0.1, 0.2]\ndemand.rate_merge_vps = [0.1]\n',
+    "zip lengths": 'base = "{base}"\n[zip]\ndemand.rate_main_vps = [0.1, 0.2]\ndemand.rate_merge_vps = [0.1]\n',  # noqa: E501
     "key twice": 'base = "{base}"\n[overrides]\nseed = 1\n[grid]\nseed = [0, 1]\n',
     "unknown controller": 'base = "{base}"\n[grid]\ncontroller = ["aggressive", "bogus"]\n',
     "bad cell": 'base = "{base}"\n[grid]\nmpc.horizon = [5, 0]\n',
@@ -628,7 +628,7 @@ def main() -> None:
                 failures.append(f"{case.command}: {why}")
         t_bad = time.perf_counter() - t0
         print(
-            f"bad inputs: {clean}/{len(cases)} clean errors in {t_bad:.1f} s; per command (cases, clean): {per}"
+            f"bad inputs: {clean}/{len(cases)} clean errors in {t_bad:.1f} s; per command (cases, clean): {per}"  # noqa: E501
         )
         for f in failures:
             print("  NOT CLEAN:", f)
