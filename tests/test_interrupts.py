@@ -21,6 +21,13 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"
 
 
+def _default_sigint() -> None:
+    """The child starts as from a terminal: SIGINT at its default, even if this (pytest)
+    process ignores it (an ignored SIGINT is inherited through exec, and cavmerge rightly
+    keeps it ignored, as in a background job of a non-interactive shell)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class Watched:
     """A CLI subprocess whose stderr is read as it comes (tqdm writes with '\\r')."""
 
@@ -28,6 +35,7 @@ class Watched:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cavmerge.cli", *args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd or ROOT,
+            preexec_fn=_default_sigint,
         )  # fmt: skip
         self.err = b""
         self._reader = threading.Thread(target=self._read, daemon=True)
