@@ -458,6 +458,7 @@ class Job:
             stderr=subprocess.PIPE,
             text=True,
             start_new_session=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as from a terminal
         )
 
     def finish(self, timeout: float = 900) -> tuple[int, str, str, float]:
