@@ -30,17 +30,21 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
         assert (SHIPPED / name).is_file(), name
     # the stored config is the repository's training config (paths aside)
     stored = load_train_config(SHIPPED / "config.toml")
-    repo = load_train_config(ROOT / "configs" / "train_sac_merge_speed.toml")
+    repo = load_train_config(ROOT / "configs" / "train_sac_study_v2.toml")
     assert stored.sac == repo.sac and stored.env_config() == repo.env_config() and stored.seed == repo.seed
     assert stored.train.total_steps == repo.train.total_steps
-    # trained under the old open-entry protocol (scenarios/open/paper.toml), before the
-    # default became admission at the CZ entry
-    old = load_scenario(ROOT / "scenarios" / "open" / "paper.toml")
-    assert stored.load_scenario() == old.model_copy(update={"name": "paper"})
-    # it ran to the end, within the 2.5-h budget, and the curves cover the whole run
+    # trained on the study's own situations under the default protocol
+    assert stored.env_config().episodes == "study"
+    assert stored.load_scenario() == load_scenario(ROOT / "scenarios" / "paper.toml")
+    # the run went to its end within the 2.5-h budget; the shipped model is the checkpoint
+    # chosen on the validation seeds (its step count in chosen.json), and the curves cover it
     info = json.loads((SHIPPED / "train.json").read_text())
     assert info["steps"] == repo.train.total_steps
     assert 0 < info["wall_s_total"] <= 2.5 * 3600
+    chosen = json.loads((SHIPPED / "chosen.json").read_text())
+    assert chosen["seeds"] == list(range(100, 110))  # validation seeds only
+    assert 0 < chosen["steps"] <= info["steps"]
+    assert chosen["steps"] in [int(c["policy"].split("_")[-2]) for c in chosen["candidates"]]
     with (SHIPPED / "progress.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert int(rows[-1]["time/total_timesteps"]) >= 0.95 * repo.train.total_steps
