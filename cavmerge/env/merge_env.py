@@ -416,6 +416,13 @@ def _none_if_nan(value: float) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
+def scenario_of(scenario: Scenario | str | Path | None) -> Scenario:
+    """An env's scenario: a `Scenario` as it is, a scenario file loaded, None the defaults."""
+    if scenario is None:
+        return Scenario()
+    return scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+
+
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -441,10 +448,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         if render_mode is not None:
             raise ConfigError(f"ThreeVehicleMergeEnv has no render modes, got render_mode={render_mode!r}")
         self.render_mode = render_mode
-        if scenario is None:
-            scenario = Scenario()
-        elif not isinstance(scenario, Scenario):
-            scenario = load_scenario(scenario)
+        scenario = scenario_of(scenario)
         self.scenario: Scenario = scenario
         cfg = config or MergeEnvConfig()
         if overrides:

@@ -44,7 +44,7 @@ import numpy as np
 from gymnasium import spaces
 
 from cavmerge import controllers
-from cavmerge.config import Scenario, load_scenario
+from cavmerge.config import Scenario
 from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import Theta
 from cavmerge.controllers import Controller, VehicleView
@@ -56,6 +56,7 @@ from cavmerge.env.merge_env import (
     _claim,
     _none_if_nan,
     _release,
+    scenario_of,
 )
 from cavmerge.errors import ConfigError
 from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
@@ -121,10 +122,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         super().__init__()
         if render_mode is not None:
             raise ConfigError(f"StudyMergeEnv has no render modes, got render_mode={render_mode!r}")
-        if scenario is None:
-            scenario = Scenario()
-        elif not isinstance(scenario, Scenario):
-            scenario = load_scenario(scenario)
+        scenario = scenario_of(scenario)
         self.scenario: Scenario = scenario
         self.config: MergeEnvConfig = config or MergeEnvConfig(episodes="study")
         cfg = self.config
