@@ -43,8 +43,6 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from typing import Any
 
-import numpy as np
-
 from cavmerge.control.mpc import SAFETY
 
 POLY_OMEGA = (0.1569, 0.02450, -7.415e-4, 5.975e-5)  # (ref) cruise [mL/s, mL/m, mL s/m^2, mL s^2/m^3]
@@ -181,16 +179,6 @@ def vehicle_metrics(vehicles: Sequence[Any], rows: Sequence[Any], dt: float) -> 
     return out
 
 
-def sample_std(values: Sequence[float]) -> float:
-    """Sample standard deviation (ddof = 1, as `cavmerge table` over runs); nan for one value."""
-    return float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
-
-
-def _stat(values: Sequence[float], fn: Any) -> float:
-    vals = [v for v in values if not math.isnan(v)]
-    return float(fn(vals)) if vals else math.nan
-
-
 def run_summary(
     vehicle_rows: Sequence[dict[str, Any]],
     step_rows: Sequence[Any],
@@ -199,46 +187,52 @@ def run_summary(
     wall_s: float,
 ) -> dict[str, Any]:
     """One summary row (columns `SUMMARY_COLUMNS`) over the CAVs of a run."""
-    cav = [m for m in vehicle_rows if m["is_cav"]]
-    ids = {m["vehicle_id"] for m in cav}
-    solve = [r.solve_ms for r in step_rows if r.vehicle_id in ids and not math.isnan(r.solve_ms)]
+    import pandas as pd  # here: the rest of this module is plain Python over the step rows
 
-    def col(k: str) -> list[float]:
-        return [m[k] for m in cav]
+    cav = pd.DataFrame([m for m in vehicle_rows if m["is_cav"]], columns=list(VEHICLE_COLUMNS))
+    ids = set(cav["vehicle_id"])
+    solve = pd.Series([r.solve_ms for r in step_rows if r.vehicle_id in ids], dtype=float)
+
+    def stat(column: str, how: str) -> float:  # NaNs left out; NaN when nothing is left
+        values = cav[column].astype(float)
+        return float(values.std(ddof=1) if how == "std" else getattr(values, how)())
+
+    def total(column: str) -> int:
+        return int(cav[column].sum())
 
     s = {
         "controller": controller,
         "seed": seed,
         "n_vehicles": len(cav),
-        "travel_time_s_mean": _stat(col("travel_time_s"), np.mean),
-        "travel_time_s_std": _stat(col("travel_time_s"), sample_std),
-        "time_to_merge_s_mean": _stat(col("time_to_merge_s"), np.mean),
-        "half_u2_mean": _stat(col("half_u2"), np.mean),
-        "half_u2_std": _stat(col("half_u2"), sample_std),
-        "fuel_ml_mean": _stat(col("fuel_ml"), np.mean),
-        "fuel_ml_std": _stat(col("fuel_ml"), sample_std),
-        "fuel_sumo_mg_mean": _stat(col("fuel_sumo_mg"), np.mean),
-        "fuel_sumo_mg_std": _stat(col("fuel_sumo_mg"), sample_std),
-        "infeasible_total": int(sum(col("infeasible_steps"))),
-        **{f"infeasible_{c}": int(sum(col(f"infeasible_{c}"))) for c in (*SAFETY, "solver")},
-        "infeasible_at_entry": int(sum(col("infeasible_at_entry"))),
-        "admission_wait_s_mean": _stat(col("admission_wait_s"), np.mean),
-        "admission_wait_s_max": _stat(col("admission_wait_s"), max),
-        "fez_time_s_mean": _stat(col("fez_time_s"), np.mean),
-        "unsafe_at_entry": int(sum(m[f"unsafe_at_entry_{b}"] for m in cav for b in ENTRY_BARRIERS)),
-        "entry_contract_violations": int(sum(1 for m in cav if m["entry_contract_ok"] == 0)),
-        "breaches": int(sum(col("breaches"))),
+        "travel_time_s_mean": stat("travel_time_s", "mean"),
+        "travel_time_s_std": stat("travel_time_s", "std"),
+        "time_to_merge_s_mean": stat("time_to_merge_s", "mean"),
+        "half_u2_mean": stat("half_u2", "mean"),
+        "half_u2_std": stat("half_u2", "std"),
+        "fuel_ml_mean": stat("fuel_ml", "mean"),
+        "fuel_ml_std": stat("fuel_ml", "std"),
+        "fuel_sumo_mg_mean": stat("fuel_sumo_mg", "mean"),
+        "fuel_sumo_mg_std": stat("fuel_sumo_mg", "std"),
+        "infeasible_total": total("infeasible_steps"),
+        **{f"infeasible_{c}": total(f"infeasible_{c}") for c in (*SAFETY, "solver")},
+        "infeasible_at_entry": total("infeasible_at_entry"),
+        "admission_wait_s_mean": stat("admission_wait_s", "mean"),
+        "admission_wait_s_max": stat("admission_wait_s", "max"),
+        "fez_time_s_mean": stat("fez_time_s", "mean"),
+        "unsafe_at_entry": int(sum(total(f"unsafe_at_entry_{b}") for b in ENTRY_BARRIERS)),
+        "entry_contract_violations": int((cav["entry_contract_ok"] == 0).sum()),
+        "breaches": total("breaches"),
         "collisions": int(sum(m["collisions"] for m in vehicle_rows)),
         # filled by `experiment.summarise`: the CAVs that entered but are not among the first
         # n_vehicles to finish (0 here: a summary of given vehicle rows only)
         "cavs_not_counted": 0,
         "infeasible_not_counted": 0,
         "breaches_not_counted": 0,
-        "min_b_rear": _stat(col("min_b_rear"), min),
-        "min_b_merge_at_mp": _stat(col("b_merge_at_mp"), min),
-        "min_boundary_margin_m": _stat(col("min_boundary_margin_m"), min),
-        "solve_ms_median": _stat(solve, np.median),
-        "solve_ms_p95": _stat(solve, lambda v: np.percentile(v, 95)),
+        "min_b_rear": stat("min_b_rear", "min"),
+        "min_b_merge_at_mp": stat("b_merge_at_mp", "min"),
+        "min_boundary_margin_m": stat("min_boundary_margin_m", "min"),
+        "solve_ms_median": float(solve.median()),
+        "solve_ms_p95": float(solve.quantile(0.95)),
         "wall_s": wall_s,
     }
     return s
