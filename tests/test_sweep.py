@@ -398,7 +398,7 @@ def test_shipped_studies_validate():
         "conservative", "moderately-conservative", "moderately-aggressive", "aggressive", "scheduled", "rl",
     ]  # fmt: skip
     rates = load_sweep(ROOT / "scenarios" / "rate_sweep.toml")
-    assert len(rates.cells) == 4 * 4 * 3
+    assert len(rates.cells) == 6 * 5 * 3
     old = load_sweep(ROOT / "scenarios" / "open" / "paper_table.toml")
     assert len(old.cells) == 50 and old.grid["controller"] == [
         c for c in table.grid["controller"] if c != "scheduled"
