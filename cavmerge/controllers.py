@@ -140,6 +140,46 @@ class ScheduledController:
         return out
 
 
+class ActionMap:
+    """How a policy's actions become θ for a batch of CAVs (`MergeEnvConfig.action_map`):
+
+    * ``"absolute"``: `Theta.from_action` onto the scenario's θ bounds;
+    * ``"residual"``: the ``base`` controller's θ for the same views, moved field by field by
+      `Theta.from_residual` (``scale ** a_i``): a residual policy, whose zero action is that
+      controller (the gain schedule by default), so that training starts from it and learns
+      only what improves on it.
+
+    The training env and the ``rl`` controller use the same map (the policy file records it).
+    """
+
+    def __init__(
+        self, scenario: Scenario, mode: str = "absolute", base: str = "scheduled", scale: float = 4.0
+    ) -> None:
+        if mode not in ("absolute", "residual"):
+            raise ConfigError(f"action map must be 'absolute' or 'residual', got {mode!r}")
+        self.mode, self.scale = mode, float(scale)
+        self.bounds = scenario.theta_bounds_params()
+        self.base: Controller | None = None
+        if mode == "residual":
+            check_name(base, "residual base controller")
+            if base == "rl":
+                raise ConfigError("the residual base controller cannot be 'rl' itself")
+            self.base = make(base, scenario)
+
+    def settings(self) -> dict[str, object]:
+        base = self.base.name if self.base is not None else None
+        return {"action_map": self.mode, "residual_base": base, "residual_scale": self.scale}
+
+    def thetas(self, views: Sequence[VehicleView], actions: np.ndarray) -> list[Theta]:
+        actions = np.asarray(actions, dtype=float).reshape(len(views), Theta.size())
+        if self.base is None:
+            return [Theta.from_action(a, self.bounds) for a in actions]
+        bases = self.base.thetas(views)
+        return [
+            Theta.from_residual(a, b, self.scale, self.bounds) for a, b in zip(actions, bases, strict=True)
+        ]
+
+
 ControllerFactory = Callable[["Scenario", "Path | None"], Controller]
 
 

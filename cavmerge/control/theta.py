@@ -6,14 +6,16 @@
 * θ_o -- the weights of the MPC stage cost (group ``"o"``),
 * θ_e -- the penalty weights of the CLF relaxations (group ``"e"``).
 
-The RL action ``a ∈ [-1, 1]^n`` is mapped to θ affinely, field by field, in
-`Theta.from_action` and nowhere else; `Theta.to_action` is its inverse.
+The RL action ``a ∈ [-1, 1]^n`` is mapped to θ either affinely, field by field, in
+`Theta.from_action` (`Theta.to_action` is its inverse), or -- for a residual policy --
+multiplicatively around a base θ in `Theta.from_residual`; nowhere else.
 (ref) bounds: gains in [0.1, 5], weights in [1e-4, 1]; a scenario may override
 them (`ThetaBounds`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 from typing import Literal
 
@@ -84,6 +86,22 @@ class Theta:
         a = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
         lo, hi = b.lower, b.upper
         return cls.from_array(lo + 0.5 * (a + 1.0) * (hi - lo))
+
+    @classmethod
+    def from_residual(
+        cls, action: np.ndarray, base: Theta, scale: float, bounds: ThetaBounds | None = None
+    ) -> Theta:
+        """The residual map a ∈ [-1, 1]^n -> θ around ``base``: field by field
+        ``θ_i = clip(base_i * scale ** a_i, lower_i, upper_i)`` (a clipped to [-1, 1] first),
+        so a = 0 gives ``base`` (clipped to the bounds) and a = ±1 multiplies or divides a
+        field by ``scale`` (> 1)."""
+        if not (math.isfinite(scale) and scale > 1):
+            raise ValueError(f"residual scale must be a finite number > 1, got {scale}")
+        b = bounds or ThetaBounds()
+        a = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
+        if a.size != cls.size():
+            raise ValueError(f"θ needs {cls.size()} values, got {a.size}")
+        return cls.from_array(np.clip(base.to_array() * scale**a, b.lower, b.upper))
 
     def to_action(self, bounds: ThetaBounds | None = None) -> np.ndarray:
         """Inverse of `from_action`."""

@@ -195,6 +195,13 @@ class MergeEnvConfig:
     w_half_u2: float = 1.0  # study reward: weight per m^2/s^3 of ½ a^2 dt
     w_fuel: float = 0.5  # per mL of polynomial fuel
     w_time: float = 0.5  # per s in the CZ
+    # how an action becomes θ (`cavmerge.controllers.ActionMap`): "absolute" (the affine map
+    # `Theta.from_action` onto the θ bounds) or "residual" (`Theta.from_residual`: the
+    # ``residual_base`` controller's θ for the same view, each field multiplied by
+    # ``residual_scale ** a_i``; a = 0 is that controller). Study episodes only.
+    action_map: Literal["absolute", "residual"] = "absolute"
+    residual_base: str = "scheduled"
+    residual_scale: float = 4.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1):
@@ -230,6 +237,14 @@ class MergeEnvConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
+        if self.action_map not in ("absolute", "residual"):
+            raise ConfigError(f"env.action_map must be 'absolute' or 'residual', got {self.action_map!r}")
+        if not (isinstance(self.residual_base, str) and self.residual_base):
+            raise ConfigError(f"env.residual_base must be a controller name, got {self.residual_base!r}")
+        if not (math.isfinite(self.residual_scale) and self.residual_scale > 1):
+            raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
+        if self.action_map == "residual" and self.episodes != "study":
+            raise ConfigError("env.action_map = 'residual' needs env.episodes = 'study'")
         _interval("v0_mps", self.v0_mps)
         _interval("headway_s", self.headway_s)
         _interval("human_speed_mps", self.human_speed_mps)

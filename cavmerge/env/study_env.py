@@ -17,9 +17,11 @@ episode:
   ``study_behaviours`` (registry names: the presets, ``scheduled``); it ends when its
   ``demand.n_vehicles`` have left (or after a breach or a truncation), and the next
   reset starts the next run;
-* the agent's action gives the ego's θ (`Theta.from_action`, the scenario's bounds) each
-  step, until it leaves the CZ (terminated), breaches (terminated, with
-  ``termination_penalty``) or has been in for ``max_episode_steps`` (truncated).
+* the agent's action gives the ego's θ each step (`controllers.ActionMap`: the affine
+  `Theta.from_action` onto the scenario's bounds, or with ``action_map = "residual"`` a
+  multiplicative residual on the ``residual_base`` controller's θ for the same view),
+  until it leaves the CZ (terminated), breaches (terminated, with ``termination_penalty``)
+  or has been in for ``max_episode_steps`` (truncated).
 
 Observation: the 14 values of `ObservationEncoder` (as `ThreeVehicleMergeEnv`; the ego's
 i_p and i_c are the core's). Reward in the study's units (`metrics`), per step of dt::
@@ -47,7 +49,7 @@ from cavmerge import controllers
 from cavmerge.config import Scenario
 from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import Theta
-from cavmerge.controllers import Controller, VehicleView
+from cavmerge.controllers import ActionMap, Controller, VehicleView
 from cavmerge.env.merge_env import (
     OBS_NAMES,
     MergeEnvConfig,
@@ -74,14 +76,14 @@ class PolicyBehaviour:
 
     name = "self"
 
-    def __init__(self, predict: PolicyFn, encoder: ObservationEncoder, bounds: Any) -> None:
-        self.predict, self.encoder, self.bounds = predict, encoder, bounds
+    def __init__(self, predict: PolicyFn, encoder: ObservationEncoder, action_map: ActionMap) -> None:
+        self.predict, self.encoder, self.action_map = predict, encoder, action_map
 
     def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
         if not views:
             return []
         obs = np.stack([self.encoder.encode(v) for v in views])
-        return [Theta.from_action(a, self.bounds) for a in np.asarray(self.predict(obs))]
+        return self.action_map.thetas(views, np.asarray(self.predict(obs)))
 
 
 class _StudyController:
@@ -89,10 +91,11 @@ class _StudyController:
 
     name = "rl-study-env"
 
-    def __init__(self, behaviour: Controller) -> None:
-        self.behaviour = behaviour
+    def __init__(self, behaviour: Controller, action_map: ActionMap) -> None:
+        self.behaviour, self.action_map = behaviour, action_map
         self.ego_id: str | None = None
-        self.ego_theta: Theta | None = None
+        self.ego_action: np.ndarray | None = None
+        self.ego_theta: Theta | None = None  # the θ the ego's action gave at the last step
 
     def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
         others = [v for v in views if v.vid != self.ego_id]  # all of them between episodes
@@ -100,8 +103,9 @@ class _StudyController:
         out = []
         for v in views:
             if v.vid == self.ego_id:
-                if self.ego_theta is None:
-                    raise RuntimeError("StudyMergeEnv: the ego has no θ (step() sets it)")
+                if self.ego_action is None:
+                    raise RuntimeError("StudyMergeEnv: the ego has no action (step() sets it)")
+                self.ego_theta = self.action_map.thetas([v], self.ego_action[None, :])[0]
                 out.append(self.ego_theta)
             else:
                 out.append(next(it))
@@ -143,6 +147,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             scenario.geometry_params(), scenario.limits(), scenario.barrier_params(), scenario.mpc_settings()
         )
         self._behaviours = {n: controllers.make(n, scenario) for n in cfg.study_behaviours}
+        self.action_map = ActionMap(scenario, cfg.action_map, cfg.residual_base, cfg.residual_scale)
         self._self: PolicyBehaviour | None = None
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._sim: MergeSimulation | None = None
@@ -155,7 +160,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def set_behaviour_policy(self, predict: PolicyFn | None) -> None:
         """The policy that drives the other CAVs in a share ``p_self`` of the episodes."""
-        self._self = None if predict is None else PolicyBehaviour(predict, self.encoder, self.theta_bounds)
+        self._self = None if predict is None else PolicyBehaviour(predict, self.encoder, self.action_map)
 
     # ------------------------------------------------------------ episodes
     def _new_run(self) -> None:
@@ -167,7 +172,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         use_self = bool(rng.random() < cfg.p_self) and self._self is not None
         name = "self" if use_self else cfg.study_behaviours[int(rng.integers(len(cfg.study_behaviours)))]
         behaviour: Controller = self._self if use_self else self._behaviours[name]  # type: ignore[assignment]
-        self._ctrl = _StudyController(behaviour)
+        self._ctrl = _StudyController(behaviour, self.action_map)
         if self._tmp is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_env_")
         self.mpc.reset()
@@ -205,6 +210,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             sim.step()
         self._ego_id = new[0]
         self._ctrl.ego_id = self._ego_id
+        self._ctrl.ego_action = None
         self._ctrl.ego_theta = None
         self.run["episodes"] += 1
         self._steps = 0
@@ -233,13 +239,14 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         a = np.asarray(action, dtype=float).reshape(-1)
         if a.shape != (Theta.size(),) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be {Theta.size()} finite values in [-1, 1], got {action!r}")
-        theta = Theta.from_action(a, self.theta_bounds)
-        self._ctrl.ego_theta = theta
+        self._ctrl.ego_action = a
         sim, cfg = self._sim, self.config
         ego = sim.vehicles[self._ego_id]
         collisions_before = ego.collisions
         n_rows = len(sim.rows)
         sim.step()
+        theta = self._ctrl.ego_theta
+        assert theta is not None
         sim.admit()
         self._seen.update(sim.vehicles)  # an ego is a fresh entrant, not one that entered meanwhile
         self._steps += 1

@@ -5,8 +5,9 @@
 geometry and vehicle limits, the policy file the observation margins it was trained
 with), asks the policy for all CAVs' actions in ONE batched ``policy.predict`` call
 (deterministic: the mean action squashed to [-1, 1]) and maps every action to θ with
-the one affine map `Theta.from_action` and the scenario's θ bounds. θ is therefore
-always inside the bounds.
+the map its training env used (`controllers.ActionMap`, recorded in the policy file):
+the affine `Theta.from_action` onto the scenario's θ bounds, or a multiplicative
+residual on a base controller's θ (the gain schedule). θ is always inside the bounds.
 
 A policy file is the SB3 model zip that ``cavmerge train`` writes (``policy.zip``, or
 a checkpoint). `load_policy` checks that it is one and that its spaces are the env's
@@ -28,6 +29,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from cavmerge.config import Scenario
 from cavmerge.control.theta import Theta
+from cavmerge.controllers import ActionMap
 from cavmerge.env import OBS_NAMES, MergeEnvConfig, ObservationEncoder
 from cavmerge.errors import ConfigError
 from cavmerge.rl.sac import DualRateSAC
@@ -60,6 +62,11 @@ class TrainedPolicy:
     policy: BasePolicy  # SB3 SAC policy (actor + critics), on the CPU, eval mode
     obs_margin_m: float  # `MergeEnvConfig.obs_margin_m` of its training env [m]
     obs_heading_margin_rad: float  # `MergeEnvConfig.obs_heading_margin_rad` [rad]
+    # `MergeEnvConfig.action_map` / ``residual_base`` / ``residual_scale`` of its training env
+    # (policies written before residual maps existed are "absolute")
+    action_map: str = "absolute"
+    residual_base: str = "scheduled"
+    residual_scale: float = 4.0
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
@@ -85,6 +92,7 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         )
     defaults = MergeEnvConfig()
     settings = getattr(model, "observation_settings", None) or {}
+    acts = getattr(model, "action_settings", None) or {}
     policy = model.policy
     policy.set_training_mode(False)
     return TrainedPolicy(
@@ -92,6 +100,9 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         policy=policy,
         obs_margin_m=float(settings.get("obs_margin_m", defaults.obs_margin_m)),
         obs_heading_margin_rad=float(settings.get("obs_heading_margin_rad", defaults.obs_heading_margin_rad)),
+        action_map=str(acts.get("action_map", "absolute")),
+        residual_base=str(acts.get("residual_base") or defaults.residual_base),
+        residual_scale=float(acts.get("residual_scale", defaults.residual_scale)),
     )
 
 
@@ -121,6 +132,8 @@ class RLController:
             scenario, self.trained.obs_margin_m, self.trained.obs_heading_margin_rad
         )
         self.bounds = scenario.theta_bounds_params()
+        t = self.trained
+        self.action_map = ActionMap(scenario, t.action_map, t.residual_base, t.residual_scale)
 
     def actions(self, views: Sequence[VehicleView]) -> np.ndarray:
         """The policy's deterministic actions, shape (len(views), |θ|), in [-1, 1]."""
@@ -131,7 +144,7 @@ class RLController:
         return np.asarray(actions, dtype=float).reshape(len(views), Theta.size())
 
     def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
-        return [Theta.from_action(a, self.bounds) for a in self.actions(views)]
+        return self.action_map.thetas(views, self.actions(views))
 
 
 def make_rl_controller(scenario: Scenario, policy: Path | None) -> RLController:

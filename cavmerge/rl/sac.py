@@ -34,26 +34,33 @@ class DualRateSAC(SAC):
         self.safety_breaches = 0
         self.mpc_infeasible_steps = 0
         self.observation_settings: dict[str, float] = {}  # the env's observation-scaling settings
+        self.action_settings: dict[str, object] = {}  # the env's action map (`controllers.ActionMap`)
+        # the actor's rate is 0 for this many gradient updates: the critics first learn the
+        # value of the starting policy (a residual policy starts at its base controller)
+        self.actor_delay_updates = 0
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
         super()._setup_model()
         self._apply_learning_rates()
 
+    def _actor_rate(self) -> float:
+        return 0.0 if self._n_updates < self.actor_delay_updates else self.actor_lr
+
     def _apply_learning_rates(self) -> None:
-        update_learning_rate(self.actor.optimizer, self.actor_lr)
+        update_learning_rate(self.actor.optimizer, self._actor_rate())
         update_learning_rate(self.critic.optimizer, self.critic_lr)
 
     def _update_learning_rate(self, optimizers: list[torch.optim.Optimizer] | torch.optim.Optimizer) -> None:
         ent_lr = self.lr_schedule(self._current_progress_remaining)
         for opt in optimizers if isinstance(optimizers, list) else [optimizers]:
             if opt is self.actor.optimizer:
-                update_learning_rate(opt, self.actor_lr)
+                update_learning_rate(opt, self._actor_rate())
             elif opt is self.critic.optimizer:
                 update_learning_rate(opt, self.critic_lr)
             else:
                 update_learning_rate(opt, ent_lr)
-        self.logger.record("train/actor_learning_rate", self.actor_lr)
+        self.logger.record("train/actor_learning_rate", self._actor_rate())
         self.logger.record("train/critic_learning_rate", self.critic_lr)
         self.logger.record("train/ent_coef_learning_rate", ent_lr)
 

@@ -13,7 +13,8 @@ every setting; unknown keys are refused, paths resolve relative to the config fi
                keep_checkpoints, log_interval_episodes, progress_bar
     [sac]      net_arch, actor_lr, critic_lr, ent_coef_lr, batch_size, buffer_size,
                learning_starts, train_freq_steps, gradient_steps, gamma, tau, ent_coef,
-               target_entropy, target_update_interval, init_theta
+               target_entropy, target_update_interval, init_theta, init_log_std,
+               actor_delay_updates
     [env]      any `MergeEnvConfig` field (passed to the env), e.g. max_episode_steps = 150
 
 The algorithm is stable-baselines3's SAC with actor and critics of ``net_arch`` (paper:
@@ -23,6 +24,12 @@ so `DualRateSAC` overrides that one hook to hold the actor's and the critics' op
 at their own constant rates (saved in the model, so a loaded checkpoint keeps them);
 SB3's ``learning_rate`` schedule (``ent_coef_lr``) then only drives the entropy
 coefficient's optimiser (with ``ent_coef = "auto"``).
+
+A residual policy (``[env] action_map = "residual"``, study episodes): the action moves
+the ``residual_base`` controller's θ (the gain schedule by default) field by field by
+``residual_scale ** a_i`` (`controllers.ActionMap`); the actor starts with mean action 0
+(the base controller exactly), ``init_log_std`` sets its first exploration noise, and
+``actor_delay_updates`` holds the actor while the critics first learn its value.
 
 Terminal states are never bootstrapped: the env keeps ``terminated`` (exit, breach) and
 ``truncated`` (time limit) apart, SB3's VecEnv writes ``truncated and not terminated`` to
@@ -159,6 +166,16 @@ class SACSettings(_Model):
     target_update_interval: int = Field(1, ge=1, description="gradient updates per target update")
     init_theta: str | None = Field(
         None, description="start the actor's mean action at this baseline preset's θ (None: SB3's init)"
+    )
+
+    init_log_std: float | None = Field(
+        None,
+        ge=-20,
+        le=2,
+        description="start the actor's log std (pre-tanh) at this value for every observation",
+    )
+    actor_delay_updates: int = Field(
+        0, ge=0, description="gradient updates with the actor held (rate 0) while the critics learn its value"
     )
 
     @field_validator("init_theta")
@@ -378,9 +395,23 @@ def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu
         device=device,
         verbose=0,
     )
-    if s.init_theta is not None:
-        start_at_theta(model, preset(s.init_theta).to_action(cfg.load_scenario().theta_bounds_params()))
     ec = cfg.env_config()
+    if s.init_theta is not None:
+        if ec.action_map == "residual":
+            raise ConfigError(
+                "sac.init_theta is for env.action_map = 'absolute' (a residual policy starts at its base)"
+            )
+        start_at_theta(model, preset(s.init_theta).to_action(cfg.load_scenario().theta_bounds_params()))
+    if ec.action_map == "residual":  # the zero action is the base controller
+        start_at_theta(model, np.zeros(model.action_space.shape))
+    if s.init_log_std is not None:
+        start_log_std(model, s.init_log_std)
+    model.actor_delay_updates = s.actor_delay_updates
+    model.action_settings = {
+        "action_map": ec.action_map,
+        "residual_base": ec.residual_base,
+        "residual_scale": ec.residual_scale,
+    }
     model.observation_settings = {
         "obs_margin_m": ec.obs_margin_m,
         "obs_heading_margin_rad": ec.obs_heading_margin_rad,
@@ -398,6 +429,15 @@ def start_at_theta(model: SAC, action: np.ndarray) -> None:
     with torch.no_grad():
         mu.weight.mul_(1e-2)
         mu.bias.copy_(torch.atanh(target))
+
+
+def start_log_std(model: SAC, value: float) -> None:
+    """Make the actor's (pre-tanh) log std ``value`` for every observation at first (bias
+    ``value``, weights scaled by 1e-2): a small exploration noise around the start."""
+    layer = model.actor.log_std
+    with torch.no_grad():
+        layer.weight.mul_(1e-2)
+        layer.bias.fill_(float(value))
 
 
 # -------------------------------------------------------------------- callbacks

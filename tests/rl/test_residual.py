@@ -1,0 +1,136 @@
+"""The residual action map (``[env] action_map = "residual"``): θ = the base controller's θ
+for the same view, each field times ``scale ** a_i``, clipped to the bounds; a residual
+policy starts at its base, its actor can be held while the critics learn, the policy file
+records the map and the ``rl`` controller applies it. Real SB3 updates on the study env."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("torch")
+
+import torch
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from cavmerge.config import Scenario, load_scenario
+from cavmerge.control.theta import Theta, ThetaBounds, preset
+from cavmerge.controllers import ActionMap, ScheduledController, VehicleView
+from cavmerge.env import MergeEnvConfig
+from cavmerge.errors import ConfigError
+from cavmerge.rl.controller import RLController
+from cavmerge.rl.train import EnvFactory, build_model, parse_train_config
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY_SCENARIO = ROOT / "scenarios" / "tiny.toml"
+
+
+def test_from_residual_multiplies_each_field_and_clips_to_the_bounds() -> None:
+    base = preset("conservative")  # gains 0.5 (rear, merge), 1 elsewhere; weights 0.1 / 1
+    bounds = ThetaBounds()  # gains [0.1, 5], weights [1e-4, 1]
+    assert Theta.from_residual(np.zeros(13), base, 4.0, bounds) == base
+    up = Theta.from_residual(np.ones(13), base, 4.0, bounds)
+    assert up.alpha_rear == pytest.approx(2.0) and up.alpha_speed == pytest.approx(4.0)
+    assert up.w_accel == pytest.approx(0.4) and up.w_epsi == pytest.approx(1.0)  # 4 -> clipped at 1
+    down = Theta.from_residual(-np.ones(13), base, 4.0, bounds)
+    assert down.alpha_rear == pytest.approx(0.125) and down.c_v == pytest.approx(0.25)
+    assert down.w_accel == pytest.approx(0.025) and down.w_epsi == pytest.approx(0.25)
+    half = np.zeros(13)
+    half[0] = 0.5  # sqrt(4) = 2
+    assert Theta.from_residual(half, base, 4.0, bounds).alpha_rear == pytest.approx(1.0)
+    # actions beyond [-1, 1] are clipped first, like the affine map's
+    assert Theta.from_residual(np.full(13, 7.0), base, 4.0, bounds) == up
+    with pytest.raises(ValueError, match="scale"):
+        Theta.from_residual(np.zeros(13), base, 1.0, bounds)
+
+
+def _closing_view() -> VehicleView:
+    """An ego closing on i_p at 4 m/s, 9 m behind its rear point: the schedule raises the
+    rear-end gain above the base preset's 0.5."""
+    return VehicleView(
+        vid="e", road="main", x=np.array([0.0, 0.0, 0.0, 12.0]), u_prev=np.zeros(2),
+        ip=np.array([12.0, 0.0, 0.0, 8.0]), ic=None, ic_road=None, time_s=0.0,
+        ip_rear=np.array([9.0, 0.0, 0.0, 8.0]),
+    )  # fmt: skip
+
+
+def test_residual_map_is_the_schedule_at_zero_and_moves_it_otherwise() -> None:
+    sc = Scenario()
+    view = _closing_view()
+    sched = ScheduledController(sc).thetas([view])[0]
+    assert sched.alpha_rear > preset("conservative").alpha_rear  # the view exercises the schedule
+    amap = ActionMap(sc, "residual", "scheduled", 4.0)
+    assert amap.thetas([view], np.zeros((1, 13)))[0] == sched
+    a = np.zeros((1, 13))
+    a[0, 0], a[0, 9] = -1.0, 1.0  # alpha_rear / 4, w_accel * 4
+    moved = amap.thetas([view], a)[0]
+    assert moved.alpha_rear == pytest.approx(max(sched.alpha_rear / 4, 0.1))
+    assert moved.w_accel == pytest.approx(sched.w_accel * 4)
+    absolute = ActionMap(sc)
+    assert absolute.thetas([view], np.zeros((1, 13)))[0] == Theta.from_action(
+        np.zeros(13), sc.theta_bounds_params()
+    )
+    with pytest.raises(ConfigError, match="residual base"):
+        ActionMap(sc, "residual", "nonesuch")
+
+
+def test_residual_needs_study_episodes_and_a_scale_above_one() -> None:
+    with pytest.raises(ConfigError, match=r"needs env\.episodes"):
+        MergeEnvConfig(action_map="residual")
+    with pytest.raises(ConfigError, match="residual_scale"):
+        MergeEnvConfig(episodes="study", action_map="residual", residual_scale=1.0)
+    with pytest.raises(ConfigError, match="action_map"):
+        MergeEnvConfig(episodes="study", action_map="relative")  # type: ignore[arg-type]
+
+
+def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(tmp_path: Path) -> None:
+    cfg = parse_train_config(
+        {
+            "scenario": TINY_SCENARIO.as_posix(),
+            "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 0, "net_arch": [32, 32],
+                    "init_log_std": -2.0, "actor_delay_updates": 12},
+            "env": {"episodes": "study", "action_map": "residual", "residual_scale": 3.0,
+                    "study_behaviours": ["conservative"], "p_self": 0.0},
+        },
+        source="t.toml", base_dir=tmp_path,
+    )  # fmt: skip
+    env = DummyVecEnv([EnvFactory(cfg.load_scenario(), cfg.env_config())])
+    try:
+        model = build_model(cfg, env)
+        obs = np.random.default_rng(0).uniform(-1.0, 1.0, (16, 14)).astype(np.float32)
+        actions = model.predict(obs, deterministic=True)[0]
+        assert np.abs(actions).max() < 0.05  # mean action ~ 0: the base controller
+        with torch.no_grad():
+            log_std = model.actor.log_std(model.actor.latent_pi(torch.as_tensor(obs)))
+        assert torch.allclose(log_std, torch.full_like(log_std, -2.0), atol=0.05)
+        assert model.action_settings == {
+            "action_map": "residual",
+            "residual_base": "scheduled",
+            "residual_scale": 3.0,
+        }
+        actor0 = [p.detach().clone() for p in model.actor.parameters()]
+        critic0 = [p.detach().clone() for p in model.critic.parameters()]
+        model.learn(total_timesteps=10)  # 10 updates < 12: the actor is held, the critics learn
+        assert model._n_updates == 10
+        assert all(torch.equal(b, p) for b, p in zip(actor0, model.actor.parameters(), strict=True))
+        assert any(not torch.equal(b, p) for b, p in zip(critic0, model.critic.parameters(), strict=True))
+        model.learn(total_timesteps=10, reset_num_timesteps=False)  # now past the delay
+        assert any(not torch.equal(b, p) for b, p in zip(actor0, model.actor.parameters(), strict=True))
+        path = tmp_path / "policy.zip"
+        model.save(path)
+    finally:
+        env.close()
+    sc = load_scenario(TINY_SCENARIO)
+    ctrl = RLController(path, sc)
+    assert ctrl.action_map.settings() == {
+        "action_map": "residual",
+        "residual_base": "scheduled",
+        "residual_scale": 3.0,
+    }
+    view = _closing_view()
+    a = ctrl.actions([view])
+    want = Theta.from_residual(a[0], ScheduledController(sc).thetas([view])[0], 3.0, sc.theta_bounds_params())
+    assert ctrl.thetas([view])[0] == want
