@@ -145,19 +145,27 @@ class ActionMap:
 
     * ``"absolute"``: `Theta.from_action` onto the scenario's θ bounds;
     * ``"residual"``: the ``base`` controller's θ for the same views, moved field by field by
-      `Theta.from_residual` (``scale ** a_i``): a residual policy, whose zero action is that
-      controller (the gain schedule by default), so that training starts from it and learns
-      only what improves on it.
+      `Theta.from_residual` (``scale ** a_i``; the fields in ``floor`` only upwards): a
+      residual policy, whose zero action is that controller (the gain schedule by default),
+      so that training starts from it and learns only what improves on it.
 
     The training env and the ``rl`` controller use the same map (the policy file records it).
     """
 
     def __init__(
-        self, scenario: Scenario, mode: str = "absolute", base: str = "scheduled", scale: float = 4.0
+        self,
+        scenario: Scenario,
+        mode: str = "absolute",
+        base: str = "scheduled",
+        scale: float = 4.0,
+        floor: tuple[str, ...] = (),
     ) -> None:
         if mode not in ("absolute", "residual"):
             raise ConfigError(f"action map must be 'absolute' or 'residual', got {mode!r}")
-        self.mode, self.scale = mode, float(scale)
+        self.mode, self.scale, self.floor = mode, float(scale), tuple(floor)
+        unknown = sorted(set(self.floor) - set(Theta.names()))
+        if unknown:
+            raise ConfigError(f"residual floor: unknown θ field(s) {', '.join(unknown)}")
         self.bounds = scenario.theta_bounds_params()
         self.base: Controller | None = None
         if mode == "residual":
@@ -168,7 +176,12 @@ class ActionMap:
 
     def settings(self) -> dict[str, object]:
         base = self.base.name if self.base is not None else None
-        return {"action_map": self.mode, "residual_base": base, "residual_scale": self.scale}
+        return {
+            "action_map": self.mode,
+            "residual_base": base,
+            "residual_scale": self.scale,
+            "residual_floor": list(self.floor),
+        }
 
     def thetas(self, views: Sequence[VehicleView], actions: np.ndarray) -> list[Theta]:
         actions = np.asarray(actions, dtype=float).reshape(len(views), Theta.size())
@@ -176,7 +189,8 @@ class ActionMap:
             return [Theta.from_action(a, self.bounds) for a in actions]
         bases = self.base.thetas(views)
         return [
-            Theta.from_residual(a, b, self.scale, self.bounds) for a, b in zip(actions, bases, strict=True)
+            Theta.from_residual(a, b, self.scale, self.bounds, self.floor)
+            for a, b in zip(actions, bases, strict=True)
         ]
 
 

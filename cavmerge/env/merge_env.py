@@ -202,6 +202,12 @@ class MergeEnvConfig:
     action_map: Literal["absolute", "residual"] = "absolute"
     residual_base: str = "scheduled"
     residual_scale: float = 4.0
+    residual_floor: tuple[str, ...] = ()  # θ fields a residual never lowers below the base's
+    # the study reward's time term per step: "per_step" (dt: the episode's sum is its time in
+    # the CZ) or "progress" (dt - Δs / v_des: the time lost against driving at v_des, whose sum
+    # is the time in the CZ minus the constant path length / v_des -- the same episode total
+    # up to a constant, but paid at the step that loses the time, not at the episode's end)
+    time_cost: Literal["per_step", "progress"] = "per_step"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1):
@@ -243,6 +249,12 @@ class MergeEnvConfig:
             raise ConfigError(f"env.residual_base must be a controller name, got {self.residual_base!r}")
         if not (math.isfinite(self.residual_scale) and self.residual_scale > 1):
             raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
+        if self.time_cost not in ("per_step", "progress"):
+            raise ConfigError(f"env.time_cost must be 'per_step' or 'progress', got {self.time_cost!r}")
+        if not all(isinstance(f, str) for f in self.residual_floor):
+            raise ConfigError(
+                f"env.residual_floor must be a list of θ field names, got {self.residual_floor}"
+            )
         if self.action_map == "residual" and self.episodes != "study":
             raise ConfigError("env.action_map = 'residual' needs env.episodes = 'study'")
         _interval("v0_mps", self.v0_mps)

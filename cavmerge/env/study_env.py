@@ -26,8 +26,12 @@ episode:
 Observation: the 14 values of `ObservationEncoder` (as `ThreeVehicleMergeEnv`; the ego's
 i_p and i_c are the core's). Reward in the study's units (`metrics`), per step of dt::
 
-    r = -(w_half_u2 * ½ a² dt + w_fuel * f_v(v, a) dt + w_time * dt)
+    r = -(w_half_u2 * ½ a² dt + w_fuel * f_v(v, a) dt + w_time * τ)
         - infeasible_penalty * [step infeasible] - termination_penalty * [breach]
+
+with τ = dt (``time_cost = "per_step"``) or τ = dt - Δs / v_des (``"progress"``: the time lost
+this step against driving at v_des; its episode sum is the time in the CZ minus the
+constant path length / v_des),
 
 with ½u² in m²/s³, the polynomial fuel in mL and time in s, so that the episode return
 is minus a weighted sum of the ego's table metrics (½u², fuel, travel time in the CZ),
@@ -147,7 +151,10 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             scenario.geometry_params(), scenario.limits(), scenario.barrier_params(), scenario.mpc_settings()
         )
         self._behaviours = {n: controllers.make(n, scenario) for n in cfg.study_behaviours}
-        self.action_map = ActionMap(scenario, cfg.action_map, cfg.residual_base, cfg.residual_scale)
+        self.action_map = ActionMap(
+            scenario, cfg.action_map, cfg.residual_base, cfg.residual_scale, cfg.residual_floor
+        )
+        self.v_des = scenario.limits().v_des_mps
         self._self: PolicyBehaviour | None = None
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._sim: MergeSimulation | None = None
@@ -243,6 +250,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         sim, cfg = self._sim, self.config
         ego = sim.vehicles[self._ego_id]
         collisions_before = ego.collisions
+        t_before, s_before = sim.time_s, ego.s_m
         n_rows = len(sim.rows)
         sim.step()
         theta = self._ctrl.ego_theta
@@ -275,7 +283,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         raw = {
             "half_u2": 0.5 * a_applied**2 * dt,
             "fuel": fuel_rate_ml_s(v_now, a_applied) * dt,
-            "time": dt,
+            "time": dt if cfg.time_cost == "per_step" else self._time_lost(ego, t_before, s_before),
             "infeasibility": float(infeasible),
             "termination": float(breach),
         }
@@ -320,6 +328,15 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             if not reached_exit:  # a breached or truncated ego stays in this run: start afresh
                 self._close_sim()
         return obs, reward, terminated, truncated, info
+
+    def _time_lost(self, ego: Any, t_before: float, s_before: float) -> float:
+        """Time lost this step against driving at v_des [s]: dt - Δs / v_des, and at the exit
+        the interpolated time to the exit minus the rest of the path / v_des."""
+        assert self._sim is not None
+        if ego.exit_s is not None:
+            total = self._sim.geom.total_length(ego.road)
+            return (ego.exit_s - t_before) - (total - s_before) / self.v_des
+        return self.dt - (ego.s_m - s_before) / self.v_des
 
     @property
     def simulation(self) -> MergeSimulation | None:

@@ -67,6 +67,7 @@ class TrainedPolicy:
     action_map: str = "absolute"
     residual_base: str = "scheduled"
     residual_scale: float = 4.0
+    residual_floor: tuple[str, ...] = ()
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
@@ -103,6 +104,7 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         action_map=str(acts.get("action_map", "absolute")),
         residual_base=str(acts.get("residual_base") or defaults.residual_base),
         residual_scale=float(acts.get("residual_scale", defaults.residual_scale)),
+        residual_floor=tuple(acts.get("residual_floor", ())),
     )
 
 
@@ -133,7 +135,9 @@ class RLController:
         )
         self.bounds = scenario.theta_bounds_params()
         t = self.trained
-        self.action_map = ActionMap(scenario, t.action_map, t.residual_base, t.residual_scale)
+        self.action_map = ActionMap(
+            scenario, t.action_map, t.residual_base, t.residual_scale, t.residual_floor
+        )
 
     def actions(self, views: Sequence[VehicleView]) -> np.ndarray:
         """The policy's deterministic actions, shape (len(views), |θ|), in [-1, 1]."""

@@ -411,6 +411,7 @@ def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu
         "action_map": ec.action_map,
         "residual_base": ec.residual_base,
         "residual_scale": ec.residual_scale,
+        "residual_floor": list(ec.residual_floor),
     }
     model.observation_settings = {
         "obs_margin_m": ec.obs_margin_m,

@@ -110,6 +110,7 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
             "action_map": "residual",
             "residual_base": "scheduled",
             "residual_scale": 3.0,
+            "residual_floor": [],
         }
         actor0 = [p.detach().clone() for p in model.actor.parameters()]
         critic0 = [p.detach().clone() for p in model.critic.parameters()]
@@ -129,8 +130,48 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
         "action_map": "residual",
         "residual_base": "scheduled",
         "residual_scale": 3.0,
+        "residual_floor": [],
     }
     view = _closing_view()
     a = ctrl.actions([view])
     want = Theta.from_residual(a[0], ScheduledController(sc).thetas([view])[0], 3.0, sc.theta_bounds_params())
     assert ctrl.thetas([view])[0] == want
+
+
+def test_a_floored_field_only_goes_up() -> None:
+    base = preset("conservative")
+    floor = ("alpha_rear", "alpha_merge")
+    down = Theta.from_residual(-np.ones(13), base, 4.0, ThetaBounds(), floor)
+    assert down.alpha_rear == base.alpha_rear and down.alpha_merge == base.alpha_merge
+    assert down.alpha_speed == pytest.approx(0.25)  # not floored
+    up = Theta.from_residual(np.ones(13), base, 4.0, ThetaBounds(), floor)
+    assert up.alpha_rear == pytest.approx(2.0)
+    with pytest.raises(ConfigError, match="alpha_nope"):
+        Theta.from_residual(np.zeros(13), base, 4.0, ThetaBounds(), ("alpha_nope",))
+
+
+def test_progress_time_cost_sums_to_the_time_in_the_cz_minus_path_over_v_des() -> None:
+    """``time_cost = "progress"``: per step dt - Δs / v_des; over an episode that ends at the
+    exit, the sum is (exit time - entry time) - path length / v_des."""
+    from cavmerge.env.study_env import StudyMergeEnv
+
+    sc = load_scenario(TINY_SCENARIO)
+    cfg = MergeEnvConfig(episodes="study", action_map="residual", time_cost="progress", p_self=0.0)
+    env = StudyMergeEnv(sc, cfg)
+    try:
+        _, info = env.reset(seed=4)
+        t_entry, ego = info["time_s"], info["episode_plan"]["ego_id"]
+        road = env.simulation.vehicles[ego].road
+        lost, done, n = 0.0, False, 0
+        while not done:
+            _, _, terminated, truncated, step = env.step(np.zeros(13))
+            lost += step["reward_raw"]["time"]
+            assert step["reward_terms"]["time"] == pytest.approx(-cfg.w_time * step["reward_raw"]["time"])
+            done, n = terminated or truncated, n + 1
+        assert terminated and step["is_success"]
+        exit_s = next(v.exit_s for v in env.simulation.finished if v.vid == ego)
+        want = (exit_s - t_entry) - sc.geometry_params().total_length(road) / sc.limits().v_des_mps
+        assert lost == pytest.approx(want, abs=1e-6)  # info["time_s"] is rounded to 1 µs
+        assert 0 < want < n * sc.mpc.dt_s  # slower than v_des on average, within the episode
+    finally:
+        env.close()
