@@ -145,7 +145,8 @@ class ActionMap:
 
     * ``"absolute"``: `Theta.from_action` onto the scenario's θ bounds;
     * ``"residual"``: the ``base`` controller's θ for the same views, moved field by field by
-      `Theta.from_residual` (``scale ** a_i``; the fields in ``floor`` only upwards): a
+      `Theta.from_residual` (``scale ** a_i``; the fields in ``floor`` only upwards;
+      only the ``fields`` given, if any): a
       residual policy, whose zero action is that controller (the gain schedule by default),
       so that training starts from it and learns only what improves on it.
 
@@ -159,13 +160,14 @@ class ActionMap:
         base: str = "scheduled",
         scale: float = 4.0,
         floor: tuple[str, ...] = (),
+        fields: tuple[str, ...] = (),
     ) -> None:
         if mode not in ("absolute", "residual"):
             raise ConfigError(f"action map must be 'absolute' or 'residual', got {mode!r}")
-        self.mode, self.scale, self.floor = mode, float(scale), tuple(floor)
-        unknown = sorted(set(self.floor) - set(Theta.names()))
+        self.mode, self.scale, self.floor, self.fields = mode, float(scale), tuple(floor), tuple(fields)
+        unknown = sorted((set(self.floor) | set(self.fields)) - set(Theta.names()))
         if unknown:
-            raise ConfigError(f"residual floor: unknown θ field(s) {', '.join(unknown)}")
+            raise ConfigError(f"residual map: unknown θ field(s) {', '.join(unknown)}")
         self.bounds = scenario.theta_bounds_params()
         self.base: Controller | None = None
         if mode == "residual":
@@ -181,6 +183,7 @@ class ActionMap:
             "residual_base": base,
             "residual_scale": self.scale,
             "residual_floor": list(self.floor),
+            "residual_fields": list(self.fields),
         }
 
     def thetas(self, views: Sequence[VehicleView], actions: np.ndarray) -> list[Theta]:
@@ -189,7 +192,7 @@ class ActionMap:
             return [Theta.from_action(a, self.bounds) for a in actions]
         bases = self.base.thetas(views)
         return [
-            Theta.from_residual(a, b, self.scale, self.bounds, self.floor)
+            Theta.from_residual(a, b, self.scale, self.bounds, self.floor, self.fields)
             for a, b in zip(actions, bases, strict=True)
         ]
 

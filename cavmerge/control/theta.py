@@ -95,23 +95,27 @@ class Theta:
         scale: float,
         bounds: ThetaBounds | None = None,
         floor: tuple[str, ...] = (),
+        fields: tuple[str, ...] = (),
     ) -> Theta:
         """The residual map a ∈ [-1, 1]^n -> θ around ``base``: field by field
         ``θ_i = clip(base_i * scale ** a_i, lower_i, upper_i)`` (a clipped to [-1, 1] first),
         so a = 0 gives ``base`` (clipped to the bounds) and a = ±1 multiplies or divides a
         field by ``scale`` (> 1). A field named in ``floor`` never goes below its base value:
-        its exponent is ``max(a_i, 0)``."""
+        its exponent is ``max(a_i, 0)``. If ``fields`` is given, only those fields move; every
+        other one is its base value whatever its action."""
         if not (math.isfinite(scale) and scale > 1):
             raise ValueError(f"residual scale must be a finite number > 1, got {scale}")
-        unknown = sorted(set(floor) - set(_NAMES))
+        unknown = sorted((set(floor) | set(fields)) - set(_NAMES))
         if unknown:
-            raise ConfigError(f"residual floor: unknown θ field(s) {', '.join(unknown)}; fields: {_NAMES}")
+            raise ConfigError(f"residual map: unknown θ field(s) {', '.join(unknown)}; fields: {_NAMES}")
         b = bounds or ThetaBounds()
         a = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
         if a.size != cls.size():
             raise ValueError(f"θ needs {cls.size()} values, got {a.size}")
         if floor:
             a = np.where(np.isin(np.array(_NAMES), floor), np.maximum(a, 0.0), a)
+        if fields:
+            a = np.where(np.isin(np.array(_NAMES), fields), a, 0.0)
         return cls.from_array(np.clip(base.to_array() * scale**a, b.lower, b.upper))
 
     def to_action(self, bounds: ThetaBounds | None = None) -> np.ndarray:

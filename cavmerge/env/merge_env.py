@@ -203,6 +203,7 @@ class MergeEnvConfig:
     residual_base: str = "scheduled"
     residual_scale: float = 4.0
     residual_floor: tuple[str, ...] = ()  # θ fields a residual never lowers below the base's
+    residual_fields: tuple[str, ...] = ()  # the θ fields a residual moves (empty: all)
     # the study reward's time term per step: "per_step" (dt: the episode's sum is its time in
     # the CZ) or "progress" (dt - Δs / v_des: the time lost against driving at v_des, whose sum
     # is the time in the CZ minus the constant path length / v_des -- the same episode total
@@ -251,9 +252,10 @@ class MergeEnvConfig:
             raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
         if self.time_cost not in ("per_step", "progress"):
             raise ConfigError(f"env.time_cost must be 'per_step' or 'progress', got {self.time_cost!r}")
-        if not all(isinstance(f, str) for f in self.residual_floor):
+        if not all(isinstance(f, str) for f in (*self.residual_floor, *self.residual_fields)):
             raise ConfigError(
-                f"env.residual_floor must be a list of θ field names, got {self.residual_floor}"
+                "env.residual_floor and env.residual_fields must be lists of θ field names, got "
+                f"{self.residual_floor} and {self.residual_fields}"
             )
         if self.action_map == "residual" and self.episodes != "study":
             raise ConfigError("env.action_map = 'residual' needs env.episodes = 'study'")

@@ -152,7 +152,12 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         )
         self._behaviours = {n: controllers.make(n, scenario) for n in cfg.study_behaviours}
         self.action_map = ActionMap(
-            scenario, cfg.action_map, cfg.residual_base, cfg.residual_scale, cfg.residual_floor
+            scenario,
+            cfg.action_map,
+            cfg.residual_base,
+            cfg.residual_scale,
+            cfg.residual_floor,
+            cfg.residual_fields,
         )
         self.v_des = scenario.limits().v_des_mps
         self._self: PolicyBehaviour | None = None

@@ -68,6 +68,7 @@ class TrainedPolicy:
     residual_base: str = "scheduled"
     residual_scale: float = 4.0
     residual_floor: tuple[str, ...] = ()
+    residual_fields: tuple[str, ...] = ()
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
@@ -105,6 +106,7 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         residual_base=str(acts.get("residual_base") or defaults.residual_base),
         residual_scale=float(acts.get("residual_scale", defaults.residual_scale)),
         residual_floor=tuple(acts.get("residual_floor", ())),
+        residual_fields=tuple(acts.get("residual_fields", ())),
     )
 
 
@@ -136,7 +138,7 @@ class RLController:
         self.bounds = scenario.theta_bounds_params()
         t = self.trained
         self.action_map = ActionMap(
-            scenario, t.action_map, t.residual_base, t.residual_scale, t.residual_floor
+            scenario, t.action_map, t.residual_base, t.residual_scale, t.residual_floor, t.residual_fields
         )
 
     def actions(self, views: Sequence[VehicleView]) -> np.ndarray:

@@ -412,6 +412,7 @@ def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu
         "residual_base": ec.residual_base,
         "residual_scale": ec.residual_scale,
         "residual_floor": list(ec.residual_floor),
+        "residual_fields": list(ec.residual_fields),
     }
     model.observation_settings = {
         "obs_margin_m": ec.obs_margin_m,

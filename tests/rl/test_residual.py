@@ -175,3 +175,13 @@ def test_progress_time_cost_sums_to_the_time_in_the_cz_minus_path_over_v_des() -
         assert 0 < want < n * sc.mpc.dt_s  # slower than v_des on average, within the episode
     finally:
         env.close()
+
+
+def test_residual_fields_move_only_the_fields_named() -> None:
+    base = preset("conservative")
+    moved = Theta.from_residual(np.ones(13), base, 4.0, ThetaBounds(), fields=("c_v", "w_accel"))
+    assert moved.c_v == pytest.approx(4.0) and moved.w_accel == pytest.approx(0.4)
+    others = {k: v for k, v in moved.as_dict().items() if k not in ("c_v", "w_accel")}
+    assert others == {k: v for k, v in base.as_dict().items() if k not in ("c_v", "w_accel")}
+    with pytest.raises(ConfigError, match="w_nope"):
+        ActionMap(Scenario(), "residual", fields=("w_nope",))
