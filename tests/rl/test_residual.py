@@ -111,6 +111,7 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
             "residual_base": "scheduled",
             "residual_scale": 3.0,
             "residual_floor": [],
+            "residual_fields": [],
         }
         actor0 = [p.detach().clone() for p in model.actor.parameters()]
         critic0 = [p.detach().clone() for p in model.critic.parameters()]
@@ -131,6 +132,7 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
         "residual_base": "scheduled",
         "residual_scale": 3.0,
         "residual_floor": [],
+        "residual_fields": [],
     }
     view = _closing_view()
     a = ctrl.actions([view])
