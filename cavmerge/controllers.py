@@ -186,6 +186,14 @@ class ActionMap:
             "residual_fields": list(self.fields),
         }
 
+    def deviation(self, action: np.ndarray) -> float:
+        """mean(a_i²) of one action over the fields it moves (all, or ``fields``), a clipped
+        to [-1, 1]: how far a residual policy's θ is from its base."""
+        a = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
+        if self.fields:
+            a = a[np.isin(np.array(Theta.names()), self.fields)]
+        return float(np.mean(a**2))
+
     def thetas(self, views: Sequence[VehicleView], actions: np.ndarray) -> list[Theta]:
         actions = np.asarray(actions, dtype=float).reshape(len(views), Theta.size())
         if self.base is None:

@@ -209,6 +209,7 @@ class MergeEnvConfig:
     # is the time in the CZ minus the constant path length / v_des -- the same episode total
     # up to a constant, but paid at the step that loses the time, not at the episode's end)
     time_cost: Literal["per_step", "progress"] = "per_step"
+    w_deviation: float = 0.0  # study reward: per unit of mean(a_i²) per step (pull to the base)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1):
@@ -240,7 +241,7 @@ class MergeEnvConfig:
             raise ConfigError(
                 f"env.study_behaviours must be a non-empty list of names, got {self.study_behaviours}"
             )
-        for name in ("w_half_u2", "w_fuel", "w_time"):
+        for name in ("w_half_u2", "w_fuel", "w_time", "w_deviation"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")

@@ -29,9 +29,11 @@ i_p and i_c are the core's). Reward in the study's units (`metrics`), per step o
     r = -(w_half_u2 * ½ a² dt + w_fuel * f_v(v, a) dt + w_time * τ)
         - infeasible_penalty * [step infeasible] - termination_penalty * [breach]
 
-with τ = dt (``time_cost = "per_step"``) or τ = dt - Δs / v_des (``"progress"``: the time lost
-this step against driving at v_des; its episode sum is the time in the CZ minus the
-constant path length / v_des),
+and ``- w_deviation * mean(a_i²)`` over the fields the action moves (a pull towards the
+base controller of a residual policy, 0 by default), with τ = dt (``time_cost =
+"per_step"``) or τ = dt - Δs / v_des (``"progress"``: the time lost this step against
+driving at v_des; its episode sum is the time in the CZ minus the constant path length /
+v_des),
 
 with ½u² in m²/s³, the polynomial fuel in mL and time in s, so that the episode return
 is minus a weighted sum of the ego's table metrics (½u², fuel, travel time in the CZ),
@@ -69,7 +71,7 @@ from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
 from cavmerge.simulation import MergeSimulation
 
 STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
-STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "infeasibility", "termination")
+STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "infeasibility", "termination", "deviation")
 WAIT_LIMIT_S = 600.0  # [s] simulated time a reset may wait for the next CAV to enter
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (n, 14) -> actions (n, |θ|)
@@ -291,6 +293,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "time": dt if cfg.time_cost == "per_step" else self._time_lost(ego, t_before, s_before),
             "infeasibility": float(infeasible),
             "termination": float(breach),
+            "deviation": self.action_map.deviation(a),
         }
         weights = {
             "half_u2": cfg.w_half_u2,
@@ -298,6 +301,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "time": cfg.w_time,
             "infeasibility": cfg.infeasible_penalty,
             "termination": cfg.termination_penalty,
+            "deviation": cfg.w_deviation,
         }
         terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
         reward = float(sum(terms.values()))

@@ -187,3 +187,11 @@ def test_residual_fields_move_only_the_fields_named() -> None:
     assert others == {k: v for k, v in base.as_dict().items() if k not in ("c_v", "w_accel")}
     with pytest.raises(ConfigError, match="w_nope"):
         ActionMap(Scenario(), "residual", fields=("w_nope",))
+
+
+def test_deviation_term_is_the_mean_square_action_over_the_moved_fields() -> None:
+    amap = ActionMap(Scenario(), "residual", fields=("c_v", "w_accel"))
+    a = np.zeros(13)
+    a[7], a[9], a[0] = 0.5, -2.0, 1.0  # c_v, w_accel (clipped to -1), alpha_rear (not moved)
+    assert amap.deviation(a) == pytest.approx((0.25 + 1.0) / 2)
+    assert ActionMap(Scenario(), "residual").deviation(a) == pytest.approx((0.25 + 1.0 + 1.0) / 13)
