@@ -12,6 +12,10 @@ test seeds 0-9 are never run here.
 
     .venv/bin/python benchmarks/select_policy.py results/train-study [--extra P.zip ...]
         [--travel-ref 12.3] [--every 2] [--workers 2]
+    .venv/bin/python benchmarks/select_policy.py --combine OUT1.jsonl OUT2.jsonl --travel-ref 12.28
+
+``--combine`` applies the same rule to the candidate rows that earlier invocations printed
+(runs nothing), so that candidates measured at different times are chosen among together.
 """
 
 from __future__ import annotations
@@ -63,7 +67,19 @@ def main() -> None:
     ap.add_argument("--travel-ref", type=float, default=None)
     ap.add_argument("--every", type=int, default=1, help="every k-th checkpoint, counted from the last")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--combine",
+        nargs="*",
+        type=Path,
+        default=None,
+        help="apply the rule to the candidate rows of earlier runs' output (JSON lines), running nothing",
+    )
     args = ap.parse_args()
+    if args.combine is not None:
+        rows = [json.loads(line) for f in args.combine for line in f.read_text().splitlines() if line.strip()]
+        cands = list({r["policy"]: r for r in rows if "policy" in r}.values())
+        report(cands, args.travel_ref)
+        return
     pols = candidates(args.folders, args.every) + list(args.extra)
     if not pols:
         ap.error("no checkpoints found")
@@ -80,25 +96,25 @@ def main() -> None:
             c[k] = round(tot / n, 4) if k.endswith("_mean") or k == "infeasible_total" else tot
         cands.append(c)
         print(json.dumps(c), flush=True)
+    report(cands, args.travel_ref)
+
+
+def choose(cands: list[dict], travel_ref: float | None) -> dict | None:
+    """The rule of the module doc over candidate rows."""
     safe = [c for c in cands if c["breaches"] == 0 and c["collisions"] == 0]
-    chosen = None
-    if safe:
-        best = min(c["infeasible_total"] for c in safe)
-        close = [c for c in safe if c["infeasible_total"] <= best + 1.0]
-        if args.travel_ref is not None:
-            ok = [c for c in close if c["travel_time_s_mean"] <= 1.01 * args.travel_ref]
-        else:
-            ok = []
-        chosen = (
-            min(ok, key=lambda c: c["half_u2_mean"] + c["fuel_ml_mean"])
-            if ok
-            else min(close, key=lambda c: c["travel_time_s_mean"])
-        )
-    print(
-        json.dumps(
-            {"seeds": list(SEEDS), "travel_ref": args.travel_ref, "candidates": cands, "chosen": chosen}
-        )
-    )
+    if not safe:
+        return None
+    best = min(c["infeasible_total"] for c in safe)
+    close = [c for c in safe if c["infeasible_total"] <= best + 1.0]
+    ok = [c for c in close if c["travel_time_s_mean"] <= 1.01 * travel_ref] if travel_ref is not None else []
+    if ok:
+        return min(ok, key=lambda c: c["half_u2_mean"] + c["fuel_ml_mean"])
+    return min(close, key=lambda c: c["travel_time_s_mean"])
+
+
+def report(cands: list[dict], travel_ref: float | None) -> None:
+    chosen = choose(cands, travel_ref)
+    print(json.dumps({"seeds": list(SEEDS), "travel_ref": travel_ref, "candidates": cands, "chosen": chosen}))
 
 
 if __name__ == "__main__":
