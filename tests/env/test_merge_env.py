@@ -17,10 +17,12 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from cavmerge.config import Scenario
 from cavmerge.control.theta import PRESETS, Theta
 from cavmerge.cosim import bridge as bridge_mod
-from cavmerge.env import ENV_ID, OBS_NAMES, REWARD_TERMS, MergeEnvConfig, ThreeVehicleMergeEnv
+from cavmerge.env import ENV_ID, OBS_NAMES, REWARD_TERMS, MergeEnvConfig, RewardScales, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
+from cavmerge.metrics import fuel_rate_ml_s
 
 ALONE = {"p_ip": 0.0, "p_ic": 0.0}  # the ego alone: both neighbours absent
 ALL_MPC_QUIET = {
@@ -126,7 +128,8 @@ def test_same_seed_same_actions_same_episode(make_env) -> None:
 def test_every_reward_term_in_info(make_env) -> None:
     env = make_env(**ALL_MPC_QUIET)
     env.reset(seed=3)
-    a = env.action_space.sample()
+    # a fixed action (not `action_space.sample()`, whose generator is seeded from entropy)
+    a = np.random.default_rng(16).uniform(-1.0, 1.0, Theta.size()).astype(np.float32)
     _, reward, _, _, info = env.step(a)
     assert set(info["reward_terms"]) == set(REWARD_TERMS) == set(info["reward_raw"])
     assert reward == pytest.approx(sum(info["reward_terms"].values()), abs=1e-12)
@@ -135,14 +138,44 @@ def test_every_reward_term_in_info(make_env) -> None:
     assert info["reward_terms"]["accel"] == pytest.approx(-cfg.beta_accel * raw["accel"])
     assert raw["accel"] == pytest.approx((info["u"][0] / sc.accel_mps2) ** 2)
     assert raw["steer"] == pytest.approx((info["u"][1] / sc.steer_rad) ** 2)
-    for name in ("accel", "steer", "speed", "heading", "fuel"):
-        assert 0.0 <= raw[name] <= 1.0 + 1e-9, name  # normalised
+    # bounded by construction: the input is clipped to its box, the plant keeps v in
+    # [0, v_max], the fuel rate is largest at (v_max, a_max) (test_reward_scales_...)
+    for name in ("accel", "steer", "speed", "fuel"):
+        assert 0.0 <= raw[name] <= 1.0 + 1e-9, name
+    # the heading term is not: the MPC bounds the heading error of its *prediction*
+    # (up to its solver tolerance; not at all under a fallback), so it is checked against
+    # the lane tangent of the new state, pi + atan2(x, R - y) on the arcs
+    ego = env.simulation.vehicles[env.episode_plan.vehicle_id(0)]
+    radius = env.geom.road(ego.road).radius_m
+    err = ego.x[2] - (math.pi + math.atan2(ego.x[0], radius - ego.x[1]))
+    assert ego.x[0] > 0.0  # still on the arc after one step
+    assert raw["heading"] == pytest.approx((err / sc.heading_rad) ** 2, rel=1e-9, abs=1e-12)
+    if info["mpc_success"] and info["fallback"] is None:
+        assert abs(err) <= env.scenario.mpc.heading_error_max_rad + 1e-3
     assert info["reward_terms"]["infeasibility"] in (0.0, -cfg.infeasible_penalty)
     for key in ("infeasible", "breach", "breached", "mpc_status", "fallback", "is_success", "safety"):
         assert key in info, key
     assert isinstance(info["infeasible"], bool) and isinstance(info["breach"], bool)
     assert info["mpc_status"].startswith(("fatrop:", "ipopt:"))
     assert info["theta"] == Theta.from_action(a, env.theta_bounds).as_dict()
+
+
+def test_reward_scales_are_the_largest_values_over_the_admissible_box() -> None:
+    # the paper's vehicle: a in [-5, 4] m/s^2, |phi| <= pi/4, v in [0, 20] m/s, v_des = 15 m/s;
+    # heading bound 0.4 rad; Kamal at (20 m/s, 4 m/s^2) worked out by hand:
+    # cruise 0.1569 + 0.0245*20 - 7.415e-4*400 + 5.975e-5*8000 = 0.8283,
+    # acceleration (0.07224 + 0.09681*20 + 0.001075*400) * 4 = 9.75376
+    sc = RewardScales.from_scenario(Scenario())
+    assert (sc.accel_mps2, sc.steer_rad, sc.speed_mps, sc.heading_rad) == pytest.approx(
+        (5.0, math.pi / 4, 15.0, 0.4)
+    )
+    assert sc.fuel_mlps == pytest.approx(0.8283 + 9.75376, rel=1e-12)
+    # the fuel term is in (0, 1] on the whole (v, a) box, 1 at its corner (v_max, a_max):
+    # the polynomial grows with v and with a > 0
+    v = np.linspace(0.0, 20.0, 81)
+    a = np.linspace(-5.0, 4.0, 91)
+    fuel = np.array([[fuel_rate_ml_s(vi, ai) for ai in a] for vi in v]) / sc.fuel_mlps
+    assert fuel.min() > 0.0 and fuel.max() == pytest.approx(1.0, rel=1e-12)
 
 
 def test_reaching_the_exit_is_terminated_not_truncated(make_env) -> None:
