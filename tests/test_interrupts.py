@@ -31,10 +31,10 @@ def _default_sigint() -> None:
 class Watched:
     """A CLI subprocess whose stderr is read as it comes (tqdm writes with '\\r')."""
 
-    def __init__(self, *args: str, cwd: Path | None = None) -> None:
+    def __init__(self, *args: str, cwd: Path) -> None:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cavmerge.cli", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd or ROOT,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd,
             preexec_fn=_default_sigint,
         )  # fmt: skip
         self.err = b""
@@ -51,10 +51,13 @@ class Watched:
         return int(found[-1]) if found else -1
 
     def wait_for(self, n: int, timeout: float = 240) -> None:
+        self.wait_until(lambda: self.progress() >= n, f"progress {n}", timeout)
+
+    def wait_until(self, done, what: str, timeout: float = 240) -> None:
         deadline = time.monotonic() + timeout
-        while self.progress() < n:
-            assert self.proc.poll() is None, f"ended before {n}: {self.err.decode()[-500:]}"
-            assert time.monotonic() < deadline, f"no progress {n} in {timeout} s"
+        while not done():
+            assert self.proc.poll() is None, f"ended before {what}: {self.err.decode()[-500:]}"
+            assert time.monotonic() < deadline, f"no {what} in {timeout} s"
             time.sleep(0.02)
 
     def interrupt(self) -> tuple[int, str, str]:
@@ -81,10 +84,14 @@ def long_tiny(tmp_path_factory) -> Path:
 @pytest.mark.parametrize("at_vehicle", [-1, 0, 3, 12, 22])
 def test_sigint_stops_a_run_and_writes_nothing(long_tiny, tmp_path, at_vehicle):
     out = tmp_path / "run"
-    w = Watched("run", str(long_tiny), "--out", str(out))
     if at_vehicle < 0:
-        time.sleep(0.3)  # before the simulation: importing, loading, building
+        # before the simulation: SUMO starting, the MPC loading. Waiting for the log line,
+        # not a fixed time: a SIGINT before cavmerge's `main` runs (the interpreter still
+        # starting, on a loaded machine) is Python's traceback, outside what cavmerge handles
+        w = Watched("-v", "run", str(long_tiny), "--out", str(out), cwd=tmp_path)
+        w.wait_until(lambda: b"starting SUMO" in w.err, "'starting SUMO'")
     else:
+        w = Watched("run", str(long_tiny), "--out", str(out), cwd=tmp_path)
         w.wait_for(at_vehicle)
     rc, stdout, stderr = w.interrupt()
     assert rc == 130, stderr[-800:]
@@ -119,7 +126,7 @@ def test_sigint_stops_training_with_a_checkpoint_and_says_where(tmp_path, eval_f
     cfg = tmp_path / "train.toml"
     cfg.write_text(TRAIN.format(scenario=TINY.as_posix(), eval_freq=eval_freq))
     out = tmp_path / "train"
-    w = Watched("train", str(cfg), "--out", str(out))
+    w = Watched("train", str(cfg), "--out", str(out), cwd=tmp_path)
     w.wait_for(at_step)
     rc, _, stderr = w.interrupt()
     assert rc == 130, stderr[-800:]
@@ -147,7 +154,7 @@ def test_sigint_stops_a_sweep_without_warnings(tmp_path):
     sweep = tmp_path / "s.toml"
     sweep.write_text(SWEEP.format(base=TINY.as_posix()))
     out = tmp_path / "out"
-    w = Watched("sweep", str(sweep), "--out", str(out), "--workers", "2")
+    w = Watched("sweep", str(sweep), "--out", str(out), "--workers", "2", cwd=tmp_path)
     w.wait_for(1)
     time.sleep(0.5)  # the next cells are in flight
     rc, _, stderr = w.interrupt()
