@@ -19,6 +19,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"
+_RUNNING: list[subprocess.Popen] = []  # the CLI subprocesses of the test running now
 
 
 def _default_sigint() -> None:
@@ -29,7 +30,11 @@ def _default_sigint() -> None:
 
 
 class Watched:
-    """A CLI subprocess whose stderr is read as it comes (tqdm writes with '\\r')."""
+    """A CLI subprocess whose stderr is read as it comes (tqdm writes with '\\r').
+
+    Every one is killed when its test ends (`_no_child_left`): a test that fails while
+    waiting (no progress on a loaded machine) must not leave a 100000-step training behind.
+    """
 
     def __init__(self, *args: str, cwd: Path) -> None:
         self.proc = subprocess.Popen(
@@ -37,6 +42,7 @@ class Watched:
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd,
             preexec_fn=_default_sigint,
         )  # fmt: skip
+        _RUNNING.append(self.proc)
         self.err = b""
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -71,6 +77,16 @@ class Watched:
         out = self.proc.stdout.read().decode()  # type: ignore[union-attr]
         self._reader.join(timeout=10)
         return rc, out, self.err.decode()
+
+
+@pytest.fixture(autouse=True)
+def _no_child_left():
+    yield
+    while _RUNNING:
+        proc = _RUNNING.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 @pytest.fixture(scope="module")
