@@ -13,9 +13,10 @@ unit and property tests of the formulas; no SUMO, no MPC solve), with at most
 
 Printed: ``{"mutants": N, "killed": K, "survived": S, "score": K/N, ...}`` with
 ``killed`` = killed + timeout, ``survived`` = everything else (survived, no test reached
-it, suspicious), per module as well, plus the wall time. ``--survivors FILE`` writes the
-surviving mutants' diffs (``mutmut show``) for review; docs/testing.md lists the ones
-judged equivalent, with the reason.
+it, suspicious) except ``not_checked`` (mutants a run stopped by ``--time-limit-s`` never
+reached; ``score`` is over the checked ones), per module as well, plus the wall time.
+``--survivors FILE`` writes the surviving mutants' diffs (``mutmut show``) for review;
+docs/testing.md lists the ones judged equivalent, with the reason.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ TESTS = [
 ]
 
 KILLED = {"killed", "timeout", "caught by type check", "segfault"}
+NOT_CHECKED = "not checked"  # a run stopped by --time-limit-s: neither killed nor survived
 
 
 def _config(targets: list[str], tests: list[str]) -> str:
@@ -174,12 +176,14 @@ def main(argv: list[str] | None = None) -> int:
         statuses = _statuses(work)
         per: dict[str, dict[str, int]] = {}
         for name, status in statuses.items():
-            d = per.setdefault(_module_of(name), {"mutants": 0, "killed": 0})
+            d = per.setdefault(_module_of(name), {"mutants": 0, "killed": 0, "not_checked": 0})
             d["mutants"] += 1
             d["killed"] += status in KILLED
+            d["not_checked"] += status == NOT_CHECKED
         n = len(statuses)
         k = sum(s in KILLED for s in statuses.values())
-        survivors = sorted(m for m, s in statuses.items() if s not in KILLED)
+        unchecked = sum(s == NOT_CHECKED for s in statuses.values())
+        survivors = sorted(m for m, s in statuses.items() if s not in KILLED and s != NOT_CHECKED)
         if args.survivors is not None and survivors:
             script = (
                 "import sys\n"
@@ -201,10 +205,17 @@ def main(argv: list[str] | None = None) -> int:
                 {
                     "mutants": n,
                     "killed": k,
-                    "survived": n - k,
-                    "score": round(k / n, 4) if n else None,
+                    "survived": n - k - unchecked,
+                    "not_checked": unchecked,
+                    # of the mutants checked (all of them unless the run was stopped)
+                    "score": round(k / (n - unchecked), 4) if n > unchecked else None,
                     "per_module": {
-                        mod: {**d, "score": round(d["killed"] / d["mutants"], 4)}
+                        mod: {
+                            **d,
+                            "score": round(d["killed"] / (d["mutants"] - d["not_checked"]), 4)
+                            if d["mutants"] > d["not_checked"]
+                            else None,
+                        }
                         for mod, d in sorted(per.items())
                     },
                     "survivors": survivors,
