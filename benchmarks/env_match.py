@@ -47,7 +47,7 @@ def entry_values(sim, vid: str) -> dict[str, float]:
 def study(seeds: list[int], controller: str) -> tuple[dict[str, list[float]], int, int]:
     from cavmerge import controllers
     from cavmerge.config import load_scenario
-    from cavmerge.simulation import MergeSimulation
+    from cavmerge.cosim.simulation import MergeSimulation
 
     sc = load_scenario(SCENARIO)
     vals: dict[str, list[float]] = {q: [] for q in QUANTITIES}

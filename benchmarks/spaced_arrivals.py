@@ -69,8 +69,8 @@ def one_run(job: tuple[int, str, float, float]) -> dict:
     from cavmerge.config import load_scenario
     from cavmerge.controllers import BaselineController
     from cavmerge.cosim.demand import Arrival
+    from cavmerge.cosim.simulation import MergeSimulation
     from cavmerge.experiment import summarise
-    from cavmerge.simulation import MergeSimulation
 
     sc = load_scenario(SCENARIO, {"sequencing": "fifo_entry"})
     table = draw_table(seed, rate, sc.demand.n_vehicles + 10, gap_s)

@@ -39,6 +39,7 @@ from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import Theta
 from cavmerge.controllers import Controller
 from cavmerge.cosim.bridge import BACKENDS, Backend, SumoBridge, SumoError
+from cavmerge.cosim.simulation import MergeSimulation, StepRow
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
 from cavmerge.io import (
@@ -52,7 +53,6 @@ from cavmerge.io import (
     versions,
 )
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics
-from cavmerge.simulation import MergeSimulation, StepRow
 from cavmerge.visual import STATE_RGB, vehicle_state
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """Metrics per vehicle and per run (SPEC §9), computed from the recorded vehicle-steps.
 
-Every metric comes from the real trajectories (`simulation.StepRow`, the content of
+Every metric comes from the real trajectories (`cosim.simulation.StepRow`, the content of
 ``steps.csv``), one row per vehicle and 0.2 s step, the input held over the step:
 
 * travel time = CZ exit - CZ arrival (the scheduled Poisson/table arrival, so SUMO's

@@ -19,11 +19,11 @@ from cavmerge import cli
 from cavmerge.config import load_scenario
 from cavmerge.control.theta import Theta
 from cavmerge.controllers import make as make_controller
+from cavmerge.cosim.simulation import MergeSimulation
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import STEP_COLUMNS, steps_frame, summarise
 from cavmerge.io import csv_text, frame
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS
-from cavmerge.simulation import MergeSimulation
 from cavmerge.sweep import run_sweep
 from cavmerge.table import build_table, read_cells
 

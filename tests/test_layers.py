@@ -46,7 +46,7 @@ def test_pure_modules_import_without_sumo(module):
         f"""
         import {module}
         bad = sorted(m for m in sys.modules if m.split(".")[0] in ("libsumo", "traci", "torch")
-                     or m in ("cavmerge.cosim.bridge", "cavmerge.simulation", "cavmerge.experiment"))
+                     or m in ("cavmerge.cosim.bridge", "cavmerge.cosim.simulation", "cavmerge.experiment"))
         print(bad)
         """
     )
@@ -55,7 +55,7 @@ def test_pure_modules_import_without_sumo(module):
 
 
 def test_the_block_holds():  # so the test above can fail: the co-simulation needs libsumo
-    p = fresh("import cavmerge.simulation")
+    p = fresh("import cavmerge.cosim.simulation")
     assert p.returncode != 0 and "needs libsumo" in p.stderr
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cavmerge.control.geometry import MergeGeometry
-from cavmerge.simulation import MergeSimulation, Vehicle
+from cavmerge.cosim.simulation import MergeSimulation, Vehicle
 
 GEOM = MergeGeometry()
 

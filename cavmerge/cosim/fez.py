@@ -16,7 +16,7 @@ speed v0, against the NEARER of two leaders --
   ``d_i - d_c - δ`` and its first-step condition needs a margin that grows with v².
 
 The planner is pure (no SUMO): `idm_acceleration` and `advance` are plain functions;
-`cavmerge.simulation` keeps the FEZ's vehicles and inserts each one into SUMO at the
+`cavmerge.cosim.simulation` keeps the FEZ's vehicles and inserts each one into SUMO at the
 origin with the speed it reached. Whether its entry then meets the contract is checked
 and reported (``entry_contract_ok``, ``unsafe_at_entry_*``), not assumed.
 """

@@ -1,7 +1,7 @@
 """The three-vehicle training environment (SPEC §7): one ego CAV, its i_p and its i_c.
 
 `ThreeVehicleMergeEnv` (registered as ``cavmerge/ThreeVehicleMerge-v0``) runs on the
-co-simulation core of `cavmerge run` (`simulation.MergeSimulation`: SUMO through libsumo,
+co-simulation core of `cavmerge run` (`cosim.simulation.MergeSimulation`: SUMO through libsumo,
 the same network, plant and MPC-CBF). Each `step` (``mpc.dt_s`` = 0.2 s): the action
 ``a ∈ [-1, 1]^13`` becomes θ through the one affine map `Theta.from_action` (bounds
 ``[theta_bounds]`` of the scenario), the ego's MPC-CBF solves with that θ, i_p and i_c
@@ -118,9 +118,9 @@ from cavmerge.control.geometry import ROADS, RoadName, lane_points
 from cavmerge.control.mpc import MPC, MPCResult
 from cavmerge.control.theta import PRESETS, Theta, ThetaBounds
 from cavmerge.cosim.demand import Arrival
+from cavmerge.cosim.simulation import MergeSimulation, Vehicle, VehicleView, scenario_vehicle_types
 from cavmerge.errors import ConfigError
 from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s
-from cavmerge.simulation import MergeSimulation, Vehicle, VehicleView, scenario_vehicle_types
 
 log = logging.getLogger(__name__)
 

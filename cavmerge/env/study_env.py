@@ -48,6 +48,7 @@ from cavmerge.config import Scenario
 from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import Theta
 from cavmerge.controllers import Controller, VehicleView
+from cavmerge.cosim.simulation import MergeSimulation
 from cavmerge.env.merge_env import (
     OBS_NAMES,
     MergeEnvConfig,
@@ -60,7 +61,6 @@ from cavmerge.env.merge_env import (
 )
 from cavmerge.errors import ConfigError
 from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
-from cavmerge.simulation import MergeSimulation
 
 STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
 STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "infeasibility", "termination")

@@ -28,10 +28,10 @@ from stable_baselines3.common.policies import BasePolicy
 
 from cavmerge.config import Scenario
 from cavmerge.control.theta import Theta
+from cavmerge.controllers import VehicleView
 from cavmerge.env import OBS_NAMES, MergeEnvConfig, ObservationEncoder
 from cavmerge.errors import ConfigError
 from cavmerge.rl.sac import DualRateSAC
-from cavmerge.simulation import VehicleView
 
 log = logging.getLogger(__name__)
 

@@ -31,6 +31,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from cavmerge.config import Scenario, load_scenario
 from cavmerge.control.theta import Theta
 from cavmerge.cosim import bridge as bridge_mod
+from cavmerge.cosim.simulation import MergeSimulation, VehicleView
 from cavmerge.env import MergeEnvConfig
 from cavmerge.errors import ConfigError
 from cavmerge.rl import controller as controller_mod
@@ -45,7 +46,6 @@ from cavmerge.rl.train import (
     resolve_device,
     with_overrides,
 )
-from cavmerge.simulation import MergeSimulation, VehicleView
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_SCENARIO = ROOT / "scenarios" / "tiny.toml"
