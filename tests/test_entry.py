@@ -225,7 +225,7 @@ def test_inside_generalised_lets_the_rear_gain_decide_outside_the_rear_safe_set(
     from cavmerge.control.prediction import predict_states
     from cavmerge.control.reference import solve_reference
     from cavmerge.control.theta import preset
-    from cavmerge.cosim.simulation import rear_bumper
+    from cavmerge.cosim.traffic import rear_bumper
 
     s0 = 20.0
     ego = np.array([*GEOM.point("main", s0), GEOM.heading("main", s0), 12.0])

@@ -39,7 +39,15 @@ def fresh(code: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize(
-    "module", ["cavmerge.table", "cavmerge.plot", "cavmerge.control.mpc", "cavmerge.io", "cavmerge.config"]
+    "module",
+    [
+        "cavmerge.table",
+        "cavmerge.plot",
+        "cavmerge.control.mpc",
+        "cavmerge.io",
+        "cavmerge.config",
+        "cavmerge.cosim.traffic",
+    ],
 )
 def test_pure_modules_import_without_sumo(module):
     p = fresh(

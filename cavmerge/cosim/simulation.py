@@ -72,6 +72,15 @@ from cavmerge.cosim.demand import (
 )
 from cavmerge.cosim.fez import FezVehicle
 from cavmerge.cosim.network import build_network
+from cavmerge.cosim.traffic import (
+    Vehicle,
+    advance,
+    neighbours,
+    neighbours_of,
+    order_key,
+    rear_point,
+    unwrap_near,
+)
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import raise_if_interrupted
 from cavmerge.io import temporary_dir
@@ -86,28 +95,6 @@ SUMO_EXTRA_ARGS = (
     # route (we remove it there ourselves)
     "--no-warnings", "true",
 )  # fmt: skip
-
-
-@dataclass
-class Vehicle:
-    """Book-keeping of one vehicle in the CZ."""
-
-    vid: str
-    road: RoadName
-    is_cav: bool
-    arrival_s: float  # scheduled (Poisson / table) arrival = CZ arrival time of the metrics [s]
-    depart_s: float  # SUMO's actual insertion time [s]
-    x: np.ndarray  # current state (x, y, psi, v)
-    u_prev: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    s_m: float = 0.0  # arc length travelled [m]
-    d_prev_m: float = math.inf  # distance to MP at the previous sample [m]
-    mp_s: float | None = None  # MP crossing time (interpolated) [s]
-    exit_s: float | None = None  # CZ exit time (interpolated) [s]
-    collisions: int = 0
-    x_next: np.ndarray | None = None  # CAV: plant state at the end of the last step
-    admission_wait_s: float = 0.0  # [s] held at the origin by the entry admission
-    fez_time_s: float = math.nan  # [s] time in the feasibility enforcement zone (entry.mode "fez")
-    entry: EntryCheck | None = None  # the entry contract's values at its first state in the CZ
 
 
 @dataclass
@@ -520,42 +507,12 @@ class MergeSimulation:
         return 0.8 * math.sqrt(max(float(bf.rear_end(at_rest, lead, self.barrier)), 0.0))
 
     def _rear_point(self, road: RoadName, states: np.ndarray) -> np.ndarray:
-        """The leader's point in the rear-end barrier: rear bumper (+ clearance) moved back
-        along the LANE tangent, with the tangent as heading (the frame of the gap).
-
-        SUMO places the rear bumper ``length`` behind the front along the lane, whatever the
-        vehicle's yaw; using the lane tangent here keeps our gap equal to SUMO's even for a
-        leader that stands at an angle (a creeping vehicle, say)."""
-        out = np.array(states, dtype=float, copy=True)
-        for row in out.reshape(-1, 4):
-            tangent = self.geom.heading(road, self.geom.arc_length(road, row[0], row[1]))
-            row[2] = tangent
-        return rear_bumper(out, self.length_m)
-
-    def _path_position(self, ego: Vehicle, other: Vehicle) -> float | None:
-        """``other``'s arc length along ``ego``'s path, or None if not on it."""
-        L_other = self.geom.road(other.road).arc_length_m
-        L_ego = self.geom.road(ego.road).arc_length_m
-        if other.road == ego.road:
-            return other.s_m
-        if other.s_m > L_other and ego.s_m > L_ego:  # both on the exit
-            return L_ego + (other.s_m - L_other)
-        return None
+        """The leader's point in the rear-end barrier (`traffic.rear_point`)."""
+        return rear_point(self.geom, road, states, self.length_m)
 
     def _order_key(self, v: Vehicle) -> tuple:
-        """Position in the order through MP: FIFO by scheduled arrival, FIFO by entry into the
-        CZ (SUMO's insertion time, ties by scheduled arrival), or SDF by distance to MP.
-
-        With ``"fifo"`` a vehicle whose insertion SUMO delayed (the lane at its road's start
-        still occupied) keeps its scheduled place and can take it ahead of a vehicle of
-        the other road that is already well inside the CZ -- which then finds itself far
-        outside its merge safe set. ``"fifo_entry"`` queues it behind, as a coordinator
-        that assigns the order when a vehicle enters the CZ would."""
-        if self.sc.sequencing == "fifo":
-            return (v.arrival_s, v.depart_s, v.vid)
-        if self.sc.sequencing == "fifo_entry":
-            return (v.depart_s, v.arrival_s, v.vid)
-        return (self.geom.road(v.road).arc_length_m - v.s_m, v.vid)
+        """Position in the order through MP (`traffic.order_key`, the scenario's sequencing)."""
+        return order_key(v, self.sc.sequencing, self.geom)
 
     def _plan(self, other: Vehicle, results: dict[str, MPCResult]) -> np.ndarray | None:
         """``other``'s fresh MPC plan of this step, states at stages 0..N-1, if it has one."""
@@ -586,31 +543,12 @@ class MergeSimulation:
         return MergeNeighbour(d, plan[:, 3].copy())
 
     def _neighbours(self) -> dict[str, tuple[Vehicle | None, Vehicle | None]]:
-        vs = list(self.vehicles.values())
-        order = sorted(vs, key=self._order_key)
-        return {ego.vid: self._ip_ic(ego, k, order, vs) for k, ego in enumerate(order)}
+        """(i_p, i_c) of every vehicle in the CZ (`traffic.neighbours`)."""
+        return neighbours(self.vehicles.values(), self.sc.sequencing, self.geom)
 
     def _neighbours_of(self, ego: Vehicle, vs: Sequence[Vehicle]) -> tuple[Vehicle | None, Vehicle | None]:
         """(i_p, i_c) of ``ego`` among ``vs`` (which holds ``ego``)."""
-        order = sorted(vs, key=self._order_key)
-        return self._ip_ic(ego, next(k for k, v in enumerate(order) if v is ego), order, vs)
-
-    def _ip_ic(
-        self, ego: Vehicle, k: int, order: Sequence[Vehicle], vs: Sequence[Vehicle]
-    ) -> tuple[Vehicle | None, Vehicle | None]:
-        """i_p: the nearest vehicle ahead on ``ego``'s path; i_c: ``order[k - 1]`` if it
-        comes from the other road and ``ego`` has not passed MP."""
-        ip, best = None, math.inf
-        for other in vs:
-            if other is ego:
-                continue
-            p = self._path_position(ego, other)
-            if p is not None and ego.s_m < p < best:
-                ip, best = other, p
-        ic = None
-        if k > 0 and order[k - 1].road != ego.road and ego.d_prev_m > 0.0:
-            ic = order[k - 1]
-        return ip, ic
+        return neighbours_of(ego, vs, self.sc.sequencing, self.geom)
 
     def _view(self, v: Vehicle, ip: Vehicle | None, ic: Vehicle | None) -> VehicleView:
         return VehicleView(
@@ -749,45 +687,29 @@ class MergeSimulation:
                 x_next = None
             else:
                 x_next = np.array(self.bridge.pose(veh.vid))
-                x_next[2] = _unwrap_near(x_next[2], veh.x[2])
+                x_next[2] = unwrap_near(x_next[2], veh.x[2])
             self._advance(veh, t, x_next, gone)
 
     def _advance(self, veh: Vehicle, t: float, x_next: np.ndarray | None, gone: set[str]) -> None:
-        """Move book-keeping to the next sample; detect MP crossing and CZ exit."""
-        L = self.geom.road(veh.road).arc_length_m
-        total = self.geom.total_length(veh.road)
+        """Move book-keeping to the next sample (`traffic.advance`); MP crossing and CZ exit."""
         if x_next is None:  # a human-driven vehicle SUMO let arrive at the end of its route
             veh.exit_s = t + self.dt
             self._finish(veh)
             return
-        s_next = self.geom.arc_length(veh.road, x_next[0], x_next[1])
-        d_now, d_next = L - veh.s_m, L - s_next
-        if d_now > 0 >= d_next and veh.mp_s is None:
-            veh.mp_s = t + self.dt * d_now / (d_now - d_next)
-        veh.d_prev_m = d_now
-        if s_next >= total:
-            veh.exit_s = t + self.dt * (total - veh.s_m) / max(s_next - veh.s_m, 1e-12)
+        p = advance(self.geom, veh.road, veh.s_m, x_next, t, self.dt)
+        if p.mp_s is not None and veh.mp_s is None:
+            veh.mp_s = p.mp_s
+        veh.d_prev_m = p.d_prev_m
+        if p.exit_s is not None:
+            veh.exit_s = p.exit_s
             if veh.vid not in gone:
                 self.bridge.remove(veh.vid)
             self._finish(veh)
             return
         veh.x = x_next
-        veh.s_m = s_next
+        veh.s_m = p.s_m
 
     def _finish(self, veh: Vehicle) -> None:
         self.mpc.reset(veh.vid)
         del self.vehicles[veh.vid]
         self.finished.append(veh)
-
-
-def rear_bumper(states: np.ndarray, length_m: float) -> np.ndarray:
-    """States (..., 4) with the position moved from the front to the rear bumper."""
-    out = np.array(states, dtype=float, copy=True)
-    out[..., 0] -= length_m * np.cos(out[..., 2])
-    out[..., 1] -= length_m * np.sin(out[..., 2])
-    return out
-
-
-def _unwrap_near(psi: float, ref: float) -> float:
-    """``psi`` shifted by a multiple of 2 pi to lie within pi of ``ref``."""
-    return psi + 2 * math.pi * round((ref - psi) / (2 * math.pi))
