@@ -257,7 +257,8 @@ class _Colours:
 
     def __call__(self) -> None:
         for vid, veh in self.sim.vehicles.items():
-            res = self.sim.last_results.get(vid)
+            last = self.sim.last_step(vid)
+            res = None if last is None else last.result
             if veh.is_cav and res is None:
                 continue  # admitted in this step: no solve yet
             state = vehicle_state(veh.is_cav, bool(res and res.infeasible), (res and res.fallback) or "")

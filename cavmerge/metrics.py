@@ -84,14 +84,21 @@ def _min(values: Iterable[float]) -> float:
     return min(vals) if vals else math.nan
 
 
+def value_at_mp(d0_m: float, b0: float, d1_m: float, b1: float) -> float:
+    """``b`` linearly interpolated to d_MP = 0 between a sample at distance ``d0_m`` > 0 to MP
+    and the next one at ``d1_m`` <= 0; NaN if MP is not between them or either b is NaN (no
+    vehicle merged ahead from the other road)."""
+    if not d0_m > 0 >= d1_m or math.isnan(b0) or math.isnan(b1):
+        return math.nan
+    w = d0_m / (d0_m - d1_m)
+    return (1 - w) * b0 + w * b1
+
+
 def merge_value_at_crossing(rows: Sequence[Any]) -> float:
     """b_merge linearly interpolated to d_MP = 0 between the two samples around MP."""
     for r0, r1 in itertools.pairwise(rows):
         if r0.d_mp_m > 0 >= r1.d_mp_m:
-            if math.isnan(r0.b_merge) or math.isnan(r1.b_merge):
-                return math.nan  # no vehicle merged ahead from the other road
-            w = r0.d_mp_m / (r0.d_mp_m - r1.d_mp_m)
-            return (1 - w) * r0.b_merge + w * r1.b_merge
+            return value_at_mp(r0.d_mp_m, r0.b_merge, r1.d_mp_m, r1.b_merge)
     return math.nan
 
 

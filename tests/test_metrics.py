@@ -115,6 +115,15 @@ def test_infeasible_counts_and_the_run_at_entry():
     assert metrics.infeasible_at_entry([]) == 0
 
 
+def test_value_at_mp_between_two_samples():  # the env's breach check uses it on its own samples
+    assert metrics.value_at_mp(3.0, 4.0, -1.0, -4.0) == -2.0  # w = 3/4
+    assert metrics.value_at_mp(1.0, 2.0, 0.0, 4.0) == 4.0  # the second sample on MP
+    assert math.isnan(metrics.value_at_mp(0.0, 2.0, -1.0, 4.0))  # already on MP: crossed before
+    assert math.isnan(metrics.value_at_mp(2.0, 2.0, 1.0, 4.0))  # not yet at MP
+    assert math.isnan(metrics.value_at_mp(1.0, NAN, -1.0, 4.0))
+    assert math.isnan(metrics.value_at_mp(1.0, 2.0, -1.0, NAN))
+
+
 def test_merge_value_interpolated_to_mp():
     rows = [
         row(t=0.0, d_mp_m=5.0, b_merge=1.0),

@@ -145,6 +145,16 @@ class StepRow:
     theta: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class CavStep:
+    """What the last step did to one CAV (`MergeSimulation.last_step`)."""
+
+    row: StepRow  # its step row (the state at the start of the step, as steps.csv holds it)
+    result: MPCResult  # its MPC solve
+    u: np.ndarray  # the input the plant integrated (after ``perturb_input``, clipped)
+    x_next: np.ndarray  # the plant state at the end of the step (also if it left the CZ then)
+
+
 InputPerturbation = Callable[[str, np.ndarray], np.ndarray]
 
 
@@ -226,9 +236,7 @@ class MergeSimulation:
         self.fez: dict[RoadName, list[FezVehicle]] = {"main": [], "merge": []}
         self._fez_entrants: dict[str, Entrant] = {}
         self.gain_max = scenario.theta_bounds.gains[1]
-        # the last step's MPC results and applied inputs of the CAVs, by vehicle id
-        self.last_results: dict[str, MPCResult] = {}
-        self.last_inputs: dict[str, np.ndarray] = {}
+        self._last: dict[str, CavStep] = {}  # the last step of each CAV solved in it (`last_step`)
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -618,7 +626,6 @@ class MergeSimulation:
         if self.perturb_input is not None:
             for vid, u in applied.items():
                 applied[vid] = self.limits.clip_input(self.perturb_input(vid, u.copy()))
-        self.last_results, self.last_inputs = results, applied
 
         rows: dict[str, StepRow] = {}
         for veh in self.vehicles.values():
@@ -657,12 +664,13 @@ class MergeSimulation:
         if self.sc.entry.mode == "fez":
             self._fez_step()
         # plant: all CAVs in one solve_ivp call, then the poses to SUMO
+        plant_next: dict[str, np.ndarray] = {}
         if cavs:
             X = np.stack([v.x for v in cavs])
             U = np.stack([applied[v.vid] for v in cavs])
             X_next = plant_step(X, U, self.dt, self.limits)
             for veh, xn, u in zip(cavs, X_next, U, strict=True):
-                veh.x_next = xn
+                plant_next[veh.vid] = xn
                 veh.u_prev = u.copy()
                 self.bridge.set_pose(veh.vid, xn[0], xn[1], xn[2], xn[3])
         self.bridge.step()
@@ -682,13 +690,21 @@ class MergeSimulation:
             row.fuel_sumo_mg = self.bridge.fuel_rate_mgps(veh.vid) * self.dt if veh.vid not in gone else 0.0
             self.rows.append(row)
             if veh.is_cav:
-                x_next = veh.x_next
+                x_next = plant_next[veh.vid]
             elif veh.vid in gone:
                 x_next = None
             else:
                 x_next = np.array(self.bridge.pose(veh.vid))
                 x_next[2] = unwrap_near(x_next[2], veh.x[2])
             self._advance(veh, t, x_next, gone)
+        self._last = {
+            vid: CavStep(rows[vid], res, applied[vid], plant_next[vid]) for vid, res in results.items()
+        }
+
+    def last_step(self, vid: str) -> CavStep | None:
+        """CAV ``vid``'s last step (its row, MPC result, applied input and next plant state), or
+        None if it was not controlled in the last step (a human driver, a new arrival)."""
+        return self._last.get(vid)
 
     def _advance(self, veh: Vehicle, t: float, x_next: np.ndarray | None, gone: set[str]) -> None:
         """Move book-keeping to the next sample (`traffic.advance`); MP crossing and CZ exit."""

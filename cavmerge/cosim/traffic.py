@@ -47,7 +47,6 @@ class Vehicle:
     mp_s: float | None = None  # MP crossing time (interpolated) [s]
     exit_s: float | None = None  # CZ exit time (interpolated) [s]
     collisions: int = 0
-    x_next: np.ndarray | None = None  # CAV: plant state at the end of the last step
     admission_wait_s: float = 0.0  # [s] held at the origin by the entry admission
     fez_time_s: float = math.nan  # [s] time in the feasibility enforcement zone (entry.mode "fez")
     entry: EntryCheck | None = None  # the entry contract's values at its first state in the CZ

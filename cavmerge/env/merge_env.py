@@ -115,12 +115,12 @@ from gymnasium import spaces
 
 from cavmerge.config import EntryConfig, Scenario, load_scenario
 from cavmerge.control.geometry import ROADS, RoadName, lane_points
-from cavmerge.control.mpc import MPC, MPCResult
+from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import PRESETS, Theta, ThetaBounds
 from cavmerge.cosim.demand import Arrival
 from cavmerge.cosim.simulation import MergeSimulation, Vehicle, VehicleView, scenario_vehicle_types
 from cavmerge.errors import ConfigError
-from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s
+from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, value_at_mp
 
 log = logging.getLogger(__name__)
 
@@ -647,10 +647,9 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         sim.step()
         sim.admit()
         self._steps += 1
-        res: MPCResult = sim.last_results[self._ego_id]
-        u = sim.last_inputs[self._ego_id]
-        assert ego.x_next is not None
-        x_new = ego.x_next
+        last = sim.last_step(self._ego_id)
+        assert last is not None  # the ego is a CAV in the CZ until this step
+        res, u, x_new = last.result, last.u, last.x_next
         reached_exit = ego.exit_s is not None
 
         # breaches on the real trajectory (as metrics: b < -1e-6)
@@ -669,10 +668,8 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
                 breached.append("right")
             L = self.geom.road(ego.road).arc_length_m
             d_old, d_new = L - self.geom.arc_length(ego.road, x_old[0], x_old[1]), L - ego.s_m
-            if d_old > 0 >= d_new and math.isfinite(prev["b_merge"]) and math.isfinite(now["b_merge"]):
-                w = d_old / (d_old - d_new)  # `metrics.merge_value_at_crossing`
-                if (1 - w) * prev["b_merge"] + w * now["b_merge"] < -BREACH_TOL:
-                    breached.append("merge")
+            if value_at_mp(d_old, prev["b_merge"], d_new, now["b_merge"]) < -BREACH_TOL:
+                breached.append("merge")
             self._view = sim.view(self._ego_id)
         else:
             self._view = VehicleView(

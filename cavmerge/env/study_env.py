@@ -238,13 +238,13 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         sim, cfg = self._sim, self.config
         ego = sim.vehicles[self._ego_id]
         collisions_before = ego.collisions
-        n_rows = len(sim.rows)
         sim.step()
         sim.admit()
         self._seen.update(sim.vehicles)  # an ego is a fresh entrant, not one that entered meanwhile
         self._steps += 1
-        row = next(r for r in sim.rows[n_rows:] if r.vehicle_id == self._ego_id)
-        res = sim.last_results[self._ego_id]
+        last = sim.last_step(self._ego_id)
+        assert last is not None  # the ego is a CAV in the CZ until this step
+        row, res = last.row, last.result
         reached_exit = ego.exit_s is not None
         breached: list[str] = []
         if ego.collisions > collisions_before:
@@ -285,10 +285,9 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         truncated = bool(not terminated and self._steps >= cfg.max_episode_steps)
         self._over = terminated or truncated
         if reached_exit:
-            x_end = ego.x_next if ego.x_next is not None else ego.x
             view = VehicleView(
-                vid=self._ego_id, road=ego.road, x=x_end.copy(), u_prev=ego.u_prev.copy(), ip=None, ic=None,
-                ic_road=None, time_s=round(float(sim.time_s), 6),
+                vid=self._ego_id, road=ego.road, x=last.x_next.copy(), u_prev=ego.u_prev.copy(),
+                ip=None, ic=None, ic_road=None, time_s=round(float(sim.time_s), 6),
             )  # fmt: skip
         else:
             view = sim.view(self._ego_id)

@@ -291,8 +291,8 @@ def test_behaviour_policies_take_effect_in_sumo(make_env) -> None:
     env.step(action_of(env, "conservative"))
     sim = env.simulation
     assert sim.vehicles[ip].is_cav
-    assert not np.array_equal(sim.last_inputs[ip], sim.last_results[ip].u)  # noise
-    assert np.array_equal(sim.last_inputs[ego], sim.last_results[ego].u)
+    assert not np.array_equal(sim.last_step(ip).u, sim.last_step(ip).result.u)  # noise
+    assert np.array_equal(sim.last_step(ego).u, sim.last_step(ego).result.u)
     rows = {r.vehicle_id: r for r in sim.rows[-2:]}
     assert rows[ip].theta == env.episode_plan.neighbours[0].theta
     np.testing.assert_allclose(list(rows[ego].theta.values()), PRESETS["conservative"].to_array(), rtol=1e-6)
