@@ -55,7 +55,7 @@ def _font(size: int) -> Any:
 def _geometry(meta: dict) -> Any:
     from cavmerge.config import GeometryConfig
 
-    return GeometryConfig.model_validate(meta["scenario"]["geometry"]).to_geometry()
+    return GeometryConfig.model_validate(meta["scenario"]["geometry"]).params()
 
 
 class _Canvas:

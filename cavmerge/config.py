@@ -6,17 +6,27 @@ converts into the control core's dataclasses with `Scenario.geometry_params()`,
 `Scenario.limits()`, `Scenario.barrier_params()`, `Scenario.mpc_settings()` and
 `Scenario.theta_bounds_params()`.
 
+Each setting is defined once. The tables the control core reads (``[geometry]``,
+``[vehicle]``, ``[barriers]``, ``[mpc]``, ``[theta_bounds]``) are made from its dataclasses
+(`settings_model`): their keys, types and defaults are the dataclass fields, their ranges
+the dataclass's own checks (run once, by pydantic's validator, with the same message as
+for a dataclass built in code). Only the keys the core does not read (``vehicle.length_m``,
+``barriers.rear_clearance_m``) and the other tables are declared here.
+
 Every problem becomes a `ConfigError` whose message is one line naming the file, the
-key, the value and what is allowed.
+key, the value and what is allowed (`one_line_error`); the sweep and training files use the
+same base model (`StrictModel`) and formatter.
 """
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal, get_origin, get_type_hints
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticCustomError
 
 from cavmerge.control.barriers import BarrierParams
 from cavmerge.control.dynamics import VehicleLimits
@@ -29,46 +39,96 @@ from cavmerge.io import read_toml
 SEED_MAX = 2**31 - 1  # SUMO's --seed is a C int
 
 
-class _Model(BaseModel):
-    # strict: a TOML value must have the key's type ("yes", 0 or "0.3" are not a bool or a
-    # number; an integer is a float); paths and [lower, upper] pairs convert from TOML's
-    # strings and arrays (their fields say strict=False)
+class StrictModel(BaseModel):
+    """The base of every validated file's model (scenario, sweep, training config).
+
+    strict: a TOML value must have the key's type ("yes", 0 or "0.3" are not a bool or a
+    number; an integer is a float); paths and [lower, upper] pairs convert from TOML's
+    strings and arrays (their fields say strict=False)."""
+
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, validate_default=True)
 
 
-class ArcConfig(_Model):
-    radius_m: float = Field(gt=0, description="arc radius [m]")
-    arc_length_m: float = Field(gt=0, description="arc length from the origin to MP [m]")
+_SETTINGS_ERROR = "settings"  # pydantic error type of a control dataclass's own check
 
 
-class GeometryConfig(_Model):
-    """SPEC §1; defaults are the reference geometry."""
+class SettingsModel(StrictModel):
+    """A table made from a control dataclass (`settings_model`); `params()` builds it."""
 
-    main: ArcConfig = ArcConfig(radius_m=1000.0, arc_length_m=104.72)
-    merge: ArcConfig = ArcConfig(radius_m=100.0, arc_length_m=104.72)
-    exit_length_m: float = Field(40.0, gt=0, description="straight exit after MP [m]")
-    lane_width_m: float = Field(5.0, gt=0, description="lane width [m]")
-    boundary_margin_m: float = Field(0.0, ge=0, description="vehicle half width subtracted [m]")
+    _params_type: ClassVar[type]
+    _only_here: ClassVar[frozenset[str]] = frozenset()  # keys the dataclass does not have
 
     @model_validator(mode="after")
-    def _consistent(self) -> GeometryConfig:
+    def _dataclass_checks(self) -> SettingsModel:
         try:
-            self.to_geometry()
-        except ConfigError as exc:
-            raise ValueError(str(exc).removeprefix("geometry")) from None
+            self.params()
+        except ConfigError as exc:  # the dataclass's message names the key and its range
+            raise PydanticCustomError(_SETTINGS_ERROR, "{message}", {"message": str(exc)}) from None
         return self
 
-    def to_geometry(self) -> MergeGeometry:
-        return MergeGeometry(
-            main=Arc(self.main.radius_m, self.main.arc_length_m),
-            merge=Arc(self.merge.radius_m, self.merge.arc_length_m),
-            exit_length_m=self.exit_length_m,
-            lane_width_m=self.lane_width_m,
-            boundary_margin_m=self.boundary_margin_m,
-        )
+    def params(self) -> Any:
+        """The control dataclass of this table (nested tables converted too)."""
+        values = {
+            k: v.params() if isinstance(v, SettingsModel) else v for k, v in self if k not in self._only_here
+        }
+        return self._params_type(**values)
 
 
-class DemandConfig(_Model):
+def settings_model(
+    name: str,
+    params_type: type,
+    doc: str,
+    *,
+    exclude: frozenset[str] = frozenset(),
+    nested: dict[str, type[SettingsModel]] | None = None,
+    only_here: dict[str, tuple[str | None, Any, FieldInfo]] | None = None,
+    module: str = __name__,
+) -> type[SettingsModel]:
+    """The pydantic model of a scenario table made from the control dataclass ``params_type``.
+
+    Its keys are the dataclass fields (in their order) less ``exclude`` (settings that are
+    no scenario keys), with the dataclass's types and defaults; a field whose value is
+    another dataclass becomes the table ``nested[name]``. ``only_here`` adds keys the
+    dataclass does not have: ``name -> (after, type, Field(...))``, placed after the field
+    ``after`` (None: first). ``name`` is the model's name in ``module`` (for pickle)."""
+    hints = get_type_hints(params_type)
+    nested, only_here = nested or {}, only_here or {}
+    defs: dict[str, Any] = {}
+
+    def add_after(after: str | None) -> None:
+        for name, (pos, tp, info) in only_here.items():
+            if pos == after:
+                defs[name] = (tp, info)
+
+    add_after(None)
+    for f in dataclasses.fields(params_type):
+        if f.name in exclude:
+            continue
+        tp, default = hints[f.name], f.default
+        if f.name in nested:
+            tp = nested[f.name]
+            if default is not dataclasses.MISSING:
+                default = tp(**dataclasses.asdict(default))
+        lax = get_origin(tp) is tuple  # a TOML array
+        default = ... if default is dataclasses.MISSING else default
+        defs[f.name] = (tp, Field(default, strict=False) if lax else default)
+        add_after(f.name)
+    model = create_model(name, __base__=SettingsModel, __doc__=doc, __module__=module, **defs)
+    model._params_type = params_type
+    model._only_here = frozenset(only_here)
+    return model
+
+
+ArcConfig = settings_model("ArcConfig", Arc, "``[geometry.main]``, ``[geometry.merge]``: one approach road.")
+GeometryConfig = settings_model(
+    "GeometryConfig",
+    MergeGeometry,
+    "``[geometry]`` (SPEC §1); defaults are the reference geometry.",
+    nested={"main": ArcConfig, "merge": ArcConfig},
+)
+
+
+class DemandConfig(StrictModel):
     """SPEC §3: Poisson arrivals per road (SUMO flows) or an explicit arrival table."""
 
     rate_main_vps: float = Field(0.3, ge=0, le=5, description="Poisson rate, main road [veh/s]")
@@ -93,65 +153,49 @@ class DemandConfig(_Model):
         return self
 
 
-class VehicleConfig(_Model):
-    """SPEC §2 limits."""
-
-    l_f_m: float = Field(0.39, gt=0)
-    l_r_m: float = Field(0.39, gt=0)
-    a_min_mps2: float = Field(-5.0, lt=0)
-    a_max_mps2: float = Field(4.0, gt=0)
-    steer_max_rad: float = Field(math.pi / 4, gt=0, lt=math.pi / 2)
-    v_min_mps: float = Field(0.0, ge=0)
-    v_max_mps: float = Field(20.0, gt=0)
-    v_des_mps: float = Field(15.0, gt=0)
-    length_m: float = Field(
-        3.0,
-        gt=0,
-        le=20,
-        description="vehicle length [m]; 3 m keeps the paper's delta = 3.74 m collision-free",
-    )
-
-    @model_validator(mode="after")
-    def _consistent(self) -> VehicleConfig:
-        if not self.v_min_mps < self.v_des_mps <= self.v_max_mps:
-            raise ValueError("needs v_min_mps < v_des_mps <= v_max_mps")
-        return self
-
-
-class BarrierConfig(_Model):
-    ellipse_a2_s2: float = Field(1.5, gt=0, description="rear-end ellipse a_e^2 [s^2]")
-    ellipse_b2_s2: float = Field(1.0, gt=0, description="rear-end ellipse b_e^2 [s^2]")
-    phi_r_s: float = Field(1.2, ge=0, description="merge reaction time at MP [s]")
-    delta_m: float = Field(3.74, ge=0, description="minimum merge distance [m]")
-    rear_clearance_m: float = Field(
-        0.4, ge=0, description="rear-end barrier: standstill clearance behind the leader's rear bumper [m]"
-    )
-    class_k: Literal["linear", "quadratic", "cubic"] = "linear"
-    rear_frame: Literal["lane", "xy"] = Field(
-        "lane", description="rear-end gap along the lane, or SPEC's x-y ellipse"
-    )
-
-
-class MPCConfig(_Model):
-    horizon: int = Field(5, ge=1, le=50)
-    dt_s: float = Field(0.2, gt=0, le=1.0, description="MPC step = co-simulation step [s]")
-    solver: Literal["fatrop", "ipopt"] = "fatrop"
-    slack_weight: float = Field(1e6, gt=0)
-    slack_tol: float = Field(1e-3, gt=0)
-    jit: bool = True
-    heading_lookahead_m: float = Field(8.0, gt=0)
-    w_lateral: float = Field(0.5, ge=0, description="cost weight on the lateral offset^2 [1/m^2]")
-    barrier_backoff: float = Field(0.05, ge=0, description="predicted b_rear [m^2/s^2], b_merge [m] >= this")
-    boundary_backoff_m: float = Field(0.1, ge=0, lt=1.0, description="MPC boundaries inside the lane by [m]")
-    heading_error_max_rad: float = Field(0.4, gt=0, lt=math.pi / 2, description="|psi - tangent| bound [rad]")
-    fallback: Literal["least_violation", "shifted_previous", "brake"] = "least_violation"
-    state_barriers: Literal["always", "inside"] = Field(
-        "inside",
-        description="each predicted b >= 0 at stages >= 1 only while that b >= 0 now, or always",
-    )
+VehicleConfig = settings_model(
+    "VehicleConfig",
+    VehicleLimits,
+    "``[vehicle]``: SPEC §2 limits, and the vehicle's length in SUMO.",
+    only_here={
+        "length_m": (
+            "v_des_mps",
+            float,
+            Field(
+                3.0,
+                gt=0,
+                le=20,
+                description="vehicle length [m]; 3 m keeps the paper's delta = 3.74 m collision-free",
+            ),
+        )
+    },
+)
+BarrierConfig = settings_model(
+    "BarrierConfig",
+    BarrierParams,
+    "``[barriers]``: the barriers' constants, and the co-simulation's rear clearance.",
+    only_here={
+        "rear_clearance_m": (
+            "delta_m",
+            float,
+            Field(
+                0.4,
+                ge=0,
+                description="rear-end barrier: standstill clearance behind the leader's rear bumper [m]",
+            ),
+        )
+    },
+)
+# MPCSettings' solver internals: settings of the code, not of a scenario
+MPC_INTERNAL = frozenset(
+    {"boundary_slack_factor", "verify_tol", "max_iter", "fatrop_max_iter", "fatrop_tol_acceptable", "tol"}
+)
+MPCConfig = settings_model(
+    "MPCConfig", MPCSettings, "``[mpc]``: the MPC-CBF's settings.", exclude=MPC_INTERNAL
+)
 
 
-class EntryConfig(_Model):
+class EntryConfig(StrictModel):
     """SPEC §3: how a vehicle enters the CZ at its road's origin.
 
     ``admission`` (default): inserted only when its entry state meets the contract -- inside
@@ -167,23 +211,15 @@ class EntryConfig(_Model):
     fez_length_m: float = Field(60.0, gt=0, le=1000, description="length of the FEZ before each origin [m]")
 
 
-class ThetaBoundsConfig(_Model):
-    gains: tuple[float, float] = Field(
-        (0.1, 5.0), strict=False, description="[lower, upper] of every class-K gain [1/s]"
-    )
-    weights: tuple[float, float] = Field(
-        (1e-4, 1.0), strict=False, description="[lower, upper] of every weight [-]"
-    )
-
-    @model_validator(mode="after")
-    def _consistent(self) -> ThetaBoundsConfig:
-        for label, (lo, hi) in (("gains", self.gains), ("weights", self.weights)):
-            if not 0 < lo < hi:
-                raise ValueError(f"{label} must satisfy 0 < lower < upper, got [{lo}, {hi}]")
-        return self
+ThetaBoundsConfig = settings_model(
+    "ThetaBoundsConfig",
+    ThetaBounds,
+    "``[theta_bounds]``: [lower, upper] of every class-K gain [1/s] and of every weight [-].",
+    exclude=frozenset({"overrides"}),
+)
 
 
-class Scenario(_Model):
+class Scenario(StrictModel):
     """One scenario file."""
 
     name: str = Field(
@@ -206,19 +242,19 @@ class Scenario(_Model):
     entry: EntryConfig = EntryConfig()
 
     def geometry_params(self) -> MergeGeometry:
-        return self.geometry.to_geometry()
+        return self.geometry.params()
 
     def limits(self) -> VehicleLimits:
-        return VehicleLimits(**self.vehicle.model_dump(exclude={"length_m"}))
+        return self.vehicle.params()
 
     def barrier_params(self) -> BarrierParams:
-        return BarrierParams(**self.barriers.model_dump(exclude={"rear_clearance_m"}))
+        return self.barriers.params()
 
     def mpc_settings(self) -> MPCSettings:
-        return MPCSettings(**self.mpc.model_dump())
+        return self.mpc.params()
 
     def theta_bounds_params(self) -> ThetaBounds:
-        return ThetaBounds(gains=self.theta_bounds.gains, weights=self.theta_bounds.weights)
+        return self.theta_bounds.params()
 
     def resolved(self) -> dict[str, Any]:
         """JSON-ready resolved config (absolute paths)."""
@@ -231,20 +267,28 @@ _MESSAGES = {  # pydantic's error types whose words a TOML user reads better thi
     "int_type": "must be an integer",
     "float_type": "must be a number",
     "string_type": "must be a string",
+    "dict_type": "must be a table",
+    "missing": "is required",
 }
 
 
-def _one_line(err: ValidationError) -> str:
+def one_line_error(err: ValidationError) -> str:
+    """A pydantic error as one line: ``key: what is wrong (got value)``, the problems joined
+    by ``; `` (each once)."""
     parts = []
     for e in err.errors():
         loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
+        if e["type"] == _SETTINGS_ERROR:  # the control dataclass's message names its keys
+            msg = e["msg"]
+            parts.append(msg if not e["loc"] or msg.startswith(loc) else f"{loc}: {msg}")
+            continue
         msg = _MESSAGES.get(e["type"], e["msg"].removeprefix("Value error, "))
         if e["type"] == "string_pattern_mismatch" and e["loc"] == ("name",):
             msg = "must be a name of letters, digits, _ . + - (not a path)"
         got = e.get("input")
         shown = "" if e["type"] == "extra_forbidden" or isinstance(got, dict) else f" (got {got!r})"
         parts.append(f"{loc}: {msg}{shown}")
-    return "; ".join(parts)
+    return "; ".join(dict.fromkeys(parts))
 
 
 def parse_scenario(data: dict[str, Any], source: str = "scenario", base_dir: Path | None = None) -> Scenario:
@@ -252,7 +296,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario", base_dir: Pat
     try:
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{source}: {_one_line(exc)}") from None
+        raise ConfigError(f"{source}: {one_line_error(exc)}") from None
     csv = sc.demand.arrivals_csv
     if csv is not None:
         path = csv if csv.is_absolute() else (base_dir or Path.cwd()) / csv

@@ -288,7 +288,7 @@ def snapshot_time(per: dict[str, list[dict[str, str]]]) -> float:
 def _geometry(meta: dict) -> Any:
     from cavmerge.config import GeometryConfig
 
-    return GeometryConfig.model_validate(meta["scenario"]["geometry"]).to_geometry()
+    return GeometryConfig.model_validate(meta["scenario"]["geometry"]).params()
 
 
 def plot_run(

@@ -1,10 +1,13 @@
 """Scenario validation: every broken scenario exits 2 with one line and writes nothing."""
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
+from typing import Literal
 
 import pytest
+from pydantic import ValidationError
 
 from cavmerge.config import Scenario, load_scenario
 from cavmerge.errors import ConfigError
@@ -134,3 +137,75 @@ def test_every_shipped_scenario_and_sweep_file_is_valid():
     entry = load_scenario(ROOT / "scenarios" / "open" / "paper_entry_inside.toml")
     assert entry.sequencing == "fifo_entry" and entry.mpc == inside.mpc
     assert entry.model_copy(update={"name": old.name, "mpc": old.mpc, "sequencing": "fifo"}) == old
+
+
+# ---- each setting defined once: the control dataclasses are the scenario tables' source
+def test_scenario_defaults_are_the_control_dataclasses_defaults():
+    from cavmerge.control.barriers import BarrierParams
+    from cavmerge.control.dynamics import VehicleLimits
+    from cavmerge.control.geometry import MergeGeometry
+    from cavmerge.control.mpc import MPCSettings
+    from cavmerge.control.theta import ThetaBounds
+
+    sc = Scenario()
+    assert sc.limits() == VehicleLimits() and sc.barrier_params() == BarrierParams()
+    assert sc.mpc_settings() == MPCSettings() and sc.theta_bounds_params() == ThetaBounds()
+    assert sc.geometry_params() == MergeGeometry()
+    # every field is a key of its table, but for the settings that are not scenario keys
+    from cavmerge.config import MPC_INTERNAL
+
+    tables = {"vehicle": VehicleLimits, "barriers": BarrierParams, "mpc": MPCSettings}
+    for table, cls in tables.items():
+        keys = set(type(getattr(sc, table)).model_fields)
+        fields = {f.name for f in dataclasses.fields(cls)} - MPC_INTERNAL
+        assert fields <= keys and len(keys - fields) <= 1, (table, keys ^ fields)
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "value"),
+    [
+        ("mpc", "horizon", 0),
+        ("mpc", "dt_s", 1.5),
+        ("vehicle", "a_min_mps2", 1.0),
+        ("barriers", "delta_m", -1.0),
+    ],
+)
+def test_a_range_is_the_dataclass_check_with_its_message(tmp_path, table, key, value):
+    from cavmerge.control.barriers import BarrierParams
+    from cavmerge.control.dynamics import VehicleLimits
+    from cavmerge.control.mpc import MPCSettings
+
+    cls = {"mpc": MPCSettings, "vehicle": VehicleLimits, "barriers": BarrierParams}[table]
+    with pytest.raises(ConfigError) as direct:
+        cls(**{key: value})
+    f = tmp_path / "s.toml"
+    f.write_text(f"[{table}]\n{key} = {value}\n")
+    with pytest.raises(ConfigError) as loaded:
+        load_scenario(f)
+    assert str(loaded.value) == f"{f}: {direct.value}"
+
+
+def test_a_new_dataclass_field_is_a_validated_key_by_itself():
+    """The recipe "add a scenario key" for the core's tables: a field in the dataclass."""
+    from cavmerge.config import one_line_error, settings_model
+
+    @dataclasses.dataclass(frozen=True)
+    class Knobs:
+        gain_per_s: float = 2.0
+        mode: Literal["a", "b"] = "a"
+
+        def __post_init__(self):
+            if not self.gain_per_s > 0:
+                raise ConfigError(f"knobs.gain_per_s must be > 0 1/s, got {self.gain_per_s}")
+
+    model = settings_model("Knobs", Knobs, "[knobs]", module=__name__)
+    assert model().params() == Knobs() and model(gain_per_s=3).params() == Knobs(gain_per_s=3.0)
+    for data, message in (
+        ({"gain_per_s": -1.0}, "knobs.gain_per_s must be > 0 1/s, got -1.0"),
+        ({"mode": "c"}, "mode: Input should be 'a' or 'b' (got 'c')"),
+        ({"gain_per_s": "2"}, "gain_per_s: must be a number (got '2')"),
+        ({"gian_per_s": 1.0}, "gian_per_s: unknown key"),
+    ):
+        with pytest.raises(ValidationError) as exc:
+            model.model_validate(data)
+        assert one_line_error(exc.value) == message

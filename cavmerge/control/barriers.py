@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any
+from typing import Any, Literal, get_args
 
 import casadi as ca
 import numpy as np
@@ -28,6 +28,8 @@ import numpy as np
 from cavmerge.errors import ConfigError
 
 ClassK = Callable[[Any, Any], Any]
+ClassKName = Literal["linear", "quadratic", "cubic"]
+RearFrame = Literal["lane", "xy"]
 
 
 def _quadratic(p: Any, b: Any) -> Any:
@@ -39,6 +41,7 @@ CLASS_K: dict[str, ClassK] = {
     "quadratic": _quadratic,
     "cubic": lambda p, b: p * b**3,
 }
+assert tuple(CLASS_K) == get_args(ClassKName)
 
 
 def class_k(name: str) -> ClassK:
@@ -56,8 +59,8 @@ class BarrierParams:
     ellipse_b2_s2: float = 1.0  # [s^2] rear-end ellipse, lateral (y) axis
     phi_r_s: float = 1.2  # [s] merge reaction time at MP
     delta_m: float = 3.74  # [m] minimum merge distance
-    class_k: str = "linear"  # class-K family of every CBF and HOCBF
-    rear_frame: str = "lane"  # "lane" (gap along the leader's heading) or "xy" (SPEC's ellipse)
+    class_k: ClassKName = "linear"  # class-K family of every CBF and HOCBF
+    rear_frame: RearFrame = "lane"  # "lane" (gap along the leader's heading) or "xy" (SPEC's ellipse)
 
     def __post_init__(self) -> None:
         if not (self.ellipse_a2_s2 > 0 and self.ellipse_b2_s2 > 0):

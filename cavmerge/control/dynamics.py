@@ -43,7 +43,9 @@ class VehicleLimits:
 
     def __post_init__(self) -> None:
         if not (self.l_f_m > 0 and self.l_r_m > 0):
-            raise ConfigError("vehicle.l_f_m and vehicle.l_r_m must be > 0 m")
+            raise ConfigError(
+                f"vehicle.l_f_m and vehicle.l_r_m must be > 0 m, got {self.l_f_m}, {self.l_r_m}"
+            )
         if not self.a_min_mps2 < 0 < self.a_max_mps2:
             raise ConfigError(
                 f"vehicle needs a_min_mps2 < 0 < a_max_mps2, got {self.a_min_mps2}, {self.a_max_mps2}"

@@ -44,11 +44,12 @@ a C compiler is present.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Hashable
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from typing import Literal
+from typing import Literal, get_args
 
 import casadi as ca
 import numpy as np
@@ -69,13 +70,18 @@ NS = len(SAFETY)
 NE = 2  # CLF relaxations (e_v, e_psi)
 NW = NU + NE + NS  # per-stage "input" block
 NPS = STAGE.size  # per-stage parameters (named in `params.STAGE`)
-FALLBACKS = ("least_violation", "shifted_previous", "brake")  # configurable; "creep" is automatic
+Fallback = Literal["least_violation", "shifted_previous", "brake"]  # configurable; "creep" is automatic
+FALLBACKS: tuple[str, ...] = get_args(Fallback)
 SolverName = Literal["fatrop", "ipopt"]
+HORIZON_MAX = 50  # stages (the NLP grows with N; beyond this a scenario is a typo)
 
 
 @dataclass(frozen=True)
 class MPCSettings:
-    """Settings of the MPC-CBF (structural ones fix the NLP; the rest are per solve)."""
+    """Settings of the MPC-CBF (structural ones fix the NLP; the rest are per solve).
+
+    The defaults and ranges of the scenario's ``[mpc]`` table (`config.MPCConfig` is made
+    from this class); the solver internals (`config.MPC_INTERNAL`) are not scenario keys."""
 
     horizon: int = 5  # N
     dt_s: float = 0.2  # [s] Δ
@@ -91,10 +97,10 @@ class MPCSettings:
     jit: bool = True  # JIT-compile the NLP (only if a C compiler is found)
     heading_lookahead_m: float = 8.0  # [m] look-ahead of the heading CLF reference
     w_lateral: float = 0.5  # cost weight on the lateral offset^2 [1/m^2] (not learnt)
-    heading_error_max_rad: float = 0.4  # [rad] hard bound on |psi - lane tangent|, stages 1..N-1
-    boundary_backoff_m: float = 0.1  # [m] the MPC's road boundaries lie this far inside the lane
     barrier_backoff: float = 0.05  # predicted b_rear [m^2/s^2] and b_merge [m] must be >= this
-    fallback: str = "least_violation"  # on infeasibility; see FALLBACKS
+    boundary_backoff_m: float = 0.1  # [m] the MPC's road boundaries lie this far inside the lane
+    heading_error_max_rad: float = 0.4  # [rad] hard bound on |psi - lane tangent|, stages 1..N-1
+    fallback: Fallback = "least_violation"  # on infeasibility; see FALLBACKS
     # "inside" (default): each predicted-state barrier b_j >= 0 (stages >= 1, the guard against
     # the 0.2 s discretisation of the CBF condition) only while b_j(x_0) >= 0, so that an ego
     # outside a safe set returns at the rate its CBF condition and class-K gain set (the
@@ -102,10 +108,10 @@ class MPCSettings:
     state_barriers: Literal["always", "inside"] = "inside"
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.horizon, int) and self.horizon >= 1):
-            raise ConfigError(f"mpc.horizon must be an integer >= 1, got {self.horizon}")
-        if not self.dt_s > 0:
-            raise ConfigError(f"mpc.dt_s must be > 0 s, got {self.dt_s}")
+        if not (isinstance(self.horizon, int) and 1 <= self.horizon <= HORIZON_MAX):
+            raise ConfigError(f"mpc.horizon must be an integer in [1, {HORIZON_MAX}], got {self.horizon}")
+        if not 0 < self.dt_s <= 1.0:
+            raise ConfigError(f"mpc.dt_s must be in (0, 1] s, got {self.dt_s}")
         if self.solver not in ("fatrop", "ipopt"):
             raise ConfigError(f"mpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
         if self.fallback not in FALLBACKS:
@@ -122,6 +128,12 @@ class MPCSettings:
                 raise ConfigError(f"mpc.{name} must be > 0, got {getattr(self, name)}")
         if not self.w_lateral >= 0:
             raise ConfigError(f"mpc.w_lateral must be >= 0, got {self.w_lateral}")
+        if not self.barrier_backoff >= 0:
+            raise ConfigError(f"mpc.barrier_backoff must be >= 0, got {self.barrier_backoff}")
+        if not 0 <= self.boundary_backoff_m < 1.0:
+            raise ConfigError(f"mpc.boundary_backoff_m must be in [0, 1) m, got {self.boundary_backoff_m}")
+        if not self.heading_error_max_rad < math.pi / 2:
+            raise ConfigError(f"mpc.heading_error_max_rad must be < pi/2, got {self.heading_error_max_rad}")
         if not self.max_iter >= 1:
             raise ConfigError(f"mpc.max_iter must be >= 1, got {self.max_iter}")
 

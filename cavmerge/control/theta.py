@@ -106,12 +106,12 @@ class ThetaBounds:
     def __post_init__(self) -> None:
         for label, (lo, hi) in (("gains", self.gains), ("weights", self.weights)):
             if not 0 < lo < hi:
-                raise ConfigError(f"theta bounds.{label} must satisfy 0 < lower < upper, got {lo}, {hi}")
+                raise ConfigError(f"theta_bounds.{label} must satisfy 0 < lower < upper, got {lo}, {hi}")
         for name, lo, hi in self.overrides:
             if name not in Theta.names():
-                raise ConfigError(f"theta bounds: unknown θ field {name!r}; fields: {Theta.names()}")
+                raise ConfigError(f"theta_bounds: unknown θ field {name!r}; fields: {Theta.names()}")
             if not 0 < lo < hi:
-                raise ConfigError(f"theta bounds.{name} must satisfy 0 < lower < upper, got {lo}, {hi}")
+                raise ConfigError(f"theta_bounds.{name} must satisfy 0 < lower < upper, got {lo}, {hi}")
 
     def field_bounds(self, name: str) -> tuple[float, float]:
         for n, lo, hi in self.overrides:

@@ -280,7 +280,7 @@ def test_theta_bounds_ranges(kwargs, ok):
         ThetaBounds(**kwargs)
     else:
         with pytest.raises(
-            ConfigError, match=r"theta bounds\.(gains|weights|alpha_rear) must satisfy 0 < lower"
+            ConfigError, match=r"theta_bounds\.(gains|weights|alpha_rear) must satisfy 0 < lower"
         ):
             ThetaBounds(**kwargs)
 
