@@ -87,14 +87,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
-from cavmerge.config import Scenario, flatten_dotted, load_scenario
+from cavmerge.config import Scenario, StrictModel, flatten_dotted, load_scenario, one_line_error
 from cavmerge.control.theta import PRESETS, preset
 from cavmerge.env import MergeEnvConfig, StudyMergeEnv, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
@@ -123,11 +123,7 @@ THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 # ----------------------------------------------------------------------- config
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, validate_default=True)
-
-
-class TrainSettings(_Model):
+class TrainSettings(StrictModel):
     """``[train]``: length, evaluation, checkpoints and logging (counts in env steps)."""
 
     total_steps: int = Field(300_000, ge=1, description="env steps of the whole run (paper: 300 000)")
@@ -140,10 +136,12 @@ class TrainSettings(_Model):
     progress_bar: bool = True
 
 
-class SACSettings(_Model):
+class SACSettings(StrictModel):
     """``[sac]``: the algorithm's hyperparameters (SB3 names; rates in 1/update)."""
 
-    net_arch: tuple[int, ...] = Field((512, 512), min_length=1, description="hidden units, actor and critics")
+    net_arch: tuple[int, ...] = Field(
+        (512, 512), strict=False, min_length=1, description="hidden units, actor and critics"
+    )
     actor_lr: float = Field(1e-5, gt=0, le=1, description="actor learning rate (paper)")
     critic_lr: float = Field(1e-4, gt=0, le=1, description="critic learning rate (paper)")
     ent_coef_lr: float = Field(1e-4, gt=0, le=1, description="entropy-coefficient learning rate")
@@ -207,11 +205,13 @@ class SACSettings(_Model):
         return self.gradient_steps / self.train_freq_steps
 
 
-class TrainConfig(_Model):
+class TrainConfig(StrictModel):
     """One training config file (see the module doc)."""
 
     name: str = Field("sac", pattern=r"^[A-Za-z0-9_.-]+$", description="run name")
-    scenario: Path | None = Field(None, description="scenario file (TOML), relative to the config")
+    scenario: Path | None = Field(
+        None, strict=False, description="scenario file (TOML), relative to the config"
+    )
     seed: int = Field(0, ge=0, le=2**32 - 1)
     device: str = Field("cpu", min_length=1, description="torch device: cpu, cuda, cuda:N, auto")
     torch_threads: int = Field(1, ge=1, le=1024, description="torch.set_num_threads")
@@ -257,17 +257,6 @@ def _env_config(overrides: dict[str, Any]) -> MergeEnvConfig:
         raise ConfigError(f"env: {' '.join(str(exc).split())}") from None
 
 
-def _one_line(err: ValidationError) -> str:
-    parts = []
-    for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"])
-        msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
-        got = e.get("input")
-        shown = "" if e["type"] == "extra_forbidden" or isinstance(got, dict) else f" (got {got!r})"
-        parts.append(f"{loc or '(top level)'}: {msg}{shown}")
-    return "; ".join(dict.fromkeys(parts))
-
-
 def parse_train_config(
     data: dict[str, Any], source: str = "config", base_dir: Path | None = None
 ) -> TrainConfig:
@@ -275,7 +264,7 @@ def parse_train_config(
     try:
         cfg = TrainConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{source}: {_one_line(exc)}") from None
+        raise ConfigError(f"{source}: {one_line_error(exc)}") from None
     try:
         cfg.env_config()
     except ConfigError as exc:
