@@ -134,13 +134,19 @@ def read_table(path: str | Path) -> pd.DataFrame:
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     """The mapping in a TOML file; a missing or unparsable file is a one-line `ConfigError`
     (``what`` names the file's role, e.g. ``"scenario file"``)."""
+    return read_toml_text(path, what)[0]
+
+
+def read_toml_text(path: str | Path, what: str) -> tuple[dict[str, Any], str]:
+    """`read_toml`, and the text the mapping was parsed from (the file is read once)."""
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"{what} {p} is a folder; give a TOML file")
     if not p.is_file():
         raise ConfigError(f"{what} not found: {p}")
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
+        text = p.read_text(encoding="utf-8")
+        return tomllib.loads(text), text
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: not valid TOML: {str(exc).splitlines()[0]}") from None
     except OSError as exc:

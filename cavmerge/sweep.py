@@ -92,16 +92,24 @@ from pathlib import Path
 from typing import Any, Literal
 
 import pandas as pd
+from pydantic import Field, ValidationError
 
 from cavmerge import controllers
-from cavmerge.config import Scenario, flatten_dotted, load_scenario, parse_scenario
+from cavmerge.config import (
+    Scenario,
+    StrictModel,
+    flatten_dotted,
+    load_scenario,
+    one_line_error,
+    parse_scenario,
+)
 from cavmerge.errors import ConfigError
 from cavmerge.io import (
     atomic_write,
     check_output_dir,
     csv_text,
     git_commit,
-    read_toml,
+    read_toml_text,
     temporary_dir,
     versions,
 )
@@ -112,7 +120,6 @@ log = logging.getLogger(__name__)
 
 Backend = Literal["local", "ray"]
 
-SWEEP_KEYS = ("base", "name", "overrides", "grid", "zip")
 STATUS_COLUMNS = ("status", "error", "cell_wall_s")
 TIMING_COLUMNS = frozenset({"solve_ms_median", "solve_ms_p95", "wall_s", "cell_wall_s"})
 THREAD_ENV = {
@@ -184,6 +191,17 @@ class SweepResult:
     wall_s: float  # wall time of this invocation [s]
 
 
+class SweepFile(StrictModel):
+    """A sweep file's own keys (the module doc); its scenario keys are checked cell by cell by
+    the scenario's model."""
+
+    base: str = Field(min_length=1, description="the base scenario file, relative to the sweep file")
+    name: str | None = Field(None, min_length=1, description="the sweep's name (default: the file's stem)")
+    overrides: dict[str, Any] = Field({}, description="dotted scenario keys applied to every cell")
+    grid: dict[str, Any] = Field({}, description="dotted scenario keys -> lists: their product")
+    zip: dict[str, Any] = Field({}, description="dotted scenario keys -> lists of one length, varied jointly")
+
+
 def _flatten(table: dict[str, Any], where: str, prefix: str = "") -> dict[str, Any]:
     """``{"demand": {"rate_main_vps": [...]}}`` -> ``{"demand.rate_main_vps": [...]}``.
 
@@ -240,26 +258,18 @@ def cell_id(values: dict[str, Any], labels: dict[str, str]) -> str:
 def load_sweep(path: str | Path) -> SweepPlan:
     """Read and validate a sweep file and every cell's scenario (nothing is run or written)."""
     p = Path(path)
-    data = read_toml(p, "sweep file")
-    text = p.read_text(encoding="utf-8")
-    unknown = sorted(set(data) - set(SWEEP_KEYS))
-    if unknown:
-        raise ConfigError(f"{p}: unknown key {unknown[0]!r}; a sweep file has: {', '.join(SWEEP_KEYS)}")
-    base_rel = data.get("base")
-    if not isinstance(base_rel, str) or not base_rel:
-        raise ConfigError(f"{p}: base: give the base scenario file (a path relative to the sweep file)")
-    base = (p.resolve().parent / base_rel).resolve()
+    data, text = read_toml_text(p, "sweep file")
+    try:
+        sf = SweepFile.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{p}: {one_line_error(exc)}") from None
+    base = (p.resolve().parent / sf.base).resolve()
     if not base.is_file():
         raise ConfigError(f"{p}: base: scenario file not found: {base}")
-    name = data.get("name", p.stem)
-    if not isinstance(name, str) or not name:
-        raise ConfigError(f"{p}: name: must be a non-empty string (got {name!r})")
-    for section in ("overrides", "grid", "zip"):
-        if not isinstance(data.get(section, {}), dict):
-            raise ConfigError(f"{p}: {section}: must be a table ([{section}])")
-    fixed = flatten_dotted(data.get("overrides", {}))
-    grid = _flatten(data.get("grid", {}), "grid")
-    zipped = _flatten(data.get("zip", {}), "zip")
+    name = sf.name or p.stem
+    fixed = flatten_dotted(sf.overrides)
+    grid = _flatten(sf.grid, "grid")
+    zipped = _flatten(sf.zip, "zip")
     for where, table in (("grid", grid), ("zip", zipped)):
         for k, vals in table.items():
             if not isinstance(vals, list) or not vals:

@@ -346,7 +346,10 @@ def test_plot_sweep_and_run_folders(local_sweep, failed_sweep, tmp_path, monkeyp
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ('base = "{base}"\nnope = 1\n', "unknown key 'nope'"),
+        ('base = "{base}"\nnope = 1\n', "nope: unknown key"),
+        ("[grid]\nseed = [1]\n", "base: is required"),
+        ('base = "{base}"\nname = 3\n', "name: must be a string (got 3)"),
+        ('base = "{base}"\ngrid = 3\n', "grid: must be a table (got 3)"),
         ('base = "missing.toml"\n', "scenario file not found"),
         ('base = "{base}"\n[grid]\ndemand.rate_mian_vps = [0.1]\n', "demand.rate_mian_vps: unknown key"),
         ('base = "{base}"\n[grid]\ndemand.rate_main_vps = [0.1, 9.0]\n', "rate_main_vps=9.0"),
