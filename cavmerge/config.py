@@ -96,15 +96,17 @@ def settings_model(
     defs: dict[str, Any] = {}
 
     def add_after(after: str | None) -> None:
-        for name, (pos, tp, info) in only_here.items():
+        for key, (pos, tp, info) in only_here.items():
             if pos == after:
-                defs[name] = (tp, info)
+                defs[key] = (tp, info)
 
     add_after(None)
     for f in dataclasses.fields(params_type):
         if f.name in exclude:
             continue
         tp, default = hints[f.name], f.default
+        if f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
         if f.name in nested:
             tp = nested[f.name]
             if default is not dataclasses.MISSING:
