@@ -39,6 +39,7 @@ from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import Theta
 from cavmerge.controllers import Controller
 from cavmerge.cosim.bridge import BACKENDS, Backend, SumoBridge, SumoError
+from cavmerge.cosim.simulation import MergeSimulation, StepRow
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
 from cavmerge.io import (
@@ -52,7 +53,6 @@ from cavmerge.io import (
     versions,
 )
 from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics
-from cavmerge.simulation import MergeSimulation, StepRow
 from cavmerge.visual import STATE_RGB, vehicle_state
 
 log = logging.getLogger(__name__)
@@ -257,7 +257,8 @@ class _Colours:
 
     def __call__(self) -> None:
         for vid, veh in self.sim.vehicles.items():
-            res = self.sim.last_results.get(vid)
+            last = self.sim.last_step(vid)
+            res = None if last is None else last.result
             if veh.is_cav and res is None:
                 continue  # admitted in this step: no solve yet
             state = vehicle_state(veh.is_cav, bool(res and res.infeasible), (res and res.fallback) or "")

@@ -29,11 +29,10 @@ from stable_baselines3.common.policies import BasePolicy
 
 from cavmerge.config import Scenario
 from cavmerge.control.theta import Theta
-from cavmerge.controllers import ActionMap
+from cavmerge.controllers import ActionMap, VehicleView
 from cavmerge.env import OBS_NAMES, MergeEnvConfig, ObservationEncoder
 from cavmerge.errors import ConfigError
 from cavmerge.rl.sac import DualRateSAC
-from cavmerge.simulation import VehicleView
 
 log = logging.getLogger(__name__)
 
