@@ -1,11 +1,12 @@
 """Files in and out: the one atomic writer, the one TOML reader and writer, provenance.
 
-Every file cavmerge writes goes through `atomic_write` (text) or `atomic_save` (a
-library's own ``save(path)``): the data goes to a temporary file in the target's folder
-and is renamed into place, so a reader (or a run killed half way) never sees half a
-file. The file gets the mode the user's umask gives a new file (``0666 & ~umask``, the
-mode ``open()`` would give it), not `tempfile.mkstemp`'s private ``0600``: results on a
-shared machine or cluster are readable by whoever the user lets read their files.
+Every file cavmerge writes goes through `atomic_write` (text), `atomic_stream` (text
+written as the work goes, e.g. a run's steps.csv) or `atomic_save` (a library's own
+``save(path)``): the data goes to a temporary file in the target's folder and is renamed
+into place, so a reader (or a run killed half way) never sees half a file. The file gets
+the mode the user's umask gives a new file (``0666 & ~umask``, the mode ``open()`` would
+give it), not `tempfile.mkstemp`'s private ``0600``: results on a shared machine or
+cluster are readable by whoever the user lets read their files.
 
 `read_toml` is the one TOML reader (a missing or unparsable file is a one-line
 `ConfigError`), `toml_text` the one writer (of a resolved config: tables, numbers,
@@ -22,6 +23,7 @@ import math
 import os
 import platform
 import re
+import secrets
 import shutil
 import subprocess
 import tempfile
@@ -31,7 +33,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 from cavmerge import __version__
 from cavmerge.errors import ConfigError
@@ -61,6 +63,109 @@ def _temporary_beside(path: Path, suffix: str = "") -> Iterator[Path]:
         yield Path(tmp)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+class AtomicStream:
+    """A text file written piece by piece, that appears under its name only at `commit`
+    (`atomic_stream`). Where the system allows it (Linux: ``O_TMPFILE``), the file has no
+    name at all until then, so a process killed meanwhile leaves nothing behind; elsewhere
+    it is a temporary file in the target's folder (``.NAME.XXXX.tmp``)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.committed = False
+        fd = _unnamed_file(path.parent)
+        if fd is not None:
+            self.tmp: Path | None = None
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            self.tmp = Path(tmp)
+        self._file: TextIO = os.fdopen(fd, "w", encoding="utf-8", newline="")
+
+    @property
+    def data_path(self) -> str:
+        """A path to read what was written so far (after `flush`)."""
+        if self.committed:
+            return str(self.path)
+        return str(self.tmp) if self.tmp is not None else f"/proc/self/fd/{self._file.fileno()}"
+
+    def write(self, text: str) -> None:
+        self._file.write(text)
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def commit(self) -> Path:
+        """Sync the file, give it the umask's mode and put it in place as ``path``."""
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        os.fchmod(self._file.fileno(), file_mode())
+        if self.tmp is None:  # give the unnamed file a temporary name, then rename it
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.tmp = self._name_beside()
+        os.replace(self.tmp, self.path)
+        self.committed = True
+        return self.path
+
+    def _name_beside(self) -> Path:
+        """A temporary name in the target's folder for the unnamed file: a hard link
+        (``linkat`` through /proc, following the link), or a copy where linking fails."""
+        folder = os.open(self.path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            while True:
+                name = f".{self.path.name}.{secrets.token_hex(4)}.tmp"
+                try:  # a dir fd makes os.link call linkat(AT_SYMLINK_FOLLOW); link() would not follow
+                    os.link(self.data_path, name, dst_dir_fd=folder, follow_symlinks=True)
+                except FileExistsError:
+                    continue
+                except OSError:
+                    break
+                return self.path.parent / name
+        finally:
+            os.close(folder)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        with open(fd, "wb") as dst, open(self.data_path, "rb") as src:
+            shutil.copyfileobj(src, dst)
+            dst.flush()
+            os.fsync(dst.fileno())
+        os.chmod(tmp, file_mode())
+        return Path(tmp)
+
+    def close(self) -> None:
+        """Close the file; without `commit`, remove it (an unnamed one is gone with it)."""
+        self._file.close()
+        if not self.committed and self.tmp is not None:
+            self.tmp.unlink(missing_ok=True)
+
+
+def _unnamed_file(folder: Path) -> int | None:
+    """A file descriptor of a new file without a name (Linux ``O_TMPFILE``) on the file
+    system of ``folder`` (or of its nearest existing ancestor: ``folder`` is made only at
+    the commit), or None where that is not available."""
+    flag = getattr(os, "O_TMPFILE", None)
+    if flag is None or not os.path.isdir("/proc/self/fd"):  # the commit links it through /proc
+        return None
+    where = folder
+    while not where.exists() and where.parent != where:
+        where = where.parent
+    try:
+        return os.open(where, flag | os.O_WRONLY, 0o666)
+    except OSError:  # the file system does not support it (or `where` is no folder)
+        return None
+
+
+@contextmanager
+def atomic_stream(path: str | Path) -> Iterator[AtomicStream]:
+    """A file that is written as the work goes (``write``, UTF-8, newlines as given) and
+    appears as ``path`` only at ``commit``, complete. Leaving the block without ``commit``
+    (an exception, a Ctrl-C) removes what was written; so does a kill, where the file has
+    no name until the commit (Linux), else `remove_stale_temporaries` of the next run."""
+    stream = AtomicStream(Path(path))
+    try:
+        yield stream
+    finally:
+        stream.close()
 
 
 def atomic_write(path: str | Path, text: str) -> Path:
@@ -116,10 +221,10 @@ def empty_frame(columns: Sequence[str]) -> pd.DataFrame:
     return pd.DataFrame({c: pd.Series(dtype=object) for c in columns})
 
 
-def csv_text(df: pd.DataFrame) -> str:
-    """The CSV text of a table: a header line, ``\\n`` line ends, floats as their shortest
-    round-trip text (Python's ``repr``), ``nan`` for NaN, no index."""
-    return df.to_csv(index=False, lineterminator="\n", na_rep="nan")
+def csv_text(df: pd.DataFrame, header: bool = True) -> str:
+    """The CSV text of a table: a header line (unless ``header=False``), ``\\n`` line ends,
+    floats as their shortest round-trip text (Python's ``repr``), ``nan`` for NaN, no index."""
+    return df.to_csv(index=False, header=header, lineterminator="\n", na_rep="nan")
 
 
 def read_table(path: str | Path) -> pd.DataFrame:

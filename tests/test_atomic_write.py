@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from cavmerge.io import atomic_save, atomic_write
+from cavmerge.io import atomic_save, atomic_stream, atomic_write
 
 OLD = "time_s,v_mps\n0.0,1.0\n"
 NEW = "time_s,v_mps\n" + "0.2,2.0\n" * 20_000  # larger than one write buffer
@@ -21,8 +21,21 @@ def _save_write(path: Path, text: str) -> None:
     atomic_save(lambda tmp: Path(tmp).write_text(text), path)
 
 
-# the one text writer every module uses (cavmerge.io), and its twin for libraries' own savers
-WRITERS = [pytest.param(atomic_write, id="atomic_write"), pytest.param(_save_write, id="atomic_save")]
+def _stream_write(path: Path, text: str) -> None:
+    """`atomic_stream` written in pieces, as a run streams its steps.csv."""
+    with atomic_stream(path) as f:
+        for k in range(0, len(text), 10_000):
+            f.write(text[k : k + 10_000])
+        f.commit()
+
+
+# the one text writer every module uses (cavmerge.io), its twin for libraries' own savers, and
+# the writer of a file that grows as the work goes
+WRITERS = [
+    pytest.param(atomic_write, id="atomic_write"),
+    pytest.param(_save_write, id="atomic_save"),
+    pytest.param(_stream_write, id="atomic_stream"),
+]
 
 
 def _folder_after(path: Path) -> list[str]:
@@ -71,7 +84,8 @@ def test_a_failing_first_write_creates_no_file(tmp_path, write):
     path = tmp_path / "sub" / "steps.csv"
     with pytest.raises(UnicodeEncodeError):
         write(path, UNENCODABLE)
-    assert not path.exists() and list(path.parent.iterdir()) == []
+    # (atomic_stream makes the folder only at the commit: there is none)
+    assert not path.exists() and (not path.parent.exists() or list(path.parent.iterdir()) == [])
 
 
 def test_fsync_failure_leaves_the_old_file(tmp_path, monkeypatch):
