@@ -32,13 +32,13 @@ SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 QUANTITIES = ("b_rear", "b_merge", "v_entry", "gap_ip")
 
 
-def entry_values(sim, vid: str) -> dict[str, float]:
+def entry_values(sim, all_rows, vid: str) -> dict[str, float]:
     """A vehicle's entry state from the simulation's step rows (its first row)."""
-    rows = [r for r in sim.rows if r.vehicle_id == vid]
+    rows = [r for r in all_rows if r.vehicle_id == vid]
     first = min(rows, key=lambda r: r.time_s)
     gap = math.nan
     if first.ip_id:
-        ip = next((r for r in sim.rows if r.vehicle_id == first.ip_id and r.time_s == first.time_s), None)
+        ip = next((r for r in all_rows if r.vehicle_id == first.ip_id and r.time_s == first.time_s), None)
         if ip is not None and ip.road == first.road:
             gap = ip.s_m - first.s_m - sim.length_m
     return {"b_rear": first.b_rear, "b_merge": first.b_merge, "v_entry": first.v_mps, "gap_ip": gap}
@@ -53,14 +53,15 @@ def study(seeds: list[int], controller: str) -> tuple[dict[str, list[float]], in
     vals: dict[str, list[float]] = {q: [] for q in QUANTITIES}
     inf = steps = 0
     for seed in seeds:
-        sim = MergeSimulation(sc, controllers.make(controller, sc), seed)
+        rows: list = []
+        sim = MergeSimulation(sc, controllers.make(controller, sc), seed, recorders=[rows.extend])
         with sim:
             sim.run_to_end()
             for veh in sim.finished:
                 if veh.is_cav:
-                    for q, v in entry_values(sim, veh.vid).items():
+                    for q, v in entry_values(sim, rows, veh.vid).items():
                         vals[q].append(v)
-            cav_rows = [r for r in sim.rows if r.is_cav]
+            cav_rows = [r for r in rows if r.is_cav]
             inf += sum(r.infeasible for r in cav_rows)
             steps += len(cav_rows)
     return vals, inf, steps
@@ -91,7 +92,7 @@ def env_episodes(kind: str, episodes: int, controller: str) -> tuple[dict[str, l
                 inf += int(info["infeasible"])
                 steps += 1
                 if first:  # the ego's first step row (its entry state) exists after its first step
-                    for q, v in entry_values(sim, ego).items():
+                    for q, v in entry_values(sim, sim.last_rows, ego).items():
                         vals[q].append(v)
                     first = False
                 if term or trunc:

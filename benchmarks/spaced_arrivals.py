@@ -70,15 +70,19 @@ def one_run(job: tuple[int, str, float, float]) -> dict:
     from cavmerge.controllers import BaselineController
     from cavmerge.cosim.demand import Arrival
     from cavmerge.experiment import summarise
+    from cavmerge.metrics import StepTally
     from cavmerge.simulation import MergeSimulation
 
     sc = load_scenario(SCENARIO, {"sequencing": "fifo_entry"})
     table = draw_table(seed, rate, sc.demand.n_vehicles + 10, gap_s)
     arrivals = [Arrival(round(t, 3), road, v0) for t, road, v0 in table]  # type: ignore[arg-type]
-    sim = MergeSimulation(sc, BaselineController(controller), seed, arrivals=arrivals, cap_table_v0=True)
+    tally = StepTally(sc.mpc.dt_s)
+    sim = MergeSimulation(
+        sc, BaselineController(controller), seed, arrivals=arrivals, cap_table_v0=True, recorders=[tally.add]
+    )
     with sim:
         sim.run_to_end()
-    _, s = summarise(sim, controller, seed, 0.0)
+    _, s = summarise(sim, tally, controller, seed, 0.0)
     keys = ("infeasible_total", "infeasible_at_entry", "breaches", "collisions", "travel_time_s_mean",
             "half_u2_mean", "fuel_ml_mean", "n_vehicles")  # fmt: skip
     return {"seed": seed, "controller": controller, "gap_s": gap_s, **{k: s[k] for k in keys}}

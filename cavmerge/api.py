@@ -77,7 +77,8 @@ def run_scenario(
     ``controller``: a registered name (`cavmerge.controllers`) or a controller object;
     ``controller``/``seed``: the scenario's unless given; ``out``: the run folder
     (default ``results/<scenario>-<controller>-seed<N>``); ``steps``: also write
-    ``steps.csv`` (the returned ``steps`` table is there either way); ``progress``: a
+    ``steps.csv`` (the returned ``steps`` table is there either way: the run streams its
+    steps to a file, read back at the end; `cavmerge run` does not read it); ``progress``: a
     progress bar on stderr; ``policy``: the policy file of ``controller="rl"``;
     ``gui``: watch the run in sumo-gui (over TraCI; needs a display); ``sumo_backend``:
     how SUMO is driven, ``"libsumo"`` (in process, the default) or ``"traci"`` (the
@@ -97,6 +98,7 @@ def run_scenario(
         policy=policy,
         gui=gui,
         sumo_backend=sumo_backend,
+        return_steps=True,
     )
     meta = json.loads((res.out_dir / "run.json").read_text())
     return Run(res.out_dir, res.frames["vehicles"], res.frames["summary"], res.frames["steps"], meta)

@@ -41,21 +41,22 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cavmerge.api import run_scenario, summary_line
+    from cavmerge.api import summary_line
+    from cavmerge.experiment import run_scenario  # not the API's: no tables read back into memory
 
-    run = run_scenario(
+    res = run_scenario(
         args.scenario,
         controller=args.controller,
         seed=args.seed,
-        out=args.out,
+        out_dir=args.out,
         steps=args.steps,
-        progress=not args.quiet,
+        quiet=args.quiet,
         command=sys.argv,
         policy=args.policy,
         gui=args.gui,
         sumo_backend=args.sumo_backend,
     )
-    print(summary_line(run.summary_row, run.folder))
+    print(summary_line(res.summary, res.out_dir))
     return 0
 
 

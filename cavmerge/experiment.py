@@ -10,8 +10,12 @@ The run folder (SPEC §10):
 * ``summary.csv``  -- one row for the run (`metrics.SUMMARY_COLUMNS`);
 * ``steps.csv``    -- with ``steps=True``: one row per vehicle-step (`STEP_COLUMNS`).
 
-Every file is written to a temporary name and renamed into place, and only after the
-simulation has finished, so a killed run leaves no half CSV. Same scenario + seed gives
+Every file is written to a temporary name and renamed into place, the summaries only
+after the simulation has finished; the step rows are not kept in memory but streamed, as
+the run goes, to a temporary file in the run folder (`steplog`) and to the metrics tally
+(`metrics.StepTally`), so memory stays flat however long the run. A killed run leaves no
+half CSV (only a hidden temporary file, which the next run in that folder removes); an
+interrupted or failed one leaves nothing. Same scenario + seed gives
 identical CSVs, except the wall-clock timing columns (``solve_ms``, ``solve_ms_*``,
 ``wall_s``).
 """
@@ -21,7 +25,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import math
 import os
 import shutil
 import sys
@@ -36,7 +39,6 @@ import pandas as pd
 from cavmerge import controllers
 from cavmerge.config import SEED_MAX, Scenario, load_scenario
 from cavmerge.control.mpc import MPC
-from cavmerge.control.theta import Theta
 from cavmerge.controllers import Controller
 from cavmerge.cosim.bridge import BACKENDS, Backend, SumoBridge, SumoError
 from cavmerge.errors import ConfigError
@@ -45,24 +47,19 @@ from cavmerge.io import (
     atomic_write,
     check_output_dir,
     csv_text,
-    empty_frame,
     frame,
     git_commit,
     remove_stale_temporaries,
     versions,
 )
-from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, run_summary, vehicle_metrics
-from cavmerge.simulation import MergeSimulation, StepRow
+from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, StepTally, run_summary
+from cavmerge.simulation import MergeSimulation
+from cavmerge.steplog import STEP_COLUMNS, StepLog, step_log, steps_frame
 from cavmerge.visual import STATE_RGB, vehicle_state
 
 log = logging.getLogger(__name__)
 
-STEP_COLUMNS = (
-    "time_s", "vehicle_id", "road", "is_cav", "x_m", "y_m", "psi_rad", "v_mps", "a_mps2", "steer_rad",
-    "s_m", "d_mp_m", "ip_id", "ic_id", "status", "infeasible", "violated", "fallback", "solve_ms",
-    "b_rear", "b_merge", "b_left", "b_right", "fuel_sumo_mg", "collisions",
-    *(f"theta_{n}" for n in Theta.names()),
-)  # fmt: skip
+__all__ = ["STEP_COLUMNS", "RunResult", "run_scenario", "steps_frame", "summarise"]
 
 
 @dataclass(frozen=True)
@@ -70,21 +67,8 @@ class RunResult:
     out_dir: Path
     summary: dict[str, Any]
     vehicles: list[dict[str, Any]]
-    # the run's tables as written (``vehicles``, ``summary``; ``steps`` also when not written)
+    # the run's tables as written (``vehicles``, ``summary``; ``steps`` with ``return_steps``)
     frames: dict[str, pd.DataFrame] = field(default_factory=dict, repr=False)
-
-
-def steps_frame(rows: Sequence[StepRow]) -> pd.DataFrame:
-    """One row per vehicle-step (`STEP_COLUMNS`); θ is NaN for a vehicle without one."""
-    if not rows:
-        return empty_frame(STEP_COLUMNS)
-    plain = [c for c in STEP_COLUMNS if not c.startswith("theta_")]
-    cols: dict[str, list[Any]] = {c: [getattr(r, c) for r in rows] for c in plain}
-    for n in Theta.names():
-        cols[f"theta_{n}"] = [r.theta.get(n, math.nan) for r in rows]
-    df = pd.DataFrame(cols, columns=list(STEP_COLUMNS))
-    flags = [c for c in df.columns if df[c].dtype == bool]
-    return df.astype(dict.fromkeys(flags, "int64"))
 
 
 def default_out_dir(sc: Scenario, controller: str, seed: int) -> Path:
@@ -92,20 +76,21 @@ def default_out_dir(sc: Scenario, controller: str, seed: int) -> Path:
 
 
 def summarise(
-    sim: MergeSimulation, controller: str, seed: int, wall_s: float
+    sim: MergeSimulation, steps: StepTally, controller: str, seed: int, wall_s: float
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Per-vehicle metrics (of the first ``n_target`` finished vehicles) and the run summary
-    of a finished simulation; collisions are SUMO's pairs of the whole run.
+    of a finished simulation whose step rows ``steps`` has gathered (one of its recorders);
+    collisions are SUMO's pairs of the whole run.
 
     The summary's means are over those finished vehicles; what happened to every other CAV
     that entered (finished after them, or still in the CZ at the end) is counted apart
     (``cavs_not_counted``, ``infeasible_not_counted``, ``breaches_not_counted``), so that no
     infeasible step or breach of a run is missing from its summary."""
-    vehicles = vehicle_metrics(sim.finished[: sim.n_target], sim.rows, sim.dt)
-    summary = run_summary(vehicles, sim.rows, controller, seed, wall_s)
+    vehicles = steps.vehicle_metrics(sim.finished[: sim.n_target])
+    summary = run_summary(vehicles, steps, controller, seed, wall_s)
     summary["collisions"] = len(sim.collision_pairs)
     rest = [v for v in (*sim.finished[sim.n_target :], *sim.vehicles.values()) if v.is_cav]
-    others = vehicle_metrics(rest, sim.rows, sim.dt)
+    others = steps.vehicle_metrics(rest)
     summary["cavs_not_counted"] = len(others)
     summary["infeasible_not_counted"] = int(sum(m["infeasible_steps"] for m in others))
     summary["breaches_not_counted"] = int(sum(m["breaches"] for m in others))
@@ -124,6 +109,7 @@ def run_scenario(
     mpc: MPC | None = None,
     gui: bool = False,
     sumo_backend: Backend | None = None,
+    return_steps: bool = False,
 ) -> RunResult:
     """Run one scenario to the end and write its run folder; returns the summary.
 
@@ -131,7 +117,10 @@ def run_scenario(
     controller object (anything with ``name`` and ``thetas(views)``); ``mpc``: the MPC-CBF
     to solve with (default: the scenario's, built once per process); ``gui``: watch it in
     sumo-gui (TraCI), the CAVs coloured by `vehicle_state`; ``sumo_backend``:
-    ``"libsumo"`` (default without ``gui``) or ``"traci"``."""
+    ``"libsumo"`` (default without ``gui``) or ``"traci"``; ``return_steps``: also return
+    the steps table (``frames["steps"]``, read back from the file the run streamed it to;
+    that file stays as ``steps.csv`` only with ``steps``). Memory does not grow with the
+    run: its step rows go to disk and to the metrics tally as it goes."""
     backend = sumo_backend or ("traci" if gui else "libsumo")
     if backend not in BACKENDS:
         raise ConfigError(f"--sumo-backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -163,9 +152,14 @@ def run_scenario(
 
     # Ctrl-C stops between two steps (see `cavmerge.interrupts`); once the folder is
     # complete (its writer's last check), a Ctrl-C comes too late to undo the run
-    with deferred_sigint(raise_pending=False):
+    record = steps or return_steps
+    with deferred_sigint(raise_pending=False), _run_folder(out, record) as (created, log):
         t0 = time.perf_counter()
-        sim = MergeSimulation(sc, ctrl, seed, mpc=mpc, bridge=SumoBridge(backend=backend, gui=gui))
+        tally = StepTally(sc.mpc.dt_s)
+        recorders = [tally.add] if log is None else [tally.add, log.add]
+        sim = MergeSimulation(
+            sc, ctrl, seed, mpc=mpc, bridge=SumoBridge(backend=backend, gui=gui), recorders=recorders
+        )
         # the one-off solver build (JIT compile, or load from the cache) is a phase of its own,
         # so that the vehicles bar's rate and ETA measure the run alone
         with _progress(1, quiet, "MPC build", "solver") as bar:
@@ -182,7 +176,7 @@ def run_scenario(
         wall = time.perf_counter() - t0
         raise_if_interrupted()
 
-        vehicles, summary = summarise(sim, ctrl_name, seed, wall)
+        vehicles, summary = summarise(sim, tally, ctrl_name, seed, wall)
         meta = {
             "command": list(command) if command is not None else None,
             "scenario": sc.resolved(),
@@ -198,19 +192,37 @@ def run_scenario(
             "vehicles_finished": len(vehicles),
             "time_cap_reached": len(vehicles) < sim.n_target,
         }
-        frames = {
-            "vehicles": frame(VEHICLE_COLUMNS, vehicles),
-            "summary": frame(SUMMARY_COLUMNS, [summary]),
-            "steps": steps_frame(sim.rows),
-        }
+        frames = {"vehicles": frame(VEHICLE_COLUMNS, vehicles), "summary": frame(SUMMARY_COLUMNS, [summary])}
         files = {"vehicles.csv": csv_text(frames["vehicles"]), "summary.csv": csv_text(frames["summary"])}
-        if steps:
-            files["steps.csv"] = csv_text(frames["steps"])
         if source_text:
             files["scenario.toml"] = source_text
         files["run.json"] = json.dumps(meta, indent=2) + "\n"  # last: it marks a finished run
-        _write_run_folder(out, files)
+        _write_run_folder(out, files, created, log if steps else None)
+        if return_steps:
+            assert log is not None
+            frames["steps"] = log.table()
     return RunResult(out, summary, vehicles, frames)
+
+
+@contextlib.contextmanager
+def _run_folder(out: Path, record: bool) -> Iterator[tuple[bool, StepLog | None]]:
+    """(whether this run creates ``out``, the `StepLog` of its steps when ``record``).
+
+    Stale temporary files of a run killed in ``out`` are removed first. With ``record``
+    the folder is made at once, for the steps' temporary file (`steplog`); if the run
+    then fails or is interrupted, that file goes, and the folder too if this run made it."""
+    created = not out.exists()
+    remove_stale_temporaries(out)
+    if not record:
+        yield created, None
+        return
+    try:
+        with step_log(out / "steps.csv") as log:
+            yield created, log
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
 
 
 @contextlib.contextmanager
@@ -227,23 +239,25 @@ def _progress(total: int, quiet: bool, desc: str, unit: str) -> Iterator[Any]:
         yield bar
 
 
-def _write_run_folder(out: Path, files: dict[str, str]) -> None:
-    """Write a run folder's files (``run.json`` last); a Ctrl-C meanwhile (SIGINT deferred)
-    takes them out again, and the folder too if this run created it."""
-    created = not out.exists()
+def _write_run_folder(out: Path, files: dict[str, str], created: bool, log: StepLog | None) -> None:
+    """Write a run folder's files (``run.json`` last; ``log``: commit it as ``steps.csv``
+    before that); a Ctrl-C meanwhile (SIGINT deferred) takes them out again, and the folder
+    too if this run created it (``created``)."""
     (out / "run.json").unlink(missing_ok=True)  # the folder is not a finished run until the end
-    remove_stale_temporaries(out)  # of a run killed while writing here
-    if "steps.csv" not in files:  # a steps.csv of an earlier run in this folder would not belong
+    if log is None:  # a steps.csv of an earlier run in this folder would not belong
         (out / "steps.csv").unlink(missing_ok=True)
+    names = [*files, *(["steps.csv"] if log is not None else [])]
     try:
         for name, text in files.items():
+            if name == "run.json" and log is not None:
+                log.commit()
             atomic_write(out / name, text)
         raise_if_interrupted()
     except KeyboardInterrupt:
         if created:
             shutil.rmtree(out, ignore_errors=True)
         else:
-            for name in files:
+            for name in names:
                 (out / name).unlink(missing_ok=True)
         raise
 

@@ -33,13 +33,18 @@ Every metric comes from the real trajectories (`simulation.StepRow`, the content
   breached.
 
 Run summaries are over the CAVs (mean, sample std (ddof 1) over vehicles; totals).
+
+A run gathers its metrics as it goes (`StepTally`: per vehicle, sums, counts, minima and
+the MP crossing, one step row at a time), so no step row has to be kept in memory; the
+functions over row lists (`vehicle_metrics`, `since_inside`, ...) give the same values
+from recorded rows.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections import defaultdict
+from array import array
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -84,14 +89,19 @@ def _min(values: Iterable[float]) -> float:
     return min(vals) if vals else math.nan
 
 
+def _crossing(d0: float, b0: float, d1: float, b1: float) -> float:
+    """b_merge linearly interpolated to d_MP = 0 between two samples with d0 > 0 >= d1."""
+    if math.isnan(b0) or math.isnan(b1):
+        return math.nan  # no vehicle merged ahead from the other road
+    w = d0 / (d0 - d1)
+    return (1 - w) * b0 + w * b1
+
+
 def merge_value_at_crossing(rows: Sequence[Any]) -> float:
     """b_merge linearly interpolated to d_MP = 0 between the two samples around MP."""
     for r0, r1 in itertools.pairwise(rows):
         if r0.d_mp_m > 0 >= r1.d_mp_m:
-            if math.isnan(r0.b_merge) or math.isnan(r1.b_merge):
-                return math.nan  # no vehicle merged ahead from the other road
-            w = r0.d_mp_m / (r0.d_mp_m - r1.d_mp_m)
-            return (1 - w) * r0.b_merge + w * r1.b_merge
+            return _crossing(r0.d_mp_m, r0.b_merge, r1.d_mp_m, r1.b_merge)
     return math.nan
 
 
@@ -118,7 +128,10 @@ def unsafe_at_entry(rows: Sequence[Any], barrier: str) -> int:
     ``b_<barrier>`` (NaN, no neighbour: inside), else 0."""
     if not rows:
         return 0
-    b = getattr(rows[0], f"b_{barrier}")
+    return _outside(getattr(rows[0], f"b_{barrier}"))
+
+
+def _outside(b: float) -> int:
     return int(not math.isnan(b) and b < -BREACH_TOL)
 
 
@@ -132,66 +145,204 @@ def infeasible_at_entry(rows: Sequence[Any]) -> int:
     return n
 
 
+class _MinSinceInside:
+    """`_min(since_inside(values))`, one value at a time."""
+
+    __slots__ = ("inside", "value")
+
+    def __init__(self) -> None:
+        self.inside = False
+        self.value = math.nan
+
+    def add(self, v: float) -> None:
+        if math.isnan(v):
+            return
+        if not self.inside:
+            if v < -BREACH_TOL:
+                return
+            self.inside, self.value = True, v
+        elif v < self.value:  # as `min`: the first of equal values stays
+            self.value = v
+
+
+class VehicleSteps:
+    """What the metrics of one vehicle need of its steps, gathered one step (row) at a time
+    in time order: sums, counts, minima and the MP crossing, no row kept. The only part that
+    grows with the vehicle's time in the CZ is ``solve_ms`` (8 bytes a solved step), kept
+    for the run's exact solve-time median and 95th percentile."""
+
+    __slots__ = (
+        "_crossed",
+        "_leading",
+        "_margin",
+        "_merge_at_mp",
+        "_merge_inside",
+        "_prev",
+        "_rear",
+        "collisions",
+        "dt",
+        "fuel_ml",
+        "fuel_sumo_mg",
+        "half_u2",
+        "infeasible",
+        "infeasible_at_entry",
+        "infeasible_steps",
+        "solve_ms",
+        "steps",
+        "unsafe_at_entry",
+    )  # fmt: skip
+
+    def __init__(self, dt: float) -> None:
+        self.dt = dt
+        self.steps = 0
+        # sums start at the int 0 as `sum` does (a vehicle without steps has 0, not 0.0)
+        self.half_u2: float = 0
+        self.fuel_ml: float = 0
+        self.fuel_sumo_mg: float = 0
+        self.collisions = 0
+        self.infeasible_steps = 0
+        self.infeasible = {c: 0 for c in (*SAFETY, "solver")}
+        self.infeasible_at_entry = 0
+        self._leading = True  # still in the run of infeasible steps from the first one
+        self.unsafe_at_entry = dict.fromkeys(ENTRY_BARRIERS, 0)
+        self._rear = _MinSinceInside()
+        self._margin = _MinSinceInside()
+        self._merge_inside = False  # inside the merge safe set at a sample before MP
+        self._crossed = False
+        self._merge_at_mp = math.nan
+        self._prev: tuple[float, float] | None = None  # (d_mp_m, b_merge) of the last row
+        self.solve_ms = array("d")
+
+    def add(self, r: Any) -> None:
+        """One step row of this vehicle (the next in time)."""
+        dt = self.dt
+        if self.steps == 0:
+            for b in ENTRY_BARRIERS:
+                self.unsafe_at_entry[b] = _outside(getattr(r, f"b_{b}"))
+        self.steps += 1
+        self.half_u2 += 0.5 * r.a_mps2**2 * dt
+        self.fuel_ml += fuel_rate_ml_s(r.v_mps, r.a_mps2) * dt
+        self.fuel_sumo_mg += r.fuel_sumo_mg
+        self.collisions += r.collisions
+        if r.infeasible:
+            self.infeasible_steps += 1
+            for n in r.violated.split("|") if r.violated else ["solver"]:
+                self.infeasible[n] += 1
+            if self._leading:
+                self.infeasible_at_entry += 1
+        else:
+            self._leading = False
+        self._rear.add(r.b_rear)
+        self._margin.add(min(r.b_left, r.b_right))
+        d, b = r.d_mp_m, r.b_merge
+        if d > 0 and not math.isnan(b) and b >= -BREACH_TOL:
+            self._merge_inside = True
+        if self._prev is not None and not self._crossed and self._prev[0] > 0 >= d:
+            self._crossed = True
+            self._merge_at_mp = _crossing(*self._prev, d, b)
+        self._prev = (d, b)
+        if not math.isnan(r.solve_ms):
+            self.solve_ms.append(r.solve_ms)
+
+    @property
+    def min_b_rear(self) -> float:
+        return self._rear.value
+
+    @property
+    def min_boundary_margin_m(self) -> float:
+        return self._margin.value
+
+    @property
+    def b_merge_at_mp(self) -> float:
+        """`merge_at_mp_since_inside` of the rows added."""
+        return self._merge_at_mp if self._merge_inside else math.nan
+
+
+class StepTally:
+    """The metrics' state of a run, per vehicle (`VehicleSteps`), fed the step rows as the
+    run goes (``add``: e.g. a `MergeSimulation` recorder): the step rows themselves need
+    not be kept."""
+
+    def __init__(self, dt: float) -> None:
+        self.dt = dt
+        self.by_vehicle: dict[str, VehicleSteps] = {}
+
+    def add(self, rows: Iterable[Any]) -> None:
+        """Rows of one step (or more, in time order per vehicle)."""
+        for r in rows:
+            acc = self.by_vehicle.get(r.vehicle_id)
+            if acc is None:
+                acc = self.by_vehicle[r.vehicle_id] = VehicleSteps(self.dt)
+            acc.add(r)
+
+    @classmethod
+    def of(cls, rows: Iterable[Any], dt: float) -> StepTally:
+        """The tally of recorded rows in any order (sorted by time per vehicle)."""
+        tally = cls(dt)
+        tally.add(sorted(rows, key=lambda r: r.time_s))
+        return tally
+
+    def steps_of(self, vid: str) -> VehicleSteps:
+        return self.by_vehicle.get(vid) or VehicleSteps(self.dt)
+
+    def vehicle_metrics(self, vehicles: Sequence[Any]) -> list[dict[str, Any]]:
+        """One dict per vehicle (columns `VEHICLE_COLUMNS`)."""
+        return [_vehicle_row(veh, self.steps_of(veh.vid)) for veh in vehicles]
+
+
+def _vehicle_row(veh: Any, vs: VehicleSteps) -> dict[str, Any]:
+    m = {
+        "vehicle_id": veh.vid,
+        "road": veh.road,
+        "is_cav": int(veh.is_cav),
+        "arrival_time_s": veh.arrival_s,
+        "depart_time_s": veh.depart_s,
+        "mp_time_s": math.nan if veh.mp_s is None else veh.mp_s,
+        "exit_time_s": math.nan if veh.exit_s is None else veh.exit_s,
+        "travel_time_s": math.nan if veh.exit_s is None else veh.exit_s - veh.arrival_s,
+        "time_to_merge_s": math.nan if veh.mp_s is None else veh.mp_s - veh.arrival_s,
+        "half_u2": vs.half_u2,
+        "fuel_ml": vs.fuel_ml,
+        "fuel_sumo_mg": vs.fuel_sumo_mg,
+        "infeasible_steps": vs.infeasible_steps,
+        **{f"infeasible_{c}": n for c, n in vs.infeasible.items()},
+        "infeasible_at_entry": vs.infeasible_at_entry,
+        "admission_wait_s": veh.admission_wait_s,
+        "fez_time_s": veh.fez_time_s,
+        **{f"unsafe_at_entry_{b}": n for b, n in vs.unsafe_at_entry.items()},
+        "entry_contract_ok": math.nan if veh.entry is None else int(veh.entry.ok),
+        "min_b_rear": vs.min_b_rear,
+        "b_merge_at_mp": vs.b_merge_at_mp,
+        "min_boundary_margin_m": vs.min_boundary_margin_m,
+        "collisions": vs.collisions,
+        "steps": vs.steps,
+    }
+    m["breaches"] = sum(
+        1 for k in ("min_b_rear", "b_merge_at_mp", "min_boundary_margin_m") if m[k] < -BREACH_TOL
+    )
+    return m
+
+
 def vehicle_metrics(vehicles: Sequence[Any], rows: Sequence[Any], dt: float) -> list[dict[str, Any]]:
-    """One dict per finished vehicle (columns `VEHICLE_COLUMNS`)."""
-    by_vid: dict[str, list[Any]] = defaultdict(list)
-    for r in rows:
-        by_vid[r.vehicle_id].append(r)
-    out = []
-    for veh in vehicles:
-        rs = sorted(by_vid.get(veh.vid, []), key=lambda r: r.time_s)
-        inf = {c: 0 for c in (*SAFETY, "solver")}
-        for r in rs:
-            if r.infeasible:
-                names = r.violated.split("|") if r.violated else ["solver"]
-                for n in names:
-                    inf[n] += 1
-        m = {
-            "vehicle_id": veh.vid,
-            "road": veh.road,
-            "is_cav": int(veh.is_cav),
-            "arrival_time_s": veh.arrival_s,
-            "depart_time_s": veh.depart_s,
-            "mp_time_s": math.nan if veh.mp_s is None else veh.mp_s,
-            "exit_time_s": math.nan if veh.exit_s is None else veh.exit_s,
-            "travel_time_s": math.nan if veh.exit_s is None else veh.exit_s - veh.arrival_s,
-            "time_to_merge_s": math.nan if veh.mp_s is None else veh.mp_s - veh.arrival_s,
-            "half_u2": sum(0.5 * r.a_mps2**2 * dt for r in rs),
-            "fuel_ml": sum(fuel_rate_ml_s(r.v_mps, r.a_mps2) * dt for r in rs),
-            "fuel_sumo_mg": sum(r.fuel_sumo_mg for r in rs),
-            "infeasible_steps": sum(1 for r in rs if r.infeasible),
-            **{f"infeasible_{c}": n for c, n in inf.items()},
-            "infeasible_at_entry": infeasible_at_entry(rs),
-            "admission_wait_s": veh.admission_wait_s,
-            "fez_time_s": veh.fez_time_s,
-            **{f"unsafe_at_entry_{b}": unsafe_at_entry(rs, b) for b in ENTRY_BARRIERS},
-            "entry_contract_ok": math.nan if veh.entry is None else int(veh.entry.ok),
-            "min_b_rear": _min(since_inside([r.b_rear for r in rs])),
-            "b_merge_at_mp": merge_at_mp_since_inside(rs),
-            "min_boundary_margin_m": _min(since_inside([min(r.b_left, r.b_right) for r in rs])),
-            "collisions": sum(r.collisions for r in rs),
-            "steps": len(rs),
-        }
-        m["breaches"] = sum(
-            1 for k in ("min_b_rear", "b_merge_at_mp", "min_boundary_margin_m") if m[k] < -BREACH_TOL
-        )
-        out.append(m)
-    return out
+    """One dict per vehicle (columns `VEHICLE_COLUMNS`) from recorded step rows (a run
+    gathers them as it goes: `StepTally`)."""
+    return StepTally.of(rows, dt).vehicle_metrics(vehicles)
 
 
 def run_summary(
     vehicle_rows: Sequence[dict[str, Any]],
-    step_rows: Sequence[Any],
+    steps: StepTally,
     controller: str,
     seed: int,
     wall_s: float,
 ) -> dict[str, Any]:
-    """One summary row (columns `SUMMARY_COLUMNS`) over the CAVs of a run."""
+    """One summary row (columns `SUMMARY_COLUMNS`) over the CAVs of a run (``steps``: the
+    run's `StepTally`, for the solve times of those CAVs' steps)."""
     import pandas as pd  # here: the rest of this module is plain Python over the step rows
 
     cav = pd.DataFrame([m for m in vehicle_rows if m["is_cav"]], columns=list(VEHICLE_COLUMNS))
     ids = set(cav["vehicle_id"])
-    solve = pd.Series([r.solve_ms for r in step_rows if r.vehicle_id in ids], dtype=float)
+    solve = pd.Series([t for vid in ids for t in steps.steps_of(vid).solve_ms], dtype=float)
 
     def stat(column: str, how: str) -> float:  # NaNs left out; NaN when nothing is left
         values = cav[column].astype(float)

@@ -25,7 +25,9 @@ step of ``dt`` (0.2 s):
 
 Every vehicle-step becomes one `StepRow` (what ``steps.csv`` holds), from which
 `metrics` computes everything; safety values are on the REAL trajectories: b_rear to
-the real i_p, b_merge to the real i_c, exact boundary margins in metres.
+the real i_p, b_merge to the real i_c, exact boundary margins in metres. The rows of
+each step go to the simulation's recorders (a run's metrics tally and steps.csv writer);
+only the last step's are kept (``last_rows``), so memory does not grow with the run.
 
 Positions are SUMO's: the FRONT bumper. The paper's vehicles are points; SUMO's have a
 length (``vehicle.length_m``), so the rear-end barrier is taken from the follower's
@@ -159,6 +161,7 @@ class StepRow:
 
 
 InputPerturbation = Callable[[str, np.ndarray], np.ndarray]
+RowRecorder = Callable[[list[StepRow]], None]  # gets the rows of every step, once
 
 
 def scenario_vehicle_types(scenario: Scenario) -> VehicleTypes:
@@ -187,7 +190,10 @@ class MergeSimulation:
       is what the plant integrates and the step rows record;
     * ``cap_table_v0``: also cap a table arrival's v0 at the safe arrival speed (as
       Poisson arrivals are), so that no arrival starts outside the rear-end safe set;
-    * ``bridge``: the (not yet started) `SumoBridge` to run SUMO with (default: libsumo).
+    * ``bridge``: the (not yet started) `SumoBridge` to run SUMO with (default: libsumo);
+    * ``recorders``: called with the rows (`StepRow`) of every step once it is complete
+      (e.g. `metrics.StepTally.add`, `steplog.StepLog.add`, or a list's ``extend`` to keep
+      them all); the simulation itself keeps only the last step's, ``last_rows``.
     """
 
     def __init__(
@@ -203,6 +209,7 @@ class MergeSimulation:
         perturb_input: InputPerturbation | None = None,
         cap_table_v0: bool = False,
         bridge: SumoBridge | None = None,
+        recorders: Sequence[RowRecorder] = (),
     ) -> None:
         self.sc = scenario
         self.controller = controller
@@ -221,7 +228,8 @@ class MergeSimulation:
         self.bridge = bridge if bridge is not None else SumoBridge()  # e.g. SumoBridge("front", "traci")
         self.vehicles: dict[str, Vehicle] = {}
         self.finished: list[Vehicle] = []
-        self.rows: list[StepRow] = []
+        self.recorders = list(recorders)
+        self.last_rows: list[StepRow] = []  # the rows of the last step, in the order of `vehicles`
         self.collision_pairs: set[tuple[str, str]] = set()  # distinct (collider, victim)
         self.n_target = scenario.demand.n_vehicles
         self.time_s = 0.0
@@ -739,10 +747,11 @@ class MergeSimulation:
                     self.vehicles[vid].collisions += 1
 
         gone = set(self.bridge.arrived())
+        done: list[StepRow] = []
         for veh in list(self.vehicles.values()):
             row = rows[veh.vid]
             row.fuel_sumo_mg = self.bridge.fuel_rate_mgps(veh.vid) * self.dt if veh.vid not in gone else 0.0
-            self.rows.append(row)
+            done.append(row)
             if veh.is_cav:
                 x_next = veh.x_next
             elif veh.vid in gone:
@@ -751,6 +760,9 @@ class MergeSimulation:
                 x_next = np.array(self.bridge.pose(veh.vid))
                 x_next[2] = _unwrap_near(x_next[2], veh.x[2])
             self._advance(veh, t, x_next, gone)
+        self.last_rows = done
+        for record in self.recorders:
+            record(done)
 
     def _advance(self, veh: Vehicle, t: float, x_next: np.ndarray | None, gone: set[str]) -> None:
         """Move book-keeping to the next sample; detect MP crossing and CZ exit."""

@@ -22,7 +22,7 @@ from cavmerge.controllers import make as make_controller
 from cavmerge.errors import ConfigError
 from cavmerge.experiment import STEP_COLUMNS, steps_frame, summarise
 from cavmerge.io import csv_text, frame
-from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS
+from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, StepTally
 from cavmerge.simulation import MergeSimulation
 from cavmerge.sweep import run_sweep
 from cavmerge.table import build_table, read_cells
@@ -60,16 +60,18 @@ def _old_step_dict(r):
 
 def test_pandas_writers_give_the_bytes_of_the_old_formatter():
     sc = load_scenario(TINY)
-    sim = MergeSimulation(sc, make_controller(sc.controller, sc), seed=2)
+    rows: list = []
+    tally = StepTally(sc.mpc.dt_s)
+    sim = MergeSimulation(sc, make_controller(sc.controller, sc), seed=2, recorders=[rows.extend, tally.add])
     with sim:
         sim.run_to_end()
-    vehicles, summary = summarise(sim, sc.controller, 2, wall_s=1.25)
-    assert len(vehicles) == 6 and len(sim.rows) > 300
-    assert any(r.infeasible for r in sim.rows) and any(not r.ip_id for r in sim.rows)  # 1s and ""s
+    vehicles, summary = summarise(sim, tally, sc.controller, 2, wall_s=1.25)
+    assert len(vehicles) == 6 and len(rows) > 300
+    assert any(r.infeasible for r in rows) and any(not r.ip_id for r in rows)  # 1s and ""s
     assert csv_text(frame(VEHICLE_COLUMNS, vehicles)) == _old_csv_text(VEHICLE_COLUMNS, vehicles)
     assert csv_text(frame(SUMMARY_COLUMNS, [summary])) == _old_csv_text(SUMMARY_COLUMNS, [summary])
-    old_steps = _old_csv_text(STEP_COLUMNS, [_old_step_dict(r) for r in sim.rows])
-    assert csv_text(steps_frame(sim.rows)) == old_steps
+    old_steps = _old_csv_text(STEP_COLUMNS, [_old_step_dict(r) for r in rows])
+    assert csv_text(steps_frame(rows)) == old_steps
     assert csv_text(frame(VEHICLE_COLUMNS, [])) == _old_csv_text(VEHICLE_COLUMNS, [])  # header only
 
 

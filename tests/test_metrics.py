@@ -183,7 +183,7 @@ def test_run_summary_values():
         row("h", t=0.0, a=3.0, solve_ms=100.0, collisions=1, b_rear=-50.0),
     ]
     vm = metrics.vehicle_metrics(vehs, rows, DT)
-    s = metrics.run_summary(vm, rows, "aggressive", 7, 12.5)
+    s = metrics.run_summary(vm, metrics.StepTally.of(rows, DT), "aggressive", 7, 12.5)
     assert list(s) == list(metrics.SUMMARY_COLUMNS)
     assert (s["controller"], s["seed"], s["n_vehicles"], s["wall_s"]) == ("aggressive", 7, 2, 12.5)
     # the sample std (ddof 1) of 11 s and 15 s
@@ -213,7 +213,7 @@ def test_run_summary_values():
 
 def test_run_summary_without_cavs_is_nan():
     vm = metrics.vehicle_metrics([vehicle("h", is_cav=False)], [row("h")], DT)
-    s = metrics.run_summary(vm, [row("h")], "conservative", 0, 1.0)
+    s = metrics.run_summary(vm, metrics.StepTally.of([row("h")], DT), "conservative", 0, 1.0)
     assert s["n_vehicles"] == 0 and s["infeasible_total"] == 0
     assert all(
         math.isnan(s[k]) for k in ("travel_time_s_mean", "fuel_ml_mean", "solve_ms_median", "min_b_rear")

@@ -238,12 +238,11 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         sim, cfg = self._sim, self.config
         ego = sim.vehicles[self._ego_id]
         collisions_before = ego.collisions
-        n_rows = len(sim.rows)
         sim.step()
         sim.admit()
         self._seen.update(sim.vehicles)  # an ego is a fresh entrant, not one that entered meanwhile
         self._steps += 1
-        row = next(r for r in sim.rows[n_rows:] if r.vehicle_id == self._ego_id)
+        row = next(r for r in sim.last_rows if r.vehicle_id == self._ego_id)
         res = sim.last_results[self._ego_id]
         reached_exit = ego.exit_s is not None
         breached: list[str] = []

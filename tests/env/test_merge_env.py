@@ -293,7 +293,7 @@ def test_behaviour_policies_take_effect_in_sumo(make_env) -> None:
     assert sim.vehicles[ip].is_cav
     assert not np.array_equal(sim.last_inputs[ip], sim.last_results[ip].u)  # noise
     assert np.array_equal(sim.last_inputs[ego], sim.last_results[ego].u)
-    rows = {r.vehicle_id: r for r in sim.rows[-2:]}
+    rows = {r.vehicle_id: r for r in sim.last_rows}
     assert rows[ip].theta == env.episode_plan.neighbours[0].theta
     np.testing.assert_allclose(list(rows[ego].theta.values()), PRESETS["conservative"].to_array(), rtol=1e-6)
 

@@ -35,12 +35,17 @@ def make_env():
     assert bridge_mod._ACTIVE is None, "an env left SUMO running"
 
 
-def episode(env: StudyMergeEnv, seed: int | None, action: np.ndarray):
+def episode(env: StudyMergeEnv, seed: int | None, action: np.ndarray, ego_rows: list | None = None):
+    """(obs, reward, info) of the reset and every step, and whether it terminated; ``ego_rows``
+    gets the ego's step row of every step (the simulation keeps the last step's)."""
     obs, info = env.reset(seed=seed)
     out = [(obs, 0.0, info)]
     while True:
         obs, r, term, trunc, info = env.step(action)
         out.append((obs, r, info))
+        if ego_rows is not None:
+            ego = out[0][2]["episode_plan"]["ego_id"]
+            ego_rows.append(next(row for row in env.simulation.last_rows if row.vehicle_id == ego))
         if term or trunc:
             return out, term
 
@@ -57,14 +62,13 @@ def test_episodes_are_fresh_entries_of_one_run_and_the_reward_is_in_study_units(
     a = PRESETS["conservative"].to_action(env.theta_bounds).astype(np.float32)
     egos, runs = [], set()
     for k in range(3):
-        steps, terminated = episode(env, 7 if k == 0 else None, a)
+        rows: list = []
+        steps, terminated = episode(env, 7 if k == 0 else None, a, rows)
         assert terminated and steps[-1][2]["is_success"]
         plan = steps[0][2]["episode_plan"]
         egos.append(plan["ego_id"])
         runs.add((plan["sumo_seed"], plan["behaviour"]))
-        sim = env.simulation
         # the ego entered at its origin: its first step row is at s = 0 (a fresh entry)
-        rows = [r for r in sim.rows if r.vehicle_id == plan["ego_id"]]
         assert rows[0].s_m == pytest.approx(0.0, abs=0.5)
         for (_, r, info), row in zip(steps[1:], rows, strict=False):
             terms = info["reward_terms"]

@@ -277,10 +277,11 @@ def test_rl_controller_gives_the_policys_theta(trained: Path) -> None:
         return out
 
     ctrl.thetas = recording
-    with MergeSimulation(sc, ctrl, seed=2) as sim:
+    rows: list = []
+    with MergeSimulation(sc, ctrl, seed=2, recorders=[rows.extend]) as sim:
         for _ in range(40):
             sim.step()
-    cav_rows = [r for r in sim.rows if r.is_cav and r.theta]
+    cav_rows = [r for r in rows if r.is_cav and r.theta]
     assert len({r.vehicle_id for r in cav_rows}) >= 2
     for r in cav_rows:
         assert Theta(**r.theta) == given[r.vehicle_id, round(r.time_s, 6)], (r.vehicle_id, r.time_s)
