@@ -14,14 +14,15 @@ changed. Most cases call `cavmerge.cli.main` in this process (it returns the exi
 the command line gets; argparse's exits are caught); the read-only cases and a sample of
 the others run as real ``python -m cavmerge.cli`` subprocesses.
 
-Kills (`kills`): ``run`` (tiny.toml, 25 vehicles), ``sweep`` (6 cells of 3 vehicles, 2
+Kills (`kills`): ``run`` (tiny.toml, 25 vehicles, ``--steps``: steps.csv streams as it
+runs), ``sweep`` (6 cells of 3 vehicles, 2
 workers) and ``train`` (a 300-step SAC run with a checkpoint every 50 steps) get SIGINT
 or SIGKILL (alternating) at a uniformly random moment of an uninterrupted run's wall
 time (seeded: ``--seed``). SIGINT must exit 130; a run must then have written nothing.
 After every kill the same command is run again (``--resume`` for a sweep or training
 that has something to resume) and must end as an uninterrupted run does:
-``lost_or_changed_results`` counts the ones that did not (a run's vehicles.csv and
-summary.csv, a sweep's cells.csv, timing columns aside, must equal the reference; a
+``lost_or_changed_results`` counts the ones that did not (a run's vehicles.csv,
+summary.csv and steps.csv, a sweep's cells.csv, timing columns aside, must equal the reference; a
 training must reach its 300 steps with ``policy.zip``: SAC training is not
 bit-identical across a resume, see `cavmerge.rl.train`). ``leftover_files`` counts the
 files that are there after the rerun and not in the reference run's folder (temporary
@@ -552,7 +553,7 @@ def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Ta
     cfg.write_text(TRAIN_CONFIG.format(scenario=TINY.as_posix()))
 
     def same_run(out: Path, ref: Path) -> str:
-        for f in ("vehicles.csv", "summary.csv"):
+        for f in ("vehicles.csv", "summary.csv", "steps.csv"):
             if _csv_values(out / f, RUN_TIMING) != _csv_values(ref / f, RUN_TIMING):
                 return f"{f} differs from the uninterrupted run"
         return "" if (out / "run.json").is_file() else "no run.json"
@@ -573,7 +574,12 @@ def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Ta
 
     return [
         (
-            Target("run", lambda r: ["run", str(scen), "--out", "out", "--quiet"], lambda o: False, same_run),
+            Target(
+                "run",
+                lambda r: ["run", str(scen), "--out", "out", "--steps", "--quiet"],
+                lambda o: False,
+                same_run,
+            ),
             n_run,
         ),
         (
