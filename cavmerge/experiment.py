@@ -8,7 +8,7 @@ The run folder (SPEC §10):
 * ``scenario.toml`` -- the scenario file as given;
 * ``vehicles.csv`` -- one row per vehicle that left the CZ (`metrics.VEHICLE_COLUMNS`);
 * ``summary.csv``  -- one row for the run (`metrics.SUMMARY_COLUMNS`);
-* ``steps.csv``    -- with ``steps=True``: one row per vehicle-step (`STEP_COLUMNS`).
+* ``steps.csv``    -- with ``steps=True``: one row per vehicle-step (`steplog.STEP_COLUMNS`).
 
 Every file is written to a temporary name and renamed into place, the summaries only
 after the simulation has finished; the step rows are not kept in memory but streamed, as

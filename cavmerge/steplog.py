@@ -76,7 +76,8 @@ class StepLog:
 
     def table(self) -> pd.DataFrame:
         """The rows added so far, read back from the file (`io.read_table`'s types)."""
-        self.flush()
+        if not self.stream.committed:
+            self.flush()
         return read_table(self.stream.data_path)
 
     def commit(self) -> Path:

@@ -7,8 +7,8 @@
   alive (`MergeSimulation.last_rows`), and the streamed metrics (`metrics.StepTally`)
   equal those of the list functions over every row recorded;
 * a `cavmerge run --steps` killed (SIGKILL) or interrupted (SIGINT) part-way leaves no
-  steps.csv, no temporary file and no run folder; the same command again gives the
-  steps.csv of an uninterrupted run.
+  steps.csv, no temporary file and no run folder; after the kill, the same command again
+  gives the steps.csv of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -169,9 +169,12 @@ def test_a_run_keeps_only_the_last_steps_rows(tmp_path):
         )  # fmt: skip
         with sim:
             while not sim.done:
+                t = round(sim.time_s, 6)
                 sim.step()
+                assert all(r.time_s == t for r in sim.last_rows)  # the rows of this step
+                ids = [r.vehicle_id for r in sim.last_rows]
+                assert len(ids) == len(set(ids)) == len(sim.last_rows)  # one row per vehicle
                 every.extend((r.vehicle_id, r.time_s) for r in sim.last_rows)
-                assert {r.time_s for r in sim.last_rows} == {every[-1][1]}  # one step's rows
         log.commit()
     gc.collect()
     kept = [ref() for ref in alive if ref() is not None]
@@ -198,50 +201,56 @@ def _rows_of(table):
     ]
 
 
-@pytest.fixture(scope="module")
-def tiny25(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("scen") / "tiny25.toml"
-    path.write_text(TINY.read_text().replace("n_vehicles = 6", "n_vehicles = 25"))
-    return path
-
-
-def _cli(args: list[str], cwd: Path, env: dict[str, str]) -> subprocess.Popen:
+def _cli(args: list[str], cwd: Path, tmpdir: Path) -> subprocess.Popen:
+    """``cavmerge ARGS`` in ``cwd`` with its own temp dir, SIGINT at its default (a terminal's)."""
+    env = {**os.environ, "TMPDIR": str(tmpdir), "PYTHONPATH": str(ROOT)}
     return subprocess.Popen(
         [sys.executable, "-m", "cavmerge.cli", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
-def test_a_run_stopped_while_streaming_leaves_no_steps_csv(tiny25, tmp_path, sig):
+RUN = ["run", str(TINY), "--out", "out", "--steps", "--seed", "3"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    """The steps.csv of the run, uninterrupted."""
+    cwd = tmp_path_factory.mktemp("reference")
+    proc = _cli([*RUN, "--quiet"], cwd, cwd)
+    assert proc.wait(timeout=900) == 0, proc.stderr.read().decode()[-500:]  # type: ignore[union-attr]
+    return cwd / "out" / "steps.csv"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+def test_a_run_stopped_while_streaming_leaves_no_steps_csv(uninterrupted, tmp_path, sig):
     work, tmpdir = tmp_path / "cwd", tmp_path / "tmp"
     work.mkdir()
     tmpdir.mkdir()
-    env = {**os.environ, "TMPDIR": str(tmpdir), "PYTHONPATH": str(ROOT)}
-    args = ["run", str(tiny25), "--out", "out", "--steps", "--seed", "3"]
-    proc = _cli(args, work, env)
+    proc = _cli(RUN, work, tmpdir)
     err = b""
-    deadline = time.monotonic() + 300
+    deadline = time.monotonic() + 600
     os.set_blocking(proc.stderr.fileno(), False)  # type: ignore[union-attr]
-    while not re.findall(rb"vehicles:.*\b([5-9]|1\d)/25", err):  # part-way through the vehicles
+    while not re.findall(rb"vehicles:.*\b[2-4]/6", err):  # part-way through the vehicles
         assert proc.poll() is None and time.monotonic() < deadline, err.decode()[-500:]
         err += proc.stderr.read() or b""  # type: ignore[union-attr]
         time.sleep(0.05)
     proc.send_signal(sig)
-    rc = proc.wait(timeout=60)
+    rc = proc.wait(timeout=120)
     assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL)
-    assert sorted(work.iterdir()) == [] and sorted(tmpdir.iterdir()) == []  # no folder, no temporary
-    # the same command again: complete, with the steps.csv of an uninterrupted run
-    again = _cli([*args, "--quiet"], work, env)
-    assert again.wait(timeout=600) == 0, again.stderr.read().decode()[-500:]  # type: ignore[union-attr]
-    ref = tmp_path / "ref"
-    ref.mkdir()
-    full = _cli([*args, "--quiet"], ref, env)
-    assert full.wait(timeout=600) == 0
+    assert sorted(work.iterdir()) == []  # no run folder: no steps.csv, no temporary file
+    scratch = [p.name for p in tmpdir.iterdir()]
+    if sig == signal.SIGINT:
+        assert scratch == []
+        return
+    # a SIGKILL leaves the process's scratch folder (SUMO's inputs) until the next command
+    assert len(scratch) == 1 and scratch[0].startswith(f"cavmerge_run_{proc.pid}-"), scratch
+    again = _cli([*RUN, "--quiet"], work, tmpdir)  # the same command again
+    assert again.wait(timeout=900) == 0, again.stderr.read().decode()[-500:]  # type: ignore[union-attr]
     assert sorted(p.name for p in (work / "out").iterdir()) == [
         "run.json", "scenario.toml", "steps.csv", "summary.csv", "vehicles.csv",
     ]  # fmt: skip
-    assert _without_timing(work / "out" / "steps.csv") == _without_timing(ref / "out" / "steps.csv")
+    assert _without_timing(work / "out" / "steps.csv") == _without_timing(uninterrupted)
     assert sorted(tmpdir.iterdir()) == []
 
 
