@@ -162,7 +162,9 @@ def test_the_rear_contract_takes_full_braking_and_the_largest_gain():
 
 def rows_of(**cols):
     n = len(next(iter(cols.values())))
-    base = dict(b_rear=[math.nan] * n, b_merge=[math.nan] * n, b_left=[1.0] * n, b_right=[1.0] * n)
+    base = dict(
+        b_rear=[math.nan] * n, b_merge=[math.nan] * n, b_left=[1.0] * n, b_right=[1.0] * n, solve_ms=[1.0] * n
+    )
     base.update(cols)
     return [SimpleNamespace(**{k: v[i] for k, v in base.items()}) for i in range(n)]
 
