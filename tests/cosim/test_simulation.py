@@ -17,9 +17,8 @@ def test_last_step_is_what_the_step_did_to_each_cav():
     seen = {"cav": 0, "human": 0, "left": 0}
     with sim:
         while not sim.done:
-            n = len(sim.rows)
             sim.step()
-            for row in sim.rows[n:]:
+            for row in sim.last_rows:
                 last = sim.last_step(row.vehicle_id)
                 if not row.is_cav:
                     assert last is None
