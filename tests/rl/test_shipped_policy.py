@@ -30,11 +30,14 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
         assert (SHIPPED / name).is_file(), name
     # the stored config is the repository's training config (paths aside)
     stored = load_train_config(SHIPPED / "config.toml")
-    repo = load_train_config(ROOT / "configs" / "train_sac_study_v2.toml")
+    repo = load_train_config(ROOT / "configs" / "train_sac_residual_g.toml")
     assert stored.sac == repo.sac and stored.env_config() == repo.env_config() and stored.seed == repo.seed
     assert stored.train.total_steps == repo.train.total_steps
-    # trained on the study's own situations under the default protocol
+    # trained on the study's own situations under the default protocol, as a residual on the
+    # gain schedule, and the policy file carries that map for `--controller rl`
     assert stored.env_config().episodes == "study"
+    assert stored.env_config().action_map == "residual" and trained.action_map == "residual"
+    assert trained.residual_base == stored.env_config().residual_base == "scheduled"
     assert stored.load_scenario() == load_scenario(ROOT / "scenarios" / "paper.toml")
     # the run went to its end within the 2.5-h budget; the shipped model is the checkpoint
     # chosen on the validation seeds (its step count in chosen.json), and the curves cover it
@@ -62,4 +65,5 @@ def test_run_with_the_rl_controller_uses_the_shipped_policy(tmp_path: Path) -> N
     assert str(DEFAULT_POLICY) in json.dumps(meta)
     with (out / "steps.csv").open(newline="") as fh:
         cav = [r for r in csv.DictReader(fh) if r["is_cav"] == "1"]
-    assert cav and len({r["theta_alpha_rear"] for r in cav}) > 1
+    # θ changes from step to step (a state-dependent policy, not one preset)
+    assert cav and len({tuple(v for k, v in r.items() if k.startswith("theta_")) for r in cav}) > 1
