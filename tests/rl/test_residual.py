@@ -14,7 +14,7 @@ pytest.importorskip("stable_baselines3")
 pytest.importorskip("torch")
 
 import torch
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from cavmerge.config import Scenario, load_scenario
@@ -114,7 +114,7 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
             "residual_floor": [],
             "residual_fields": [],
         }
-        model.set_logger(configure(str(tmp_path / "log"), []))  # not SB3's default folder in the temp dir
+        model.set_logger(Logger(folder=None, output_formats=[]))  # not SB3's default folder in the temp dir
         actor0 = [p.detach().clone() for p in model.actor.parameters()]
         critic0 = [p.detach().clone() for p in model.critic.parameters()]
         model.learn(total_timesteps=10)  # 10 updates < 12: the actor is held, the critics learn

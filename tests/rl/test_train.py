@@ -402,6 +402,7 @@ def test_init_theta_starts_the_actor_at_a_baseline_and_sac_updates_it(tmp_path: 
         for a in model.predict(obs, deterministic=True)[0]:
             assert np.allclose(Theta.from_action(a, bounds).to_array(), want, rtol=2e-2, atol=1e-3)
         before = [p.detach().clone() for p in model.actor.parameters()]
+        model.set_logger(Logger(folder=None, output_formats=[]))  # not SB3's default folder in the temp dir
         model.learn(total_timesteps=16)
         assert model._n_updates == 16  # learning_starts = 0, one gradient step per env step
         moved = any(not torch.equal(b, p) for b, p in zip(before, model.actor.parameters(), strict=True))
