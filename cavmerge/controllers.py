@@ -165,9 +165,8 @@ class ActionMap:
         if mode not in ("absolute", "residual"):
             raise ConfigError(f"action map must be 'absolute' or 'residual', got {mode!r}")
         self.mode, self.scale, self.floor, self.fields = mode, float(scale), tuple(floor), tuple(fields)
-        unknown = sorted((set(self.floor) | set(self.fields)) - set(Theta.names()))
-        if unknown:
-            raise ConfigError(f"residual map: unknown θ field(s) {', '.join(unknown)}")
+        Theta.field_mask(self.floor)  # unknown names fail here, before any work
+        self._moved = Theta.field_mask(self.fields) if self.fields else np.ones(Theta.size(), dtype=bool)
         self.bounds = scenario.theta_bounds_params()
         self.base: Controller | None = None
         if mode == "residual":
@@ -190,9 +189,7 @@ class ActionMap:
         """mean(a_i²) of one action over the fields it moves (all, or ``fields``), a clipped
         to [-1, 1]: how far a residual policy's θ is from its base."""
         a = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
-        if self.fields:
-            a = a[np.isin(np.array(Theta.names()), self.fields)]
-        return float(np.mean(a**2))
+        return float(np.mean(a[self._moved] ** 2))
 
     def thetas(self, views: Sequence[VehicleView], actions: np.ndarray) -> list[Theta]:
         actions = np.asarray(actions, dtype=float).reshape(len(views), Theta.size())

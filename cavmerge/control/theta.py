@@ -88,6 +88,15 @@ class Theta:
         return cls.from_array(lo + 0.5 * (a + 1.0) * (hi - lo))
 
     @classmethod
+    def field_mask(cls, names: tuple[str, ...]) -> np.ndarray:
+        """Boolean mask over the fields (action order) of ``names``; `ConfigError` naming any
+        unknown one."""
+        unknown = sorted(set(names) - set(_NAMES))
+        if unknown:
+            raise ConfigError(f"residual map: unknown θ field(s) {', '.join(unknown)}; fields: {_NAMES}")
+        return np.isin(np.array(_NAMES), names)
+
+    @classmethod
     def from_residual(
         cls,
         action: np.ndarray,
@@ -105,17 +114,15 @@ class Theta:
         other one is its base value whatever its action."""
         if not (math.isfinite(scale) and scale > 1):
             raise ValueError(f"residual scale must be a finite number > 1, got {scale}")
-        unknown = sorted((set(floor) | set(fields)) - set(_NAMES))
-        if unknown:
-            raise ConfigError(f"residual map: unknown θ field(s) {', '.join(unknown)}; fields: {_NAMES}")
+        floor_mask, fields_mask = cls.field_mask(floor), cls.field_mask(fields)
         b = bounds or ThetaBounds()
         a = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
         if a.size != cls.size():
             raise ValueError(f"θ needs {cls.size()} values, got {a.size}")
         if floor:
-            a = np.where(np.isin(np.array(_NAMES), floor), np.maximum(a, 0.0), a)
+            a = np.where(floor_mask, np.maximum(a, 0.0), a)
         if fields:
-            a = np.where(np.isin(np.array(_NAMES), fields), a, 0.0)
+            a = np.where(fields_mask, a, 0.0)
         return cls.from_array(np.clip(base.to_array() * scale**a, b.lower, b.upper))
 
     def to_action(self, bounds: ThetaBounds | None = None) -> np.ndarray:

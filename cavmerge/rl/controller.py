@@ -63,11 +63,11 @@ class TrainedPolicy:
     obs_heading_margin_rad: float  # `MergeEnvConfig.obs_heading_margin_rad` [rad]
     # `MergeEnvConfig.action_map` / ``residual_base`` / ``residual_scale`` of its training env
     # (policies written before residual maps existed are "absolute")
-    action_map: str = "absolute"
-    residual_base: str = "scheduled"
-    residual_scale: float = 4.0
-    residual_floor: tuple[str, ...] = ()
-    residual_fields: tuple[str, ...] = ()
+    action_map: str
+    residual_base: str
+    residual_scale: float
+    residual_floor: tuple[str, ...]
+    residual_fields: tuple[str, ...]
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
@@ -101,11 +101,11 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         policy=policy,
         obs_margin_m=float(settings.get("obs_margin_m", defaults.obs_margin_m)),
         obs_heading_margin_rad=float(settings.get("obs_heading_margin_rad", defaults.obs_heading_margin_rad)),
-        action_map=str(acts.get("action_map", "absolute")),
+        action_map=str(acts.get("action_map", defaults.action_map)),
         residual_base=str(acts.get("residual_base") or defaults.residual_base),
         residual_scale=float(acts.get("residual_scale", defaults.residual_scale)),
-        residual_floor=tuple(acts.get("residual_floor", ())),
-        residual_fields=tuple(acts.get("residual_fields", ())),
+        residual_floor=tuple(acts.get("residual_floor", defaults.residual_floor)),
+        residual_fields=tuple(acts.get("residual_fields", defaults.residual_fields)),
     )
 
 
