@@ -210,6 +210,16 @@ class MergeEnvConfig:
     # up to a constant, but paid at the step that loses the time, not at the episode's end)
     time_cost: Literal["per_step", "progress"] = "per_step"
     w_deviation: float = 0.0  # study reward: per unit of mean(a_i²) per step (pull to the base)
+    # the time term's weight: "fixed" (w_time throughout) or "budget" (a Lagrange multiplier
+    # that `cavmerge train` adapts, from w_time, so that the egos' mean time term per episode
+    # stays at what the first ``time_budget_episodes`` episodes measured -- the starting
+    # policy's, for a residual policy its base controller's -- times 1 + time_budget_margin)
+    time_price: Literal["fixed", "budget"] = "fixed"
+    time_budget_episodes: int = 100
+    time_budget_margin: float = 0.0
+    time_budget_window: int = 50  # episodes averaged for the comparison with the budget
+    time_price_rate: float = 0.1  # log-multiplier change per episode per unit relative excess
+    time_price_max: float = 500.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1):
@@ -251,6 +261,23 @@ class MergeEnvConfig:
             raise ConfigError(f"env.residual_base must be a controller name, got {self.residual_base!r}")
         if not (math.isfinite(self.residual_scale) and self.residual_scale > 1):
             raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
+        if self.time_price not in ("fixed", "budget"):
+            raise ConfigError(f"env.time_price must be 'fixed' or 'budget', got {self.time_price!r}")
+        for name in ("time_budget_episodes", "time_budget_window"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ConfigError(f"env.{name} must be an integer >= 1, got {value!r}")
+        for name in ("time_budget_margin", "time_price_rate", "time_price_max"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
+        if self.time_price == "budget" and not (0 < self.w_time <= self.time_price_max):
+            raise ConfigError(
+                f"env.time_price = 'budget' starts from env.w_time, which must be in (0, time_price_max = "
+                f"{self.time_price_max}], got {self.w_time}"
+            )
+        if self.time_price == "budget" and self.episodes != "study":
+            raise ConfigError("env.time_price = 'budget' needs env.episodes = 'study'")
         if self.time_cost not in ("per_step", "progress"):
             raise ConfigError(f"env.time_cost must be 'per_step' or 'progress', got {self.time_cost!r}")
         if not all(isinstance(f, str) for f in (*self.residual_floor, *self.residual_fields)):

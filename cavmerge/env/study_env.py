@@ -143,6 +143,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
                     "env.study_behaviours: 'rl' (a shipped policy) is not a behaviour; use p_self"
                 )
         self.theta_bounds = scenario.theta_bounds_params()
+        self.time_price = float(cfg.w_time)  # the time term's weight (`set_time_price`)
         self.dt = scenario.mpc.dt_s
         self.encoder = ObservationEncoder.from_scenario(
             scenario, cfg.obs_margin_m, cfg.obs_heading_margin_rad
@@ -175,6 +176,12 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
     def set_behaviour_policy(self, predict: PolicyFn | None) -> None:
         """The policy that drives the other CAVs in a share ``p_self`` of the episodes."""
         self._self = None if predict is None else PolicyBehaviour(predict, self.encoder, self.action_map)
+
+    def set_time_price(self, w_time: float) -> None:
+        """The time term's weight from now on (``time_price = "budget"``: set by the trainer)."""
+        if not (np.isfinite(w_time) and w_time >= 0):
+            raise ValueError(f"time price must be a finite number >= 0, got {w_time}")
+        self.time_price = float(w_time)
 
     # ------------------------------------------------------------ episodes
     def _new_run(self) -> None:
@@ -298,7 +305,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         weights = {
             "half_u2": cfg.w_half_u2,
             "fuel": cfg.w_fuel,
-            "time": cfg.w_time,
+            "time": self.time_price,
             "infeasibility": cfg.infeasible_penalty,
             "termination": cfg.termination_penalty,
             "deviation": cfg.w_deviation,

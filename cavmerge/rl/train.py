@@ -467,6 +467,68 @@ class EnvStatsCallback(BaseCallback):
         return True
 
 
+class TimeBudgetCallback(BaseCallback):
+    """The time price as a Lagrange multiplier (``[env] time_price = "budget"``).
+
+    The budget is the mean time term per episode (``info["reward_raw"]["time"]`` summed
+    over an ego's episode) of the first ``time_budget_episodes`` episodes -- for a residual
+    policy whose actor updates start later (``actor_delay_updates``), its base controller's
+    -- times ``1 + time_budget_margin``. After it, at every episode's end the price moves
+    as ``w <- clip(w * exp(rate * (m - budget) / budget), 0, time_price_max)``, ``m`` the mean
+    over the last ``time_budget_window`` episodes, and the training env gets it
+    (`StudyMergeEnv.set_time_price`): a policy that loses more time than the budget pays
+    more for it until it does not. State (budget, price, recent episodes) is saved with
+    the model (``model.time_budget``), so a resumed run carries on; logged as
+    ``train/time_price``, ``train/time_budget`` and ``train/time_per_episode``.
+    """
+
+    def __init__(self, cfg: MergeEnvConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+
+    def _state(self) -> dict[str, Any]:
+        model = self.model
+        if not isinstance(getattr(model, "time_budget", None), dict):
+            model.time_budget = {
+                "price": float(self.cfg.w_time),
+                "budget": None,
+                "episodes": [],
+                "running": 0.0,
+            }
+        return model.time_budget
+
+    def _init_callback(self) -> None:
+        self.training_env.env_method("set_time_price", self._state()["price"])
+
+    def _on_step(self) -> bool:
+        st, cfg = self._state(), self.cfg
+        info, done = self.locals["infos"][0], bool(self.locals["dones"][0])
+        st["running"] += float(info.get("reward_raw", {}).get("time", 0.0))
+        if done:
+            eps: list[float] = st["episodes"]
+            eps.append(st["running"])
+            st["running"] = 0.0
+            if st["budget"] is None:
+                if len(eps) >= cfg.time_budget_episodes:
+                    st["budget"] = float(np.mean(eps)) * (1.0 + cfg.time_budget_margin)
+            else:
+                recent = float(np.mean(eps[-cfg.time_budget_window :]))
+                rel = (recent - st["budget"]) / max(abs(st["budget"]), 1e-6)
+                st["price"] = float(
+                    np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max)
+                )
+                self.training_env.env_method("set_time_price", st["price"])
+            del eps[: -max(cfg.time_budget_episodes, cfg.time_budget_window)]
+        self.logger.record("train/time_price", st["price"])
+        if st["budget"] is not None:
+            self.logger.record("train/time_budget", st["budget"])
+        if st["episodes"]:
+            self.logger.record(
+                "train/time_per_episode", float(np.mean(st["episodes"][-cfg.time_budget_window :]))
+            )
+        return True
+
+
 class StopOnInterrupt(BaseCallback):
     """Raise the Ctrl-C that `deferred_sigint` held back, after the env step it arrived in
     (CasADi would otherwise consume it inside an MPC solve and training would go on)."""
@@ -759,6 +821,8 @@ def train(
             cfg.train.checkpoint_freq_steps, out / "checkpoints", cfg.train.keep_checkpoints
         )
         callbacks: list[BaseCallback] = [StopOnInterrupt(), EnvStatsCallback(), checkpoints]
+        if env_cfg.time_price == "budget":
+            callbacks.append(TimeBudgetCallback(env_cfg))
         if cfg.train.eval_freq_steps > 0:
             for var in THREAD_ENV:  # the eval env's process inherits them
                 os.environ.setdefault(var, str(cfg.torch_threads))
