@@ -211,14 +211,14 @@ class MergeEnvConfig:
     time_cost: Literal["per_step", "progress"] = "per_step"
     w_deviation: float = 0.0  # study reward: per unit of mean(a_i²) per step (pull to the base)
     # the time term's weight: "fixed" (w_time throughout) or "budget" (a Lagrange multiplier
-    # that `cavmerge train` adapts, from w_time, so that the egos' mean time term per episode
-    # stays at what the first ``time_budget_episodes`` episodes measured -- the starting
-    # policy's, for a residual policy its base controller's -- times 1 + time_budget_margin)
+    # that `cavmerge train` adapts, from w_time, at every evaluation: the evaluation episodes,
+    # the same situations each time (the eval env re-seeded), measure the ego's time lost per
+    # episode; the first evaluation -- the starting policy, for a residual policy its base
+    # controller -- sets the budget (x 1 + time_budget_margin), and each later one moves the
+    # price by exp(time_price_rate * relative excess), clipped to [0, time_price_max])
     time_price: Literal["fixed", "budget"] = "fixed"
-    time_budget_episodes: int = 100
     time_budget_margin: float = 0.0
-    time_budget_window: int = 50  # episodes averaged for the comparison with the budget
-    time_price_rate: float = 0.1  # log-multiplier change per episode per unit relative excess
+    time_price_rate: float = 1.0
     time_price_max: float = 500.0
 
     def __post_init__(self) -> None:
@@ -263,10 +263,6 @@ class MergeEnvConfig:
             raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
         if self.time_price not in ("fixed", "budget"):
             raise ConfigError(f"env.time_price must be 'fixed' or 'budget', got {self.time_price!r}")
-        for name in ("time_budget_episodes", "time_budget_window"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-                raise ConfigError(f"env.{name} must be an integer >= 1, got {value!r}")
         for name in ("time_budget_margin", "time_price_rate", "time_price_max"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):

@@ -283,9 +283,14 @@ def parse_train_config(
     except ValidationError as exc:
         raise ConfigError(f"{source}: {one_line_error(exc)}") from None
     try:
-        cfg.env_config()
+        env = cfg.env_config()
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
+    if env.time_price == "budget" and cfg.train.eval_freq_steps == 0:
+        raise ConfigError(
+            f"{source}: env.time_price = 'budget' is measured at the evaluations: train.eval_freq_steps "
+            "must be > 0, got 0"
+        )
     if cfg.scenario is not None:
         path = cfg.scenario if cfg.scenario.is_absolute() else (base_dir or Path.cwd()) / cfg.scenario
         path = path.resolve()
@@ -467,65 +472,66 @@ class EnvStatsCallback(BaseCallback):
         return True
 
 
-class TimeBudgetCallback(BaseCallback):
-    """The time price as a Lagrange multiplier (``[env] time_price = "budget"``).
+def time_budget_eval_config(cfg: MergeEnvConfig) -> MergeEnvConfig:
+    """The eval env's settings under ``time_price = "budget"``: its reward is minus the
+    ego's time term alone, so that an evaluation's mean reward is minus the time lost per
+    episode (what the budget holds)."""
+    return replace(
+        cfg, w_half_u2=0.0, w_fuel=0.0, w_time=1.0, infeasible_penalty=0.0, termination_penalty=0.0,
+        w_deviation=0.0, time_price="fixed",
+    )  # fmt: skip
 
-    The budget is the mean time term per episode (``info["reward_raw"]["time"]`` summed
-    over an ego's episode) of the first ``time_budget_episodes`` episodes -- for a residual
-    policy whose actor updates start later (``actor_delay_updates``), its base controller's
-    -- times ``1 + time_budget_margin``. After it, at every episode's end the price moves
-    as ``w <- clip(w * exp(rate * (m - budget) / budget), 0, time_price_max)``, ``m`` the mean
-    over the last ``time_budget_window`` episodes, and the training env gets it
-    (`StudyMergeEnv.set_time_price`): a policy that loses more time than the budget pays
-    more for it until it does not. State (budget, price, recent episodes) is saved with
-    the model (``model.time_budget``), so a resumed run carries on; logged as
-    ``train/time_price``, ``train/time_budget`` and ``train/time_per_episode``.
+
+class TimeBudgetCallback(BaseCallback):
+    """The time price as a Lagrange multiplier (``[env] time_price = "budget"``), moved after
+    every evaluation (SB3's ``callback_after_eval``).
+
+    The eval env's reward is minus the ego's time lost (`time_budget_eval_config`) and it
+    is re-seeded before every evaluation, so evaluations compare the policy in the same
+    situations. The first evaluation -- for a residual policy whose actor is still held
+    (``actor_delay_updates``), its base controller -- sets the budget ``B`` (the time lost
+    per episode, x ``1 + time_budget_margin``); each later one with time lost ``m`` sets
+    ``w <- clip(w * exp(rate * (m - B) / B), 0, time_price_max)`` and gives it to the
+    training env (`StudyMergeEnv.set_time_price`): a policy that loses more time than the
+    budget pays more for it until it does not. The state (price, budget, every
+    evaluation) is saved with the model (``model.time_budget``), so a resumed run carries
+    on; logged as ``train/time_price``, ``train/time_budget``, ``train/time_lost_eval``.
     """
 
     def __init__(self, cfg: MergeEnvConfig) -> None:
         super().__init__()
         self.cfg = cfg
 
-    def _state(self) -> dict[str, Any]:
+    def state(self) -> dict[str, Any]:
         model = self.model
         if not isinstance(getattr(model, "time_budget", None), dict):
-            model.time_budget = {
-                "price": float(self.cfg.w_time),
-                "budget": None,
-                "episodes": [],
-                "running": 0.0,
-            }
+            model.time_budget = {"price": float(self.cfg.w_time), "budget": None, "evaluations": []}
         return model.time_budget
 
-    def _init_callback(self) -> None:
-        self.training_env.env_method("set_time_price", self._state()["price"])
+    def apply(self) -> None:
+        """Give the training env the current price (at the start, and after a resume)."""
+        self.training_env.env_method("set_time_price", self.state()["price"])
 
-    def _on_step(self) -> bool:
-        st, cfg = self._state(), self.cfg
-        info, done = self.locals["infos"][0], bool(self.locals["dones"][0])
-        st["running"] += float(info.get("reward_raw", {}).get("time", 0.0))
-        if done:
-            eps: list[float] = st["episodes"]
-            eps.append(st["running"])
-            st["running"] = 0.0
-            if st["budget"] is None:
-                if len(eps) >= cfg.time_budget_episodes:
-                    st["budget"] = float(np.mean(eps)) * (1.0 + cfg.time_budget_margin)
-            else:
-                recent = float(np.mean(eps[-cfg.time_budget_window :]))
-                rel = (recent - st["budget"]) / max(abs(st["budget"]), 1e-6)
-                st["price"] = float(
-                    np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max)
-                )
-                self.training_env.env_method("set_time_price", st["price"])
-            del eps[: -max(cfg.time_budget_episodes, cfg.time_budget_window)]
-        self.logger.record("train/time_price", st["price"])
-        if st["budget"] is not None:
-            self.logger.record("train/time_budget", st["budget"])
-        if st["episodes"]:
-            self.logger.record(
-                "train/time_per_episode", float(np.mean(st["episodes"][-cfg.time_budget_window :]))
+    def _init_callback(self) -> None:
+        self.apply()
+
+    def _on_step(self) -> bool:  # called by the eval callback after each evaluation
+        st, cfg = self.state(), self.cfg
+        parent = self.parent
+        assert isinstance(parent, EvalCallback)
+        lost = -float(parent.last_mean_reward)
+        if st["budget"] is None:
+            st["budget"] = lost * (1.0 + cfg.time_budget_margin)
+        else:
+            rel = (lost - st["budget"]) / max(abs(st["budget"]), 1e-6)
+            st["price"] = float(
+                np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max)
             )
+            self.apply()
+        st["evaluations"].append([int(self.num_timesteps), lost, st["price"]])
+        self.logger.record("train/time_price", st["price"])
+        self.logger.record("train/time_budget", st["budget"])
+        self.logger.record("train/time_lost_eval", lost)
         return True
 
 
@@ -821,17 +827,18 @@ def train(
             cfg.train.checkpoint_freq_steps, out / "checkpoints", cfg.train.keep_checkpoints
         )
         callbacks: list[BaseCallback] = [StopOnInterrupt(), EnvStatsCallback(), checkpoints]
-        if env_cfg.time_price == "budget":
-            callbacks.append(TimeBudgetCallback(env_cfg))
+        budget = TimeBudgetCallback(env_cfg) if env_cfg.time_price == "budget" else None
         if cfg.train.eval_freq_steps > 0:
             for var in THREAD_ENV:  # the eval env's process inherits them
                 os.environ.setdefault(var, str(cfg.torch_threads))
-            eval_factory = EnvFactory(scenario, env_cfg, ignore_sigint=True)
+            eval_cfg = env_cfg if budget is None else time_budget_eval_config(env_cfg)
+            eval_factory = EnvFactory(scenario, eval_cfg, ignore_sigint=True)
             eval_env = SubprocVecEnv([eval_factory], start_method="spawn")
             callbacks.append(
                 SeededEvalCallback(
                     eval_env,
                     seed=cfg.eval_seed(),
+                    callback_after_eval=budget,
                     n_eval_episodes=cfg.train.eval_episodes,
                     eval_freq=cfg.train.eval_freq_steps,
                     log_path=str(out / "eval"),

@@ -199,14 +199,14 @@ def test_deviation_term_is_the_mean_square_action_over_the_moved_fields() -> Non
     assert ActionMap(Scenario(), "residual").deviation(a) == pytest.approx((0.25 + 1.0 + 1.0) / 13)
 
 
-def test_time_budget_price_follows_the_episodes_it_measured(tmp_path: Path) -> None:
-    """``time_price = "budget"``: the budget is the mean time term of the first episodes, then
-    the price moves by exp(rate * relative excess of the recent mean) at each episode's end,
-    the env pays that price, and the state is saved with the model. The episodes' time terms
-    are summed here apart from the callback, from the env's own per-step values."""
-    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-
-    from cavmerge.rl.train import TimeBudgetCallback
+def test_time_budget_price_follows_the_evaluations(tmp_path: Path) -> None:
+    """``time_price = "budget"`` through `cavmerge train` (real SB3, study env, eval env in a
+    subprocess): the eval env's reward is minus the time lost, the first evaluation sets
+    the budget, each later one moves the price by exp(rate * relative excess), the training
+    env pays it, and the state is in the saved model. Replayed here from evaluations.npz
+    (SB3's own record of the evaluations), not from the callback's state."""
+    from cavmerge.rl.sac import DualRateSAC
+    from cavmerge.rl.train import time_budget_eval_config, train
 
     env_over = {
         "episodes": "study",
@@ -216,63 +216,50 @@ def test_time_budget_price_follows_the_episodes_it_measured(tmp_path: Path) -> N
         "time_cost": "progress",
         "w_time": 10.0,
         "time_price": "budget",
-        "time_budget_episodes": 2,
-        "time_budget_window": 2,
-        "time_price_rate": 0.5,
+        "time_price_rate": 3.0,
+        "residual_fields": ["c_v"],
     }
     cfg = parse_train_config(
-        {"scenario": TINY_SCENARIO.as_posix(),
-         "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 5000, "net_arch": [16, 16]},
+        {"scenario": TINY_SCENARIO.as_posix(), "torch_threads": 1,
+         "train": {"total_steps": 90, "eval_freq_steps": 30, "eval_episodes": 1, "checkpoint_freq_steps": 90,
+                   "progress_bar": False},
+         "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 10, "net_arch": [16, 16],
+                 "init_log_std": 0.0},
          "env": env_over},
         source="t.toml", base_dir=tmp_path,
     )  # fmt: skip
-    env_cfg = cfg.env_config()
-    env = DummyVecEnv([EnvFactory(cfg.load_scenario(), env_cfg)])
-    seen: list[tuple[float, float]] = []  # (raw time, the reward's time term) per step
-    ends: list[int] = []  # index into `seen` after each episode's last step
+    ev = time_budget_eval_config(cfg.env_config())
+    assert (ev.w_time, ev.w_half_u2, ev.w_fuel, ev.infeasible_penalty, ev.termination_penalty) == (
+        1,
+        0,
+        0,
+        0,
+        0,
+    )
+    res = train(cfg, tmp_path / "run", quiet=True)
+    with np.load(tmp_path / "run" / "eval" / "evaluations.npz") as npz:
+        lost = -npz["results"].mean(axis=1)
+    assert len(lost) == 3
+    budget, price, prices = lost[0], 10.0, []
+    for m in lost[1:]:
+        price = float(np.clip(price * np.exp(3.0 * (m - budget) / abs(budget)), 0.0, 500.0))
+        prices.append(price)
+    model = DualRateSAC.load(res.policy, device="cpu")
+    st = model.time_budget
+    assert st["budget"] == pytest.approx(budget)
+    assert st["price"] == pytest.approx(prices[-1])
+    assert [e[2] for e in st["evaluations"]] == pytest.approx([10.0, *prices])
+    log = np.genfromtxt(tmp_path / "run" / "progress.csv", delimiter=",", names=True, deletechars="")
+    logged = log["train/time_price"][~np.isnan(log["train/time_price"])]
+    assert len(logged) > 0 and all(min(abs(v - p) for p in [10.0, *prices]) < 1e-9 for v in logged)
 
-    class Record(BaseCallback):
-        def _on_step(self) -> bool:
-            info = self.locals["infos"][0]
-            seen.append((info["reward_raw"]["time"], info["reward_terms"]["time"]))
-            if self.locals["dones"][0]:
-                ends.append(len(seen))
-            return len(ends) < 5
 
-    try:
-        model = build_model(cfg, env)
-        model.set_logger(Logger(folder=None, output_formats=[]))
-        # two learn() calls, the first ending mid-episode: the callback's state is the model's
-        model.learn(total_timesteps=7, callback=CallbackList([TimeBudgetCallback(env_cfg), Record()]))
-        model.learn(total_timesteps=2000, callback=CallbackList([TimeBudgetCallback(env_cfg), Record()]),
-                    reset_num_timesteps=False)  # fmt: skip
-        assert len(ends) == 5, "the tiny scenario gave fewer than 5 episodes in 2000 steps"
-        sums, start = [], 0
-        for e in ends:
-            sums.append(sum(r for r, _ in seen[start:e]))
-            start = e
-        budget = (sums[0] + sums[1]) / 2
-        price, prices = 10.0, []
-        for k in range(2, len(sums)):
-            recent = (sums[k - 1] + sums[k]) / 2
-            price = float(np.clip(price * np.exp(0.5 * (recent - budget) / abs(budget)), 0.0, 500.0))
-            prices.append(price)
-        st = model.time_budget
-        assert st["budget"] == pytest.approx(budget)
-        assert st["price"] == pytest.approx(prices[-1])
-        assert len(set(np.round(prices, 9))) > 1 or prices[0] != 10.0  # the price moved
-        assert env.envs[0].unwrapped.time_price == pytest.approx(st["price"])
-        # the step after an episode's end was paid at the price set at that end
-        k = ends[2]
-        if k < len(seen) and seen[k][0] != 0.0:
-            assert seen[k][1] == pytest.approx(-prices[0] * seen[k][0])
-        path = tmp_path / "m.zip"
-        model.save(path)
-    finally:
-        env.close()
-    from cavmerge.rl.sac import DualRateSAC
-
-    assert DualRateSAC.load(path, device="cpu").time_budget["price"] == pytest.approx(st["price"])
+def test_time_budget_needs_evaluations(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="eval_freq_steps"):
+        parse_train_config(
+            {"train": {"eval_freq_steps": 0}, "env": {"episodes": "study", "time_price": "budget", "w_time": 5.0}},
+            source="t.toml", base_dir=tmp_path,
+        )  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -280,10 +267,10 @@ def test_time_budget_price_follows_the_episodes_it_measured(tmp_path: Path) -> N
     [
         ({"time_price": "lagrange"}, "time_price"),
         ({"time_price": "budget", "w_time": 0.0}, "w_time"),
-        ({"time_budget_episodes": 0}, "time_budget_episodes"),
+        ({"time_price": "budget", "episodes": "hand"}, "episodes"),
         ({"time_price_rate": -1.0}, "time_price_rate"),
     ],
 )
 def test_time_budget_settings_are_checked(over: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
-        MergeEnvConfig(episodes="study", **over)
+        MergeEnvConfig(**{"episodes": "study", **over})
