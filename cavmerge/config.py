@@ -190,7 +190,16 @@ BarrierConfig = settings_model(
 )
 # MPCSettings' solver internals: settings of the code, not of a scenario
 MPC_INTERNAL = frozenset(
-    {"boundary_slack_factor", "verify_tol", "max_iter", "fatrop_max_iter", "fatrop_tol_acceptable", "tol"}
+    {
+        "boundary_slack_factor",
+        "verify_tol",
+        "max_iter",
+        "fatrop_max_iter",
+        "fatrop_tol_acceptable",
+        "tol",
+        "sqp_max_iter",
+        "sqp_step_tol",
+    }
 )
 MPCConfig = settings_model(
     "MPCConfig", MPCSettings, "``[mpc]``: the MPC-CBF's settings.", exclude=MPC_INTERNAL

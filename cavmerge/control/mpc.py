@@ -39,6 +39,13 @@ fatrop with ``tol_acceptable = 1e-3`` converged in 296 and agreed with IPOPT's
 verdict in all of them; it may end in a different local minimum than IPOPT (both
 pass the check above). JIT compilation (``-O3``, ~7 s once per process) is used when
 a C compiler is present.
+
+``sqp`` (opt-in): a Gauss-Newton SQP on the condensed problem (`_CondensedSQP`, dense
+QPs by daqp), warm-started from the shifted plan and its multipliers, first without
+the slacks (accepted only where the slacks' multipliers certify that it is also the
+exact-penalty problem's point), else with them; a solution is accepted only when the
+SQP converged and it passes the same own check. Otherwise fatrop solves the step as
+the default path would (warm), then IPOPT (cold). docs/control.md has the numbers.
 """
 
 from __future__ import annotations
@@ -72,7 +79,8 @@ NW = NU + NE + NS  # per-stage "input" block
 NPS = STAGE.size  # per-stage parameters (named in `params.STAGE`)
 Fallback = Literal["least_violation", "shifted_previous", "brake"]  # configurable; "creep" is automatic
 FALLBACKS: tuple[str, ...] = get_args(Fallback)
-SolverName = Literal["fatrop", "ipopt"]
+SolverName = Literal["fatrop", "ipopt", "sqp"]
+SOLVERS: tuple[str, ...] = get_args(SolverName)
 HORIZON_MAX = 50  # stages (the NLP grows with N; beyond this a scenario is a typo)
 
 
@@ -94,6 +102,8 @@ class MPCSettings:
     fatrop_max_iter: int = 60  # fatrop iteration cap (IPOPT retries beyond it)
     fatrop_tol_acceptable: float = 1e-3  # fatrop's acceptable tolerance
     tol: float = 1e-6  # solver tolerance (fatrop fails to converge to 1e-8 here)
+    sqp_max_iter: int = 20  # "sqp": Gauss-Newton SQP iteration cap (then fatrop decides)
+    sqp_step_tol: float = 1e-4  # "sqp": converged when the largest step component is below this
     jit: bool = True  # JIT-compile the NLP (only if a C compiler is found)
     heading_lookahead_m: float = 8.0  # [m] look-ahead of the heading CLF reference
     w_lateral: float = 0.5  # cost weight on the lateral offset^2 [1/m^2] (not learnt)
@@ -112,8 +122,8 @@ class MPCSettings:
             raise ConfigError(f"mpc.horizon must be an integer in [1, {HORIZON_MAX}], got {self.horizon}")
         if not 0 < self.dt_s <= 1.0:
             raise ConfigError(f"mpc.dt_s must be in (0, 1] s, got {self.dt_s}")
-        if self.solver not in ("fatrop", "ipopt"):
-            raise ConfigError(f"mpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
+        if self.solver not in SOLVERS:
+            raise ConfigError(f"mpc.solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.fallback not in FALLBACKS:
             raise ConfigError(f"mpc.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
         for name in (
@@ -123,6 +133,7 @@ class MPCSettings:
             "tol",
             "heading_lookahead_m",
             "heading_error_max_rad",
+            "sqp_step_tol",
         ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"mpc.{name} must be > 0, got {getattr(self, name)}")
@@ -136,6 +147,8 @@ class MPCSettings:
             raise ConfigError(f"mpc.heading_error_max_rad must be < pi/2, got {self.heading_error_max_rad}")
         if not self.max_iter >= 1:
             raise ConfigError(f"mpc.max_iter must be >= 1, got {self.max_iter}")
+        if not (isinstance(self.sqp_max_iter, int) and self.sqp_max_iter >= 1):
+            raise ConfigError(f"mpc.sqp_max_iter must be an integer >= 1, got {self.sqp_max_iter}")
 
 
 @dataclass(frozen=True)
@@ -293,6 +306,7 @@ class _Problem:
         x0 = ca.SX.sym("x0", NX)
         road = ca.SX.sym("road", 2)
         stage_p = [ca.SX.sym(f"p{h}", NPS) for h in range(N)]
+        T = dict(zip(Theta.names(), ca.vertsplit(th), strict=True))
         P = ca.vertcat(th, x0, road, *stage_p)  # the layout of `params.problem_layout`
         self.layout: Layout = problem_layout(N)
         assert P.numel() == self.layout.size
@@ -321,14 +335,18 @@ class _Problem:
         ubg: list[float] = []
         equality: list[bool] = []
         self.gi_safety: list[np.ndarray] = []
+        # per stage, the rows of each kind of constraint (to shift multipliers by a stage)
+        self.row_blocks: list[dict[str, np.ndarray]] = [{} for _ in range(N)]
+        residuals: list[ca.SX] = []  # cost = |residuals|^2 + the slacks' linear penalty
 
-        def add(expr: ca.SX, lo: float, hi: float, eq: bool) -> np.ndarray:
+        def add(expr: ca.SX, lo: float, hi: float, eq: bool, h: int, kind: str) -> np.ndarray:
             start = len(lbg)
             g.append(expr)
             lbg.extend([lo] * expr.numel())
             ubg.extend([hi] * expr.numel())
             equality.extend([eq] * expr.numel())
-            return np.arange(start, len(lbg))
+            self.row_blocks[h][kind] = rows = np.arange(start, len(lbg))
+            return rows
 
         # road boundaries weigh 100x: the least-violation solution of an infeasible step must
         # not buy rear-end or merge margin by leaving the lane
@@ -345,17 +363,28 @@ class _Problem:
             uh, eh, sl = W[h][:NU], W[h][NU : NU + NE], W[h][NU + NE :]
             safety, barrier, heading_error, clf, cost, cbf = self.stage(X[h], uh, eh, stage_p[h], th, road)
             # dynamics gap first, then this stage's path constraints (fatrop's order)
-            add(X[h + 1] - self.F(X[h], uh), 0.0, 0.0, True)
+            add(X[h + 1] - self.F(X[h], uh), 0.0, 0.0, True, h, "dynamics")
             if h == 0:
-                add(X[0] - x0, 0.0, 0.0, True)
+                add(X[0] - x0, 0.0, 0.0, True, h, "x0")
                 cbf_first = cbf
-            self.gi_safety.append(add(safety + sl, 0.0, ca.inf, False))
+            self.gi_safety.append(add(safety + sl, 0.0, ca.inf, False, h, "safety"))
             if h >= 1:  # the barriers on the predicted state, sharing the CBFs' slacks
-                add((barrier if hold is None else hold * barrier) + sl[:4], 0.0, ca.inf, False)
+                add((barrier if hold is None else hold * barrier) + sl[:4], 0.0, ca.inf, False, h, "barrier")
                 psi_max = settings.heading_error_max_rad
-                add(heading_error, -psi_max, psi_max, False)
-            add(clf, -ca.inf, 0.0, False)
+                add(heading_error, -psi_max, psi_max, False, h, "heading")
+            add(clf, -ca.inf, 0.0, False, h, "clf")
             J += cost + settings.slack_weight * (ca.dot(w_sl, sl) + 1e-2 * ca.sumsqr(sl))
+            # the same cost as |residual|^2 (+ the slacks' linear term): the "sqp" path's
+            # Gauss-Newton Hessian (`stage_function`'s cost, term by term)
+            ps = STAGE.unpack(stage_p[h])
+            residuals += [
+                ca.sqrt(T["w_accel"]) * uh[0],
+                ca.sqrt(T["w_steer"]) * uh[1],
+                ca.sqrt(T["w_ev"]) * eh[0],
+                ca.sqrt(T["w_epsi"]) * eh[1],
+                math.sqrt(settings.w_lateral) * bf.lateral_offset(X[h], ps["seg_r"], ps["seg_line"]),
+                math.sqrt(1e-2 * settings.slack_weight) * sl,
+            ]
 
         G = ca.vertcat(*g)
         self.lbg = np.array(lbg, dtype=float)
@@ -363,6 +392,8 @@ class _Problem:
         self.ubg = np.array(ubg, dtype=float)
         self.equality = equality
         self.nlp = {"x": V, "p": P, "f": J, "g": G}
+        self.residual = ca.vertcat(*residuals)
+        self.slack_weights = settings.slack_weight * np.asarray(w_sl).ravel()  # linear penalty per slack
         # constraint values and first-stage barrier values at a solution, in one call
         self.post_fun = ca.Function("post", [V, P], [G, cbf_first])
 
@@ -376,6 +407,34 @@ class _Problem:
         self.settings = settings
         self._solvers: dict[str, ca.Function] = {}
         self._calls: dict[str, _BufferedCall] = {}
+        self._sqp: dict[bool, _CondensedSQP] = {}
+        # multipliers shifted by one stage: lam_g[shift_rows] (the last stage keeps its own)
+        self.shift_rows = np.arange(self.ng)
+        for h in range(N):
+            nxt = self.row_blocks[min(h + 1, N - 1)]
+            for kind, rows in self.row_blocks[h].items():
+                if kind in nxt:
+                    self.shift_rows[rows] = nxt[kind]
+        self.shift_stage = np.minimum(np.arange(1, N + 1), N - 1)
+
+    def prepare(self, primary: SolverName) -> None:
+        """Build (JIT-compile) what a solve with primary solver ``primary`` uses first."""
+        if primary == "sqp":
+            self.sqp(True), self.sqp(False), self.call("fatrop")
+        else:
+            self.call(primary)
+
+    def sqp(self, hard: bool) -> _CondensedSQP:
+        """The ``"sqp"`` fast path's SQP, without (``hard``) or with the slacks."""
+        if hard not in self._sqp:
+            self._sqp[hard] = _CondensedSQP(self, hard, self.settings)
+        return self._sqp[hard]
+
+    def shift_multipliers(self, lam_g: np.ndarray, lam_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A previous solution's multipliers, shifted by one stage like its primal."""
+        out = np.zeros_like(lam_x)
+        out[self.iw_all] = lam_x[self.iw_all[self.shift_stage]]
+        return lam_g[self.shift_rows], out
 
     def solver(self, name: SolverName) -> ca.Function:
         """``(x_init, p) -> [x; g(x); cbf(x); violation]``: the solver with its bounds fixed.
@@ -411,9 +470,10 @@ class _Problem:
     def _build(self, name: SolverName) -> ca.Function:
         s = self.settings
         opts: dict = {"print_time": False, "error_on_fail": False}
-        # only the primary solver is JIT-compiled: the retry solver is rarely used and
-        # building it without JIT takes 0.1 s instead of ~7 s in the middle of a run
-        if s.jit and name == s.solver and solver_cache.has_compiler():
+        # only the primary solver is JIT-compiled (and fatrop behind "sqp"): the retry
+        # solver is rarely used and building it without JIT takes 0.1 s instead of ~7 s
+        primary = "fatrop" if s.solver == "sqp" else s.solver
+        if s.jit and name == primary and solver_cache.has_compiler():
             opts.update(solver_cache.jit_options())
         if name == "ipopt":
             opts["ipopt"] = {
@@ -470,14 +530,139 @@ class _BufferedCall:
         return self._buf.stats()
 
 
+class _CondensedSQP:
+    """The ``"sqp"`` fast path: a Gauss-Newton SQP on the condensed MPC-CBF, QPs by daqp.
+
+    The states are eliminated by the RK4 recursion from ``x_0`` (single shooting), so the
+    variables are the stage blocks ``w_h`` only. The Hessian of each QP is the
+    Gauss-Newton one of the cost (`_Problem.residual`: always positive definite, no
+    convexification), warm-started -- primal and multipliers -- from the shifted previous
+    solution; daqp (dual active set) then usually keeps the working set and needs 1-2
+    iterations. One JIT-compiled call per SQP iteration gives the Hessian, the gradient,
+    the constraints and their Jacobian, through NumPy buffers.
+
+    ``hard=True``: the problem without slacks (20 variables instead of 50, QPs ~3x
+    cheaper). Its KKT point is the exact-penalty problem's with all slacks 0 when the
+    slacks' bound multipliers ``rho w - (rows' multipliers)`` are all >= 0 (checked in
+    `MPC._solve_sqp`); otherwise (or when a QP is infeasible) the slack problem
+    (``hard=False``) is solved.
+    """
+
+    def __init__(self, pb: _Problem, hard: bool, settings: MPCSettings) -> None:
+        import daqp  # the "sqp" path's only dependency beyond CasADi
+
+        self._daqp = daqp
+        N = pb.N
+        self.hard = hard
+        self.nwv = NU + NE if hard else NW  # variables per stage
+        self.nw = nw = N * self.nwv
+        V, P = pb.nlp["x"], pb.nlp["p"]
+        w = ca.SX.sym("w", nw)
+        blocks = ca.vertsplit(w, self.nwv)
+        if hard:
+            blocks = [ca.vertcat(b, ca.SX.zeros(NS)) for b in blocks]
+        x = P[pb.layout["x0"]]
+        parts = []
+        for h in range(N):
+            parts += [x, blocks[h]]
+            x = pb.F(x, blocks[h][:NU])
+        v_of_w = ca.vertcat(*parts, x)
+        self.rows = np.flatnonzero(~np.asarray(pb.equality))  # the inequality rows of g
+        ng = self.rows.size
+        f = ca.substitute(pb.nlp["f"], V, v_of_w)
+        g = ca.substitute(pb.nlp["g"][self.rows.tolist()], V, v_of_w)
+        r = ca.substitute(pb.residual, V, v_of_w)
+        Jr = ca.jacobian(r, w)
+        H = 2 * ca.mtimes(Jr.T, Jr)
+        # one output vector: vec(H) (symmetric), grad f, g, vec(J^T) (= J row-major)
+        out = ca.vertcat(ca.vec(ca.densify(H)), ca.gradient(f, w), g, ca.vec(ca.densify(ca.jacobian(g, w).T)))
+        name = f"sqp_{'hard' if hard else 'slack'}"
+        fun = ca.Function(name, [w, P], [out])
+        opts: dict = {}
+        if settings.jit and solver_cache.has_compiler():
+            opts = solver_cache.jit_options()
+        self.derivs = _BufferedCall(
+            solver_cache.build(name, fun, opts, lambda o: ca.Function(name, [w, P], [out], o))
+        )
+        self.sl_H = slice(0, nw * nw)
+        self.sl_grad = slice(nw * nw, nw * nw + nw)
+        self.sl_g = slice(nw * nw + nw, nw * nw + nw + ng)
+        self.sl_J = slice(nw * nw + nw + ng, nw * nw + nw + ng + ng * nw)
+        # [x; g(x); cbf(x); violation] of the full NLP at w, as `_Problem.solver` gives it
+        vs = v_of_w
+        gv, cbf = pb.post_fun(vs, P)
+        violation = ca.fmax(
+            ca.mmax(ca.fmax(ca.DM(pb.lbg) - gv, gv - ca.DM(pb.ubg))),
+            ca.mmax(ca.fmax(ca.DM(pb.lbx) - vs, vs - ca.DM(pb.ubx))),
+        )
+        self.finish = _BufferedCall(
+            ca.Function(f"{name}_finish", [w, P], [ca.vertcat(vs, gv, cbf, violation)])
+        )
+        # the variables' places in the NLP's vector, and their bounds (daqp: finite)
+        self.iw = pb.iw_all[:, : self.nwv].ravel()
+        big = 1e30
+        self.lbw, self.ubw = np.maximum(pb.lbx[self.iw], -big), np.minimum(pb.ubx[self.iw], big)
+        self.lbg, self.ubg = np.maximum(pb.lbg[self.rows], -big), np.minimum(pb.ubg[self.rows], big)
+        self.sense = np.zeros(nw + ng, dtype=np.int32)
+        # hard: d g_rows / d slacks (constant 0/1) and the slacks' linear penalty, for the
+        # slacks' bound multipliers rho w + J_s^T lam (>= 0: the hard point is the slack one's)
+        self.islack = pb.iw_all[:, NU + NE :].ravel()
+        if hard:
+            Js = ca.Function(
+                "Js", [V, P], [ca.jacobian(pb.nlp["g"][self.rows.tolist()], V[self.islack.tolist()])]
+            )
+            self.Js_T = np.asarray(Js(np.zeros(pb.nv), np.ones(P.numel()))).T.copy()
+            self.rho_w = np.tile(pb.slack_weights, N)
+        self.max_iter, self.step_tol = settings.sqp_max_iter, settings.sqp_step_tol
+
+    def run(self, w: np.ndarray, lam: np.ndarray, p: np.ndarray) -> tuple[str, np.ndarray, np.ndarray, int]:
+        """SQP from ``w`` and the multipliers ``lam`` (daqp's order: ``[bounds of w; rows]``).
+
+        Returns ``(status, w, lam, iterations)``; status ``"Solve_Succeeded"`` (the last
+        step below ``sqp_step_tol``), ``"qp_infeasible"``, ``"qp_failed(<flag>)"`` or
+        ``"max_iter"``."""
+        nw = self.nw
+        call = self.derivs
+        call._args[1][:] = p
+        w = w.copy()
+        for k in range(1, self.max_iter + 1):
+            call._args[0][:] = w
+            call._eval()
+            o = call._out
+            g = o[self.sl_g]
+            d, _, flag, info = self._daqp.solve(
+                o[self.sl_H].reshape(nw, nw),
+                o[self.sl_grad],
+                o[self.sl_J].reshape(-1, nw),
+                np.concatenate((self.ubw - w, self.ubg - g)),
+                np.concatenate((self.lbw - w, self.lbg - g)),
+                self.sense,
+                dual_start=lam,
+            )
+            if flag != 1:
+                return ("qp_infeasible" if flag == -1 else f"qp_failed({flag})"), w, lam, k
+            lam = np.asarray(info["lam"], dtype=float)
+            w += d
+            if not np.all(np.isfinite(w)):
+                return "non_finite", w, lam, k
+            if np.abs(d).max() <= self.step_tol:
+                return "Solve_Succeeded", w, lam, k
+        return "max_iter", w, lam, self.max_iter
+
+
 @lru_cache(maxsize=8)
 def _problem(limits: VehicleLimits, barrier: bf.BarrierParams, settings: MPCSettings) -> _Problem:
     return _Problem(limits, barrier, settings)
 
 
+# an accepted solution: (v, first-stage cbf values, status, solver, its multipliers or None)
+_Accepted = tuple[np.ndarray, np.ndarray, str, str, tuple[np.ndarray, np.ndarray] | None]
+
+
 @dataclass
 class _Warm:
     v: np.ndarray  # primal vector of the last accepted solution
+    lam: tuple[np.ndarray, np.ndarray] | None = None  # its (lam_g, lam_x), from "sqp" only
 
 
 class MPC:
@@ -617,15 +802,27 @@ class MPC:
         guess = self._initial_guess(key, road, x0)
         p = self.parameters(x0, road, theta, ip, ic, guess)
         primary = self.settings.solver
-        order: list[SolverName] = [primary, "ipopt" if primary == "fatrop" else "fatrop"]
+        order: list[SolverName] = {
+            "fatrop": ["fatrop", "ipopt"],
+            "ipopt": ["ipopt", "fatrop"],
+            "sqp": ["sqp", "fatrop", "ipopt"],  # fatrop as the default path would, then IPOPT
+        }[primary]
         t0 = time.perf_counter()
         iterations = 0
         status = ""
-        accepted: tuple[np.ndarray, np.ndarray, str, str] | None = None
+        accepted: _Accepted | None = None
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(guess))):
             order, status = [], "invalid_input:non-finite state or parameters"
         for i, name in enumerate(order):
-            x_init = guess if i == 0 else self._initial_guess(object(), road, x0)
+            if name == "sqp":
+                accepted, status, k = self._solve_sqp(key, guess, p)
+                iterations += k
+                if accepted is not None:
+                    break
+                continue
+            # a retry starts cold; fatrop behind "sqp" warm, as the default path does
+            warm_start = i == 0 or (i == 1 and order[0] == "sqp")
+            x_init = guess if warm_start else self._initial_guess(object(), road, x0)
             solve = pb.call(name)
             out = solve(x_init, p)
             n = pb.nv + pb.ng
@@ -635,11 +832,62 @@ class MPC:
             status = _status(name, st)
             # our own check: finite, every constraint and bound met to verify_tol
             if _converged(st) and violation <= self.settings.verify_tol and np.isfinite(out[:n]).all():
-                accepted = (v, cbf_val, status, name)
+                accepted = (v, cbf_val, status, name, None)
                 break
         solve_ms = (time.perf_counter() - t0) * 1e3
         res = self._result(key, road, x0, accepted, status, iterations, solve_ms)
         return self._unstick(road, x0, res)
+
+    def _solve_sqp(
+        self, key: Hashable, guess: np.ndarray, p: np.ndarray
+    ) -> tuple[_Accepted | None, str, int]:
+        """The ``"sqp"`` fast path (`_CondensedSQP`): ``(accepted or None, status, iterations)``.
+
+        The problem without slacks first, unless the previous plan had a slack on; the slack
+        problem when that has no solution with all slacks 0. A solution is accepted only
+        when the SQP converged AND it passes the same own check as fatrop's (finite, every
+        constraint and bound of the full NLP within ``verify_tol``)."""
+        pb = self.problem
+        s = self.settings
+        warm = self._warm.get(key)
+        if warm is not None and warm.lam is not None:
+            lam_g, lam_x = pb.shift_multipliers(*warm.lam)
+        else:
+            lam_g, lam_x = np.zeros(pb.ng), np.zeros(pb.nv)
+        slack_on = warm is not None and bool(np.any(guess[pb.iw_all[:, NU + NE :]] > 0.0))
+        iterations, status = 0, ""
+        for hard in (False,) if slack_on else (True, False):
+            sqp = pb.sqp(hard)
+            lam0 = np.concatenate((lam_x[sqp.iw], lam_g[sqp.rows]))
+            st, w, lam, k = sqp.run(guess[sqp.iw], lam0, p)
+            iterations += k
+            status = f"sqp:{st}" if not hard else f"sqp:hard:{st}"
+            if st != "Solve_Succeeded":
+                if hard and st == "qp_infeasible":
+                    continue  # the slack problem decides
+                break
+            lam_w, lam_rows = lam[: sqp.nw], lam[sqp.nw :]
+            new_g, new_x = np.zeros(pb.ng), np.zeros(pb.nv)
+            new_g[sqp.rows], new_x[sqp.iw] = lam_rows, lam_w
+            if hard:
+                # the slacks' bound multipliers at s = 0: all >= 0 iff this is the slack
+                # problem's KKT point too (exact penalty: rho above the rows' multipliers)
+                z = sqp.rho_w + sqp.Js_T @ lam_rows
+                if z.min() < 0.0:
+                    status = "sqp:hard:slack_needed"
+                    continue
+                new_x[sqp.islack] = -z
+            out = sqp.finish(w, p)
+            n = pb.nv + pb.ng
+            if out[-1] <= s.verify_tol and np.isfinite(out[:n]).all():
+                return (
+                    (out[: pb.nv], out[n:-1], "sqp:Solve_Succeeded", "sqp", (new_g, new_x)),
+                    status,
+                    iterations,
+                )
+            status = "sqp:check_failed"
+            break
+        return None, status, iterations
 
     def _unstick(self, road: RoadName, x0: np.ndarray, res: MPCResult) -> MPCResult:
         """Escape the HOCBF standstill deadlock at a road boundary ("creep" fallback).
@@ -674,7 +922,7 @@ class MPC:
         key: Hashable,
         road: RoadName,
         x0: np.ndarray,
-        accepted: tuple[np.ndarray, np.ndarray, str, str] | None,
+        accepted: _Accepted | None,
         status: str,
         iterations: int,
         solve_ms: float,
@@ -705,9 +953,9 @@ class MPC:
                 plan_x=np.full((N + 1, NX), nan),
                 plan_u=np.full((N, NU), nan),
             )
-        v, cbf_val, status, solver = accepted
+        v, cbf_val, status, solver, lam = accepted
         prev = self._warm.get(key)
-        self._warm[key] = _Warm(v)
+        self._warm[key] = _Warm(v, lam)
         W = v[pb.iw_all]
         slacks = dict(zip(SAFETY, W[:, NU + NE :].max(axis=0).tolist(), strict=True))
         violated = tuple(n for n, s in slacks.items() if s > self.settings.slack_tol)

@@ -243,3 +243,81 @@ def test_buffered_solver_call_equals_the_plain_call(mpc):
         # the buffer's stats are those of its own last call
         assert buffered.stats()["iter_count"] == want_stats["iter_count"] > 0
         assert buffered.stats()["return_status"] == want_stats["return_status"]
+
+
+# ------------------------------------------------------------------ "sqp" fast path
+@pytest.fixture(scope="module")
+def sqp():
+    return MPC(GEOM, LIM, PRM, MPCSettings(solver="sqp"))
+
+
+def _closed_loop_pair(fast, slow, steps=12):
+    """A follower behind a braking leader: both MPCs solve every step (``fast`` drives)."""
+    road = "merge"
+    x, lead = start(road, 10.0, 13.0), start(road, 28.0, 9.0)
+    fast.reset(), slow.reset()
+    rows = []
+    for k in range(steps):
+        ip = predict_states(GEOM, road, lead, fast.settings.horizon, DT)
+        rf = fast.solve("ego", x, road, THETA, ip=ip)
+        rs = slow.solve("ego", x, road, THETA, ip=ip)
+        rows.append((rf, rs))
+        x = plant_step(x, rf.u, DT, LIM)
+        lead = plant_step(lead, np.array([-4.0 if k < 6 else 0.0, 0.0]), DT, LIM)
+    return rows
+
+
+def test_sqp_agrees_with_fatrop_and_passes_the_same_check(sqp, mpc):
+    """The fast path's verdicts equal fatrop's; an accepted "sqp" solution is feasible for
+    the full NLP (our own check) and its input is close to fatrop's (both local solutions
+    to tolerance: fatrop stops at its acceptable level)."""
+    rows = _closed_loop_pair(sqp, mpc)
+    assert sum(rf.solver == "sqp" for rf, _ in rows) >= len(rows) - 2  # the fast path decides
+    for rf, rs in rows:
+        assert rf.success and rs.success
+        assert rf.infeasible == rs.infeasible, (rf.reason, rs.reason)
+        assert rf.solver in ("sqp", "fatrop", "ipopt") and rf.status.startswith(f"{rf.solver}:")
+        if rf.solver == "sqp":
+            assert np.allclose(rf.u, rs.u, atol=5e-2), (rf.u, rs.u)
+            # the plan is the RK4 recursion of its inputs (the states were eliminated)
+            F = sqp.problem.F
+            for h in range(sqp.settings.horizon):
+                nxt = np.asarray(F(rf.plan_x[h], rf.plan_u[h])).ravel()
+                assert np.allclose(rf.plan_x[h + 1], nxt, atol=1e-9)
+
+
+def test_sqp_infeasible_step_is_decided_with_slacks(sqp):
+    """A stopped leader 8 m ahead at 15 m/s: the problem without slacks has no solution, the
+    slack problem (still the fast path, or fatrop behind it) reports the rear-end slack."""
+    road = "merge"
+    ego, lead = start(road, 40.0, 15.0), start(road, 48.0, 0.0)
+    ip = predict_states(GEOM, road, lead, sqp.settings.horizon, DT)
+    sqp.reset()
+    r = sqp.solve("ego", ego, road, THETA, ip=ip)
+    assert r.success and r.infeasible and "rear" in r.violated
+    assert r.fallback == "least_violation"
+    assert r.u[0] == pytest.approx(LIM.a_min_mps2, abs=1e-3)
+
+
+def test_sqp_falls_back_to_fatrop_when_it_does_not_converge():
+    """With one SQP iteration allowed the fast path cannot converge from a cold start:
+    fatrop decides (status and solver say so) and the result is fatrop's."""
+    cold = MPC(GEOM, LIM, PRM, MPCSettings(solver="sqp", sqp_max_iter=1))
+    ref = MPC(GEOM, LIM, PRM, MPCSettings())
+    x0 = start("main", 20.0, 12.0)
+    r, want = cold.solve("a", x0, "main", THETA), ref.solve("a", x0, "main", THETA)
+    assert r.success and r.solver == "fatrop" and r.status.startswith("fatrop:")
+    assert np.allclose(r.u, want.u, atol=1e-6)
+    assert r.iterations > want.iterations  # the SQP's iteration counts too
+
+
+@pytest.mark.parametrize(
+    ("key", "value"), [("solver", "osqp"), ("sqp_max_iter", 0), ("sqp_max_iter", 2.5), ("sqp_step_tol", 0.0)]
+)
+def test_bad_sqp_settings_name_key_and_value(key, value):
+    from cavmerge.errors import ConfigError
+
+    with pytest.raises(
+        ConfigError, match=rf"^mpc\.{key} .*{value!r}$" if key == "solver" else rf"^mpc\.{key} "
+    ):
+        MPCSettings(**{key: value})
