@@ -39,18 +39,21 @@ import numpy as np
 
 from cavmerge.control.dynamics import VehicleLimits, plant_step
 from cavmerge.control.geometry import MergeGeometry
-from cavmerge.control.mpc import MPC, MPCSettings
+from cavmerge.control.mpc import MPC, SOLVERS, MPCSettings
 from cavmerge.control.prediction import MergeNeighbour, predict_along_lane, predict_distance_to_mp
 from cavmerge.control.reference import solve_reference
 from cavmerge.control.theta import Theta
 
 
-def closed_loop(mpcs: dict[str, MPC], steps: int, seed: int) -> tuple[dict, list, int, int]:
+def closed_loop(
+    mpcs: dict[str, MPC], steps: int, seed: int, cpu: dict[str, list[float]] | None = None
+) -> tuple[dict, list, int, int]:
     """The benchmark's closed loop: ``steps`` steps, every MPC of ``mpcs`` solving each one.
 
     The first MPC drives the plant. Returns ``(side, recorded, merges_active, episodes)``:
     ``side[name]`` the (wall ms, `MPCResult`) of every step, ``recorded`` every step's
-    problem ``(x, road, theta, ip, ic, guess, result of the first)``.
+    problem ``(x, road, theta, ip, ic, guess, result of the first)``. ``cpu``, if given,
+    gets the thread CPU time [ms] of every solve per MPC (robust to a loaded machine).
     """
     rng = np.random.default_rng(seed)
     first = next(iter(mpcs))
@@ -87,9 +90,11 @@ def closed_loop(mpcs: dict[str, MPC], steps: int, seed: int) -> tuple[dict, list
                 merges_active += 1
             guess = mpc._initial_guess(key, road, x)
             for n, m in mpcs.items():
-                c0 = time.perf_counter()
+                t0, c0 = time.thread_time(), time.perf_counter()
                 r = m.solve(key, x, road, theta, ip, ic)
                 side[n].append(((time.perf_counter() - c0) * 1e3, r))
+                if cpu is not None:
+                    cpu.setdefault(n, []).append((time.thread_time() - t0) * 1e3)
             res = side[first][-1][1]
             recorded.append((x.copy(), road, theta, ip, ic, guess, res))
             x = plant_step(x, res.u, dt, lim)
@@ -115,8 +120,8 @@ def main() -> None:
     args = ap.parse_args()
     names = [n.strip() for n in args.solvers.split(",") if n.strip()]
     for n in names:
-        if n not in ("fatrop", "ipopt"):
-            ap.error(f"--solvers: unknown solver {n!r} (fatrop, ipopt)")
+        if n not in SOLVERS:
+            ap.error(f"--solvers: unknown solver {n!r} ({', '.join(SOLVERS)})")
     if len(set(names)) != len(names) or not names:
         ap.error(f"--solvers: give each solver once, got {args.solvers!r}")
     load_start = os.getloadavg()[0]
@@ -127,16 +132,19 @@ def main() -> None:
     mpc = mpcs[names[0]]
     t0 = time.perf_counter()
     for m in mpcs.values():
-        m.problem.solver(m.settings.solver)
+        m.problem.prepare(m.settings.solver)
     print(f"built + compiled the MPC(s) once in {time.perf_counter() - t0:.1f} s")
 
-    side, recorded, merges_active, episode = closed_loop(mpcs, args.steps, args.seed)
+    cpu: dict[str, list[float]] = {}
+    side, recorded, merges_active, episode = closed_loop(mpcs, args.steps, args.seed, cpu)
     ours_ms = [w for w, _ in side[names[0]]]
 
     # the solver call alone, plain (CasADi matrices in and out) vs through NumPy buffers
     # (what MPC.solve uses), on the recorded problems, the order alternating step by step
+    # (of the first NLP solver: "sqp" is no single call)
     pb = mpc.problem
-    plain, buffered = pb.solver(names[0]), pb.call(names[0])
+    call_name = next((n for n in names if n != "sqp"), "fatrop")
+    plain, buffered = pb.solver(call_name), pb.call(call_name)
     call_ms: dict[str, list[float]] = {"plain": [], "buffered": []}
     for step, (x, road, theta, ip, ic, guess, _) in enumerate(recorded):
         p = mpc.parameters(x, road, theta, ip, ic, guess)
@@ -169,6 +177,8 @@ def main() -> None:
         per_solver[name] = {
             "median_ms": round(float(np.median(wall)), 3),
             "p95_ms": round(float(np.percentile(wall, 95)), 3),
+            "cpu_median_ms": round(float(np.median(cpu[name])), 3),
+            "cpu_p95_ms": round(float(np.percentile(cpu[name], 95)), 3),
             "python_overhead_median_ms": round(float(np.median(wall - inner)), 3),
             "left_primary_share": round(left / n, 4),
             "infeasible": int(sum(r.infeasible for _, r in rows)),
@@ -209,12 +219,13 @@ def main() -> None:
     for name, st in per_solver.items():
         print(
             f"{name:8s}: median {st['median_ms']:.3f} ms  p95 {st['p95_ms']:.3f} ms  "
+            f"(thread CPU {st['cpu_median_ms']:.3f} / {st['cpu_p95_ms']:.3f} ms)  "
             f"python overhead {st['python_overhead_median_ms']:.3f} ms  "
             f"left the primary solver {100 * st['left_primary_share']:.1f}%  "
             f"verdicts differ from the reference {st['verdict_mismatch']}"
         )
     print(
-        f"{names[0]} solver call alone: plain {out['call_plain_median_ms']:.3f} ms, through NumPy buffers "
+        f"{call_name} solver call alone: plain {out['call_plain_median_ms']:.3f} ms, through NumPy buffers "
         f"{out['call_buffered_median_ms']:.3f} ms (median saving {out['call_saving_median_ms']:.3f} ms)"
     )
     print(f"load average: {out['load_avg_start']} at the start, {out['load_avg_end']} at the end")

@@ -45,7 +45,7 @@ from pathlib import Path
 
 from cavmerge import experiment
 from cavmerge.config import load_scenario
-from cavmerge.control.mpc import MPC
+from cavmerge.control.mpc import MPC, SOLVERS
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 TARGET_WALL_S = 20.0
@@ -62,8 +62,8 @@ def main() -> None:
         ap.error("--repeat must be >= 1")
     names = [n.strip() for n in args.solvers.split(",") if n.strip()] or [load_scenario(SCENARIO).mpc.solver]
     for n in names:
-        if n not in ("fatrop", "ipopt") or names.count(n) > 1:
-            ap.error(f"--solvers: unknown or repeated solver {n!r} (fatrop, ipopt)")
+        if n not in SOLVERS or names.count(n) > 1:
+            ap.error(f"--solvers: unknown or repeated solver {n!r} ({', '.join(SOLVERS)})")
     load_start = os.getloadavg()[0]
 
     scenarios = {n: load_scenario(SCENARIO, {"mpc.solver": n}) for n in names}
@@ -71,7 +71,7 @@ def main() -> None:
     for n, sc in scenarios.items():
         t0 = time.perf_counter()
         mpc = MPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
-        mpc.problem.solver(mpc.settings.solver)
+        mpc.problem.prepare(mpc.settings.solver)
         builds[n] = time.perf_counter() - t0
         print(f"built + compiled the MPC ({n}, jit={mpc.settings.jit}) in {builds[n]:.2f} s")
 
