@@ -93,7 +93,7 @@ def _solve_many(n: int) -> float:
 
     geom, lim = MergeGeometry(), VehicleLimits()
     mpc = MPC(geom, lim)
-    mpc.problem.solver(mpc.settings.solver)  # load/compile before timing
+    mpc.problem.prepare(mpc.settings.solver)  # load/compile before timing
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     done = 0

@@ -164,7 +164,7 @@ def run_scenario(
         # the one-off solver build (JIT compile, or load from the cache) is a phase of its own,
         # so that the vehicles bar's rate and ETA measure the run alone
         with _progress(1, quiet, "MPC build", "solver") as bar:
-            sim.mpc.problem.solver(sim.mpc.settings.solver)
+            sim.mpc.problem.prepare(sim.mpc.settings.solver)
             if bar is not None:
                 bar.update(1)
         with sim, _progress(sim.n_target, quiet, "vehicles", "veh") as bar:

@@ -444,6 +444,8 @@ class _Problem:
         solution (for our own check in `MPC.solve`, computed in the same call); ``.stats()`` of the
         wrapper is the inner solver's.
         """
+        if name == "sqp":
+            raise ValueError("'sqp' is no single NLP solver: `prepare('sqp')` builds its parts")
         if name not in self._solvers:
             inner = self._build(name)
             x_init = ca.MX.sym("x_init", self.nv)
