@@ -1,7 +1,8 @@
 """Command line: parses arguments and calls one function; no logic lives here.
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the problem, no
-traceback, nothing written).
+traceback, nothing written), 130 stopped by Ctrl-C (SIGINT), 143 stopped by SIGTERM
+(the same clean stop as Ctrl-C, `cavmerge.interrupts`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import sys
 from typing import NoReturn
 
 from cavmerge.errors import CavmergeError
+from cavmerge.interrupts import by_signal, exit_code, sigterm_raises
 from cavmerge.rl.cli import add_train_parser  # imports no torch
 
 
@@ -75,11 +77,12 @@ def _sweep(args: argparse.Namespace) -> int:
             quiet=args.quiet,
             command=sys.argv,
         )
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print(
-            "cavmerge: interrupted; finished cells are kept, run the same command to resume", file=sys.stderr
+            f"cavmerge: interrupted{by_signal(exc)}; finished cells are kept, run the same command to resume",
+            file=sys.stderr,
         )
-        return 130
+        return exit_code(exc)
     print(one_line(res))
     return 1 if res.n_failed else 0
 
@@ -167,25 +170,26 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
     try:
-        return int(args.func(args))
+        with sigterm_raises():  # SIGTERM stops as Ctrl-C does (exit 143), with the same clean-up
+            return int(args.func(args))
     except CavmergeError as exc:
         print(f"cavmerge: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("cavmerge: interrupted; nothing of this run was written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"cavmerge: interrupted{by_signal(exc)}; nothing of this run was written", file=sys.stderr)
+        return exit_code(exc)
 
 
 def entry() -> None:
-    """The ``cavmerge`` command: `main`, then exit with its code. After a Ctrl-C (130) the
-    process ends at once (``os._exit``, the output flushed, everything already unwound): a C
-    extension interrupted in its import (CasADi) can otherwise make the interpreter die by
-    SIGINT during its shutdown, whatever code main returned."""
+    """The ``cavmerge`` command: `main`, then exit with its code. After a Ctrl-C (130) or a
+    SIGTERM (143) the process ends at once (``os._exit``, the output flushed, everything
+    already unwound): a C extension interrupted in its import (CasADi) can otherwise make
+    the interpreter die by SIGINT during its shutdown, whatever code main returned."""
     rc = main()
-    if rc == 130:
+    if rc in (130, 143):
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(130)
+        os._exit(rc)
     sys.exit(rc)
 
 

@@ -2,11 +2,13 @@
 
 A run interrupted at any moment (before the simulation, early, late: most of a run's
 time is MPC solves, where CasADi used to swallow the signal) exits 130 and writes
-nothing; a training stops with a checkpoint of the step reached and says where it is;
+nothing; a training stops with a checkpoint of the step reached and says where it is
+(SIGTERM too: exit 143), leaving nothing in the temp dir, and ``--resume`` continues it;
 a sweep keeps its finished cells and prints no resource-tracker warning.
 """
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -36,11 +38,12 @@ class Watched:
     waiting (no progress on a loaded machine) must not leave a 100000-step training behind.
     """
 
-    def __init__(self, *args: str, cwd: Path) -> None:
+    def __init__(self, *args: str, cwd: Path, tmpdir: Path | None = None) -> None:
+        env = None if tmpdir is None else {**os.environ, "TMPDIR": str(tmpdir)}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cavmerge.cli", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd,
-            preexec_fn=_default_sigint,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd, env=env,
+            preexec_fn=_default_sigint, start_new_session=True,  # its own group: see `interrupt`
         )  # fmt: skip
         _RUNNING.append(self.proc)
         self.err = b""
@@ -66,14 +69,19 @@ class Watched:
             assert time.monotonic() < deadline, f"no {what} in {timeout} s"
             time.sleep(0.02)
 
-    def interrupt(self) -> tuple[int, str, str]:
-        self.proc.send_signal(signal.SIGINT)
+    def interrupt(self, sig: int = signal.SIGINT, group: bool = False) -> tuple[int, str, str]:
+        """Send ``sig`` to the command (``group``: to its process group, children included,
+        as a terminal's Ctrl-C or a batch scheduler's SIGTERM does); (exit code, stdout, stderr)."""
+        if group:
+            os.killpg(self.proc.pid, sig)
+        else:
+            self.proc.send_signal(sig)
         try:
             rc = self.proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-            pytest.fail(f"still running 60 s after SIGINT: {self.err.decode()[-500:]}")
+            pytest.fail(f"still running 60 s after {signal.Signals(sig).name}: {self.err.decode()[-500:]}")
         out = self.proc.stdout.read().decode()  # type: ignore[union-attr]
         self._reader.join(timeout=10)
         return rc, out, self.err.decode()
@@ -142,7 +150,9 @@ def test_sigint_stops_training_with_a_checkpoint_and_says_where(tmp_path, eval_f
     cfg = tmp_path / "train.toml"
     cfg.write_text(TRAIN.format(scenario=TINY.as_posix(), eval_freq=eval_freq))
     out = tmp_path / "train"
-    w = Watched("train", str(cfg), "--out", str(out), cwd=tmp_path)
+    tmpdir = tmp_path / "tmp"  # the command's own temp dir: nothing may be left there
+    tmpdir.mkdir()
+    w = Watched("train", str(cfg), "--out", str(out), cwd=tmp_path, tmpdir=tmpdir)
     w.wait_for(at_step)
     rc, _, stderr = w.interrupt()
     assert rc == 130, stderr[-800:]
@@ -155,6 +165,7 @@ def test_sigint_stops_training_with_a_checkpoint_and_says_where(tmp_path, eval_f
     assert info["invocations"][-1]["interrupted"] is True and info["steps"] == step
     assert not (out / "policy.zip").exists()
     assert "Traceback" not in stderr
+    assert sorted(p.name for p in tmpdir.iterdir()) == []  # no cavmerge_env_*, no torch cache
 
 
 SWEEP = """
@@ -178,3 +189,77 @@ def test_sigint_stops_a_sweep_without_warnings(tmp_path):
     lines = [ln for ln in re.split(r"[\r\n]", stderr) if ln.strip() and not re.search(r"cells:", ln)]
     assert lines == ["cavmerge: interrupted; finished cells are kept, run the same command to resume"], lines
     assert (out / "sweep.json").is_file() and not list(out.rglob(".*.tmp"))
+
+
+@pytest.mark.parametrize(
+    ("sig", "eval_freq", "group"),
+    [(signal.SIGTERM, 0, False), (signal.SIGTERM, 150, True)],
+    ids=["SIGTERM", "SIGTERM-to-the-group-with-an-eval-child"],
+)
+def test_a_stopped_training_keeps_its_checkpoint_leaves_no_temp_folder_and_resumes(
+    tmp_path, sig, eval_freq, group
+):
+    """SIGTERM stops a training as Ctrl-C does (exit 143 rather than 130): the checkpoint
+    of the step reached is saved and named, and nothing is left in the temp dir (the
+    envs' ``cavmerge_env_*`` folders, the eval child's included, and torch's cache
+    folder); ``--resume`` then continues from that checkpoint, again leaving nothing."""
+    cfg = tmp_path / "train.toml"
+    cfg.write_text(TRAIN.format(scenario=TINY.as_posix(), eval_freq=eval_freq))
+    out = tmp_path / "train"
+    tmpdir = tmp_path / "tmp"  # the commands' own temp dir: whatever they leave there is seen
+    tmpdir.mkdir()
+    w = Watched("train", str(cfg), "--out", str(out), cwd=tmp_path, tmpdir=tmpdir)
+    w.wait_for(200)  # after the first evaluation (150): the eval child holds its folder
+    rc, _, stderr = w.interrupt(sig, group=group)
+    assert rc == 128 + sig, stderr[-800:]
+    by = " by SIGTERM" if sig == signal.SIGTERM else ""
+    m = re.search(
+        rf"interrupted{by} at step (\d+); checkpoint (\S+) saved, continue with --resume (\S+)", stderr
+    )
+    assert m, stderr[-800:]
+    step, ckpt = int(m.group(1)), Path(m.group(2))
+    assert 200 <= step < 100_000 and ckpt.is_file() and ckpt.name == f"sac_{step}_steps.zip"
+    assert (ckpt.parent / f"sac_replay_buffer_{step}_steps.pkl").is_file()
+    assert json.loads((out / "train.json").read_text())["invocations"][-1]["interrupted"] is True
+    assert "Traceback" not in stderr
+    assert sorted(p.name for p in tmpdir.iterdir()) == []
+    if group:  # the resume (one case: each start costs ~20 s)
+        p = subprocess.run(
+            [sys.executable, "-m", "cavmerge.cli", "train", str(cfg), "--resume", str(out),
+             "--steps", str(step + 30), "--quiet"],
+            capture_output=True, text=True, timeout=600, cwd=tmp_path, env={**os.environ, "TMPDIR": str(tmpdir)},
+        )  # fmt: skip
+        assert p.returncode == 0, p.stderr[-800:]
+        assert f"steps {step} -> {step + 30}" in p.stdout
+        ckpts = sorted(p.name for p in (out / "checkpoints").glob("*.zip"))
+        # the interrupt's checkpoint, no longer the newest, went
+        assert ckpts == [f"sac_{step + 30}_steps.zip"]
+        assert sorted(p.name for p in tmpdir.iterdir()) == []
+
+
+def test_sigterm_is_deferred_like_sigint_and_gives_its_own_exit_code():
+    """In-process, fast: inside `deferred_sigint` a SIGTERM only records; it is raised at
+    the next check as `Interrupted` with exit code 143 (SIGINT: 130); `sigterm_raises`
+    makes it raise at once outside, and restores the handler after."""
+    from cavmerge.interrupts import (
+        Interrupted,
+        deferred_sigint,
+        exit_code,
+        raise_if_interrupted,
+        sigterm_raises,
+    )
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Interrupted) as caught, deferred_sigint():
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)  # the handler runs in the main thread between bytecodes
+        raise_if_interrupted()
+    assert caught.value.signum == signal.SIGTERM and exit_code(caught.value) == 143
+    assert exit_code(KeyboardInterrupt()) == 130 and exit_code(Interrupted(signal.SIGINT)) == 130
+    assert signal.getsignal(signal.SIGTERM) is before
+    if before is signal.SIG_DFL:
+        with pytest.raises(Interrupted) as caught, sigterm_raises():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)
+        assert exit_code(caught.value) == 143
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

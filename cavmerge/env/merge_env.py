@@ -120,6 +120,7 @@ from cavmerge.control.theta import PRESETS, Theta, ThetaBounds
 from cavmerge.cosim.demand import Arrival
 from cavmerge.cosim.simulation import MergeSimulation, Vehicle, VehicleView, scenario_vehicle_types
 from cavmerge.errors import ConfigError
+from cavmerge.io import temporary_dir
 from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, value_at_mp
 
 log = logging.getLogger(__name__)
@@ -620,7 +621,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             human_tau_s=plan.human_tau_s,
         )
         if self._tmp is None:
-            self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_env_")
+            self._tmp = temporary_dir("cavmerge_env_")  # a killed process's is removed by the next
         self.mpc.reset()  # no warm start carries over from the previous episode
         # the episode's arrival table places the ego's entry itself (e.g. outside the merge safe
         # set with p_close_ic): the core's entry admission would hold such an ego back

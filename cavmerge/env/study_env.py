@@ -68,6 +68,7 @@ from cavmerge.env.merge_env import (
     scenario_of,
 )
 from cavmerge.errors import ConfigError
+from cavmerge.io import temporary_dir
 from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
 
 STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
@@ -188,7 +189,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         behaviour: Controller = self._self if use_self else self._behaviours[name]  # type: ignore[assignment]
         self._ctrl = _StudyController(behaviour, self.action_map)
         if self._tmp is None:
-            self._tmp = tempfile.TemporaryDirectory(prefix="cavmerge_env_")
+            self._tmp = temporary_dir("cavmerge_env_")  # a killed process's is removed by the next
         self.mpc.reset()
         sim = MergeSimulation(
             self.scenario, self._ctrl, seed=sumo_seed, work_dir=Path(self._tmp.name), mpc=self.mpc

@@ -2,13 +2,15 @@
 
 `add_train_parser` adds it to cavmerge's subcommands (``cavmerge train CONFIG ...``;
 `cavmerge.cli` owns the exit codes: 0 done, 2 bad input (one line on stderr), 130
-interrupted (a checkpoint of the step reached is saved; ``--resume`` continues from it)).
+interrupted by Ctrl-C, 143 by SIGTERM (either way a checkpoint of the step reached is
+saved, its path printed, the envs' temporary folders removed; ``--resume`` continues)).
 This module imports nothing of `cavmerge.cli`, so the two do not import each other.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from typing import Any
 
@@ -29,12 +31,13 @@ def _train(args: argparse.Namespace) -> int:
         )
     except TrainingInterrupted as exc:
         r = exc.result
+        by = "" if exc.signum == signal.SIGINT else f" by {signal.Signals(exc.signum).name}"
         print(
-            f"cavmerge: interrupted at step {r.steps_end}; checkpoint {r.checkpoint} saved, continue "
+            f"cavmerge: interrupted{by} at step {r.steps_end}; checkpoint {r.checkpoint} saved, continue "
             f"with --resume {r.out_dir}",
             file=sys.stderr,
         )
-        return 130
+        return 128 + exc.signum
     print(one_line(res))
     return 0
 

@@ -76,6 +76,7 @@ checkpoint is dropped and the RNG streams differ).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -87,7 +88,7 @@ import signal
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -105,7 +106,7 @@ from cavmerge.config import Scenario, StrictModel, flatten_dotted, load_scenario
 from cavmerge.control.theta import PRESETS, preset
 from cavmerge.env import MergeEnvConfig, StudyMergeEnv, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
-from cavmerge.interrupts import deferred_sigint, raise_if_interrupted
+from cavmerge.interrupts import deferred_sigint, exit_code, raise_if_interrupted
 from cavmerge.io import (
     atomic_save,
     atomic_write,
@@ -113,6 +114,7 @@ from cavmerge.io import (
     git_commit,
     read_toml,
     remove_stale_temporaries,
+    temporary_dir,
     versions,
 )
 from cavmerge.io import toml_text as scenario_toml
@@ -344,8 +346,9 @@ def resolve_device(spec: str) -> torch.device:
 class EnvFactory:
     """Builds one training/evaluation env (picklable, for `SubprocVecEnv`).
 
-    ``ignore_sigint``: the process that builds the env ignores Ctrl-C from then on (an
-    eval env's child process: Ctrl-C stops the training process, which closes it)."""
+    ``ignore_sigint``: the process that builds the env ignores Ctrl-C and SIGTERM from then
+    on (an eval env's child process: the signal, sent to the whole process group, stops the
+    training process, which closes the child and with it the child's temporary folder)."""
 
     scenario: Scenario
     config: MergeEnvConfig
@@ -354,6 +357,7 @@ class EnvFactory:
     def __call__(self) -> Monitor:
         if self.ignore_sigint:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if self.config.episodes == "study":
             return Monitor(StudyMergeEnv(self.scenario, config=self.config))
         return Monitor(ThreeVehicleMergeEnv(self.scenario, config=self.config))
@@ -478,7 +482,12 @@ class StopOnInterrupt(BaseCallback):
 
 class StepCheckpoints(CheckpointCallback):
     """Model + replay buffer at every multiple of ``save_freq`` env steps (counted from
-    step 0, also across ``--resume``), atomically; keeps the newest ``keep``."""
+    step 0, also across ``--resume``), atomically; keeps the newest ``keep``.
+
+    A checkpoint off that schedule (of a Ctrl-C, or at a total not a multiple of it) is
+    kept only while it is the newest: once a run resumed from it writes the next one, the
+    folder holds what an uninterrupted run's does. A replay buffer whose model zip never
+    came (killed between the two renames) goes too."""
 
     def __init__(self, save_freq: int, save_path: Path, keep: int) -> None:
         super().__init__(save_freq, str(save_path), name_prefix=CKPT_PREFIX, save_replay_buffer=True)
@@ -501,9 +510,15 @@ class StepCheckpoints(CheckpointCallback):
         atomic_save(model.save, model_path)  # the model's zip marks a complete checkpoint
         self.last_saved_step = self.num_timesteps
         log.info("checkpoint at step %d: %s", self.num_timesteps, model_path)
-        for old in list_checkpoints(Path(self.save_path))[: -self.keep]:
+        found = list_checkpoints(Path(self.save_path))
+        off_schedule = [c for c in found[:-1] if c.steps % self.save_freq != 0]
+        for old in off_schedule + [c for c in found if c not in off_schedule][: -self.keep]:
             old.model.unlink(missing_ok=True)
             old.replay_buffer.unlink(missing_ok=True)
+        for buf in Path(self.save_path).glob(f"{CKPT_PREFIX}_replay_buffer_*_steps.pkl"):
+            m = re.fullmatch(rf"{CKPT_PREFIX}_replay_buffer_(\d+)_steps\.pkl", buf.name)
+            if m and not (Path(self.save_path) / f"{CKPT_PREFIX}_{m.group(1)}_steps.zip").exists():
+                buf.unlink(missing_ok=True)
         return model_path
 
 
@@ -636,11 +651,13 @@ class TrainResult:
 
 
 class TrainingInterrupted(KeyboardInterrupt):
-    """Ctrl-C during training; a checkpoint of the step reached was saved first."""
+    """Ctrl-C (or SIGTERM) during training; a checkpoint of the step reached was saved
+    first, and the envs closed (their temporary folders removed)."""
 
-    def __init__(self, result: TrainResult) -> None:
+    def __init__(self, result: TrainResult, signum: int = signal.SIGINT) -> None:
         super().__init__(f"interrupted at step {result.steps_end}")
         self.result = result
+        self.signum = int(signum)
 
 
 def default_out_dir(cfg: TrainConfig) -> Path:
@@ -690,8 +707,40 @@ def train(
 
     ``steps`` is the total env-step count to reach (``train.total_steps``), also when
     resuming. Raises `ConfigError` for bad input before anything is written, and
-    `TrainingInterrupted` on Ctrl-C (after saving a checkpoint).
+    `TrainingInterrupted` on Ctrl-C or SIGTERM (after saving a checkpoint and closing
+    the envs). Nothing is left in the temp dir (`torch_cache_scratch`).
     """
+    with torch_cache_scratch():
+        return _train(config, out_dir, steps, seed, resume, device, quiet, command)
+
+
+@contextlib.contextmanager
+def torch_cache_scratch() -> Iterator[None]:
+    """torch makes its compile cache folder, ``$TMPDIR/torchinductor_<user>``, when the
+    first optimiser is built (it imports ``torch._dynamo``) and leaves it, empty, in the
+    temp dir. Unless ``TORCHINDUCTOR_CACHE_DIR`` is set, it points at a scratch folder of
+    this process (`cavmerge.io.temporary_dir`: a killed process's is removed by the next)."""
+    if os.environ.get("TORCHINDUCTOR_CACHE_DIR"):
+        yield
+        return
+    with temporary_dir("cavmerge_torch_") as folder:
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = folder
+        try:
+            yield
+        finally:
+            os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
+
+
+def _train(
+    config: str | Path | TrainConfig,
+    out_dir: str | Path | None,
+    steps: int | None,
+    seed: int | None,
+    resume: str | Path | None,
+    device: str | None,
+    quiet: bool,
+    command: Sequence[str] | None,
+) -> TrainResult:
     cfg = config if isinstance(config, TrainConfig) else load_train_config(config)
     cfg = with_overrides(cfg, steps=steps, seed=seed, device=device)
     scenario = cfg.load_scenario()
@@ -780,6 +829,7 @@ def train(
             callbacks.append(ProgressBarCallback())
         t0 = time.perf_counter()
         interrupted = False
+        signum = int(signal.SIGINT)
         try:
             with deferred_sigint(), warnings.catch_warnings():
                 # in-process training env, eval env in a subprocess (libsumo: one SUMO per process)
@@ -791,8 +841,9 @@ def train(
                     reset_num_timesteps=ckpt is None,
                     progress_bar=False,
                 )
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:  # SIGINT or SIGTERM (`cavmerge.interrupts`)
             interrupted = True
+            signum = exit_code(exc) - 128
         wall = time.perf_counter() - t0
         last = checkpoints.save(model)
         policy = out / "policy.zip"
@@ -821,7 +872,7 @@ def train(
         )
         result = TrainResult(out, start, end, wall, policy, last, interrupted)
         if interrupted:
-            raise TrainingInterrupted(result)
+            raise TrainingInterrupted(result, signum)
         return result
     finally:
         if logger is not None:

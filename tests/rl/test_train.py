@@ -409,3 +409,38 @@ def test_init_theta_starts_the_actor_at_a_baseline_and_sac_updates_it(tmp_path: 
         assert moved
     finally:
         env.close()
+
+
+def test_checkpoints_off_the_schedule_go_once_a_newer_one_exists(tmp_path: Path) -> None:
+    """Fast, with a stand-in model: a Ctrl-C's checkpoint (step 137, off the 50-step
+    schedule) stays while it is the newest and goes at the next one, so a resumed run's
+    folder holds what an uninterrupted run's does; an orphan replay buffer (killed between
+    the two renames) goes too."""
+    from cavmerge.rl.train import StepCheckpoints, list_checkpoints
+
+    class Model:
+        num_timesteps = 0
+
+        def save(self, path) -> None:
+            Path(path).write_bytes(b"zip")
+
+        def save_replay_buffer(self, path) -> None:
+            Path(path).write_bytes(b"pkl")
+
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    (folder / "sac_replay_buffer_120_steps.pkl").write_bytes(b"orphan")
+    cb, model = StepCheckpoints(50, folder, keep=3), Model()
+    for n in (50, 100, 137):
+        model.num_timesteps = n
+        cb.save(model)
+    assert [c.steps for c in list_checkpoints(folder)] == [50, 100, 137]
+    assert not (folder / "sac_replay_buffer_120_steps.pkl").exists()
+    for n in (150, 200, 250, 300):
+        model.num_timesteps = n
+        cb.save(model)
+    assert sorted(p.name for p in folder.iterdir()) == sorted(
+        f"sac_{kind}{n}_steps.{ext}"
+        for n in (200, 250, 300)
+        for kind, ext in (("", "zip"), ("replay_buffer_", "pkl"))
+    )
