@@ -14,13 +14,18 @@ changed. Most cases call `cavmerge.cli.main` in this process (it returns the exi
 the command line gets; argparse's exits are caught); the read-only cases and a sample of
 the others run as real ``python -m cavmerge.cli`` subprocesses.
 
-Kills (`kills`): ``run`` (tiny.toml, 25 vehicles, ``--steps``: steps.csv streams as it
+Kills (`kills`): ``run`` (tiny.toml, 12 vehicles, ``--steps``: steps.csv streams as it
 runs), ``sweep`` (6 cells of 3 vehicles, 2
-workers) and ``train`` (a 300-step SAC run with a checkpoint every 50 steps) get SIGINT
-or SIGKILL (alternating) at a uniformly random moment of an uninterrupted run's wall
-time (seeded: ``--seed``). SIGINT must exit 130; a run must then have written nothing.
+workers) and ``train`` (a 300-step SAC run with a checkpoint every 50 steps) get SIGINT,
+SIGKILL or SIGTERM (in turn) at a uniformly random moment of an uninterrupted run's wall
+time (seeded: ``--seed``; SIGINT and SIGTERM from `SIGNAL_FROM_S` on: before that the
+interpreter itself is still starting, and a signal then is Python's, not cavmerge's).
+SIGKILL goes to the process group (a sweep's workers too), SIGINT and SIGTERM to the
+command. SIGINT must exit 130, SIGTERM 143 (a training whose last step was done when the
+signal came may finish: exit 0); a run must then have written nothing.
 After every kill the same command is run again (``--resume`` for a sweep or training
-that has something to resume) and must end as an uninterrupted run does:
+that has something to resume; nothing for a training that finished) and must end as an
+uninterrupted run does:
 ``lost_or_changed_results`` counts the ones that did not (a run's vehicles.csv,
 summary.csv and steps.csv, a sweep's cells.csv, timing columns aside, must equal the reference; a
 training must reach its 300 steps with ``policy.zip``: SAC training is not
@@ -29,9 +34,9 @@ files that are there after the rerun and not in the reference run's folder (temp
 files, half files; TensorBoard's one event file per invocation excepted), in the working
 directory, and in the private temp dir of the commands (a killed process's scratch
 folder must be gone once the next one has started). ``wrong_exit_codes`` counts
-interrupted commands that did not exit 130.
+interrupted commands that did not exit 130 (SIGINT) or 143 (SIGTERM).
 
-    .venv/bin/python benchmarks/faults.py [--seed 0] [--kills 8 6 6]   # ends with one JSON line
+    .venv/bin/python benchmarks/faults.py [--seed 0] [--kills 10 5 5]   # ends with one JSON line
 """
 
 from __future__ import annotations
@@ -64,13 +69,16 @@ from cavmerge.sweep import TIMING_COLUMNS
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "scenarios" / "tiny.toml"
 RUN_TIMING = {"solve_ms_median", "solve_ms_p95", "wall_s", "solve_ms"}
+SIGNALS = (signal.SIGINT, signal.SIGKILL, signal.SIGTERM)  # in turn, per target
+SIGNAL_FROM_S = 3.0  # SIGINT / SIGTERM no earlier: the interpreter's start is not cavmerge's
+TRAIN_STEPS = 300
 
 TRAIN_CONFIG = """\
 name = "faults"
 scenario = "{scenario}"
 seed = 5
 [train]
-total_steps = 300
+total_steps = {steps}
 eval_freq_steps = 0
 checkpoint_freq_steps = 50
 keep_checkpoints = 3
@@ -283,12 +291,12 @@ def bad_cases(tmp: Path) -> list[Case]:
         ),
     ]
     for label, text in TRAIN_BAD.items():
-        cfg = TRAIN_CONFIG.format(scenario=base)
+        cfg = TRAIN_CONFIG.format(scenario=base, steps=TRAIN_STEPS)
         cfg = text + cfg if not text.startswith("[") else cfg + text
         if label == "not TOML":
             cfg = text
         cases.append(Case(f"train: {label}", ["train", "t.toml", "--out", "out"], {"t.toml": _dedupe(cfg)}))
-    good_train = {"t.toml": TRAIN_CONFIG.format(scenario=base)}
+    good_train = {"t.toml": TRAIN_CONFIG.format(scenario=base, steps=TRAIN_STEPS)}
     cases += [
         Case("train: config missing", ["train", "nowhere.toml"]),
         Case("train: --steps 0", ["train", "t.toml", "--steps", "0", "--out", "o"], good_train),
@@ -489,6 +497,7 @@ class Target:
     argv: Callable[[bool], list[str]]  # resume? -> command line
     can_resume: Callable[[Path], bool]  # (out) -> whether the rerun takes --resume
     check: Callable[[Path, Path], str]  # (out, reference out) -> "" if it ends as the reference
+    finished: Callable[[Path], bool] = lambda out: False  # (out) -> done already: no rerun
 
 
 def kill_battery(targets: list[tuple[Target, int]], work: Path, rng: random.Random, tally: Tally) -> None:
@@ -502,10 +511,10 @@ def kill_battery(targets: list[tuple[Target, int]], work: Path, rng: random.Rand
         print(f"reference {target.name}: {wall:.1f} s", flush=True)
         done = 0
         while done < n:
-            sig = signal.SIGINT if done % 2 == 0 else signal.SIGKILL
+            sig = SIGNALS[done % len(SIGNALS)]
             cwd = work / f"{target.name}-{done}-{sig.name}"
             cwd.mkdir()
-            delay = rng.uniform(0.2, wall)
+            delay = rng.uniform(0.2 if sig == signal.SIGKILL else SIGNAL_FROM_S, wall)
             job = Job(target.argv(False), cwd, tmpdir)
             if not job.kill_at(delay, sig):
                 job.finish()
@@ -516,15 +525,17 @@ def kill_battery(targets: list[tuple[Target, int]], work: Path, rng: random.Rand
             done += 1
             note = f"{target.name} {sig.name} at {delay:.2f} s: exit {rc}"
             out = cwd / "out"
-            if sig == signal.SIGINT:
-                if rc != 130:
+            if sig != signal.SIGKILL:
+                late = rc == 0 and target.finished(out)  # it came after the last step
+                if rc != 128 + sig and not late:
                     tally.wrong_exit += 1
-                    note += " (expected 130)"
+                    note += f" (expected {128 + sig})"
                 if target.name == "run" and out.exists():
                     tally.leftover += len(_files(out)) or 1
                     note += ", wrote files"
             resume = target.can_resume(out)
-            rc2, _, err2, _ = Job(target.argv(resume), cwd, tmpdir).finish()
+            rerun = not target.finished(out)
+            rc2, _, err2, _ = Job(target.argv(resume), cwd, tmpdir).finish() if rerun else (0, "", "", 0.0)
             if rc2 not in (0,):
                 tally.lost_or_changed += 1
                 note += f"; rerun exit {rc2}: {err2.strip()[-200:]}"
@@ -539,18 +550,19 @@ def kill_battery(targets: list[tuple[Target, int]], work: Path, rng: random.Rand
             if extra:
                 tally.leftover += len(extra)
                 note += f"; left over: {extra[:6]}"
-            tally.notes.append(note + (f" ({'--resume' if resume else 'same command'} again)"))
+            again = ("--resume" if resume else "same command") + " again" if rerun else "finished, no rerun"
+            tally.notes.append(note + f" ({again})")
             print(tally.notes[-1], flush=True)
             shutil.rmtree(cwd, ignore_errors=True)
 
 
 def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Target, int]]:
     scen = work / "tiny25.toml"
-    scen.write_text(TINY.read_text().replace("n_vehicles = 6", "n_vehicles = 25"))
+    scen.write_text(TINY.read_text().replace("n_vehicles = 6", "n_vehicles = 12"))
     sweep = work / "sweep.toml"
     sweep.write_text(SWEEP.format(base=TINY.as_posix()))
     cfg = work / "train.toml"
-    cfg.write_text(TRAIN_CONFIG.format(scenario=TINY.as_posix()))
+    cfg.write_text(TRAIN_CONFIG.format(scenario=TINY.as_posix(), steps=TRAIN_STEPS))
 
     def same_run(out: Path, ref: Path) -> str:
         for f in ("vehicles.csv", "summary.csv", "steps.csv"):
@@ -565,12 +577,19 @@ def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Ta
 
     def trained(out: Path, ref: Path) -> str:
         info = json.loads((out / "train.json").read_text())
-        if info["steps"] != 300 or not (out / "policy.zip").is_file():
+        if info["steps"] != TRAIN_STEPS or not (out / "policy.zip").is_file():
             return f"training ended at {info['steps']} steps, policy.zip {(out / 'policy.zip').is_file()}"
         return ""
 
     def train_resumable(out: Path) -> bool:
         return any((out / "checkpoints").glob("sac_*_steps.zip")) if out.is_dir() else False
+
+    def train_finished(out: Path) -> bool:
+        try:
+            steps = json.loads((out / "train.json").read_text())["steps"]
+        except (OSError, ValueError, KeyError):
+            return False
+        return steps == TRAIN_STEPS and (out / "policy.zip").is_file()
 
     return [
         (
@@ -606,6 +625,7 @@ def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Ta
                 lambda r: ["train", str(cfg), "--quiet", *(["--resume", "out"] if r else ["--out", "out"])],
                 train_resumable,
                 trained,
+                train_finished,
             ),
             n_train,
         ),
@@ -615,7 +635,7 @@ def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Ta
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed", type=int, default=0, help="seed of the kill moments")
-    ap.add_argument("--kills", type=int, nargs=3, default=(8, 6, 6), metavar=("RUN", "SWEEP", "TRAIN"))
+    ap.add_argument("--kills", type=int, nargs=3, default=(10, 5, 5), metavar=("RUN", "SWEEP", "TRAIN"))
     ap.add_argument("--no-kills", action="store_true", help="bad inputs only")
     args = ap.parse_args()
     t0 = time.perf_counter()

@@ -361,11 +361,12 @@ def check_output_dir(path: str | Path, flag: str = "--out") -> Path:
 
 def temporary_dir(prefix: str) -> tempfile.TemporaryDirectory[str]:
     """A `tempfile.TemporaryDirectory` named ``<prefix><pid>-XXXX``; first removes the
-    folders of this prefix whose process is gone (killed with SIGKILL, so it could not
-    clean up), so a killed run's scratch does not stay in the temp dir for good."""
+    scratch folders of this kind (``cavmerge_<word>_<pid>-...``, any prefix) whose process
+    is gone (killed with SIGKILL, so it could not clean up), so a killed run's scratch
+    does not stay in the temp dir for good."""
     base = Path(tempfile.gettempdir())
-    pattern = re.compile(rf"^{re.escape(prefix)}(\d+)-")
-    for entry in base.glob(f"{prefix}*"):
+    pattern = re.compile(r"^cavmerge_[a-z]+_(\d+)-")
+    for entry in base.glob("cavmerge_*"):
         m = pattern.match(entry.name)
         if m and entry.is_dir() and not _process_alive(int(m.group(1))):
             shutil.rmtree(entry, ignore_errors=True)

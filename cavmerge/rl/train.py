@@ -845,44 +845,55 @@ def _train(
             interrupted = True
             signum = exit_code(exc) - 128
         wall = time.perf_counter() - t0
-        last = checkpoints.save(model)
-        policy = out / "policy.zip"
-        if not interrupted:
-            atomic_save(model.save, policy)
-        end = int(model.num_timesteps)
-        _write_train_json(
-            out,
-            {
-                "command": cmd,
-                "resumed_from": None if ckpt is None else str(ckpt.model),
-                "steps_start": start,
-                "steps_end": end,
-                "wall_s": round(wall, 3),
-                "steps_per_s": round((end - start) / wall, 3) if wall > 0 else None,
-                "interrupted": interrupted,
-                "device": str(dev),
-                "torch_threads": cfg.torch_threads,
-                "seed": cfg.seed,
-                "learning_rates": model.learning_rates(),
-                "safety_breaches_total": model.safety_breaches,
-                "mpc_infeasible_steps_total": model.mpc_infeasible_steps,
-                "versions": versions(),
-                "git_commit": git_commit(),
-            },
-        )
+        if interrupted and int(model.num_timesteps) >= cfg.train.total_steps:
+            interrupted = False  # it came after the last step: nothing was left to stop
+        # the closing writes and clean-up run to their end whatever signal comes now; one that
+        # comes here, after the last step, is too late to stop anything (the training is done)
+        with deferred_sigint(raise_pending=False):
+            last = checkpoints.save(model)
+            policy = out / "policy.zip"
+            if not interrupted:
+                atomic_save(model.save, policy)
+            end = int(model.num_timesteps)
+            _write_train_json(
+                out,
+                {
+                    "command": cmd,
+                    "resumed_from": None if ckpt is None else str(ckpt.model),
+                    "steps_start": start,
+                    "steps_end": end,
+                    "wall_s": round(wall, 3),
+                    "steps_per_s": round((end - start) / wall, 3) if wall > 0 else None,
+                    "interrupted": interrupted,
+                    "device": str(dev),
+                    "torch_threads": cfg.torch_threads,
+                    "seed": cfg.seed,
+                    "learning_rates": model.learning_rates(),
+                    "safety_breaches_total": model.safety_breaches,
+                    "mpc_infeasible_steps_total": model.mpc_infeasible_steps,
+                    "versions": versions(),
+                    "git_commit": git_commit(),
+                },
+            )
+            _close(logger, eval_env, train_env)
         result = TrainResult(out, start, end, wall, policy, last, interrupted)
         if interrupted:
             raise TrainingInterrupted(result, signum)
         return result
     finally:
-        if logger is not None:
-            logger.close()
-        for env in (eval_env, train_env):
-            if env is not None:
-                try:
-                    env.close()
-                except (OSError, EOFError) as exc:  # a child killed by Ctrl-C has no pipe left
-                    log.warning("closing an env failed: %s", exc)
+        _close(logger, eval_env, train_env)  # again, if an error or a signal came earlier
+
+
+def _close(logger: Logger | None, *envs: VecEnv | None) -> None:
+    """Close the logger and the envs (their SUMO, their temporary folders; again: no-op)."""
+    if logger is not None:
+        logger.close()
+    for env in envs:
+        if env is not None:
+            try:
+                env.close()
+            except (OSError, EOFError) as exc:  # a child killed by Ctrl-C has no pipe left
+                log.warning("closing an env failed: %s", exc)
 
 
 def _load_checkpoint(ckpt: Checkpoint, env: VecEnv, device: torch.device) -> DualRateSAC:
