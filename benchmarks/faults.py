@@ -21,11 +21,14 @@ SIGKILL or SIGTERM (in turn) at a uniformly random moment of an uninterrupted ru
 time (seeded: ``--seed``; SIGINT and SIGTERM from `SIGNAL_FROM_S` on: before that the
 interpreter itself is still starting, and a signal then is Python's, not cavmerge's).
 SIGKILL goes to the process group (a sweep's workers too), SIGINT and SIGTERM to the
-command. SIGINT must exit 130, SIGTERM 143 (a training whose last step was done when the
-signal came may finish: exit 0); a run must then have written nothing.
+command. SIGINT must exit 130, SIGTERM 143, and a run must then have written nothing; a signal
+that comes after the command printed its result line (its work done, the interpreter
+shutting down) is too late to stop anything: exit 0 with the complete output is right
+then (counted as ``signals_after_the_result``; a signal before that line that still ends
+in exit 0 is a wrong exit code).
 After every kill the same command is run again (``--resume`` for a sweep or training
-that has something to resume; nothing for a training that finished) and must end as an
-uninterrupted run does:
+that has something to resume; not at all where the output already ends as the
+uninterrupted run's) and must end as an uninterrupted run does:
 ``lost_or_changed_results`` counts the ones that did not (a run's vehicles.csv,
 summary.csv and steps.csv, a sweep's cells.csv, timing columns aside, must equal the reference; a
 training must reach its 300 steps with ``policy.zip``: SAC training is not
@@ -54,6 +57,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import tomllib
 from collections.abc import Callable, Iterator
@@ -437,6 +441,7 @@ def run_case(case: Case, tmp: Path) -> tuple[bool, str]:
 @dataclass
 class Tally:
     kills: int = 0
+    late: int = 0  # SIGINT / SIGTERM after the command's result line (exit 0 accepted)
     lost_or_changed: int = 0
     leftover: int = 0
     wrong_exit: int = 0
@@ -469,10 +474,32 @@ class Job:
             start_new_session=True,
             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as from a terminal
         )
+        self.signal_at: float | None = None  # when `kill_at` sent its signal
+        self.result_at: float | None = None  # when the command printed its result line (stdout)
+        self._out: list[str] = []
+        self._err: list[str] = []
+        self._readers = [
+            threading.Thread(target=self._read, args=(self.proc.stdout, self._out, True), daemon=True),
+            threading.Thread(target=self._read, args=(self.proc.stderr, self._err, False), daemon=True),
+        ]
+        for r in self._readers:
+            r.start()
+
+    def _read(self, pipe: Any, into: list[str], stamp: bool) -> None:
+        for line in pipe:
+            if stamp and self.result_at is None:
+                self.result_at = time.perf_counter()
+            into.append(line)
 
     def finish(self, timeout: float = 900) -> tuple[int, str, str, float]:
-        out, err = self.proc.communicate(timeout=timeout)
-        return self.proc.returncode, out, err, time.perf_counter() - self.t0
+        self.proc.wait(timeout=timeout)
+        for r in self._readers:
+            r.join(timeout=60)
+        return self.proc.returncode, "".join(self._out), "".join(self._err), time.perf_counter() - self.t0
+
+    def signal_too_late(self) -> bool:
+        """Whether the signal came after the command had printed its result (its work done)."""
+        return self.signal_at is not None and self.result_at is not None and self.result_at <= self.signal_at
 
     def kill_at(self, delay: float, sig: int) -> bool:
         """Send ``sig`` after ``delay`` s (SIGKILL: to the whole process group, workers
@@ -484,6 +511,7 @@ class Job:
             time.sleep(0.01)
         if self.proc.poll() is not None:
             return False
+        self.signal_at = time.perf_counter()
         if sig == signal.SIGKILL:
             os.killpg(self.proc.pid, signal.SIGKILL)
         else:
@@ -497,7 +525,6 @@ class Target:
     argv: Callable[[bool], list[str]]  # resume? -> command line
     can_resume: Callable[[Path], bool]  # (out) -> whether the rerun takes --resume
     check: Callable[[Path, Path], str]  # (out, reference out) -> "" if it ends as the reference
-    finished: Callable[[Path], bool] = lambda out: False  # (out) -> done already: no rerun
 
 
 def kill_battery(targets: list[tuple[Target, int]], work: Path, rng: random.Random, tally: Tally) -> None:
@@ -525,16 +552,22 @@ def kill_battery(targets: list[tuple[Target, int]], work: Path, rng: random.Rand
             done += 1
             note = f"{target.name} {sig.name} at {delay:.2f} s: exit {rc}"
             out = cwd / "out"
+            finished = _ends_as(target, out, ref_dir / "out")  # already as the uninterrupted run
             if sig != signal.SIGKILL:
-                late = rc == 0 and target.finished(out)  # it came after the last step
-                if rc != 128 + sig and not late:
+                # a signal after the command printed its result is too late to stop anything
+                # (exit 0, the output complete); one that came earlier must stop it
+                late = rc == 0 and job.signal_too_late() and finished
+                if late:
+                    tally.late += 1
+                    note += " (after its result line: too late, finished)"
+                elif rc != 128 + sig:
                     tally.wrong_exit += 1
                     note += f" (expected {128 + sig})"
-                if target.name == "run" and out.exists():
+                if target.name == "run" and out.exists() and not late:
                     tally.leftover += len(_files(out)) or 1
                     note += ", wrote files"
             resume = target.can_resume(out)
-            rerun = not target.finished(out)
+            rerun = not finished
             rc2, _, err2, _ = Job(target.argv(resume), cwd, tmpdir).finish() if rerun else (0, "", "", 0.0)
             if rc2 not in (0,):
                 tally.lost_or_changed += 1
@@ -554,6 +587,14 @@ def kill_battery(targets: list[tuple[Target, int]], work: Path, rng: random.Rand
             tally.notes.append(note + f" ({again})")
             print(tally.notes[-1], flush=True)
             shutil.rmtree(cwd, ignore_errors=True)
+
+
+def _ends_as(target: Target, out: Path, ref: Path) -> bool:
+    """Whether ``out`` already ends as the uninterrupted run's ``ref`` (nothing to rerun)."""
+    try:
+        return out.is_dir() and target.check(out, ref) == ""
+    except (OSError, ValueError, KeyError):
+        return False
 
 
 def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Target, int]]:
@@ -583,13 +624,6 @@ def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Ta
 
     def train_resumable(out: Path) -> bool:
         return any((out / "checkpoints").glob("sac_*_steps.zip")) if out.is_dir() else False
-
-    def train_finished(out: Path) -> bool:
-        try:
-            steps = json.loads((out / "train.json").read_text())["steps"]
-        except (OSError, ValueError, KeyError):
-            return False
-        return steps == TRAIN_STEPS and (out / "policy.zip").is_file()
 
     return [
         (
@@ -625,7 +659,6 @@ def targets(work: Path, n_run: int, n_sweep: int, n_train: int) -> list[tuple[Ta
                 lambda r: ["train", str(cfg), "--quiet", *(["--resume", "out"] if r else ["--out", "out"])],
                 train_resumable,
                 trained,
-                train_finished,
             ),
             n_train,
         ),
@@ -673,6 +706,7 @@ def main() -> None:
                 "lost_or_changed_results": tally.lost_or_changed,
                 "leftover_files": tally.leftover,
                 "wrong_exit_codes": tally.wrong_exit,
+                "signals_after_the_result": tally.late,
                 "wall_s": round(wall, 1),
                 "bad_inputs_wall_s": round(t_bad, 1),
             }

@@ -11,6 +11,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 from typing import NoReturn
 
@@ -184,12 +185,18 @@ def entry() -> None:
     """The ``cavmerge`` command: `main`, then exit with its code. After a Ctrl-C (130) or a
     SIGTERM (143) the process ends at once (``os._exit``, the output flushed, everything
     already unwound): a C extension interrupted in its import (CasADi) can otherwise make
-    the interpreter die by SIGINT during its shutdown, whatever code main returned."""
+    the interpreter die by SIGINT during its shutdown, whatever code main returned. After
+    any other code, a signal during the shutdown is ignored (the command has finished)."""
     rc = main()
     if rc in (130, 143):
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(rc)
+    # the work is done and its result printed: a Ctrl-C or SIGTERM now is too late to stop
+    # anything, and must not turn the interpreter's shutdown (CasADi, SUMO, torch: a second
+    # or so) into a death by that signal with the output complete; the exit code stands
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     sys.exit(rc)
 
 
