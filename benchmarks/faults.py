@@ -544,9 +544,12 @@ def kill_battery(targets: list[tuple[Target, int]], work: Path, rng: random.Rand
             delay = rng.uniform(0.2 if sig == signal.SIGKILL else SIGNAL_FROM_S, wall)
             job = Job(target.argv(False), cwd, tmpdir)
             if not job.kill_at(delay, sig):
-                job.finish()
+                _, _, _, took = job.finish()
                 shutil.rmtree(cwd)
-                continue  # it ended before the moment drawn: draw again
+                # it ended before the moment drawn: draw again, within the wall time it took
+                # now (the machine's load changes; the reference's may be far longer)
+                wall = min(wall, took)
+                continue
             rc, _, err, _ = job.finish()
             tally.kills += 1
             done += 1
