@@ -666,8 +666,11 @@ def _run_local(
                 inflight.pop(fut)
                 on_done(outcome)
         except BaseException:  # interrupted (Ctrl-C): stop this pool's workers, keep what is written
+            # SIGKILL, not SIGTERM: a worker inside a run records SIGTERM and would stop only
+            # at its next step boundary (`cavmerge.interrupts`), and may then wait for more
+            # work; the cells in flight are abandoned either way (rerun on resume)
             for proc in set(multiprocessing.active_children()) - before:
-                proc.terminate()
+                proc.kill()
                 proc.join(timeout=10)
             # then join the pool's own thread and queues: an abandoned pool leaves its
             # semaphores to the resource tracker, which warns about them at exit
