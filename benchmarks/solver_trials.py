@@ -40,7 +40,7 @@ from mpc_solve import closed_loop
 from cavmerge.control import solver_cache
 from cavmerge.control.dynamics import NU, NX, VehicleLimits
 from cavmerge.control.geometry import MergeGeometry
-from cavmerge.control.mpc import MPC, NE, NS, NW, MPCSettings, _converged, _Problem
+from cavmerge.control.mpc import MPC, NE, NS, NW, MPCSettings, _converged, _Problem, condense
 
 TRIALS = (
     "fatrop",
@@ -155,16 +155,9 @@ def sqpmethod_trial(pb: _Problem, qp: str) -> Trial:
 def single_shooting_trial(pb: _Problem, exact: bool, max_iter: int = 8, step_tol: float = 1e-6) -> Trial:
     import daqp  # only this trial needs it
 
-    N, nw = pb.N, pb.N * NW
+    nw = pb.N * NW
     V, P, f, G = pb.nlp["x"], pb.nlp["p"], pb.nlp["f"], pb.nlp["g"]
-    w = ca.SX.sym("w", nw)
-    Ws = ca.vertsplit(w, NW)
-    x = P[pb.layout["x0"]]
-    parts = []
-    for h in range(N):
-        parts += [x, Ws[h]]
-        x = pb.F(x, Ws[h][:NU])
-    v_of_w = ca.vertcat(*parts, x)
+    w, v_of_w = condense(pb, NW)
     ineq = [i for i, eq in enumerate(pb.equality) if not eq]
     ng = len(ineq)
     fs = ca.substitute(f, V, v_of_w)

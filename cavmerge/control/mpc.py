@@ -532,6 +532,22 @@ class _BufferedCall:
         return self._buf.stats()
 
 
+def condense(pb: _Problem, nwv: int) -> tuple[ca.SX, ca.SX]:
+    """Single shooting: the stage inputs and slacks ``w`` (``nwv`` per stage; with ``nwv <
+    NW`` the missing slacks are 0) and the NLP's variable vector as a function of ``w``, the
+    states simulated forward from the parameter ``x0`` through the model."""
+    w = ca.SX.sym("w", pb.N * nwv)
+    blocks = ca.vertsplit(w, nwv)
+    if nwv < NW:
+        blocks = [ca.vertcat(b, ca.SX.zeros(NW - nwv)) for b in blocks]
+    x = pb.nlp["p"][pb.layout["x0"]]
+    parts = []
+    for h in range(pb.N):
+        parts += [x, blocks[h]]
+        x = pb.F(x, blocks[h][:NU])
+    return w, ca.vertcat(*parts, x)
+
+
 class _CondensedSQP:
     """The ``"sqp"`` fast path: a Gauss-Newton SQP on the condensed MPC-CBF, QPs by daqp.
 
@@ -559,16 +575,7 @@ class _CondensedSQP:
         self.nwv = NU + NE if hard else NW  # variables per stage
         self.nw = nw = N * self.nwv
         V, P = pb.nlp["x"], pb.nlp["p"]
-        w = ca.SX.sym("w", nw)
-        blocks = ca.vertsplit(w, self.nwv)
-        if hard:
-            blocks = [ca.vertcat(b, ca.SX.zeros(NS)) for b in blocks]
-        x = P[pb.layout["x0"]]
-        parts = []
-        for h in range(N):
-            parts += [x, blocks[h]]
-            x = pb.F(x, blocks[h][:NU])
-        v_of_w = ca.vertcat(*parts, x)
+        w, v_of_w = condense(pb, self.nwv)
         self.rows = np.flatnonzero(~np.asarray(pb.equality))  # the inequality rows of g
         ng = self.rows.size
         f = ca.substitute(pb.nlp["f"], V, v_of_w)
