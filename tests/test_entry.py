@@ -7,7 +7,6 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -17,7 +16,6 @@ from cavmerge.control import barriers as bf
 from cavmerge.control.dynamics import VehicleLimits
 from cavmerge.control.entry import check_entry
 from cavmerge.control.geometry import MergeGeometry
-from cavmerge.metrics import merge_at_mp_since_inside, since_inside, unsafe_at_entry, vehicle_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 GEOM = MergeGeometry()
@@ -158,52 +156,6 @@ def test_the_rear_contract_takes_full_braking_and_the_largest_gain():
         assert c.b_rear == pytest.approx(b, rel=1e-9)
         assert c.zeta_rear == pytest.approx(db + 5.0 * b, rel=1e-6)
         assert c.rear_ok == (b >= 0 and db + 5.0 * b >= 0)
-
-
-def rows_of(**cols):
-    n = len(next(iter(cols.values())))
-    base = dict(
-        b_rear=[math.nan] * n, b_merge=[math.nan] * n, b_left=[1.0] * n, b_right=[1.0] * n, solve_ms=[1.0] * n
-    )
-    base.update(cols)
-    return [SimpleNamespace(**{k: v[i] for k, v in base.items()}) for i in range(n)]
-
-
-def test_breaches_count_only_after_the_vehicle_was_inside():
-    assert since_inside([-3.0, -1.0, 2.0, -0.5, 1.0]) == [2.0, -0.5, 1.0]
-    assert since_inside([-3.0, -1.0]) == []
-    assert since_inside([math.nan, 0.0, -1.0]) == [0.0, -1.0]
-    # merge: never inside before MP -> no value at MP to judge; inside once -> judged
-    outside = rows_of(b_merge=[-4.0, -3.0, -2.0], d_mp_m=[1.0, 0.5, -0.5])
-    assert math.isnan(merge_at_mp_since_inside(outside))
-    once = rows_of(b_merge=[1.0, -3.0, -2.0], d_mp_m=[1.0, 0.5, -0.5])
-    assert merge_at_mp_since_inside(once) == pytest.approx(-3.0 + 0.5 * 1.0)
-    # a whole vehicle: starts outside the rear-end safe set, returns, stays: 0 breaches
-    veh = SimpleNamespace(
-        vid="a", road="main", is_cav=True, arrival_s=0.0, depart_s=0.0, mp_s=None, exit_s=None,
-        admission_wait_s=0.0, fez_time_s=math.nan, entry=None,
-    )  # fmt: skip
-
-    def metrics(b_rear):
-        rs = rows_of(b_rear=b_rear, d_mp_m=[5.0] * len(b_rear))
-        for k, r in enumerate(rs):
-            r.__dict__.update(
-                vehicle_id="a", time_s=0.2 * k, a_mps2=0.0, v_mps=10.0, fuel_sumo_mg=0.0,
-                infeasible=False, violated="", collisions=0,
-            )  # fmt: skip
-        return vehicle_metrics([veh], rs, 0.2)[0]
-
-    m = metrics([-5.0, -1.0, 0.5, 2.0])
-    assert m["breaches"] == 0 and m["unsafe_at_entry_rear"] == 1 and m["min_b_rear"] == 0.5
-    m = metrics([1.0, 3.0, -0.2, 2.0])  # inside, then out: a breach
-    assert m["breaches"] == 1 and m["unsafe_at_entry_rear"] == 0 and m["min_b_rear"] == -0.2
-
-
-def test_unsafe_at_entry_reads_the_first_state():
-    assert unsafe_at_entry(rows_of(b_merge=[-1.0, 2.0]), "merge") == 1
-    assert unsafe_at_entry(rows_of(b_merge=[2.0, -1.0]), "merge") == 0
-    assert unsafe_at_entry(rows_of(b_merge=[math.nan, -1.0]), "merge") == 0
-    assert unsafe_at_entry([], "rear") == 0
 
 
 def test_unsafe_at_entry_of_a_run_equals_its_steps(level_runs):

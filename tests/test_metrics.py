@@ -281,3 +281,56 @@ def test_metrics_add_up_over_a_run_split_in_two(steps, cut):
         if first["infeasible_at_entry"] == cut
         else first["infeasible_at_entry"]
     )
+
+
+def rows_of(**cols):
+    n = len(next(iter(cols.values())))
+    base = dict(
+        b_rear=[math.nan] * n, b_merge=[math.nan] * n, b_left=[1.0] * n, b_right=[1.0] * n, solve_ms=[1.0] * n
+    )
+    base.update(cols)
+    return [SimpleNamespace(**{k: v[i] for k, v in base.items()}) for i in range(n)]
+
+
+def test_breaches_count_only_after_the_vehicle_was_inside():
+    assert metrics.since_inside([-3.0, -1.0, 2.0, -0.5, 1.0]) == [2.0, -0.5, 1.0]
+    assert metrics.since_inside([-3.0, -1.0]) == []
+    assert metrics.since_inside([math.nan, 0.0, -1.0]) == [0.0, -1.0]
+    # merge: never inside before MP -> no value at MP to judge; inside once -> judged
+    outside = rows_of(b_merge=[-4.0, -3.0, -2.0], d_mp_m=[1.0, 0.5, -0.5])
+    assert math.isnan(metrics.merge_at_mp_since_inside(outside))
+    once = rows_of(b_merge=[1.0, -3.0, -2.0], d_mp_m=[1.0, 0.5, -0.5])
+    assert metrics.merge_at_mp_since_inside(once) == pytest.approx(-3.0 + 0.5 * 1.0)
+    # a whole vehicle: starts outside the rear-end safe set, returns, stays: 0 breaches
+    veh = SimpleNamespace(
+        vid="a", road="main", is_cav=True, arrival_s=0.0, depart_s=0.0, mp_s=None, exit_s=None,
+        admission_wait_s=0.0, fez_time_s=math.nan, entry=None,
+    )  # fmt: skip
+
+    def one_vehicle(b_rear):
+        rs = rows_of(b_rear=b_rear, d_mp_m=[5.0] * len(b_rear))
+        for k, r in enumerate(rs):
+            r.__dict__.update(
+                vehicle_id="a", time_s=0.2 * k, a_mps2=0.0, v_mps=10.0, fuel_sumo_mg=0.0,
+                infeasible=False, violated="", collisions=0,
+            )  # fmt: skip
+        return metrics.vehicle_metrics([veh], rs, 0.2)[0]
+
+    m = one_vehicle([-5.0, -1.0, 0.5, 2.0])
+    assert m["breaches"] == 0 and m["unsafe_at_entry_rear"] == 1 and m["min_b_rear"] == 0.5
+    m = one_vehicle([1.0, 3.0, -0.2, 2.0])  # inside, then out: a breach
+    assert m["breaches"] == 1 and m["unsafe_at_entry_rear"] == 0 and m["min_b_rear"] == -0.2
+
+
+def test_unsafe_at_entry_reads_the_first_state():
+    assert metrics.unsafe_at_entry(rows_of(b_merge=[-1.0, 2.0]), "merge") == 1
+    assert metrics.unsafe_at_entry(rows_of(b_merge=[2.0, -1.0]), "merge") == 0
+    assert metrics.unsafe_at_entry(rows_of(b_merge=[math.nan, -1.0]), "merge") == 0
+    assert metrics.unsafe_at_entry([], "rear") == 0
+
+
+def test_min_ignores_nans_and_is_nan_when_nothing_is_left():
+    assert metrics._min([3.0, math.nan, -2.0, 1.0]) == -2.0
+    assert metrics._min([2.0]) == 2.0
+    assert math.isnan(metrics._min([math.nan, math.nan]))
+    assert math.isnan(metrics._min([]))

@@ -53,3 +53,57 @@ def test_presets_match_the_paper_table():
 def test_groups():
     assert Theta.group("alpha_merge") == "c" and Theta.group("c_v") == "c"
     assert Theta.group("w_accel") == "o" and Theta.group("w_ev") == "e"
+
+
+def test_from_residual_multiplies_each_field_and_clips_to_the_bounds() -> None:
+    base = preset("conservative")  # gains 0.5 (rear, merge), 1 elsewhere; weights 0.1 / 1
+    bounds = ThetaBounds()  # gains [0.1, 5], weights [1e-4, 1]
+    assert Theta.from_residual(np.zeros(13), base, 4.0, bounds) == base
+    up = Theta.from_residual(np.ones(13), base, 4.0, bounds)
+    assert up.alpha_rear == pytest.approx(2.0) and up.alpha_speed == pytest.approx(4.0)
+    assert up.w_accel == pytest.approx(0.4) and up.w_epsi == pytest.approx(1.0)  # 4 -> clipped at 1
+    down = Theta.from_residual(-np.ones(13), base, 4.0, bounds)
+    assert down.alpha_rear == pytest.approx(0.125) and down.c_v == pytest.approx(0.25)
+    assert down.w_accel == pytest.approx(0.025) and down.w_epsi == pytest.approx(0.25)
+    half = np.zeros(13)
+    half[0] = 0.5  # sqrt(4) = 2
+    assert Theta.from_residual(half, base, 4.0, bounds).alpha_rear == pytest.approx(1.0)
+    # actions beyond [-1, 1] are clipped first, like the affine map's
+    assert Theta.from_residual(np.full(13, 7.0), base, 4.0, bounds) == up
+    with pytest.raises(ValueError, match="scale"):
+        Theta.from_residual(np.zeros(13), base, 1.0, bounds)
+
+
+def test_a_floored_field_only_goes_up() -> None:
+    base = preset("conservative")
+    floor = ("alpha_rear", "alpha_merge")
+    down = Theta.from_residual(-np.ones(13), base, 4.0, ThetaBounds(), floor)
+    assert down.alpha_rear == base.alpha_rear and down.alpha_merge == base.alpha_merge
+    assert down.alpha_speed == pytest.approx(0.25)  # not floored
+    up = Theta.from_residual(np.ones(13), base, 4.0, ThetaBounds(), floor)
+    assert up.alpha_rear == pytest.approx(2.0)
+    with pytest.raises(ConfigError, match="alpha_nope"):
+        Theta.from_residual(np.zeros(13), base, 4.0, ThetaBounds(), ("alpha_nope",))
+
+
+def test_residual_fields_move_only_the_fields_named() -> None:
+    base = preset("conservative")
+    moved = Theta.from_residual(np.ones(13), base, 4.0, ThetaBounds(), fields=("c_v", "w_accel"))
+    assert moved.c_v == pytest.approx(4.0) and moved.w_accel == pytest.approx(0.4)
+    others = {k: v for k, v in moved.as_dict().items() if k not in ("c_v", "w_accel")}
+    assert others == {k: v for k, v in base.as_dict().items() if k not in ("c_v", "w_accel")}
+    # a floored field that is not among the moved ones stays at its base as well
+    both = Theta.from_residual(-np.ones(13), base, 4.0, ThetaBounds(), ("alpha_rear",), ("alpha_rear", "c_v"))
+    assert both.alpha_rear == base.alpha_rear and both.c_v == pytest.approx(0.25)
+    assert both.alpha_merge == base.alpha_merge
+    with pytest.raises(ValueError, match="13 values, got 12"):
+        Theta.from_residual(np.zeros(12), base, 4.0)
+
+
+def test_field_mask_marks_the_named_fields_in_action_order() -> None:
+    mask = Theta.field_mask(("c_v", "alpha_rear"))
+    assert mask.dtype == bool and mask.shape == (13,)
+    assert list(np.flatnonzero(mask)) == [0, 7]  # alpha_rear first, c_v eighth
+    assert not Theta.field_mask(()).any()
+    with pytest.raises(ConfigError, match=r"unknown θ field\(s\) a_nope, b_nope; fields: \('alpha_rear'"):
+        Theta.field_mask(("b_nope", "c_v", "a_nope"))

@@ -18,7 +18,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from cavmerge.config import Scenario, load_scenario
-from cavmerge.control.theta import Theta, ThetaBounds, preset
+from cavmerge.control.theta import Theta, preset
 from cavmerge.controllers import ActionMap, ScheduledController, VehicleView
 from cavmerge.env import MergeEnvConfig
 from cavmerge.errors import ConfigError
@@ -27,25 +27,6 @@ from cavmerge.rl.train import EnvFactory, build_model, parse_train_config
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_SCENARIO = ROOT / "scenarios" / "tiny.toml"
-
-
-def test_from_residual_multiplies_each_field_and_clips_to_the_bounds() -> None:
-    base = preset("conservative")  # gains 0.5 (rear, merge), 1 elsewhere; weights 0.1 / 1
-    bounds = ThetaBounds()  # gains [0.1, 5], weights [1e-4, 1]
-    assert Theta.from_residual(np.zeros(13), base, 4.0, bounds) == base
-    up = Theta.from_residual(np.ones(13), base, 4.0, bounds)
-    assert up.alpha_rear == pytest.approx(2.0) and up.alpha_speed == pytest.approx(4.0)
-    assert up.w_accel == pytest.approx(0.4) and up.w_epsi == pytest.approx(1.0)  # 4 -> clipped at 1
-    down = Theta.from_residual(-np.ones(13), base, 4.0, bounds)
-    assert down.alpha_rear == pytest.approx(0.125) and down.c_v == pytest.approx(0.25)
-    assert down.w_accel == pytest.approx(0.025) and down.w_epsi == pytest.approx(0.25)
-    half = np.zeros(13)
-    half[0] = 0.5  # sqrt(4) = 2
-    assert Theta.from_residual(half, base, 4.0, bounds).alpha_rear == pytest.approx(1.0)
-    # actions beyond [-1, 1] are clipped first, like the affine map's
-    assert Theta.from_residual(np.full(13, 7.0), base, 4.0, bounds) == up
-    with pytest.raises(ValueError, match="scale"):
-        Theta.from_residual(np.zeros(13), base, 1.0, bounds)
 
 
 def _closing_view() -> VehicleView:
@@ -142,18 +123,6 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
     assert ctrl.thetas([view])[0] == want
 
 
-def test_a_floored_field_only_goes_up() -> None:
-    base = preset("conservative")
-    floor = ("alpha_rear", "alpha_merge")
-    down = Theta.from_residual(-np.ones(13), base, 4.0, ThetaBounds(), floor)
-    assert down.alpha_rear == base.alpha_rear and down.alpha_merge == base.alpha_merge
-    assert down.alpha_speed == pytest.approx(0.25)  # not floored
-    up = Theta.from_residual(np.ones(13), base, 4.0, ThetaBounds(), floor)
-    assert up.alpha_rear == pytest.approx(2.0)
-    with pytest.raises(ConfigError, match="alpha_nope"):
-        Theta.from_residual(np.zeros(13), base, 4.0, ThetaBounds(), ("alpha_nope",))
-
-
 def test_progress_time_cost_sums_to_the_time_in_the_cz_minus_path_over_v_des() -> None:
     """``time_cost = "progress"``: per step dt - Δs / v_des; over an episode that ends at the
     exit, the sum is (exit time - entry time) - path length / v_des."""
@@ -181,12 +150,7 @@ def test_progress_time_cost_sums_to_the_time_in_the_cz_minus_path_over_v_des() -
         env.close()
 
 
-def test_residual_fields_move_only_the_fields_named() -> None:
-    base = preset("conservative")
-    moved = Theta.from_residual(np.ones(13), base, 4.0, ThetaBounds(), fields=("c_v", "w_accel"))
-    assert moved.c_v == pytest.approx(4.0) and moved.w_accel == pytest.approx(0.4)
-    others = {k: v for k, v in moved.as_dict().items() if k not in ("c_v", "w_accel")}
-    assert others == {k: v for k, v in base.as_dict().items() if k not in ("c_v", "w_accel")}
+def test_residual_fields_are_checked_by_the_action_map() -> None:
     with pytest.raises(ConfigError, match="w_nope"):
         ActionMap(Scenario(), "residual", fields=("w_nope",))
 
