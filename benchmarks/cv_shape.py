@@ -1,16 +1,19 @@
-"""How much ½u² a speed-CLF rate that depends on the state could save: hand-made variants
-of the `scheduled` controller on validation seeds (an exploration that set up the RL runs
-j-o; the test seeds 0-9 are refused).
+"""How much a state-dependent θ could change against `scheduled`: hand-made variants of the
+`scheduled` controller on validation seeds (an exploration that set up the RL runs j-q; the
+test seeds 0-9 are refused).
 
-Variants (``KIND:P``): ``global:F`` multiplies every CAV's c_v by F (it only slides along
-the time / ½u² trade-off); ``shape:K`` gives each CAV the c_v under which the relaxed speed
-CLF's first-step optimum (a (w_a + 4 w_ev Δv²) = 2 w_ev c Δv³, Δv = v_des - v) is the
+A variant is one or more parts joined by ``+`` (at most one of global / shape):
+``global:F`` multiplies every CAV's c_v by F (it only slides along the time / ½u²
+trade-off); ``shape:K`` gives each CAV the c_v under which the relaxed speed CLF's
+first-step optimum (a (w_a + 4 w_ev Δv²) = 2 w_ev c Δv³, Δv = v_des - v) is the
 acceleration sqrt(2 K Δv) (capped at 4 m/s²) -- the energy-optimal profile that reaches
 v_des with a linearly falling acceleration, gentle far from v_des and firm near it --
-clipped to the θ bounds. Prints one JSON row per (variant, seed) and then ONE line with
-the means per variant.
+clipped to the θ bounds; ``shape:K@V`` the same towards the speed V < v_des (c_v at its
+lower bound above V); ``alpha:F`` multiplies the schedule's base rear-end and merge gains
+(its floors, conservative's 0.5) by F. Prints one JSON row per (variant, seed) and then
+ONE line with the means per variant.
 
-    .venv/bin/python benchmarks/cv_shape.py --variants global:1 global:0.7 global:1.4 shape:0.35 \\
+    .venv/bin/python benchmarks/cv_shape.py --variants global:1 global:0.7 shape:0.35 alpha:0.6+global:1.1 \\
         --seeds 100 101 102 [--workers 2]
 """
 
@@ -32,25 +35,34 @@ A_CAP = 4.0  # [m/s²] the vehicle's acceleration bound
 
 
 class Variant:
-    """The schedule's θ with c_v replaced by the variant's (rear-end/merge gains as scheduled)."""
+    """The schedule's θ with its base gains and c_v changed by the variant's parts."""
 
-    def __init__(self, scenario: Any, kind: str, p: float) -> None:
+    def __init__(self, scenario: Any, spec: str) -> None:
         from cavmerge.controllers import ScheduledController
 
         self.inner = ScheduledController(scenario)
-        self.kind, self.p = kind, p
         self.name = "scheduled"
         self.v_des = scenario.limits().v_des_mps
         self.lo, self.hi = scenario.theta_bounds.gains
+        self.cv: tuple[str, float, float] = ("global", 1.0, self.v_des)
+        for kind, p, v_target in parse(spec):
+            if kind == "alpha":  # the schedule's base rear-end / merge gains scaled (its floors)
+                b = self.inner.base
+                self.inner.base = replace(b, alpha_rear=b.alpha_rear * p, alpha_merge=b.alpha_merge * p)
+            else:
+                self.cv = (kind, p, self.v_des if v_target is None else v_target)
 
     def c_v(self, base: Any, v: float) -> float:
+        kind, p, v_target = self.cv
         dv = self.v_des - v
-        if self.kind == "global":
-            c = base.c_v * self.p
+        if kind == "global":
+            c = base.c_v * p
         elif dv <= 1e-3:
             c = base.c_v
+        elif v >= v_target:
+            c = self.lo
         else:
-            a = min(np.sqrt(2 * self.p * dv), A_CAP)
+            a = min(np.sqrt(2 * p * (v_target - v)), A_CAP)
             c = a * (base.w_accel / base.w_ev + 4 * dv * dv) / (2 * dv**3)
         return float(np.clip(c, self.lo, self.hi))
 
@@ -61,15 +73,29 @@ class Variant:
         ]
 
 
-def one(job: tuple[str, float, int]) -> dict:
-    kind, p, seed = job
+def parse(spec: str) -> list[tuple[str, float, float | None]]:
+    """``kind:P[@V]`` parts joined by ``+``; ValueError for a bad one."""
+    parts = []
+    for part in spec.split("+"):
+        kind, _, rest = part.partition(":")
+        p, _, vt = rest.partition("@")
+        if kind not in ("global", "shape", "alpha") or (vt and kind != "shape"):
+            raise ValueError(part)
+        parts.append((kind, float(p), float(vt) if vt else None))
+    if sum(k != "alpha" for k, _, _ in parts) > 1:
+        raise ValueError(spec)
+    return parts
+
+
+def one(job: tuple[str, int]) -> dict:
+    spec, seed = job
     from cavmerge.config import load_scenario
     from cavmerge.experiment import run_scenario
 
     sc = load_scenario(SCENARIO)
     with tempfile.TemporaryDirectory() as tmp:
-        s = run_scenario(sc, Variant(sc, kind, p), seed, Path(tmp) / "run").summary
-    return {"variant": f"{kind}:{p:g}", "seed": seed, **{k: float(s[k]) for k in KEYS}}
+        s = run_scenario(sc, Variant(sc, spec), seed, Path(tmp) / "run").summary
+    return {"variant": spec, "seed": seed, **{k: float(s[k]) for k in KEYS}}
 
 
 def main() -> None:
@@ -80,24 +106,19 @@ def main() -> None:
     args = ap.parse_args()
     if any(0 <= s <= 9 for s in args.seeds):
         ap.error("the test seeds 0-9 are not for exploring")
-    variants = []
     for v in args.variants:
-        kind, _, p = v.partition(":")
-        if kind not in ("global", "shape"):
-            ap.error(f"--variants: {v!r} is not global:F or shape:K")
         try:
-            variants.append((kind, float(p)))
+            parse(v)
         except ValueError:
-            ap.error(f"--variants: {v!r} is not global:F or shape:K")
-    jobs = [(k, p, s) for k, p in variants for s in args.seeds]
+            ap.error(f"--variants: {v!r} is not parts global:F, shape:K[@V], alpha:F joined by +")
+    jobs = [(v, s) for v in args.variants for s in args.seeds]
     rows = []
     with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=4) as pool:
         for r in pool.imap(one, jobs):
             rows.append(r)
             print(json.dumps(r), flush=True)
     means = {}
-    for k, p in variants:
-        name = f"{k}:{p:g}"
+    for name in args.variants:
         rs = [r for r in rows if r["variant"] == name]
         means[name] = {key: round(float(np.mean([r[key] for r in rs])), 4) for key in KEYS}
     print(json.dumps({"seeds": args.seeds, "means": means}))
