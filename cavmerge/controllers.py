@@ -119,25 +119,22 @@ class ScheduledController:
         return float(np.clip(max(base, self.factor * need), self.lo, self.hi))
 
     def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
-        out = []
-        for v in views:
-            ic = None if v.ic is None or v.ic_d_mp_m is None else (v.ic_d_mp_m, float(v.ic[3]))
-            if v.ip_rear is None and ic is None:
-                out.append(self.base)
-                continue
-            arc = self.geom.road(v.road)
-            # gain 0: the checks' "zeta" values are the barriers' derivatives at full braking
-            c = check_entry(
-                v.x, arc.radius_m, arc.arc_length_m, self.limits, self.barrier, 0.0, v.ip_rear, ic
-            )
-            out.append(
-                replace(
-                    self.base,
-                    alpha_rear=self._gain(self.base.alpha_rear, c.b_rear, c.zeta_rear),
-                    alpha_merge=self._gain(self.base.alpha_merge, c.b_merge, c.zeta_merge),
-                )
-            )
-        return out
+        return [self.theta_for(v, self.base) for v in views]
+
+    def theta_for(self, v: VehicleView, base: Theta) -> Theta:
+        """The schedule's θ for one view around ``base`` (its own base preset in `thetas`;
+        a residual policy's moved base with ``residual_on = "base"``)."""
+        ic = None if v.ic is None or v.ic_d_mp_m is None else (v.ic_d_mp_m, float(v.ic[3]))
+        if v.ip_rear is None and ic is None:
+            return base
+        arc = self.geom.road(v.road)
+        # gain 0: the checks' "zeta" values are the barriers' derivatives at full braking
+        c = check_entry(v.x, arc.radius_m, arc.arc_length_m, self.limits, self.barrier, 0.0, v.ip_rear, ic)
+        return replace(
+            base,
+            alpha_rear=self._gain(base.alpha_rear, c.b_rear, c.zeta_rear),
+            alpha_merge=self._gain(base.alpha_merge, c.b_merge, c.zeta_merge),
+        )
 
 
 class ActionMap:
@@ -148,7 +145,10 @@ class ActionMap:
       `Theta.from_residual` (``scale ** a_i``; the fields in ``floor`` only upwards;
       only the ``fields`` given, if any): a
       residual policy, whose zero action is that controller (the gain schedule by default),
-      so that training starts from it and learns only what improves on it.
+      so that training starts from it and learns only what improves on it. With ``on =
+      "base"`` the residual moves the schedule's own base θ instead, which then goes
+      through the schedule's state rule (`ScheduledController.theta_for`): a lowered
+      rear-end or merge gain is still raised to what the state needs.
 
     The training env and the ``rl`` controller use the same map (the policy file records it).
     """
@@ -161,10 +161,14 @@ class ActionMap:
         scale: float = 4.0,
         floor: tuple[str, ...] = (),
         fields: tuple[str, ...] = (),
+        on: str = "theta",
     ) -> None:
         if mode not in ("absolute", "residual"):
             raise ConfigError(f"action map must be 'absolute' or 'residual', got {mode!r}")
+        if on not in ("theta", "base"):
+            raise ConfigError(f"residual_on must be 'theta' or 'base', got {on!r}")
         self.mode, self.scale, self.floor, self.fields = mode, float(scale), tuple(floor), tuple(fields)
+        self.on = on
         Theta.field_mask(self.floor)  # unknown names fail here, before any work
         self._moved = Theta.field_mask(self.fields) if self.fields else np.ones(Theta.size(), dtype=bool)
         self.bounds = scenario.theta_bounds_params()
@@ -174,6 +178,8 @@ class ActionMap:
             if base == "rl":
                 raise ConfigError("the residual base controller cannot be 'rl' itself")
             self.base = make(base, scenario)
+            if on == "base" and not isinstance(self.base, ScheduledController):
+                raise ConfigError(f"residual_on = 'base' needs residual_base = 'scheduled', got {base!r}")
 
     def settings(self) -> dict[str, object]:
         base = self.base.name if self.base is not None else None
@@ -183,6 +189,7 @@ class ActionMap:
             "residual_scale": self.scale,
             "residual_floor": list(self.floor),
             "residual_fields": list(self.fields),
+            "residual_on": self.on,
         }
 
     def deviation(self, action: np.ndarray) -> float:
@@ -195,6 +202,12 @@ class ActionMap:
         actions = np.asarray(actions, dtype=float).reshape(len(views), Theta.size())
         if self.base is None:
             return [Theta.from_action(a, self.bounds) for a in actions]
+        if self.on == "base":
+            sched = self.base
+            assert isinstance(sched, ScheduledController)  # checked in __init__
+            b0, s, lo_hi = sched.base, self.scale, self.bounds
+            moved = [Theta.from_residual(a, b0, s, lo_hi, self.floor, self.fields) for a in actions]
+            return [sched.theta_for(v, b) for v, b in zip(views, moved, strict=True)]
         bases = self.base.thetas(views)
         return [
             Theta.from_residual(a, b, self.scale, self.bounds, self.floor, self.fields)

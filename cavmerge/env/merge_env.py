@@ -205,6 +205,9 @@ class MergeEnvConfig:
     residual_scale: float = 4.0
     residual_floor: tuple[str, ...] = ()  # θ fields a residual never lowers below the base's
     residual_fields: tuple[str, ...] = ()  # the θ fields a residual moves (empty: all)
+    # what the residual moves: "theta" (the base controller's θ for the view) or "base" (the
+    # gain schedule's own base θ, which then goes through the schedule's state rule)
+    residual_on: Literal["theta", "base"] = "theta"
     # the study reward's time term per step: "per_step" (dt: the episode's sum is its time in
     # the CZ) or "progress" (dt - Δs / v_des: the time lost against driving at v_des, whose sum
     # is the time in the CZ minus the constant path length / v_des -- the same episode total
@@ -262,6 +265,8 @@ class MergeEnvConfig:
             raise ConfigError(f"env.residual_base must be a controller name, got {self.residual_base!r}")
         if not (math.isfinite(self.residual_scale) and self.residual_scale > 1):
             raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
+        if self.residual_on not in ("theta", "base"):
+            raise ConfigError(f"env.residual_on must be 'theta' or 'base', got {self.residual_on!r}")
         if self.time_price not in ("fixed", "budget"):
             raise ConfigError(f"env.time_price must be 'fixed' or 'budget', got {self.time_price!r}")
         for name in ("time_budget_margin", "time_price_rate", "time_price_max"):

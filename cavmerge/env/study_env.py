@@ -162,6 +162,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             cfg.residual_scale,
             cfg.residual_floor,
             cfg.residual_fields,
+            cfg.residual_on,
         )
         self.v_des = scenario.limits().v_des_mps
         self._self: PolicyBehaviour | None = None

@@ -68,6 +68,7 @@ class TrainedPolicy:
     residual_scale: float
     residual_floor: tuple[str, ...]
     residual_fields: tuple[str, ...]
+    residual_on: str
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
@@ -106,6 +107,7 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         residual_scale=float(acts.get("residual_scale", defaults.residual_scale)),
         residual_floor=tuple(acts.get("residual_floor", defaults.residual_floor)),
         residual_fields=tuple(acts.get("residual_fields", defaults.residual_fields)),
+        residual_on=str(acts.get("residual_on", defaults.residual_on)),
     )
 
 
@@ -137,7 +139,13 @@ class RLController:
         self.bounds = scenario.theta_bounds_params()
         t = self.trained
         self.action_map = ActionMap(
-            scenario, t.action_map, t.residual_base, t.residual_scale, t.residual_floor, t.residual_fields
+            scenario,
+            t.action_map,
+            t.residual_base,
+            t.residual_scale,
+            t.residual_floor,
+            t.residual_fields,
+            t.residual_on,
         )
 
     def actions(self, views: Sequence[VehicleView]) -> np.ndarray:

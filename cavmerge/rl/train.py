@@ -411,6 +411,7 @@ def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu
         "residual_scale": ec.residual_scale,
         "residual_floor": list(ec.residual_floor),
         "residual_fields": list(ec.residual_fields),
+        "residual_on": ec.residual_on,
     }
     model.observation_settings = {
         "obs_margin_m": ec.obs_margin_m,

@@ -5,6 +5,7 @@ records the map and the ``rl`` controller applies it. Real SB3 updates on the st
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,35 @@ def test_residual_map_is_the_schedule_at_zero_and_moves_it_otherwise() -> None:
         ActionMap(sc, "residual", "nonesuch")
 
 
+def test_a_residual_on_the_base_moves_the_schedules_floor_not_its_raise() -> None:
+    sc = Scenario()
+    sched = ScheduledController(sc)
+    closing = _closing_view()
+    free = replace(closing, ip=None, ip_rear=None)  # no neighbour: the schedule is its base
+    raised = sched.thetas([closing])[0].alpha_rear
+    assert sched.thetas([free])[0] == sched.base and raised > 2 * sched.base.alpha_rear
+    amap = ActionMap(sc, "residual", "scheduled", 2.0, fields=("alpha_rear", "c_v"), on="base")
+    assert amap.settings()["residual_on"] == "base"
+    assert amap.thetas([closing, free], np.zeros((2, 13))) == sched.thetas([closing, free])
+    a = np.zeros((2, 13))
+    a[:, 0], a[:, 7], a[:, 1] = -1.0, 1.0, -1.0  # alpha_rear / 2, c_v * 2; alpha_merge not moved
+    th_closing, th_free = amap.thetas([closing, free], a)
+    assert th_free.alpha_rear == pytest.approx(sched.base.alpha_rear / 2)  # the floor, lowered
+    assert th_free.c_v == pytest.approx(sched.base.c_v * 2)
+    assert th_free.alpha_merge == sched.base.alpha_merge
+    assert th_closing.alpha_rear == pytest.approx(raised)  # what the state needs still wins
+    assert th_closing.c_v == pytest.approx(sched.base.c_v * 2)
+    # on the schedule's output the same action would halve the raised gain as well
+    on_theta = ActionMap(sc, "residual", "scheduled", 2.0, fields=("alpha_rear", "c_v"))
+    assert on_theta.thetas([closing], a[:1])[0].alpha_rear == pytest.approx(raised / 2)
+    with pytest.raises(ConfigError, match="residual_on = 'base' needs residual_base = 'scheduled'"):
+        ActionMap(sc, "residual", "conservative", 2.0, on="base")
+    with pytest.raises(ConfigError, match="residual_on must be 'theta' or 'base', got 'output'"):
+        ActionMap(sc, "residual", "scheduled", 2.0, on="output")
+    with pytest.raises(ConfigError, match=r"env\.residual_on must be 'theta' or 'base'"):
+        MergeEnvConfig(episodes="study", action_map="residual", residual_on="both")  # type: ignore[arg-type]
+
+
 def test_residual_needs_study_episodes_and_a_scale_above_one() -> None:
     with pytest.raises(ConfigError, match=r"needs env\.episodes"):
         MergeEnvConfig(action_map="residual")
@@ -94,6 +124,7 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
             "residual_scale": 3.0,
             "residual_floor": [],
             "residual_fields": [],
+            "residual_on": "theta",
         }
         model.set_logger(Logger(folder=None, output_formats=[]))  # not SB3's default folder in the temp dir
         actor0 = [p.detach().clone() for p in model.actor.parameters()]
@@ -116,6 +147,7 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
         "residual_scale": 3.0,
         "residual_floor": [],
         "residual_fields": [],
+        "residual_on": "theta",
     }
     view = _closing_view()
     a = ctrl.actions([view])
