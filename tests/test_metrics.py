@@ -85,6 +85,8 @@ def test_unfinished_vehicle_has_nan_times_and_no_rows_give_nan_minima():
     assert math.isnan(m["mp_time_s"]) and math.isnan(m["exit_time_s"])
     assert math.isnan(m["min_b_rear"]) and math.isnan(m["min_boundary_margin_m"])
     assert m["steps"] == 0 and m["half_u2"] == 0 and m["breaches"] == 0
+    # no first state: inside every safe set (0, as for a NaN barrier), not undefined
+    assert [m[f"unsafe_at_entry_{b}"] for b in ("rear", "merge", "left", "right")] == [0, 0, 0, 0]
 
 
 def test_rows_are_taken_in_time_order_and_by_vehicle():
@@ -112,6 +114,8 @@ def test_infeasible_counts_and_the_run_at_entry():
     assert m["infeasible_solver"] == 1 and m["infeasible_rear"] == 1
     assert m["infeasible_left"] == 1 and m["infeasible_v_max"] == 1 and m["infeasible_merge"] == 0
     assert metrics.infeasible_at_entry([row(infeasible=False), row(infeasible=True)]) == 0
+    run = [row(infeasible=True)] * 3 + [row(infeasible=False), row(infeasible=True)]
+    assert metrics.infeasible_at_entry(run) == 3  # the leading run only, one per row
     assert metrics.infeasible_at_entry([]) == 0
 
 
@@ -146,6 +150,24 @@ def test_merge_value_interpolated_to_mp():
     )
     m = one([row(t=0.0, d_mp_m=2.0, b_merge=3.0), row(t=0.2, d_mp_m=-1.0, b_merge=6.0)])
     assert m["b_merge_at_mp"] == pytest.approx(5.0)
+    # the tally, too, takes a sample exactly on MP as the end of the crossing
+    exact_rows = [row(t=0.0, d_mp_m=1.0, b_merge=2.0), row(t=0.2, d_mp_m=0.0, b_merge=4.0)]
+    assert one(exact_rows)["b_merge_at_mp"] == 4.0
+
+
+def test_merge_value_of_the_tally_at_the_edges():
+    # inside the merge safe set before MP but never at MP (an unfinished vehicle): NaN, no breach
+    m = one([row(t=0.0, d_mp_m=3.0, b_merge=1.0), row(t=0.2, d_mp_m=1.0, b_merge=0.5)])
+    assert math.isnan(m["b_merge_at_mp"]) and m["breaches"] == 0
+    # "inside before MP" needs d > 0: a sample on MP (d = 0) inside does not count ...
+    on_mp = [row(t=0.0, d_mp_m=1.0, b_merge=-1.0), row(t=0.2, d_mp_m=0.0, b_merge=2.0)]
+    assert math.isnan(one(on_mp)["b_merge_at_mp"])
+    assert math.isnan(metrics.merge_at_mp_since_inside(on_mp))
+    # ... and a value at the tolerance (b = -1e-6) is inside: judged at MP, not a breach
+    edge = [row(t=0.0, d_mp_m=1.0, b_merge=-1e-6), row(t=0.2, d_mp_m=-1.0, b_merge=-1e-6)]
+    m = one(edge)
+    assert m["b_merge_at_mp"] == -1e-6 and m["breaches"] == 0
+    assert metrics.merge_at_mp_since_inside(edge) == -1e-6
 
 
 @pytest.mark.parametrize(
@@ -163,6 +185,17 @@ def test_breaches_count_constraints_below_the_tolerance(kw, breaches):
     assert one([row(b_rear=5.0), row(t=0.2, **kw), row(t=0.4)])["breaches"] == breaches
     # the same values at the first state are an entry effect, not a breach
     assert one([row(**kw), row(t=0.2, b_rear=5.0)])["breaches"] == 0
+
+
+def test_the_minima_start_at_the_first_value_at_or_above_the_tolerance():
+    # -2e-6 is outside, -1e-6 (the tolerance) inside: the minimum counts from it on
+    assert metrics.since_inside([-2e-6, -1e-6, 3.0]) == [-1e-6, 3.0]
+    m = one([row(t=0.0, b_rear=-2e-6), row(t=0.2, b_rear=-1e-6), row(t=0.4, b_rear=3.0)])
+    assert m["min_b_rear"] == -1e-6 and m["breaches"] == 0
+    # as `min`, the first of equal values stays: +0.0 before -0.0 gives +0.0
+    assert math.copysign(1.0, metrics._min(metrics.since_inside([0.0, -0.0]))) == 1.0
+    m = one([row(t=0.0, b_rear=0.0), row(t=0.2, b_rear=-0.0)])
+    assert m["min_b_rear"] == 0.0 and math.copysign(1.0, m["min_b_rear"]) == 1.0
 
 
 def test_a_merge_breach_counts():
@@ -218,6 +251,21 @@ def test_run_summary_values():
     assert all(
         isinstance(s[k], int) for k in ("infeasible_total", "breaches", "collisions", "infeasible_at_entry")
     )
+    # no entry contract checked (entry None: NaN) is no violation; the "not counted" columns
+    # are `experiment.summarise`'s, 0 in a summary of given rows
+    assert s["entry_contract_violations"] == 0
+    assert (s["cavs_not_counted"], s["infeasible_not_counted"], s["breaches_not_counted"]) == (0, 0, 0)
+
+
+def test_entry_contract_ok_and_its_violations():
+    vehs = [vehicle(vid) for vid in "abcd"]
+    for veh, ok in zip(vehs, (False, False, True), strict=False):
+        veh.entry = SimpleNamespace(ok=ok)  # "d": no entry contract checked
+    rows = [row(vid) for vid in "abcd"]
+    vm = metrics.vehicle_metrics(vehs, rows, DT)
+    assert [m["entry_contract_ok"] for m in vm[:3]] == [0, 0, 1] and math.isnan(vm[3]["entry_contract_ok"])
+    s = metrics.run_summary(vm, metrics.StepTally.of(rows, DT), "x", 0, 1.0)
+    assert s["entry_contract_violations"] == 2
 
 
 def test_run_summary_without_cavs_is_nan():
@@ -327,6 +375,13 @@ def test_unsafe_at_entry_reads_the_first_state():
     assert metrics.unsafe_at_entry(rows_of(b_merge=[2.0, -1.0]), "merge") == 0
     assert metrics.unsafe_at_entry(rows_of(b_merge=[math.nan, -1.0]), "merge") == 0
     assert metrics.unsafe_at_entry([], "rear") == 0
+    # outside means below -1e-6: the tolerance itself and 0 are inside
+    assert metrics.unsafe_at_entry(rows_of(b_merge=[-1e-6]), "merge") == 0
+    assert metrics.unsafe_at_entry(rows_of(b_merge=[0.0]), "merge") == 0
+    assert metrics.unsafe_at_entry(rows_of(b_merge=[-2e-6]), "merge") == 1
+    # the tally reads the same first state, per barrier
+    m = one([row(b_rear=-1e-6, b_merge=0.0, b_left=-2e-6, b_right=5e-7), row(t=0.2)])
+    assert [m[f"unsafe_at_entry_{b}"] for b in ("rear", "merge", "left", "right")] == [0, 0, 1, 0]
 
 
 def test_min_ignores_nans_and_is_nan_when_nothing_is_left():
