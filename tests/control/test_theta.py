@@ -107,3 +107,18 @@ def test_field_mask_marks_the_named_fields_in_action_order() -> None:
     assert not Theta.field_mask(()).any()
     with pytest.raises(ConfigError, match=r"unknown θ field\(s\) a_nope, b_nope; fields: \('alpha_rear'"):
         Theta.field_mask(("b_nope", "c_v", "a_nope"))
+
+
+def test_from_residual_scales_near_one_other_bounds_and_both_clips() -> None:
+    base = preset("conservative")  # alpha_rear 0.5, alpha_speed 1, c_v 1, w_accel 0.1
+    # any finite scale > 1 is valid, also below 2 (config r: 1.6): 0.5 * 1.5 = 0.75
+    assert Theta.from_residual(np.ones(13), base, 1.5).alpha_rear == pytest.approx(0.75)
+    # no bounds: the default ones (gains up to 5); given bounds: those (gains up to 3)
+    assert Theta.from_residual(np.ones(13), base, 4.0).alpha_speed == pytest.approx(4.0)
+    tight = ThetaBounds(gains=(0.1, 3.0))
+    assert Theta.from_residual(np.ones(13), base, 4.0, tight).alpha_speed == 3.0
+    # actions below -1 are clipped to -1 first: c_v = 1 / 4, not 4 ** -7 (or 4 ** -2)
+    assert Theta.from_residual(np.full(13, -7.0), base, 4.0).c_v == pytest.approx(0.25)
+    # a result below its lower bound is raised to it: 0.5 / 100 -> 0.1; 0.1 / 100 = 1e-3 stays
+    low = Theta.from_residual(-np.ones(13), base, 100.0)
+    assert low.alpha_rear == 0.1 and low.w_accel == pytest.approx(1e-3)
