@@ -331,6 +331,23 @@ def vehicle_metrics(vehicles: Sequence[Any], rows: Sequence[Any], dt: float) -> 
     return StepTally.of(rows, dt).vehicle_metrics(vehicles)
 
 
+def solve_ms_stats(steps: StepTally, vids: Iterable[str]) -> tuple[float, float]:
+    """(median, 95th percentile) [ms] of the solve times of vehicles ``vids``' steps (NaN for
+    none): the values of pandas' ``median`` and ``quantile(0.95)`` (linear), from one float
+    array of them all, partitioned in place. A run of 5000 vehicles has ~600k solve times:
+    as a list of Python floats and the copies pandas makes of it, they were the largest part
+    of its peak memory (~25 MB at the very end; the soak of docs/reliability.md)."""
+    import numpy as np
+
+    arrays = [np.frombuffer(steps.steps_of(vid).solve_ms) for vid in vids]
+    solve = np.concatenate(arrays) if arrays else np.empty(0)
+    del arrays  # the views lock the tally's arrays against appends
+    if not solve.size:
+        return math.nan, math.nan
+    median = float(np.median(solve, overwrite_input=True))
+    return median, float(np.percentile(solve, 95.0, overwrite_input=True))
+
+
 def run_summary(
     vehicle_rows: Sequence[dict[str, Any]],
     steps: StepTally,
@@ -343,8 +360,7 @@ def run_summary(
     import pandas as pd  # here: the rest of this module is plain Python over the step rows
 
     cav = pd.DataFrame([m for m in vehicle_rows if m["is_cav"]], columns=list(VEHICLE_COLUMNS))
-    ids = set(cav["vehicle_id"])
-    solve = pd.Series([t for vid in ids for t in steps.steps_of(vid).solve_ms], dtype=float)
+    solve_median, solve_p95 = solve_ms_stats(steps, set(cav["vehicle_id"]))
 
     def stat(column: str, how: str) -> float:  # NaNs left out; NaN when nothing is left
         values = cav[column].astype(float)
@@ -384,8 +400,8 @@ def run_summary(
         "min_b_rear": stat("min_b_rear", "min"),
         "min_b_merge_at_mp": stat("b_merge_at_mp", "min"),
         "min_boundary_margin_m": stat("min_boundary_margin_m", "min"),
-        "solve_ms_median": float(solve.median()),
-        "solve_ms_p95": float(solve.quantile(0.95)),
+        "solve_ms_median": solve_median,
+        "solve_ms_p95": solve_p95,
         "wall_s": wall_s,
     }
     return s
