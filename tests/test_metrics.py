@@ -229,6 +229,49 @@ def test_run_summary_without_cavs_is_nan():
     )
 
 
+@pytest.mark.parametrize("n", [0, 1, 2, 7, 1000, 1001])
+def test_solve_time_stats_are_pandas_median_and_p95(n):
+    import pandas as pd
+
+    rng = np.random.default_rng(n)
+    tally = metrics.StepTally(DT)
+    times = {f"v{k}": rng.lognormal(2.0, 0.5, rng.integers(0, 30)).tolist() for k in range(n)}
+    for vid, ts in times.items():
+        tally.by_vehicle[vid] = metrics.VehicleSteps(DT)
+        tally.by_vehicle[vid].solve_ms.extend(ts)
+    got = metrics.solve_ms_stats(tally, [*times, "unknown"])
+    every = pd.Series([t for ts in times.values() for t in ts], dtype=float)
+    want = (float(every.median()), float(every.quantile(0.95)))
+    assert got == want or (every.empty and all(math.isnan(x) for x in got))
+
+
+def test_run_summary_memory_is_bounded_by_the_solve_times():
+    """The summary's solve-time statistics hold the run's solve times once, as floats (8
+    bytes each): a list of Python floats and pandas' copies of it took ~6x that, the largest
+    part of a 5000-vehicle run's peak memory (docs/reliability.md, soak)."""
+    import tracemalloc
+
+    import pandas  # noqa: F401 -- imported before the measurement (run_summary imports it)
+
+    n_veh, n_steps = 1000, 200
+    vehs = [vehicle(f"v{k}") for k in range(n_veh)]
+    tally = metrics.StepTally(DT)
+    for v in vehs:
+        tally.by_vehicle[v.vid] = metrics.VehicleSteps(DT)
+        tally.by_vehicle[v.vid].solve_ms.extend(np.linspace(1.0, 9.0, n_steps).tolist())
+    vm = tally.vehicle_metrics(vehs)
+    data = 8 * n_veh * n_steps  # 1.6 MB
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        s = metrics.run_summary(vm, tally, "aggressive", 0, 1.0)
+        peak = tracemalloc.get_traced_memory()[1] - before
+    finally:
+        tracemalloc.stop()
+    assert s["solve_ms_median"] == 5.0
+    assert peak < 2.5 * data, f"run_summary took {peak / 1e6:.1f} MB for {data / 1e6:.1f} MB of solve times"
+
+
 # ------------------------------------------------------ additivity (hypothesis)
 step = st.fixed_dictionaries(
     {
