@@ -221,6 +221,14 @@ class MergeEnvConfig:
     # controller -- sets the budget (x 1 + time_budget_margin), and each later one moves the
     # price by exp(time_price_rate * relative excess), clipped to [0, time_price_max])
     time_price: Literal["fixed", "budget"] = "fixed"
+    # what measures the time against the budget: "episodes" (the three-vehicle evaluation
+    # episodes, above) or "study" (full co-simulation runs of the training scenario on the
+    # training seeds ``time_budget_seeds``, in a child process, every ``eval_freq_steps``: the
+    # policy's mean travel time against the ``residual_base`` controller's on the same seeds,
+    # x 1 + time_budget_margin; the price moves by exp(time_price_rate * relative excess), so
+    # there a 1 % excess at rate 50 is a factor e^0.5)
+    time_budget_source: Literal["episodes", "study"] = "episodes"
+    time_budget_seeds: tuple[int, ...] = (1000, 1001, 1002, 1003)
     time_budget_margin: float = 0.0
     time_price_rate: float = 1.0
     time_price_max: float = 500.0
@@ -269,10 +277,27 @@ class MergeEnvConfig:
             raise ConfigError(f"env.residual_on must be 'theta' or 'base', got {self.residual_on!r}")
         if self.time_price not in ("fixed", "budget"):
             raise ConfigError(f"env.time_price must be 'fixed' or 'budget', got {self.time_price!r}")
-        for name in ("time_budget_margin", "time_price_rate", "time_price_max"):
+        for name in ("time_price_rate", "time_price_max"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
+        if not (math.isfinite(self.time_budget_margin) and self.time_budget_margin > -1):
+            raise ConfigError(f"env.time_budget_margin must be a finite number > -1, got {self.time_budget_margin}")
+        if self.time_budget_source not in ("episodes", "study"):
+            raise ConfigError(
+                f"env.time_budget_source must be 'episodes' or 'study', got {self.time_budget_source!r}"
+            )
+        seeds = self.time_budget_seeds
+        if not (
+            seeds
+            and all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)
+            and min(seeds) >= self.study_seeds[0]
+            and max(seeds) <= self.study_seeds[1]
+        ):
+            raise ConfigError(
+                "env.time_budget_seeds must be a non-empty list of training seeds inside env.study_seeds "
+                f"{list(self.study_seeds)} (never a validation or test seed), got {list(seeds)}"
+            )
         if self.time_price == "budget" and not (0 < self.w_time <= self.time_price_max):
             raise ConfigError(
                 f"env.time_price = 'budget' starts from env.w_time, which must be in (0, time_price_max = "
@@ -280,6 +305,8 @@ class MergeEnvConfig:
             )
         if self.time_price == "budget" and self.episodes != "study":
             raise ConfigError("env.time_price = 'budget' needs env.episodes = 'study'")
+        if self.time_budget_source == "study" and self.time_price != "budget":
+            raise ConfigError("env.time_budget_source = 'study' needs env.time_price = 'budget'")
         if self.time_cost not in ("per_step", "progress"):
             raise ConfigError(f"env.time_cost must be 'per_step' or 'progress', got {self.time_cost!r}")
         if not all(isinstance(f, str) for f in (*self.residual_floor, *self.residual_fields)):

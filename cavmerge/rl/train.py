@@ -540,6 +540,110 @@ class TimeBudgetCallback(BaseCallback):
         return True
 
 
+STUDY_KEYS = ("travel_time_s_mean", "half_u2_mean", "fuel_ml_mean", "infeasible_total", "breaches", "collisions")
+
+
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+
+
+def study_means(job: tuple[str, str, str | None, tuple[int, ...]]) -> dict[str, float]:
+    """Means over ``seeds`` of full co-simulation runs of the scenario file as controller
+    ``name`` (``policy``: an SB3 zip for ``rl``): `STUDY_KEYS` (breaches and collisions
+    summed). Runs in a child process (libsumo: one SUMO per process)."""
+    scenario_file, name, policy, seeds = job
+    import tempfile
+
+    from cavmerge import controllers
+    from cavmerge.experiment import run_scenario
+
+    torch.set_num_threads(1)
+    sc = load_scenario(scenario_file)
+    tot = dict.fromkeys(STUDY_KEYS, 0.0)
+    with tempfile.TemporaryDirectory(prefix="cavmerge-study-eval-") as tmp:
+        for seed in seeds:
+            ctrl = controllers.make(name, sc, policy)
+            s = run_scenario(sc, ctrl, seed, Path(tmp) / f"run{seed}", quiet=True).summary
+            for k in STUDY_KEYS:
+                tot[k] += float(s[k])
+    return {k: v if k in ("breaches", "collisions") else v / len(seeds) for k, v in tot.items()}
+
+
+class StudyTimeBudgetCallback(BaseCallback):
+    """The time price as a Lagrange multiplier measured in the study itself
+    (``[env] time_price = "budget"``, ``time_budget_source = "study"``).
+
+    Every ``freq`` env steps the current policy (deterministic) drives full co-simulation
+    runs of the training scenario on the training seeds ``time_budget_seeds`` (a child
+    process, `study_means`); its mean travel time ``m`` against the budget ``B`` -- the
+    ``residual_base`` controller's on the same seeds, x ``1 + time_budget_margin``, measured
+    once at the start -- moves the price, ``w <- clip(w * exp(rate * (m - B) / B), 0,
+    time_price_max)``, which the training env then pays (`StudyMergeEnv.set_time_price`).
+    The state (price, budget, the base's and every evaluation's study metrics) is saved with
+    the model (``model.time_budget``), so a resumed run carries on; logged as
+    ``train/time_price``, ``train/time_budget``, ``study/<metric>``. A Ctrl-C during an
+    evaluation stops it within half a second."""
+
+    def __init__(self, cfg: MergeEnvConfig, scenario_file: Path, freq: int) -> None:
+        super().__init__()
+        self.cfg, self.scenario_file, self.freq = cfg, scenario_file, freq
+
+    def state(self) -> dict[str, Any]:
+        model = self.model
+        if not isinstance(getattr(model, "time_budget", None), dict):
+            model.time_budget = {
+                "source": "study", "price": float(self.cfg.w_time), "budget": None, "base": None,
+                "evaluations": [],
+            }  # fmt: skip
+        return model.time_budget
+
+    def apply(self) -> None:
+        self.training_env.env_method("set_time_price", self.state()["price"])
+
+    def measure(self, name: str, policy: str | None) -> dict[str, float]:
+        import multiprocessing
+
+        job = (str(self.scenario_file), name, policy, tuple(self.cfg.time_budget_seeds))
+        with multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_sigint) as pool:
+            res = pool.apply_async(study_means, (job,))
+            while not res.ready():
+                res.wait(0.5)
+                raise_if_interrupted()
+            return res.get()
+
+    def _init_callback(self) -> None:
+        st = self.state()
+        if st["budget"] is None:
+            st["base"] = self.measure(self.cfg.residual_base, None)
+            st["budget"] = st["base"]["travel_time_s_mean"] * (1.0 + self.cfg.time_budget_margin)
+            log.info("study time budget: %.4f s (%s on seeds %s)", st["budget"], self.cfg.residual_base,
+                     list(self.cfg.time_budget_seeds))  # fmt: skip
+        self.apply()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.freq != 0:
+            return True
+        st, cfg = self.state(), self.cfg
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="cavmerge-study-policy-") as tmp:
+            policy = Path(tmp) / "policy.zip"
+            self.model.save(policy, exclude=["time_budget"])
+            m = self.measure("rl", str(policy))
+        rel = (m["travel_time_s_mean"] - st["budget"]) / st["budget"]
+        st["price"] = float(np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max))
+        self.apply()
+        st["evaluations"].append({"steps": int(self.num_timesteps), "price": st["price"], **m})
+        self.logger.record("train/time_price", st["price"])
+        self.logger.record("train/time_budget", st["budget"])
+        for k, v in m.items():
+            self.logger.record(f"study/{k}", v)
+        log.info("study eval at %d: travel %.4f s (budget %.4f), ½u² %.3f, fuel %.3f, infeasible %.2f -> price %.2f",
+                 self.num_timesteps, m["travel_time_s_mean"], st["budget"], m["half_u2_mean"], m["fuel_ml_mean"],
+                 m["infeasible_total"], st["price"])  # fmt: skip
+        return True
+
+
 class StopOnInterrupt(BaseCallback):
     """Raise the Ctrl-C that `deferred_sigint` held back, after the env step it arrived in
     (CasADi would otherwise consume it inside an MPC solve and training would go on)."""
@@ -877,7 +981,15 @@ def _train(
             cfg.train.checkpoint_freq_steps, out / "checkpoints", cfg.train.keep_checkpoints
         )
         callbacks: list[BaseCallback] = [StopOnInterrupt(), EnvStatsCallback(), checkpoints]
-        budget = TimeBudgetCallback(env_cfg) if env_cfg.time_price == "budget" else None
+        budget = (
+            TimeBudgetCallback(env_cfg)
+            if env_cfg.time_price == "budget" and env_cfg.time_budget_source == "episodes"
+            else None
+        )
+        if env_cfg.time_price == "budget" and env_cfg.time_budget_source == "study":
+            callbacks.append(
+                StudyTimeBudgetCallback(env_cfg, out / "scenario.toml", cfg.train.eval_freq_steps)
+            )
         if cfg.train.eval_freq_steps > 0:
             for var in THREAD_ENV:  # the eval env's process inherits them
                 os.environ.setdefault(var, str(cfg.torch_threads))

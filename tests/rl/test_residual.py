@@ -270,3 +270,65 @@ def test_time_budget_needs_evaluations(tmp_path: Path) -> None:
 def test_time_budget_settings_are_checked(over: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         MergeEnvConfig(**{"episodes": "study", **over})
+
+
+def test_study_time_budget_prices_the_policys_own_co_simulation(tmp_path: Path) -> None:
+    """``time_budget_source = "study"`` through `cavmerge train` (real SB3, real co-simulation
+    runs in a child process): the budget is the base controller's mean travel time on the
+    training seeds, measured here again independently; every evaluation's travel time moves
+    the price by exp(rate * relative excess) from w_time, the training env pays it, and the
+    state is in the saved model; nothing is left in the run folder or the temp dir."""
+    import tempfile
+
+    from cavmerge.experiment import run_scenario
+    from cavmerge.rl.sac import DualRateSAC
+    from cavmerge.rl.train import train
+
+    before = set(Path(tempfile.gettempdir()).glob("cavmerge-study-*"))
+    env_over = {
+        "episodes": "study", "action_map": "residual", "study_behaviours": ["conservative"],
+        "p_self": 0.0, "time_cost": "progress", "w_time": 10.0, "time_price": "budget",
+        "time_price_rate": 40.0, "residual_fields": ["c_v"], "time_budget_source": "study",
+        "time_budget_seeds": [1000, 1001], "time_budget_margin": -0.01,
+    }  # fmt: skip
+    cfg = parse_train_config(
+        {"scenario": TINY_SCENARIO.as_posix(), "torch_threads": 1,
+         "train": {"total_steps": 60, "eval_freq_steps": 30, "eval_episodes": 1, "checkpoint_freq_steps": 60,
+                   "progress_bar": False},
+         "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 10, "net_arch": [16, 16],
+                 "init_log_std": 0.0},
+         "env": env_over},
+        source="t.toml", base_dir=tmp_path,
+    )  # fmt: skip
+    res = train(cfg, tmp_path / "run", quiet=True)
+    st = DualRateSAC.load(res.policy, device="cpu").time_budget
+    sc = load_scenario(TINY_SCENARIO)
+    travel = [run_scenario(sc, "scheduled", s, tmp_path / f"s{s}").summary["travel_time_s_mean"] for s in (1000, 1001)]
+    assert st["base"]["travel_time_s_mean"] == pytest.approx(np.mean(travel), rel=1e-9)
+    assert st["budget"] == pytest.approx(0.99 * np.mean(travel), rel=1e-9)
+    assert [e["steps"] for e in st["evaluations"]] == [30, 60]
+    price = 10.0
+    for e in st["evaluations"]:
+        price = float(np.clip(price * np.exp(40.0 * (e["travel_time_s_mean"] - st["budget"]) / st["budget"]), 0, 500))
+        assert e["price"] == pytest.approx(price)
+        assert e["breaches"] == 0 and e["travel_time_s_mean"] > 0
+    assert st["price"] == pytest.approx(price)
+    log = np.genfromtxt(tmp_path / "run" / "progress.csv", delimiter=",", names=True, deletechars="")
+    assert np.nanmax(log["study/travel_time_s_mean"]) > 0
+    assert set(Path(tempfile.gettempdir()).glob("cavmerge-study-*")) == before
+    assert not list((tmp_path / "run").glob("**/*.zip.tmp*"))
+
+
+@pytest.mark.parametrize(
+    ("over", "match"),
+    [
+        ({"time_budget_source": "cosim"}, "time_budget_source"),
+        ({"time_budget_source": "study"}, "time_price"),
+        ({"time_price": "budget", "w_time": 5.0, "time_budget_seeds": [105]}, "time_budget_seeds"),
+        ({"time_price": "budget", "w_time": 5.0, "time_budget_seeds": []}, "time_budget_seeds"),
+        ({"time_budget_margin": -1.0}, "time_budget_margin"),
+    ],
+)
+def test_study_time_budget_settings_are_checked(over: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        MergeEnvConfig(**{"episodes": "study", **over})
