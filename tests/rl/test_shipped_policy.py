@@ -28,10 +28,14 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     assert trained.policy.action_space.shape == (Theta.size(),)
     for name in ("config.toml", "scenario.toml", "progress.csv", "training.png", "train.json", "command.txt"):
         assert (SHIPPED / name).is_file(), name
-    # the stored config is the repository's training config (paths aside)
+    # the stored config is the repository's training config that chosen.json names (paths
+    # aside), with the seed of the run's command line
+    chosen = json.loads((SHIPPED / "chosen.json").read_text())
     stored = load_train_config(SHIPPED / "config.toml")
-    repo = load_train_config(ROOT / "configs" / "train_sac_residual_g.toml")
-    assert stored.sac == repo.sac and stored.env_config() == repo.env_config() and stored.seed == repo.seed
+    repo = load_train_config(ROOT / chosen["config"])
+    assert stored.sac == repo.sac and stored.env_config() == repo.env_config()
+    assert stored.seed == (repo.seed if chosen["seed"] is None else chosen["seed"])
+    assert chosen["config"] in (SHIPPED / "command.txt").read_text()
     assert stored.train.total_steps == repo.train.total_steps
     # trained on the study's own situations under the default protocol, as a residual on the
     # gain schedule, and the policy file carries that map for `--controller rl`
@@ -44,7 +48,6 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     info = json.loads((SHIPPED / "train.json").read_text())
     assert info["steps"] == repo.train.total_steps
     assert 0 < info["wall_s_total"] <= 2.5 * 3600
-    chosen = json.loads((SHIPPED / "chosen.json").read_text())
     assert chosen["seeds"] == list(range(100, 110))  # validation seeds only
     assert 0 < chosen["steps"] <= info["steps"]
     assert chosen["steps"] in [int(c["policy"].split("_")[-2]) for c in chosen["candidates"]]

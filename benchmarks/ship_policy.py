@@ -1,0 +1,97 @@
+"""Ship the checkpoint that the validation rule chooses: copy it and its training run's
+record into ``cavmerge/policies/sac/`` and write ``chosen.json`` (every candidate, the rule,
+the choice).
+
+    .venv/bin/python benchmarks/ship_policy.py --combine results/select/*.jsonl --travel-ref 12.28 \\
+        [--note "..."] [--dry-run]
+
+The choice is `select_policy.choose` over the candidate rows of the given JSON lines
+(`select_policy.py`'s output): nothing here picks by hand, and nothing runs the test seeds.
+The chosen checkpoint must be ``<run>/checkpoints/sac_<N>_steps.zip`` of a training folder
+that still holds its ``config.toml``, ``scenario.toml``, ``progress.csv``, ``train.json``
+and ``command.txt``; ``training.png`` is drawn from that folder (`cavmerge.plot`). Files
+are written atomically; ``--dry-run`` prints the choice and writes nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from select_policy import SEEDS, choose  # noqa: E402
+
+SHIPPED = ROOT / "cavmerge" / "policies" / "sac"
+RUN_FILES = ("config.toml", "scenario.toml", "progress.csv", "train.json", "command.txt")
+RULE = (
+    "validation seeds 100-109 only; among candidates with 0 breaches and 0 collisions, those within 1 "
+    "infeasible step per run of the fewest; among them the lowest half_u2 + fuel with a travel time within "
+    "1 % of the travel reference (the fastest safe preset's {ref} s); fixed before the runs"
+)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--combine", nargs="+", type=Path, required=True)
+    ap.add_argument("--travel-ref", type=float, required=True)
+    ap.add_argument("--note", default="")
+    ap.add_argument("--dry-run", action="store_true")
+    args = ap.parse_args()
+    rows = [json.loads(line) for f in args.combine for line in f.read_text().splitlines() if line.strip()]
+    cands = list({r["policy"]: r for r in rows if "policy" in r}.values())
+    chosen = choose(cands, args.travel_ref)
+    if chosen is None:
+        sys.exit("ship_policy: no safe candidate")
+    ckpt = Path(chosen["policy"])
+    m = re.fullmatch(r"sac_(\d+)_steps\.zip", ckpt.name)
+    if m is None or ckpt.parent.name != "checkpoints":
+        sys.exit(f"ship_policy: the chosen {ckpt} is not a training run's checkpoint")
+    run = ckpt.parent.parent
+    missing = [n for n in RUN_FILES if not (run / n).is_file()] + ([] if ckpt.is_file() else [ckpt.name])
+    if missing:
+        sys.exit(f"ship_policy: {run}: missing {', '.join(missing)}")
+    command = (run / "command.txt").read_text().splitlines()[0]
+    config = re.search(r"train (\S+\.toml)", command)
+    seed = re.search(r"--seed (\d+)", command)
+    doc = {
+        "seeds": list(SEEDS),
+        "travel_ref": args.travel_ref,
+        "candidates": cands,
+        "chosen": chosen,
+        "rule": RULE.format(ref=args.travel_ref),
+        "steps": int(m.group(1)),
+        "run": f"{run} ({config.group(1) if config else '?'}{f', --seed {seed.group(1)}' if seed else ''})",
+        "config": config.group(1) if config else None,
+        "seed": int(seed.group(1)) if seed else None,
+        "note": args.note,
+    }
+    print(json.dumps({k: doc[k] for k in ("chosen", "steps", "run")}))
+    print(f"{len(cands)} candidates")
+    if args.dry_run:
+        return
+    from cavmerge.io import atomic_write
+    from cavmerge.plot import plot_training
+
+    for name in RUN_FILES:
+        atomic_write(SHIPPED / name, (run / name).read_text())
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copyfile(ckpt, Path(tmp) / "policy.zip")
+        Path(tmp, "policy.zip").replace(SHIPPED / "policy.zip.new")
+    (SHIPPED / "policy.zip.new").replace(SHIPPED / "policy.zip")
+    with tempfile.TemporaryDirectory() as tmp:
+        png = plot_training(run, Path(tmp))
+        shutil.copyfile(png, SHIPPED / "training.png.new")
+    (SHIPPED / "training.png.new").replace(SHIPPED / "training.png")
+    atomic_write(SHIPPED / "chosen.json", json.dumps(doc, indent=1) + "\n")
+    print(f"shipped {ckpt} -> {SHIPPED}")
+
+
+if __name__ == "__main__":
+    main()
