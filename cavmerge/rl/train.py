@@ -604,12 +604,18 @@ class StudyTimeBudgetCallback(BaseCallback):
         import multiprocessing
 
         job = (str(self.scenario_file), name, policy, tuple(self.cfg.time_budget_seeds))
-        with multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_sigint) as pool:
+        pool = multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_sigint)
+        try:
             res = pool.apply_async(study_means, (job,))
             while not res.ready():
                 res.wait(0.5)
                 raise_if_interrupted()
-            return res.get()
+            out = res.get()
+            pool.close()
+            return out
+        finally:
+            pool.terminate()  # a Ctrl-C: the child's runs go with it (their temp dirs in its finally)
+            pool.join()
 
     def _init_callback(self) -> None:
         st = self.state()
