@@ -282,7 +282,9 @@ class MergeEnvConfig:
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
         if not (math.isfinite(self.time_budget_margin) and self.time_budget_margin > -1):
-            raise ConfigError(f"env.time_budget_margin must be a finite number > -1, got {self.time_budget_margin}")
+            raise ConfigError(
+                f"env.time_budget_margin must be a finite number > -1, got {self.time_budget_margin}"
+            )
         if self.time_budget_source not in ("episodes", "study"):
             raise ConfigError(
                 f"env.time_budget_source must be 'episodes' or 'study', got {self.time_budget_source!r}"

@@ -540,11 +540,16 @@ class TimeBudgetCallback(BaseCallback):
         return True
 
 
-STUDY_KEYS = ("travel_time_s_mean", "half_u2_mean", "fuel_ml_mean", "infeasible_total", "breaches", "collisions")
+STUDY_KEYS = (
+    "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean", "infeasible_total", "breaches", "collisions",
+)  # fmt: skip
 
 
-def _ignore_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+_STUDY_CHILD = (
+    "import json, sys\n"
+    "from cavmerge.rl.train import study_means\n"
+    "print(json.dumps(study_means(tuple(json.loads(sys.argv[1])))))\n"
+)
 
 
 def study_means(job: tuple[str, str, str | None, tuple[int, ...]]) -> dict[str, float]:
@@ -601,21 +606,42 @@ class StudyTimeBudgetCallback(BaseCallback):
         self.training_env.env_method("set_time_price", self.state()["price"])
 
     def measure(self, name: str, policy: str | None) -> dict[str, float]:
-        import multiprocessing
+        """`study_means` in a child process that starts with Ctrl-C blocked and whose
+        output is captured; a Ctrl-C here stops the child (SIGTERM: its runs unwind and
+        take their temporary folders) within half a second and is raised."""
+        import subprocess
 
-        job = (str(self.scenario_file), name, policy, tuple(self.cfg.time_budget_seeds))
-        pool = multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_sigint)
+        job = json.dumps([str(self.scenario_file), name, policy, list(self.cfg.time_budget_seeds)])
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # the child: Ctrl-C blocked
         try:
-            res = pool.apply_async(study_means, (job,))
-            while not res.ready():
-                res.wait(0.5)
-                raise_if_interrupted()
-            out = res.get()
-            pool.close()
-            return out
+            proc = subprocess.Popen(
+                [sys.executable, "-c", _STUDY_CHILD, job],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
         finally:
-            pool.terminate()  # a Ctrl-C: the child's runs go with it (their temp dirs in its finally)
-            pool.join()
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        try:
+            while True:
+                try:
+                    out, err = proc.communicate(timeout=0.5)
+                    break
+                except subprocess.TimeoutExpired:
+                    raise_if_interrupted()
+        finally:
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.communicate(timeout=60)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.communicate()
+        raise_if_interrupted()
+        if proc.returncode != 0:
+            last = (err.strip().splitlines() or ["(no output)"])[-1]
+            raise RuntimeError(f"the study evaluation ({name}) failed with exit {proc.returncode}: {last}")
+        return json.loads(out.strip().splitlines()[-1])
 
     def _init_callback(self) -> None:
         st = self.state()
@@ -644,9 +670,11 @@ class StudyTimeBudgetCallback(BaseCallback):
         self.logger.record("train/time_budget", st["budget"])
         for k, v in m.items():
             self.logger.record(f"study/{k}", v)
-        log.info("study eval at %d: travel %.4f s (budget %.4f), ½u² %.3f, fuel %.3f, infeasible %.2f -> price %.2f",
-                 self.num_timesteps, m["travel_time_s_mean"], st["budget"], m["half_u2_mean"], m["fuel_ml_mean"],
-                 m["infeasible_total"], st["price"])  # fmt: skip
+        log.info(
+            "study eval at %d: travel %.4f s (budget %.4f), ½u² %.3f, fuel %.3f, infeasible %.2f, price %.2f",
+            self.num_timesteps, m["travel_time_s_mean"], st["budget"], m["half_u2_mean"], m["fuel_ml_mean"],
+            m["infeasible_total"], st["price"],
+        )  # fmt: skip
         return True
 
 
@@ -1001,7 +1029,17 @@ def _train(
                 os.environ.setdefault(var, str(cfg.torch_threads))
             eval_cfg = env_cfg if budget is None else time_budget_eval_config(env_cfg)
             eval_factory = EnvFactory(scenario, eval_cfg, ignore_sigint=True)
-            eval_env = SubprocVecEnv([eval_factory], start_method="spawn")
+            # the child starts with Ctrl-C blocked (the mask survives exec; its env then ignores
+            # it), so a Ctrl-C to the terminal's process group while it imports prints nothing
+            # (the resource tracker first: starting it unblocks SIGINT in this process)
+            from multiprocessing import resource_tracker
+
+            resource_tracker.ensure_running()
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            try:
+                eval_env = SubprocVecEnv([eval_factory], start_method="spawn")
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             callbacks.append(
                 SeededEvalCallback(
                     eval_env,

@@ -303,13 +303,18 @@ def test_study_time_budget_prices_the_policys_own_co_simulation(tmp_path: Path) 
     res = train(cfg, tmp_path / "run", quiet=True)
     st = DualRateSAC.load(res.policy, device="cpu").time_budget
     sc = load_scenario(TINY_SCENARIO)
-    travel = [run_scenario(sc, "scheduled", s, tmp_path / f"s{s}").summary["travel_time_s_mean"] for s in (1000, 1001)]
+    travel = [
+        run_scenario(sc, "scheduled", s, tmp_path / f"s{s}").summary["travel_time_s_mean"]
+        for s in (1000, 1001)
+    ]
     assert st["base"]["travel_time_s_mean"] == pytest.approx(np.mean(travel), rel=1e-9)
     assert st["budget"] == pytest.approx(0.99 * np.mean(travel), rel=1e-9)
     assert [e["steps"] for e in st["evaluations"]] == [30, 60]
     price = 10.0
     for e in st["evaluations"]:
-        price = float(np.clip(price * np.exp(40.0 * (e["travel_time_s_mean"] - st["budget"]) / st["budget"]), 0, 500))
+        price = float(
+            np.clip(price * np.exp(40.0 * (e["travel_time_s_mean"] - st["budget"]) / st["budget"]), 0, 500)
+        )
         assert e["price"] == pytest.approx(price)
         assert e["breaches"] == 0 and e["travel_time_s_mean"] > 0
     assert st["price"] == pytest.approx(price)
