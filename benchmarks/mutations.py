@@ -41,6 +41,10 @@ MODULES = {
         "cavmerge/control/prediction.py",
         "cavmerge/control/theta.py",
         "cavmerge/control/mpc.py",  # its formulas only: see ONLY_FUNCTIONS
+        "cavmerge/control/entry.py",
+        "cavmerge/control/params.py",
+        "cavmerge/control/reference.py",
+        "cavmerge/control/solver_cache.py",
         "cavmerge/metrics.py",
     ],
 }
@@ -59,6 +63,10 @@ TESTS = [
     "tests/control/test_model_values.py",
     "tests/control/test_properties.py",
     "tests/control/test_stage_function.py",
+    "tests/control/test_entry_values.py",
+    "tests/control/test_params_values.py",
+    "tests/control/test_reference_values.py",  # a few horizon-2 IPOPT solves, ~0.1 s each
+    "tests/control/test_solver_cache_unit.py",  # build's JIT path with a recording make
     "tests/test_metrics.py",
 ]
 
