@@ -24,7 +24,7 @@ from cavmerge.control.barriers import BarrierParams
 from cavmerge.control.dynamics import VehicleLimits
 from cavmerge.control.geometry import MergeGeometry
 from cavmerge.control.mpc import MPC, MPCSettings
-from cavmerge.control.params import STAGE
+from cavmerge.control.params import STAGE, stages
 from cavmerge.control.prediction import MergeNeighbour, predict_states
 from cavmerge.control.reference import _alpha, _d_alpha, rk4, solve_reference, stage_terms
 from cavmerge.control.theta import Theta, preset
@@ -427,3 +427,114 @@ def test_a_failed_solve_is_nan_and_says_why(mpc):
     assert r.success is False and r.status == "Maximum_Iterations_Exceeded"
     assert r.u.shape == (2,) and np.isnan(r.u).all()
     assert solve_reference(mpc, x0, "merge", THETA_MC, max_iter=50).success
+
+
+def test_the_speed_bounds_decide_when_they_bind():
+    """v_max: with v_des = v_max = 20 and a weak speed gain the v_max CBF caps the
+    acceleration at alpha (v_max - v) (its condition 0). v_min: braking for a close leader
+    (a ~ -2.2) is infeasible when the v_min CBF allows only a >= -alpha (v - v_min) = -1, feasible with a gain
+    that allows the braking."""
+    lim = VehicleLimits(v_des_mps=20.0, v_max_mps=20.0)
+    x0 = _on("main", 30.0, 19.8)
+    r = solve_reference(_mpc(lim), x0, "main", replace(THETA_MC, alpha_speed=0.05))
+    assert r.success and r.u[0] == pytest.approx(0.05 * 0.2, abs=1e-5)
+    x0 = _on("main", 20.0, 12.0)
+    ip = predict_states(GEOM, "main", _on("main", 35.0, 9.0), 2, 0.2)
+    low = _mpc(VehicleLimits(v_min_mps=11.0))
+    assert solve_reference(_mpc(), x0, "main", THETA_MC, ip=ip).success
+    assert not solve_reference(low, x0, "main", THETA_MC, ip=ip).success  # a >= -1 is not enough
+    assert solve_reference(low, x0, "main", replace(THETA_MC, alpha_speed=10.0), ip=ip).success
+
+
+def test_a_heading_error_is_corrected_as_the_mpc_does(mpc):
+    # the heading CLF (relaxed by e_psi at a cost) decides the steering
+    # (steering made expensive, so the relaxation e_psi is used and the CLF binds)
+    x0 = _on("main", 150.0, 10.0, dpsi=0.1)
+    theta = replace(THETA_MC, w_steer=50.0)
+    r = solve_reference(mpc, x0, "main", theta)
+    mpc.reset()
+    m = mpc.solve("ego", x0, "main", theta)
+    assert r.success and r.u[1] < -0.003
+    # fatrop stops within ~2e-4 of IPOPT here; the CLF relaxed by 1 moves the steering by 2e-3
+    np.testing.assert_allclose(r.u, m.u, atol=5e-4)
+
+
+def test_the_mpcs_warm_starts_are_not_used(mpc):
+    """The reference starts from the MPC's cold guess whatever the MPC has stored, under
+    any key (a warm start from far away would change the stage parameters it is built on)."""
+    x0 = _on("merge", 20.0, 10.0)
+    mpc.reset()
+    cold = solve_reference(mpc, x0, "merge", THETA_MC)
+    for key in (None, "ego"):
+        assert not mpc.solve(key, _on("merge", 150.0, 10.0), "merge", THETA_MC).infeasible
+        r = solve_reference(mpc, x0, "merge", THETA_MC)
+        assert r.success and np.allclose(r.u, cold.u, atol=1e-9), key
+    mpc.reset()
+
+
+def test_a_solve_prints_nothing(mpc, capfd):
+    solve_reference(mpc, _on("merge", 20.0, 10.0), "merge", THETA_MC)
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+def test_solve_ms_is_the_wall_time_of_build_and_solve(mpc, monkeypatch):
+    import cavmerge.control.reference as ref
+
+    ticks = iter([100.0, 100.25])
+    monkeypatch.setattr(ref.time, "perf_counter", lambda: next(ticks))
+    assert solve_reference(mpc, _on("merge", 20.0, 10.0), "merge", THETA_MC).solve_ms == 250.0
+
+
+# The "inside" rule at each set's boundary: b_j(x_0) = 0 exactly (the set's boundary: the
+# predicted-state barrier holds, as under "always") and 1e-7 outside it (it is dropped).
+# The barriers: the rear-end ellipse with a_e^2 = 1 (b = D^2 - v^2), the merge barrier with
+# phi_r = delta = 0 (b = d_i - d_c), the exit's boundaries at y = +-2.4; back-off 0.5; weak
+# boundary gains, so the predicted-state barrier is what the solve runs into.
+EXACT = BarrierParams(ellipse_a2_s2=1.0, phi_r_s=0.0, delta_m=0.0)
+WEAK = replace(THETA_MC, alpha1_left=0.1, alpha2_left=0.1, alpha1_right=0.1, alpha2_right=0.1)
+
+
+def _at_boundary(which, out):
+    """(x0, road, ip, ic) with b_which(x0) = 0, or ``out`` (1e-7) outside."""
+    if which == "rear":
+        x0 = np.array([-40.0, 0.0, math.pi, 12.0])
+        lx = -52.0 + out  # D = 12 = v
+        return x0, "main", np.array([[lx, 0.0, math.pi, 12.0], [lx - 2.4, 0.0, math.pi, 12.0]]), None
+    if which == "merge":
+        x0 = _on("merge", 20.0, 10.0)
+        R = GEOM.merge.radius_m
+        d_c = R * math.atan2(x0[0], R - x0[1]) + out  # d_i, the way `stage_terms` computes it
+        return x0, "merge", None, MergeNeighbour(np.array([d_c, d_c - 0.2 * 12.0]), np.array([12.0, 12.0]))
+    y = (2.4 + out) * (1 if which == "left" else -1)
+    return np.array([-40.0, y, math.pi - 0.05 * np.sign(y), 12.0]), "main", None, None
+
+
+@pytest.mark.parametrize("which", ["rear", "merge", "left", "right"])
+def test_inside_holds_each_state_barrier_from_the_boundary_on(which):
+    m_in, m_always = (
+        MPC(
+            GEOM,
+            VehicleLimits(),
+            EXACT,
+            MPCSettings(horizon=2, jit=False, barrier_backoff=0.5, state_barriers=s),
+        )
+        for s in ("inside", "always")
+    )
+    j = ["rear", "merge", "left", "right"].index(which)
+    x0, road, ip, ic = _at_boundary(which, 0.0)
+    p = m_in.parameters(x0, road, WEAK, ip, ic, m_in._initial_guess(object(), road, x0))
+    now = stage_terms(x0, np.zeros(2), np.zeros(2), stages(p, 2)[0], WEAK.to_array(), p[17:19],
+                      m_in.limits, EXACT, m_in.settings)["barrier"]  # fmt: skip
+    assert float(now[j]) + (0.5 if j < 2 else 0.0) == 0.0  # exactly on the boundary
+    on = solve_reference(m_in, x0, road, WEAK, ip=ip, ic=ic)
+    always = solve_reference(m_always, x0, road, WEAK, ip=ip, ic=ic)
+    outside = solve_reference(m_in, *_at_boundary(which, 1e-7)[:2], WEAK, *_at_boundary(which, 1e-7)[2:])
+    # on the boundary "inside" is "always"; a hair outside the barrier is dropped: it changes
+    assert on.success == always.success and np.allclose(on.u, always.u, atol=1e-6, equal_nan=True)
+    if on.success:  # the rear end: the predicted b_rear - back-off is 0 at stage 1 (it binds)
+        x1 = np.asarray(rk4(ca.DM(x0), on.u, 0.2, m_in.limits.wheelbase_m)).ravel()
+        b1 = stage_terms(x1, np.zeros(2), np.zeros(2), stages(p, 2)[1], WEAK.to_array(), p[17:19],
+                         m_in.limits, EXACT, m_in.settings)["barrier"]  # fmt: skip
+        assert float(b1[j]) == pytest.approx(0.0, abs=1e-6)
+    assert on.success != outside.success or np.abs(on.u - outside.u).max() > 0.05

@@ -8,6 +8,7 @@ import hashlib
 import logging
 import os
 import platform
+import re
 import tempfile
 from pathlib import Path
 
@@ -17,6 +18,11 @@ import pytest
 from cavmerge.control import solver_cache as sc
 
 LOGGER = "cavmerge.control.solver_cache"
+
+
+def _messages(caplog, level):
+    """The solver cache's log messages of exactly ``level``, formatted."""
+    return [r.getMessage() for r in caplog.records if r.name == LOGGER and r.levelno == level]
 
 
 def _fun(power=2, name="sq"):
@@ -163,7 +169,10 @@ def test_library_dir_that_cannot_be_made_is_none(tmp_path, caplog):
     path = tmp_path / "file" / "mpc_x.casadi"
     with caplog.at_level(logging.WARNING, logger=LOGGER):
         assert sc.library_dir(path) is None
-    assert f"could not cache the compiled solver at {path}" in caplog.text
+    (msg,) = _messages(caplog, logging.WARNING)
+    assert re.fullmatch(
+        rf"could not cache the compiled solver at {re.escape(str(path))} \(\[Errno \d+\] .+\)", msg
+    )
 
 
 def test_save_then_load_round_trip(tmp_path):
@@ -188,7 +197,9 @@ def test_load_ignores_a_corrupt_file(tmp_path, caplog):
     bad.write_bytes(b"not a casadi file")
     with caplog.at_level(logging.WARNING, logger=LOGGER):
         assert sc.load(bad) is None
-    assert f"ignoring unreadable solver cache {bad}" in caplog.text
+    (msg,) = _messages(caplog, logging.WARNING)
+    m = re.fullmatch(rf"ignoring unreadable solver cache {re.escape(str(bad))} \((.+)\)", msg, re.S)
+    assert m and m.group(1) != "None"  # the reason is CasADi's message
 
 
 def test_save_where_it_cannot_only_warns(tmp_path, caplog):
@@ -196,7 +207,10 @@ def test_save_where_it_cannot_only_warns(tmp_path, caplog):
     path = tmp_path / "file" / "mpc_x.casadi"
     with caplog.at_level(logging.WARNING, logger=LOGGER):
         sc.save(path, _fun())  # no exception
-    assert f"could not cache the compiled solver at {path}" in caplog.text
+    (msg,) = _messages(caplog, logging.WARNING)
+    assert re.fullmatch(
+        rf"could not cache the compiled solver at {re.escape(str(path))} \(\[Errno \d+\] .+\)", msg
+    )
 
 
 # ------------------------------------------------------------------------------ build
@@ -260,7 +274,7 @@ def test_build_with_jit_compiles_once_then_loads(cache, caplog):
     # a second build loads it: make is not called
     again = sc.build("fatrop", _fun(3), JIT, make)
     assert float(again(5.0)) == 25.0 and len(make.calls) == 1
-    assert "loaded the compiled fatrop solver from the cache" in caplog.text
+    assert "loaded the compiled fatrop solver from the cache" in _messages(caplog, logging.DEBUG)
 
 
 def test_build_with_the_cache_off_compiles_in_scratch_only(cache, monkeypatch):
@@ -293,7 +307,9 @@ def test_build_falls_back_without_jit_when_compiling_fails(cache, caplog):
         f = sc.build("fatrop", _fun(), JIT, make)
     assert float(f(3.0)) == 9.0 and len(make.calls) == 2
     assert make.calls[1] == {"print_time": False}  # every JIT key dropped, the rest kept
-    assert "JIT compilation failed (compiler exploded); building fatrop without JIT" in caplog.text
+    assert _messages(caplog, logging.WARNING) == [
+        "JIT compilation failed (compiler exploded); building fatrop without JIT"
+    ]
     path = sc.cache_path(_fun(), "fatrop", JIT)
     assert not path.exists()  # nothing saved
     assert list(Path.cwd().iterdir()) == [] and list(Path(tempfile.gettempdir()).iterdir()) == []
