@@ -8,8 +8,11 @@ comparison, a dropped argument ...) and runs the tests that reach the changed fu
 a mutant is *killed* when a test fails. The run happens in a temporary copy of the
 package and the tests (mutmut writes its ``mutants/`` folder there, never into the
 repository), under ``nice -n 15``, against a fast targeted test subset (`TESTS`: the
-unit and property tests of the formulas; no SUMO, no MPC solve), with at most
-``--max-children`` mutants in flight.
+unit and property tests of the formulas; no SUMO, no closed loop, no C compilation; the
+only solves are test_reference_values.py's horizon-2, non-JIT ones, ~0.1 s each), with
+at most ``--max-children`` mutants in flight. mutmut 3 leaves decorated functions
+unmutated (``entry._contract_function``, properties, ``solver_cache``'s context
+managers); their tests are in the same files.
 
 Printed: ``{"mutants": N, "killed": K, "survived": S, "score": K/N, ...}`` with
 ``killed`` = killed + timeout, ``survived`` = everything else (survived, no test reached
