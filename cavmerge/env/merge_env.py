@@ -214,6 +214,9 @@ class MergeEnvConfig:
     # up to a constant, but paid at the step that loses the time, not at the episode's end)
     time_cost: Literal["per_step", "progress"] = "per_step"
     w_deviation: float = 0.0  # study reward: per unit of mean(a_i²) per step (pull to the base)
+    # study reward: the time the ego costs the CAVs behind it and the next entrants, priced at
+    # this share of the time price (`cavmerge.env.study_env`; 0: not counted)
+    w_others_time: float = 0.0
     # the time term's weight: "fixed" (w_time throughout) or "budget" (a Lagrange multiplier
     # that `cavmerge train` adapts, from w_time, at every evaluation: the evaluation episodes,
     # the same situations each time (the eval env re-seeded), measure the ego's time lost per
@@ -263,7 +266,7 @@ class MergeEnvConfig:
             raise ConfigError(
                 f"env.study_behaviours must be a non-empty list of names, got {self.study_behaviours}"
             )
-        for name in ("w_half_u2", "w_fuel", "w_time", "w_deviation"):
+        for name in ("w_half_u2", "w_fuel", "w_time", "w_deviation", "w_others_time"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")

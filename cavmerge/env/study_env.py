@@ -35,6 +35,14 @@ base controller of a residual policy, 0 by default), with τ = dt (``time_cost =
 driving at v_des; its episode sum is the time in the CZ minus the constant path length /
 v_des),
 
+and ``- w_time * w_others_time * τ_others`` (0 by default): the time that the ego's
+behaviour costs the others this step -- τ_others sums dt - Δs / v_des over the CAVs in the
+CZ that have the ego as their i_p or i_c, plus dt for each road whose next entrant waits
+at its origin while the ego is the latest vehicle to have entered the CZ on that road or
+on either road (the entrant's i_p or i_c would be the ego); under the entry protocol a
+vehicle's admission wait is part of its travel time, and without this term no ego pays
+for the waits and the slowing down it causes behind it;
+
 with ½u² in m²/s³, the polynomial fuel in mL and time in s, so that the episode return
 is minus a weighted sum of the ego's table metrics (½u², fuel, travel time in the CZ),
 its infeasible steps and its breaches. Every term is in ``info["reward_terms"]``.
@@ -72,7 +80,7 @@ from cavmerge.io import temporary_dir
 from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
 
 STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
-STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "infeasibility", "termination", "deviation")
+STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "others_time", "infeasibility", "termination", "deviation")
 WAIT_LIMIT_S = 600.0  # [s] simulated time a reset may wait for the next CAV to enter
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (n, 14) -> actions (n, |θ|)
@@ -267,6 +275,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         ego = sim.vehicles[self._ego_id]
         collisions_before = ego.collisions
         t_before, s_before = sim.time_s, ego.s_m
+        behind, waits = self._behind() if cfg.w_others_time > 0 else ({}, 0)
         sim.step()
         theta = self._ctrl.ego_theta
         assert theta is not None
@@ -300,6 +309,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "half_u2": 0.5 * a_applied**2 * dt,
             "fuel": fuel_rate_ml_s(v_now, a_applied) * dt,
             "time": dt if cfg.time_cost == "per_step" else self._time_lost(ego, t_before, s_before),
+            "others_time": self._others_lost(behind, waits),
             "infeasibility": float(infeasible),
             "termination": float(breach),
             "deviation": self.action_map.deviation(a),
@@ -308,6 +318,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "half_u2": cfg.w_half_u2,
             "fuel": cfg.w_fuel,
             "time": self.time_price,
+            "others_time": self.time_price * cfg.w_others_time,
             "infeasibility": cfg.infeasible_penalty,
             "termination": cfg.termination_penalty,
             "deviation": cfg.w_deviation,
@@ -345,6 +356,39 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             if not reached_exit:  # a breached or truncated ego stays in this run: start afresh
                 self._close_sim()
         return obs, reward, terminated, truncated, info
+
+    def _behind(self) -> tuple[dict[str, float], int]:
+        """Before a step: the arc positions of the CAVs in the CZ whose i_p or i_c is the
+        ego, and the number of roads whose next entrant waits while the ego is the latest
+        vehicle to have entered the CZ on that road or on either road."""
+        sim, ego = self._sim, self._ego_id
+        assert sim is not None
+        behind = {}
+        for vid, (ip, ic) in sim._neighbours().items():
+            ids = (getattr(ip, "vid", None), getattr(ic, "vid", None))
+            if vid != ego and sim.vehicles[vid].is_cav and ego in ids:
+                behind[vid] = sim.vehicles[vid].s_m
+        order = list(sim.vehicles)  # insertion order = order of entry into the CZ
+        latest = order[-1] if order else None
+        waits = 0
+        for road, queue in sim.waiting.items():
+            if not queue:
+                continue
+            on_road = [v for v in order if sim.vehicles[v].road == road]
+            if ego == latest or (on_road and on_road[-1] == ego):
+                waits += 1
+        return behind, waits
+
+    def _others_lost(self, behind: dict[str, float], waits: int) -> float:
+        """After the step: τ_others of the module doc [s] (a CAV that left meanwhile: 0)."""
+        sim = self._sim
+        assert sim is not None
+        lost = waits * self.dt
+        for vid, s0 in behind.items():
+            v = sim.vehicles.get(vid)
+            if v is not None and v.exit_s is None:
+                lost += self.dt - (v.s_m - s0) / self.v_des
+        return float(lost)
 
     def _time_lost(self, ego: Any, t_before: float, s_before: float) -> float:
         """Time lost this step against driving at v_des [s]: dt - Δs / v_des, and at the exit

@@ -118,3 +118,51 @@ def test_bad_study_settings_are_refused() -> None:
         MergeEnvConfig(episodes="study", study_seeds=(5, 1))
     with pytest.raises(ConfigError, match="p_self"):
         MergeEnvConfig(episodes="study", p_self=1.5)
+
+
+def test_others_time_is_what_the_ego_costs_the_cavs_behind_it_and_the_next_entrants(make_env) -> None:
+    """``w_others_time``: per step, dt - Δs / v_des of every CAV whose i_p or i_c is the ego,
+    plus dt per road whose next entrant waits while the ego is the latest to have entered
+    (on that road or on either); priced at w_time * w_others_time. Recomputed here from the
+    simulation's own state before and after each step, over episodes that do have followers."""
+    env = make_env(study_behaviours=("conservative",), p_self=0.0, w_others_time=0.5, w_time=2.0)
+    a = PRESETS["conservative"].to_action(env.theta_bounds).astype(np.float32)
+    dt, v_des, seen_followers, seen_waits = 0.2, env.v_des, 0, 0
+    env.reset(seed=11)
+    for _ in range(6):  # episodes
+        sim, ego = env.simulation, env.episode["ego_id"]
+        while True:
+            behind = {
+                vid: sim.vehicles[vid].s_m
+                for vid, (ip, ic) in sim._neighbours().items()
+                if vid != ego
+                and sim.vehicles[vid].is_cav
+                and ego in {getattr(x, "vid", None) for x in (ip, ic)}
+            }
+            order = list(sim.vehicles)
+            waits = sum(
+                1
+                for road, q in sim.waiting.items()
+                if q
+                and (order[-1] == ego or [v for v in order if sim.vehicles[v].road == road][-1:] == [ego])
+            )
+            _, r, term, trunc, info = env.step(a)
+            want = waits * dt + sum(
+                dt - (sim.vehicles[v].s_m - s0) / v_des
+                for v, s0 in behind.items()
+                if v in sim.vehicles and sim.vehicles[v].exit_s is None
+            )
+            seen_followers += bool(behind)
+            seen_waits += waits
+            assert info["reward_raw"]["others_time"] == pytest.approx(want, abs=1e-12)
+            assert info["reward_terms"]["others_time"] == pytest.approx(-2.0 * 0.5 * want, abs=1e-12)
+            assert r == pytest.approx(sum(info["reward_terms"].values()))
+            if term or trunc:
+                break
+        env.reset()
+    assert seen_followers > 0 and seen_waits > 0, (seen_followers, seen_waits)  # both parts were exercised
+    env.close()  # libsumo: one simulation per process
+    off = make_env(study_behaviours=("conservative",), p_self=0.0)
+    off.reset(seed=11)
+    _, _, _, _, info = off.step(a)
+    assert info["reward_raw"]["others_time"] == 0.0 and info["reward_terms"]["others_time"] == 0.0
