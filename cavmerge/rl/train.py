@@ -53,7 +53,9 @@ The training folder (``--out DIR``):
   success rate), ``train/`` (losses, entropy coefficient, the three learning rates),
   ``eval/``, ``mpc/infeasible_rate`` (share of env steps whose MPC was infeasible since the
   previous row), ``mpc/infeasible_steps`` and ``safety/breaches`` (totals since step 0),
-  ``safety/breach_rate`` and ``reward/<term>`` (mean weighted reward terms per step);
+  ``safety/breach_rate`` and ``reward/<term>`` (mean weighted reward terms per step),
+  ``study/<metric>`` and ``train/time_price`` (``time_budget_source = "study"``: the
+  policy's own co-simulation runs on training seeds, `StudyTimeBudgetCallback`);
   appended to on ``--resume``;
 * ``tb/`` -- the same in TensorBoard event files;
 * ``checkpoints/sac_<N>_steps.zip`` + ``sac_replay_buffer_<N>_steps.pkl`` -- every
