@@ -293,6 +293,11 @@ def test_solve_time_stats_are_pandas_median_and_p95(n):
     assert got == want or (every.empty and all(math.isnan(x) for x in got))
 
 
+def test_solve_time_stats_of_no_vehicle_are_nan():
+    got = metrics.solve_ms_stats(metrics.StepTally(DT), [])
+    assert len(got) == 2 and all(math.isnan(x) for x in got)
+
+
 def test_run_summary_memory_is_bounded_by_the_solve_times():
     """The summary's solve-time statistics hold the run's solve times once, as floats (8
     bytes each): a list of Python floats and pandas' copies of it took ~6x that, the largest
