@@ -49,6 +49,8 @@ MODULES = {
         "cavmerge/control/reference.py",
         "cavmerge/control/solver_cache.py",
         "cavmerge/metrics.py",
+        "cavmerge/cosim/traffic.py",  # the order through MP, the neighbours, the advance
+        "cavmerge/io.py",  # all but git_commit: see EXCLUDE_FUNCTIONS
     ],
 }
 # In these files only the named top-level functions are mutated (the rest is marked
@@ -56,6 +58,10 @@ MODULES = {
 # warm start and fallbacks need real MPC solves, which the closed-loop tests
 # (tests/control/test_mpc.py, ~1 min) cover, too slow to repeat per mutant.
 ONLY_FUNCTIONS = {"cavmerge/control/mpc.py": ("stage_function", "barrier_holds")}
+# In these files the named top-level functions are NOT mutated: io.git_commit asks git
+# about the package's checkout, and the temporary copy mutmut runs in is no checkout (it
+# returns '' there whatever the mutant), so no test there can tell a mutant from it.
+EXCLUDE_FUNCTIONS = {"cavmerge/io.py": ("git_commit",)}
 
 TESTS = [
     "tests/control/test_barriers.py",
@@ -71,6 +77,10 @@ TESTS = [
     "tests/control/test_reference_values.py",  # a few horizon-2 IPOPT solves, ~0.1 s each
     "tests/control/test_solver_cache_unit.py",  # build's JIT path with a recording make
     "tests/test_metrics.py",
+    "tests/cosim/test_traffic.py",  # hand-placed vehicles, no SUMO
+    "tests/test_ordering.py",  # MergeSimulation's order / neighbours on a bare instance, no SUMO
+    "tests/test_atomic_write.py",  # tmp_path only
+    "tests/test_io_values.py",  # tmp_path and a private TMPDIR only
 ]
 
 KILLED = {"killed", "timeout", "caught by type check", "segfault"}
@@ -107,6 +117,25 @@ def _restrict(path: Path, functions: tuple[str, ...]) -> None:
             elif not keep and not off:
                 out.append("# pragma: no mutate start")
                 off = True
+        out.append(line)
+    if off:
+        out.append("# pragma: no mutate end")
+    path.write_text("\n".join(out) + "\n")
+
+
+def _exclude(path: Path, functions: tuple[str, ...]) -> None:
+    """Mark the top-level ``def``s ``functions`` of ``path`` (each up to the next top-level
+    line) as not to be mutated."""
+    out: list[str] = []
+    off = False
+    for line in path.read_text().splitlines():
+        top = line[:1] not in ("", " ", "\t", ")", "]", "}", "#", '"', "'")
+        if top and off:
+            out.append("# pragma: no mutate end")
+            off = False
+        if top and any(line.startswith(f"def {f}(") for f in functions):
+            out.append("# pragma: no mutate start")
+            off = True
         out.append(line)
     if off:
         out.append("# pragma: no mutate end")
@@ -153,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
         for rel, functions in ONLY_FUNCTIONS.items():
             if rel in targets:
                 _restrict(work / rel, functions)
+        for rel, functions in EXCLUDE_FUNCTIONS.items():
+            if rel in targets:
+                _exclude(work / rel, functions)
         tests = [t for t in TESTS if (ROOT / t).is_file()]
         (work / "pyproject.toml").write_text((ROOT / "pyproject.toml").read_text() + _config(targets, tests))
         env = {
