@@ -157,7 +157,9 @@ def test_remove_stale_temporaries_removes_only_hidden_tmp_files(tmp_path):
 
 # --------------------------------------------------------------- tables
 def test_frame_csv_text_and_read_table(tmp_path):
-    df = cio.frame(["id", "ok", "x"], [{"x": 0.1, "ok": True, "id": "A"}, {"x": math.nan, "ok": False, "id": ""}])
+    df = cio.frame(
+        ["id", "ok", "x"], [{"x": 0.1, "ok": True, "id": "A"}, {"x": math.nan, "ok": False, "id": ""}]
+    )
     assert list(df.columns) == ["id", "ok", "x"] and str(df["ok"].dtype) == "int64"
     assert cio.csv_text(df) == "id,ok,x\nA,1,0.1\n,0,nan\n"
     assert cio.csv_text(df, header=False) == "A,1,0.1\n,0,nan\n"
@@ -296,7 +298,9 @@ def test_check_output_dir_refuses_a_folder_it_cannot_write_in(tmp_path, monkeypa
     monkeypatch.setattr(tempfile, "mkstemp", denied)  # (root writes in a mode-500 folder)
     with pytest.raises(ConfigError) as e:
         cio.check_output_dir(tmp_path / "new" / "x", flag="--out-dir")
-    assert str(e.value) == f"--out-dir {tmp_path / 'new' / 'x'}: cannot write in {tmp_path} (Permission denied)"
+    assert (
+        str(e.value) == f"--out-dir {tmp_path / 'new' / 'x'}: cannot write in {tmp_path} (Permission denied)"
+    )
     assert e.value.__cause__ is None and e.value.__suppress_context__
     assert seen == [tmp_path]  # probed in the nearest existing folder
     monkeypatch.setattr(tempfile, "mkstemp", lambda *a, **k: (_ for _ in ()).throw(OSError("odd")))
@@ -341,7 +345,11 @@ def test_process_alive_when_kill_cannot_tell(monkeypatch):
     def kill(pid, sig, err):
         raise err
 
-    for err, alive in [(PermissionError(1, "x"), True), (OSError(22, "x"), True), (ProcessLookupError(3, "x"), False)]:
+    for err, alive in [
+        (PermissionError(1, "x"), True),
+        (OSError(22, "x"), True),
+        (ProcessLookupError(3, "x"), False),
+    ]:
         monkeypatch.setattr(cio.os, "kill", lambda pid, sig, e=err: kill(pid, sig, e))
         assert cio._process_alive(12345) is alive
     calls = []
@@ -355,7 +363,16 @@ def test_versions_lists_what_is_installed():
     v = cio.versions()
     assert v["cavmerge"] == __version__ and v["python"] == platform.python_version()
     expected = {"cavmerge", "python"}
-    for pkg in ["eclipse-sumo", "libsumo", "casadi", "numpy", "scipy", "pandas", "torch", "stable-baselines3"]:
+    for pkg in [
+        "eclipse-sumo",
+        "libsumo",
+        "casadi",
+        "numpy",
+        "scipy",
+        "pandas",
+        "torch",
+        "stable-baselines3",
+    ]:
         try:
             assert v[pkg] == metadata.version(pkg)
             expected.add(pkg)
