@@ -7,6 +7,7 @@ test subset (benchmarks/mutations.py ``TESTS``)."""
 
 from __future__ import annotations
 
+import fnmatch
 import math
 import os
 import platform
@@ -23,6 +24,7 @@ from cavmerge import io as cio
 from cavmerge.errors import ConfigError
 
 DEAD_PID = 99_999_999  # above Linux's largest pid_max (2**22): no such process
+UNNAMED = hasattr(os, "O_TMPFILE") and os.path.isdir("/proc/self/fd")  # Linux: atomic_stream's unnamed file
 
 
 @pytest.fixture
@@ -42,7 +44,9 @@ def _mode(p: Path) -> int:
 def test_file_mode_follows_the_umask_and_leaves_it(umask027):
     assert cio.file_mode() == 0o640
     assert cio.file_mode() == 0o640  # reading it did not change it
-    assert os.umask(0o027) == 0o027
+    assert os.umask(0o022) == 0o027
+    assert cio.file_mode() == 0o644
+    assert os.umask(0o027) == 0o022
 
 
 def test_every_writer_gives_the_umask_mode(tmp_path, umask027):
@@ -71,13 +75,15 @@ def test_atomic_write_makes_the_folder_and_writes_newlines_as_given(tmp_path):
 
 # ------------------------------------------------------------ the stream
 def test_stream_reads_back_before_and_after_the_commit(tmp_path):
-    path = tmp_path / "sub" / "steps.csv"
+    path = tmp_path / "a" / "b" / "steps.csv"
     with cio.atomic_stream(path) as f:
         f.write("a,b\n")
         f.write("1,2\r\n")
         f.flush()
         assert Path(f.data_path).read_bytes() == b"a,b\n1,2\r\n"
         assert not path.exists()
+        if UNNAMED:  # no name at all until the commit: nothing in the folder, not even the folder
+            assert f.data_path.startswith("/proc/self/fd/") and list(tmp_path.iterdir()) == []
         f.commit()
         assert f.committed and f.data_path == str(path)
     assert path.read_bytes() == b"a,b\n1,2\r\n"
@@ -86,7 +92,7 @@ def test_stream_reads_back_before_and_after_the_commit(tmp_path):
 
 def test_stream_without_an_unnamed_file_uses_a_named_temporary(tmp_path, monkeypatch):
     monkeypatch.setattr(cio, "_unnamed_file", lambda folder: None)
-    path = tmp_path / "sub" / "steps.csv"
+    path = tmp_path / "a" / "b" / "steps.csv"
     with cio.atomic_stream(path) as f:
         f.write("x")
         f.flush()
@@ -100,24 +106,24 @@ def test_stream_without_an_unnamed_file_uses_a_named_temporary(tmp_path, monkeyp
     assert path.read_text() == "y" and sorted(p.name for p in path.parent.iterdir()) == ["steps.csv"]
 
 
+@pytest.mark.skipif(not UNNAMED, reason="no O_TMPFILE here")
 def test_unnamed_file_lives_on_the_nearest_existing_folder(tmp_path):
-    fd = cio._unnamed_file(tmp_path / "no" / "such")
-    if fd is None:
-        pytest.skip("no O_TMPFILE here")
-    try:
-        assert os.readlink(f"/proc/self/fd/{fd}").startswith(str(tmp_path) + "/")
-    finally:
-        os.close(fd)
+    for folder in (tmp_path, tmp_path / "no" / "such"):
+        fd = cio._unnamed_file(folder)
+        assert fd is not None
+        try:
+            assert os.readlink(f"/proc/self/fd/{fd}").startswith(str(tmp_path) + "/")
+            os.write(fd, b"w")  # opened for writing
+        finally:
+            os.close(fd)
     assert list(tmp_path.iterdir()) == []
     f = tmp_path / "file"
     f.write_text("")
     assert cio._unnamed_file(f) is None  # a file is no folder
 
 
+@pytest.mark.skipif(not UNNAMED, reason="no O_TMPFILE here")
 def test_commit_retries_a_taken_name_and_copies_where_linking_fails(tmp_path, monkeypatch, umask027):
-    if cio._unnamed_file(tmp_path) is None:
-        pytest.skip("no O_TMPFILE here")
-    os.close(cio._unnamed_file(tmp_path))
     names = iter(["aaaa", "bbbb", "cccc"])
     monkeypatch.setattr(cio.secrets, "token_hex", lambda n: next(names))
     (tmp_path / ".s.csv.aaaa.tmp").write_text("taken")
@@ -133,9 +139,16 @@ def test_commit_retries_a_taken_name_and_copies_where_linking_fails(tmp_path, mo
         raise OSError(18, "Invalid cross-device link")
 
     monkeypatch.setattr(cio.os, "link", no_link)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "no-such-tmp"))  # the copy goes beside the target
+    made = []
+    mkstemp = tempfile.mkstemp
+    monkeypatch.setattr(tempfile, "mkstemp", lambda **k: made.append(mkstemp(**k)) or made[-1])
     with cio.atomic_stream(tmp_path / "t.csv") as f:
         f.write("copied")
         f.commit()
+    # a name remove_stale_temporaries would find, had the copy been killed
+    assert len(made) == 1 and fnmatch.fnmatch(Path(made[0][1]).name, ".t.csv.*.tmp")
+    assert Path(made[0][1]).parent == tmp_path
     assert (tmp_path / "t.csv").read_text() == "copied" and _mode(tmp_path / "t.csv") == 0o640
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.csv", "t.csv"]
 
@@ -245,7 +258,10 @@ def test_read_toml_values_and_errors(tmp_path):
     bad.write_text("a = \n")
     with pytest.raises(ConfigError) as e:
         cio.read_toml(bad, "scenario file")
-    assert str(e.value).startswith(f"{bad}: not valid TOML: ") and "\n" not in str(e.value)
+    with pytest.raises(tomllib.TOMLDecodeError) as why:
+        tomllib.loads("a = \n")
+    assert str(e.value) == f"{bad}: not valid TOML: {str(why.value).splitlines()[0]}"
+    assert "\n" not in str(e.value)
     assert e.value.__cause__ is None and e.value.__suppress_context__
     latin = tmp_path / "latin.toml"
     latin.write_bytes(b'a = "\xe9"\n')
@@ -292,7 +308,7 @@ def test_check_output_dir_refuses_a_folder_it_cannot_write_in(tmp_path, monkeypa
     seen = []
 
     def denied(*a, **k):
-        seen.append(k.get("dir"))
+        seen.append((k.get("prefix"), k.get("dir")))
         raise PermissionError(13, "Permission denied")
 
     monkeypatch.setattr(tempfile, "mkstemp", denied)  # (root writes in a mode-500 folder)
@@ -302,7 +318,7 @@ def test_check_output_dir_refuses_a_folder_it_cannot_write_in(tmp_path, monkeypa
         str(e.value) == f"--out-dir {tmp_path / 'new' / 'x'}: cannot write in {tmp_path} (Permission denied)"
     )
     assert e.value.__cause__ is None and e.value.__suppress_context__
-    assert seen == [tmp_path]  # probed in the nearest existing folder
+    assert seen == [(".cavmerge-probe-", tmp_path)]  # a hidden probe in the nearest existing folder
     monkeypatch.setattr(tempfile, "mkstemp", lambda *a, **k: (_ for _ in ()).throw(OSError("odd")))
     with pytest.raises(ConfigError) as e:
         cio.check_output_dir(tmp_path)
@@ -329,6 +345,9 @@ def test_temporary_dir_removes_only_dead_processes_scratch(tmp_path, monkeypatch
         (base / name).mkdir()
         (base / name / "f").write_text("")
     (base / f"cavmerge_run_{DEAD_PID}-file").write_text("")  # a file, not a folder: kept
+    (tmp_path / "target").mkdir()
+    (base / f"cavmerge_run_{DEAD_PID}-link").symlink_to(tmp_path / "target")  # rmtree refuses it: ignored
+    kept.append(f"cavmerge_run_{DEAD_PID}-link")
     with cio.temporary_dir("cavmerge_test_") as d:
         assert Path(d).parent == base and Path(d).name.startswith(f"cavmerge_test_{me}-")
         left = sorted(p.name for p in base.iterdir())
@@ -380,3 +399,17 @@ def test_versions_lists_what_is_installed():
             assert pkg not in v
     assert set(v) == expected
     assert list(v)[:2] == ["cavmerge", "python"]
+
+
+def test_versions_goes_on_past_a_missing_library(monkeypatch):
+    def version(pkg):
+        if pkg == "eclipse-sumo":
+            raise metadata.PackageNotFoundError(pkg)
+        return "1.0"
+
+    monkeypatch.setattr(cio.metadata, "version", version)
+    v = cio.versions()
+    assert list(v) == [
+        "cavmerge", "python", "libsumo", "casadi", "numpy", "scipy", "pandas", "torch", "stable-baselines3"
+    ]  # fmt: skip
+    assert {v[k] for k in list(v)[2:]} == {"1.0"}

@@ -129,3 +129,65 @@ def test_unwrap_near():
     assert tr.unwrap_near(-3.1, 3.1) == pytest.approx(2 * math.pi - 3.1, abs=1e-12)
     assert tr.unwrap_near(0.1, 0.2) == 0.1
     assert tr.unwrap_near(7.0, 0.0) == pytest.approx(7.0 - 2 * math.pi, abs=1e-12)
+
+
+# ------------------------------------------------ the edges, by exact values (issue 16)
+def test_i_p_skips_a_vehicle_level_with_the_ego_and_keeps_the_first_of_equals():
+    ego = veh("e", "main", 20.0, depart=3.0)
+    level = veh("l", "main", 20.0, depart=1.0)  # same arc length: not ahead
+    assert tr.neighbours_of(ego, [level, ego], "fifo_entry", GEOM) == (None, None)
+    first, second = veh("f", "main", 50.0, depart=1.0), veh("s", "main", 50.0, depart=2.0)
+    ip, _ = tr.neighbours_of(ego, [first, second, ego], "fifo_entry", GEOM)
+    assert ip is first  # two at the same place ahead: the first of ``vehicles``
+
+
+def test_no_i_c_for_a_vehicle_that_was_on_mp_at_the_last_sample():
+    lead = veh("m", "merge", 90.0, depart=1.0)
+    on_mp = veh("e", "main", L, depart=2.0, d_prev=0.0)
+    assert tr.neighbours_of(on_mp, [lead, on_mp], "fifo_entry", GEOM) == (None, None)
+    before = veh("e", "main", L - 0.01, depart=2.0, d_prev=0.01)
+    assert tr.neighbours_of(before, [lead, before], "fifo_entry", GEOM) == (None, lead)
+
+
+def test_neighbours_of_by_distance_uses_the_geometry():
+    a, b = veh("a", "main", 30.0, depart=1.0), veh("b", "merge", 60.0, depart=2.0)
+    assert tr.neighbours_of(a, [a, b], "sdf", GEOM) == (None, b)  # b is nearer MP: first
+    assert tr.neighbours_of(b, [a, b], "sdf", GEOM) == (None, None)
+
+
+def test_path_position_at_mp_exactly_is_not_on_the_exit():
+    on_exit = veh("e", "main", L + 5.0)
+    assert tr.path_position(on_exit, veh("o", "merge", L), GEOM) is None
+    at_mp = veh("e", "main", L)
+    assert tr.path_position(at_mp, veh("o", "merge", L + 3.0), GEOM) is None
+
+
+def test_bumpers_take_integer_states_and_keep_the_input():
+    out = tr.rear_bumper(np.array([[10, 5, 0, 3]]), 2.0)
+    assert out.dtype == float and out.tolist() == [[8.0, 5.0, 0.0, 3.0]]
+    x, y = GEOM.point("main", L + 10.0)
+    states = np.array([x, y, math.pi + 0.5, 7.0])
+    tr.rear_point(GEOM, "main", states, 3.4)
+    assert states.tolist() == [x, y, math.pi + 0.5, 7.0]  # a copy: the input is kept
+    out = tr.rear_point(GEOM, "main", np.array([-10, 0, 3, 7]), 2)  # integers, on the exit
+    np.testing.assert_allclose(out, [-8.0, 0.0, math.pi, 7.0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("s_m", "x_next", "s_next", "mp_s", "exit_s"),
+    [
+        (L - 0.5, (0.0, 0.0), L, 10.2, None),  # ends exactly on MP: crossed at the step's end
+        (L - 0.5, (-0.25, 0.0), L + 0.25, 10.0 + 0.2 * 0.5 / 0.75, None),  # starts 0.5 m before MP
+        (TOTAL - 0.5, (-40.0, 0.0), TOTAL, None, 10.2),  # ends exactly at the exit's end, 0.5 m step
+    ],
+)
+def test_advance_at_the_ends_of_a_step(s_m, x_next, s_next, mp_s, exit_s):
+    p = tr.advance(GEOM, "main", s_m, np.array([*x_next, math.pi, 5.0]), 10.0, 0.2)
+    assert p.s_m == pytest.approx(s_next, abs=1e-12)
+    assert p.mp_s == (None if mp_s is None else pytest.approx(mp_s, abs=1e-12))
+    assert p.exit_s == (None if exit_s is None else pytest.approx(exit_s, abs=1e-12))
+
+
+def test_unwrap_near_by_a_full_turn():
+    assert tr.unwrap_near(0.0, 4.0) == pytest.approx(2 * math.pi, abs=1e-12)  # 4 rad: nearer 2 pi than 0
+    assert tr.unwrap_near(0.0, -4.0) == pytest.approx(-2 * math.pi, abs=1e-12)
