@@ -84,7 +84,9 @@ def test_stream_reads_back_before_and_after_the_commit(tmp_path):
         assert not path.exists()
         if UNNAMED:  # no name at all until the commit: nothing in the folder, not even the folder
             assert f.data_path.startswith("/proc/self/fd/") and list(tmp_path.iterdir()) == []
+        inode = os.fstat(f._file.fileno()).st_ino
         f.commit()
+        assert path.stat().st_ino == inode  # the written file itself, linked into place, not a copy
         assert f.committed and f.data_path == str(path)
     assert path.read_bytes() == b"a,b\n1,2\r\n"
     assert sorted(p.name for p in path.parent.iterdir()) == ["steps.csv"]
@@ -129,7 +131,9 @@ def test_commit_retries_a_taken_name_and_copies_where_linking_fails(tmp_path, mo
     (tmp_path / ".s.csv.aaaa.tmp").write_text("taken")
     with cio.atomic_stream(tmp_path / "s.csv") as f:
         f.write("linked")
+        inode = os.fstat(f._file.fileno()).st_ino
         f.commit()
+    assert (tmp_path / "s.csv").stat().st_ino == inode  # linked under the next free name, not copied
     assert (tmp_path / "s.csv").read_text() == "linked"
     assert (tmp_path / ".s.csv.aaaa.tmp").read_text() == "taken"
     assert sorted(p.name for p in tmp_path.iterdir()) == [".s.csv.aaaa.tmp", "s.csv"]
