@@ -1,4 +1,4 @@
-"""Mutation score of the control core and the metrics (mutmut), as one JSON line.
+"""Mutation score of the control core, the metrics, the traffic logic and the I/O (mutmut), as one JSON line.
 
     python benchmarks/mutations.py [--modules control|all|PATH ...] [--max-children 2]
                                    [--time-limit-s 3000] [--survivors FILE]
@@ -12,7 +12,8 @@ unit and property tests of the formulas; no SUMO, no closed loop, no C compilati
 only solves are test_reference_values.py's horizon-2, non-JIT ones, ~0.1 s each), with
 at most ``--max-children`` mutants in flight. mutmut 3 leaves decorated functions
 unmutated (``entry._contract_function``, properties, ``solver_cache``'s context
-managers); their tests are in the same files.
+managers, ``io``'s ``atomic_stream`` / ``_temporary_beside``); their tests are in the same
+files. ``io.git_commit`` is left out on purpose (`EXCLUDE_FUNCTIONS`).
 
 Printed: ``{"mutants": N, "killed": K, "survived": S, "score": K/N, ...}`` with
 ``killed`` = killed + timeout, ``survived`` = everything else (survived, no test reached
