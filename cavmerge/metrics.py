@@ -340,7 +340,9 @@ def solve_ms_stats(steps: StepTally, vids: Iterable[str]) -> tuple[float, float]
     import numpy as np
 
     arrays = [np.frombuffer(steps.steps_of(vid).solve_ms) for vid in vids]
-    solve = np.concatenate(arrays) if arrays else np.empty(0)
+    if not arrays:
+        return math.nan, math.nan
+    solve = np.concatenate(arrays)
     del arrays  # the views lock the tally's arrays against appends
     if not solve.size:
         return math.nan, math.nan

@@ -47,3 +47,18 @@ def test_limits_validation():
     with pytest.raises(ConfigError, match="a_min"):
         VehicleLimits(a_min_mps2=1.0)
     assert np.allclose(LIM.clip_input([9.0, -2.0]), [4.0, -np.pi / 4])
+
+
+def test_plant_step_is_accurate_to_its_tolerance_over_a_long_turn():
+    """A 4 s hold of a = 0.5 m/s² and φ = 0.3 rad from 8 m/s: the plant's state against a
+    fine classical RK4 of the same right-hand side (20 000 steps, error ~1e-13), to 1e-6 --
+    what ``rtol = 1e-8`` buys (SciPy's default 1e-3 is off by more)."""
+    x0, u, T, n = np.array([0.0, 0.0, 0.1, 8.0]), np.array([0.5, 0.3]), 4.0, 20_000
+    x, h = x0.copy(), T / n
+    for _ in range(n):
+        k1 = rhs(x, u, LIM.wheelbase_m, np)
+        k2 = rhs(x + h / 2 * k1, u, LIM.wheelbase_m, np)
+        k3 = rhs(x + h / 2 * k2, u, LIM.wheelbase_m, np)
+        k4 = rhs(x + h * k3, u, LIM.wheelbase_m, np)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    assert np.allclose(plant_step(x0, u, T, LIM), x, rtol=0, atol=1e-6)
