@@ -285,10 +285,10 @@ def test_every_scenario_key_is_in_the_readme():
     assert missing == [], f"scenario keys not in the README's key tables: {missing}"
 
 
-def test_summary_line_has_units(real_run):
+def test_summary_line_has_units(real_run, tmp_path):
     run_json = json.loads((real_run["out"] / "run.json").read_text())
     assert run_json["steps_csv"] is True
-    p = cli("run", TINY, "--out", real_run["cwd"] / "units", quiet=True)
+    p = cli("run", TINY, "--out", tmp_path / "units", quiet=True)  # not in real_run's cwd: its litter check
     assert p.returncode == 0, p.stderr
     for unit in (" s (mean±sample std)", " m²/s³", " mL", " steps", " ms median"):
         assert unit in p.stdout, p.stdout
