@@ -102,8 +102,9 @@ def _config(targets: list[str], tests: list[str]) -> str:
     )
 
 
-def _restrict(path: Path, functions: tuple[str, ...]) -> None:
-    """Mark every top-level block of ``path`` except ``functions`` as not to be mutated."""
+def _mark(path: Path, functions: tuple[str, ...], only: bool) -> None:
+    """Mark top-level blocks of ``path`` as not to be mutated: every block but the ``def``s
+    ``functions`` (``only``), or just those ``def``s (each up to the next top-level line)."""
     out: list[str] = []
     off, header = False, True
     for line in path.read_text().splitlines():
@@ -111,32 +112,13 @@ def _restrict(path: Path, functions: tuple[str, ...]) -> None:
             header = False
         top = not header and line[:1] not in ("", " ", "\t", ")", "]", "}", "#", '"', "'")
         if top:
-            keep = any(line.startswith(f"def {f}(") for f in functions)
-            if keep and off:
+            named = any(line.startswith(f"def {f}(") for f in functions)
+            if named == only and off:
                 out.append("# pragma: no mutate end")
                 off = False
-            elif not keep and not off:
+            elif named != only and not off:
                 out.append("# pragma: no mutate start")
                 off = True
-        out.append(line)
-    if off:
-        out.append("# pragma: no mutate end")
-    path.write_text("\n".join(out) + "\n")
-
-
-def _exclude(path: Path, functions: tuple[str, ...]) -> None:
-    """Mark the top-level ``def``s ``functions`` of ``path`` (each up to the next top-level
-    line) as not to be mutated."""
-    out: list[str] = []
-    off = False
-    for line in path.read_text().splitlines():
-        top = line[:1] not in ("", " ", "\t", ")", "]", "}", "#", '"', "'")
-        if top and off:
-            out.append("# pragma: no mutate end")
-            off = False
-        if top and any(line.startswith(f"def {f}(") for f in functions):
-            out.append("# pragma: no mutate start")
-            off = True
         out.append(line)
     if off:
         out.append("# pragma: no mutate end")
@@ -182,10 +164,10 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copytree(ROOT / "tests", work / "tests", ignore=shutil.ignore_patterns("__pycache__"))
         for rel, functions in ONLY_FUNCTIONS.items():
             if rel in targets:
-                _restrict(work / rel, functions)
+                _mark(work / rel, functions, only=True)
         for rel, functions in EXCLUDE_FUNCTIONS.items():
             if rel in targets:
-                _exclude(work / rel, functions)
+                _mark(work / rel, functions, only=False)
         tests = [t for t in TESTS if (ROOT / t).is_file()]
         (work / "pyproject.toml").write_text((ROOT / "pyproject.toml").read_text() + _config(targets, tests))
         env = {

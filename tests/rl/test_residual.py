@@ -195,6 +195,19 @@ def test_deviation_term_is_the_mean_square_action_over_the_moved_fields() -> Non
     assert ActionMap(Scenario(), "residual").deviation(a) == pytest.approx((0.25 + 1.0 + 1.0) / 13)
 
 
+def _tiny_budget_config(env_over: dict, total_steps: int, tmp_path: Path):
+    """A few SAC steps on the tiny scenario, evaluated every 30 steps, one checkpoint at the end."""
+    return parse_train_config(
+        {"scenario": TINY_SCENARIO.as_posix(), "torch_threads": 1,
+         "train": {"total_steps": total_steps, "eval_freq_steps": 30, "eval_episodes": 1,
+                   "checkpoint_freq_steps": total_steps, "progress_bar": False},
+         "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 10, "net_arch": [16, 16],
+                 "init_log_std": 0.0},
+         "env": env_over},
+        source="t.toml", base_dir=tmp_path,
+    )  # fmt: skip
+
+
 def test_time_budget_price_follows_the_evaluations(tmp_path: Path) -> None:
     """``time_price = "budget"`` through `cavmerge train` (real SB3, study env, eval env in a
     subprocess): the eval env's reward is minus the time lost, the first evaluation sets
@@ -215,15 +228,7 @@ def test_time_budget_price_follows_the_evaluations(tmp_path: Path) -> None:
         "time_price_rate": 3.0,
         "residual_fields": ["c_v"],
     }
-    cfg = parse_train_config(
-        {"scenario": TINY_SCENARIO.as_posix(), "torch_threads": 1,
-         "train": {"total_steps": 90, "eval_freq_steps": 30, "eval_episodes": 1, "checkpoint_freq_steps": 90,
-                   "progress_bar": False},
-         "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 10, "net_arch": [16, 16],
-                 "init_log_std": 0.0},
-         "env": env_over},
-        source="t.toml", base_dir=tmp_path,
-    )  # fmt: skip
+    cfg = _tiny_budget_config(env_over, 90, tmp_path)
     ev = time_budget_eval_config(cfg.env_config())
     assert (ev.w_time, ev.w_half_u2, ev.w_fuel, ev.infeasible_penalty, ev.termination_penalty) == (
         1,
@@ -291,15 +296,7 @@ def test_study_time_budget_prices_the_policys_own_co_simulation(tmp_path: Path) 
         "time_price_rate": 40.0, "residual_fields": ["c_v"], "time_budget_source": "study",
         "time_budget_seeds": [1000, 1001], "time_budget_margin": -0.01,
     }  # fmt: skip
-    cfg = parse_train_config(
-        {"scenario": TINY_SCENARIO.as_posix(), "torch_threads": 1,
-         "train": {"total_steps": 60, "eval_freq_steps": 30, "eval_episodes": 1, "checkpoint_freq_steps": 60,
-                   "progress_bar": False},
-         "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 10, "net_arch": [16, 16],
-                 "init_log_std": 0.0},
-         "env": env_over},
-        source="t.toml", base_dir=tmp_path,
-    )  # fmt: skip
+    cfg = _tiny_budget_config(env_over, 60, tmp_path)
     res = train(cfg, tmp_path / "run", quiet=True)
     st = DualRateSAC.load(res.policy, device="cpu").time_budget
     sc = load_scenario(TINY_SCENARIO)
