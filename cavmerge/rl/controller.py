@@ -69,6 +69,15 @@ class TrainedPolicy:
     residual_floor: tuple[str, ...]
     residual_fields: tuple[str, ...]
     residual_on: str
+    # κ in (0, 1]: the share of its trained reach a residual policy is run with -- its
+    # actions a become κ·a, i.e. ``residual_scale ** κ`` per unit action (1 = as trained;
+    # `write_reach` sets it, chosen on validation seeds like a checkpoint)
+    residual_reach: float = 1.0
+
+    @property
+    def effective_scale(self) -> float:
+        """The residual map's factor per unit action as run: ``residual_scale ** residual_reach``."""
+        return float(self.residual_scale**self.residual_reach)
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
@@ -95,6 +104,9 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     defaults = MergeEnvConfig()
     settings = getattr(model, "observation_settings", None) or {}
     acts = getattr(model, "action_settings", None) or {}
+    reach = acts.get("residual_reach", 1.0)
+    if isinstance(reach, bool) or not isinstance(reach, (int, float)) or not 0 < reach <= 1:
+        raise ConfigError(f"policy file {p}: residual_reach must be a number in (0, 1], got {reach!r}")
     policy = model.policy
     policy.set_training_mode(False)
     return TrainedPolicy(
@@ -108,7 +120,24 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         residual_floor=tuple(acts.get("residual_floor", defaults.residual_floor)),
         residual_fields=tuple(acts.get("residual_fields", defaults.residual_fields)),
         residual_on=str(acts.get("residual_on", defaults.residual_on)),
+        residual_reach=float(reach),
     )
+
+
+def write_reach(src: str | Path, dst: str | Path, reach: float) -> Path:
+    """Write ``dst``: the policy file ``src`` with ``residual_reach = reach`` (its network,
+    training state and every other setting unchanged), atomically. Only for a residual
+    policy (action_map "residual"); ``reach`` in (0, 1]. `ConfigError` otherwise."""
+    from cavmerge.io import atomic_save
+
+    if isinstance(reach, bool) or not isinstance(reach, (int, float)) or not 0 < reach <= 1:
+        raise ConfigError(f"--reach must be a number in (0, 1], got {reach!r}")
+    trained = load_policy(src)  # checks the file first
+    if trained.action_map != "residual":
+        raise ConfigError(f"policy file {src}: residual_reach needs a residual policy, it maps {trained.action_map!r}")
+    model = DualRateSAC.load(Path(src), device="cpu")
+    model.action_settings = {**model.action_settings, "residual_reach": float(reach)}
+    return atomic_save(model.save, dst)
 
 
 class RLController:
@@ -142,7 +171,7 @@ class RLController:
             scenario,
             t.action_map,
             t.residual_base,
-            t.residual_scale,
+            t.effective_scale,
             t.residual_floor,
             t.residual_fields,
             t.residual_on,
