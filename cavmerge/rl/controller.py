@@ -134,7 +134,9 @@ def write_reach(src: str | Path, dst: str | Path, reach: float) -> Path:
         raise ConfigError(f"--reach must be a number in (0, 1], got {reach!r}")
     trained = load_policy(src)  # checks the file first
     if trained.action_map != "residual":
-        raise ConfigError(f"policy file {src}: residual_reach needs a residual policy, it maps {trained.action_map!r}")
+        raise ConfigError(
+            f"policy file {src}: residual_reach is for a residual policy, not {trained.action_map!r}"
+        )
     model = DualRateSAC.load(Path(src), device="cpu")
     model.action_settings = {**model.action_settings, "residual_reach": float(reach)}
     return atomic_save(model.save, dst)
