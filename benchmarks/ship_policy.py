@@ -7,8 +7,9 @@ the choice).
 
 The choice is `select_policy.choose` over the candidate rows of the given JSON lines
 (`select_policy.py`'s output): nothing here picks by hand, and nothing runs the test seeds.
-The chosen checkpoint must be ``<run>/checkpoints/sac_<N>_steps.zip`` of a training folder
-that still holds its ``config.toml``, ``scenario.toml``, ``progress.csv``, ``train.json``
+The chosen checkpoint must be ``<run>/checkpoints/sac_<N>_steps.zip`` (or a copy of one
+with a reach κ < 1, ``<run>/reach/sac_<N>_steps_reach<κ>.zip``, `reach_policy.py`) of a
+training folder that still holds its ``config.toml``, ``scenario.toml``, ``progress.csv``, ``train.json``
 and ``command.txt``; ``training.png`` is drawn from that folder (`cavmerge.plot`). Files
 are written atomically; ``--dry-run`` prints the choice and writes nothing.
 """
@@ -35,24 +36,31 @@ RULE = (
     "infeasible step per run of the fewest; among them the lowest half_u2 + fuel with a travel time within "
     "1 % of the travel reference (the fastest safe preset's {ref} s); fixed before the runs"
 )
+RULE_2 = (
+    "validation seeds 100-109 only (rule 2, fixed 2026-12-17 before its candidates ran): the gain schedule's "
+    "row is the reference; among candidates with 0 breaches, 0 collisions, no more infeasible steps per run "
+    "than the schedule, a travel time at most {tol} (a share) above the schedule's and within 1 % of the "
+    "travel reference ({ref} s), and half_u2 and fuel each below the schedule's, the lowest half_u2 + fuel"
+)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--combine", nargs="+", type=Path, required=True)
     ap.add_argument("--travel-ref", type=float, required=True)
+    ap.add_argument("--schedule-tol", type=float, default=None, help="rule 2 (select_policy.py)")
     ap.add_argument("--note", default="")
     ap.add_argument("--dry-run", action="store_true")
     args = ap.parse_args()
     rows = [json.loads(line) for f in args.combine for line in f.read_text().splitlines() if line.strip()]
     cands = list({r["policy"]: r for r in rows if "policy" in r}.values())
-    chosen = choose(cands, args.travel_ref)
+    chosen = choose(cands, args.travel_ref, args.schedule_tol)
     if chosen is None:
-        sys.exit("ship_policy: no safe candidate")
+        sys.exit("ship_policy: no candidate meets the rule")
     ckpt = Path(chosen["policy"])
-    m = re.fullmatch(r"sac_(\d+)_steps\.zip", ckpt.name)
-    if m is None or ckpt.parent.name != "checkpoints":
-        sys.exit(f"ship_policy: the chosen {ckpt} is not a training run's checkpoint")
+    m = re.fullmatch(r"sac_(\d+)_steps(?:_reach([0-9.]+))?\.zip", ckpt.name)
+    if m is None or ckpt.parent.name != ("reach" if m.group(2) else "checkpoints"):
+        sys.exit(f"ship_policy: the chosen {ckpt} is not a training run's checkpoint (or its reach copy)")
     run = ckpt.parent.parent
     missing = [n for n in RUN_FILES if not (run / n).is_file()] + ([] if ckpt.is_file() else [ckpt.name])
     if missing:
@@ -65,8 +73,13 @@ def main() -> None:
         "travel_ref": args.travel_ref,
         "candidates": cands,
         "chosen": chosen,
-        "rule": RULE.format(ref=args.travel_ref),
+        "rule": (
+            RULE.format(ref=args.travel_ref)
+            if args.schedule_tol is None
+            else RULE_2.format(ref=args.travel_ref, tol=args.schedule_tol)
+        ),
         "steps": int(m.group(1)),
+        "reach": float(m.group(2)) if m.group(2) else 1.0,
         "run": f"{run} ({config.group(1) if config else '?'}{f', --seed {seed.group(1)}' if seed else ''})",
         "config": config.group(1) if config else None,
         "seed": int(seed.group(1)) if seed else None,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -50,7 +51,11 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     assert 0 < info["wall_s_total"] <= 2.5 * 3600
     assert chosen["seeds"] == list(range(100, 110))  # validation seeds only
     assert 0 < chosen["steps"] <= info["steps"]
-    assert chosen["steps"] in [int(c["policy"].split("_")[-2]) for c in chosen["candidates"]]
+    steps = [re.search(r"sac_(\d+)_steps", c["policy"]) for c in chosen["candidates"]]
+    assert chosen["steps"] in [int(m.group(1)) for m in steps if m]
+    assert re.search(rf"sac_{chosen['steps']}_steps", chosen["chosen"]["policy"])
+    # the reach it was chosen with is the one the shipped file runs (1: as trained)
+    assert trained.residual_reach == chosen.get("reach", 1.0)
     with (SHIPPED / "progress.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert int(rows[-1]["time/total_timesteps"]) >= 0.95 * repo.train.total_steps
