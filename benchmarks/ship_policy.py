@@ -8,7 +8,8 @@ the choice).
 The choice is `select_policy.choose` over the candidate rows of the given JSON lines
 (`select_policy.py`'s output): nothing here picks by hand, and nothing runs the test seeds.
 The chosen checkpoint must be ``<run>/checkpoints/sac_<N>_steps.zip`` (or a copy of one
-with a reach κ < 1, ``<run>/reach/sac_<N>_steps_reach<κ>.zip``, `reach_policy.py`) of a
+with a reach κ or fewer fields, ``<run>/reach/sac_<N>_steps_reach<κ>[_<fields>].zip``,
+`reach_policy.py`) of a
 training folder that still holds its ``config.toml``, ``scenario.toml``, ``progress.csv``, ``train.json``
 and ``command.txt``; ``training.png`` is drawn from that folder (`cavmerge.plot`). Files
 are written atomically; ``--dry-run`` prints the choice and writes nothing.
@@ -58,7 +59,7 @@ def main() -> None:
     if chosen is None:
         sys.exit("ship_policy: no candidate meets the rule")
     ckpt = Path(chosen["policy"])
-    m = re.fullmatch(r"sac_(\d+)_steps(?:_reach([0-9.]+))?\.zip", ckpt.name)
+    m = re.fullmatch(r"sac_(\d+)_steps(?:_reach([0-9.]+)(?:_[a-z_+]+)?)?\.zip", ckpt.name)
     if m is None or ckpt.parent.name != ("reach" if m.group(2) else "checkpoints"):
         sys.exit(f"ship_policy: the chosen {ckpt} is not a training run's checkpoint (or its reach copy)")
     run = ckpt.parent.parent

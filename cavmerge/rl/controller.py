@@ -124,10 +124,14 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     )
 
 
-def write_reach(src: str | Path, dst: str | Path, reach: float) -> Path:
-    """Write ``dst``: the policy file ``src`` with ``residual_reach = reach`` (its network,
-    training state and every other setting unchanged), atomically. Only for a residual
-    policy (action_map "residual"); ``reach`` in (0, 1]. `ConfigError` otherwise."""
+def write_reach(
+    src: str | Path, dst: str | Path, reach: float = 1.0, fields: Sequence[str] | None = None
+) -> Path:
+    """Write ``dst``: the policy file ``src`` run with ``residual_reach = reach`` and, if
+    ``fields`` is given, moving only those of its residual fields (the others stay at the
+    base controller's value), atomically; its network, training state and every other
+    setting unchanged. Only for a residual policy; ``reach`` in (0, 1]; ``fields`` a
+    non-empty subset of the fields it moves. `ConfigError` otherwise."""
     from cavmerge.io import atomic_save
 
     if isinstance(reach, bool) or not isinstance(reach, (int, float)) or not 0 < reach <= 1:
@@ -137,8 +141,16 @@ def write_reach(src: str | Path, dst: str | Path, reach: float) -> Path:
         raise ConfigError(
             f"policy file {src}: residual_reach is for a residual policy, not {trained.action_map!r}"
         )
+    settings: dict[str, object] = {"residual_reach": float(reach)}
+    if fields is not None:
+        moved = trained.residual_fields or Theta.names()
+        if not fields or any(f not in moved for f in fields):
+            raise ConfigError(
+                f"--fields must be a non-empty subset of the policy's {list(moved)}, got {list(fields)}"
+            )
+        settings["residual_fields"] = [f for f in moved if f in fields]
     model = DualRateSAC.load(Path(src), device="cpu")
-    model.action_settings = {**model.action_settings, "residual_reach": float(reach)}
+    model.action_settings = {**model.action_settings, **settings}
     return atomic_save(model.save, dst)
 
 

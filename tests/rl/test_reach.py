@@ -76,3 +76,25 @@ def test_a_policy_file_with_a_bad_reach_is_refused_with_one_line(tmp_path: Path)
     model.save(bad)
     with pytest.raises(ConfigError, match=r"bad\.zip: residual_reach must be a number in \(0, 1\], got 2\.0"):
         load_policy(bad)
+
+
+def test_a_fields_copy_moves_only_those_fields_and_refuses_others(tmp_path: Path) -> None:
+    sc = Scenario()
+    full = RLController(None, sc)
+    moved = full.trained.residual_fields
+    assert len(moved) >= 2  # the shipped policy moves several fields: narrowing them shows
+    keep = moved[:1]
+    narrow = RLController(write_reach(DEFAULT_POLICY, tmp_path / "n.zip", 1.0, keep), sc)
+    assert narrow.trained.residual_fields == keep and narrow.trained.residual_reach == 1.0
+    views = _views()
+    a = full.actions(views)
+    for got, all_fields, base in zip(
+        narrow.thetas(views), full.thetas(views), full.action_map.thetas(views, np.zeros_like(a)), strict=True
+    ):
+        for name in moved:
+            want = getattr(all_fields, name) if name in keep else getattr(base, name)
+            assert getattr(got, name) == pytest.approx(want, rel=1e-12), name
+    for bad in ([], ["w_nope"], ["alpha_speed"] if "alpha_speed" not in moved else ["w_ev"]):
+        with pytest.raises(ConfigError, match="--fields must be a non-empty subset"):
+            write_reach(DEFAULT_POLICY, tmp_path / "x.zip", 1.0, bad)
+    assert not (tmp_path / "x.zip").exists()
