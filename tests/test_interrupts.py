@@ -168,6 +168,39 @@ def test_sigint_stops_training_with_a_checkpoint_and_says_where(tmp_path, eval_f
     assert sorted(p.name for p in tmpdir.iterdir()) == []  # no cavmerge_env_*, no torch cache
 
 
+def _spawned_children(pid: int) -> list[int]:
+    """The multiprocessing "spawn" children of ``pid`` (not its resource tracker)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (stat.parent / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+        if ppid == pid and b"spawn_main" in cmd and b"resource_tracker" not in cmd:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
+def test_sigint_while_the_eval_env_child_starts_prints_no_traceback(tmp_path):
+    """A Ctrl-C to the process group while the evaluation env's child process is starting
+    (SubprocVecEnv's constructor waits for it): before the fix the parent raised inside that
+    constructor and the child printed a ConnectionResetError traceback."""
+    cfg = tmp_path / "train.toml"
+    cfg.write_text(TRAIN.format(scenario=TINY.as_posix(), eval_freq=150))
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    w = Watched("train", str(cfg), "--out", str(tmp_path / "train"), cwd=tmp_path, tmpdir=tmpdir)
+    w.wait_until(lambda: _spawned_children(w.proc.pid), "the eval env's child", timeout=120)
+    time.sleep(0.5)  # inside its imports (they take seconds), the parent waiting in the constructor
+    rc, stdout, stderr = w.interrupt(group=True)
+    assert rc == 130 and stdout == "", stderr[-800:]
+    assert "Traceback" not in stderr and "Error" not in stderr, stderr[-2000:]
+    assert stderr.strip().splitlines()[-1].startswith("cavmerge: interrupted"), stderr[-800:]
+    assert sorted(p.name for p in tmpdir.iterdir()) == []
+
+
 SWEEP = """
 base = "{base}"
 [overrides]

@@ -1037,11 +1037,16 @@ def _train(
             from multiprocessing import resource_tracker
 
             resource_tracker.ensure_running()
-            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-            try:
-                eval_env = SubprocVecEnv([eval_factory], start_method="spawn")
-            finally:
-                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            # and here a Ctrl-C only sets a flag, raised once the env is built and can be
+            # closed: SIGINT is not always still blocked in this process while the child
+            # starts, and an exception inside SubprocVecEnv's constructor would leave its
+            # worker a half-read pipe (it printed a ConnectionResetError traceback)
+            with deferred_sigint():
+                mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+                try:
+                    eval_env = SubprocVecEnv([eval_factory], start_method="spawn")
+                finally:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             callbacks.append(
                 SeededEvalCallback(
                     eval_env,
