@@ -59,7 +59,7 @@ def main() -> None:
     if chosen is None:
         sys.exit("ship_policy: no candidate meets the rule")
     ckpt = Path(chosen["policy"])
-    m = re.fullmatch(r"sac_(\d+)_steps(?:_reach([0-9.]+)(?:_[a-z_+]+)?)?\.zip", ckpt.name)
+    m = re.fullmatch(r"sac_(\d+)_steps(?:_reach([0-9.]+)(?:_([a-z_+]+))?)?\.zip", ckpt.name)
     if m is None or ckpt.parent.name != ("reach" if m.group(2) else "checkpoints"):
         sys.exit(f"ship_policy: the chosen {ckpt} is not a training run's checkpoint (or its reach copy)")
     run = ckpt.parent.parent
@@ -81,6 +81,7 @@ def main() -> None:
         ),
         "steps": int(m.group(1)),
         "reach": float(m.group(2)) if m.group(2) else 1.0,
+        "fields": m.group(3).split("+") if m.group(3) else None,  # None: every field it was trained on
         "run": f"{run} ({config.group(1) if config else '?'}{f', --seed {seed.group(1)}' if seed else ''})",
         "config": config.group(1) if config else None,
         "seed": int(seed.group(1)) if seed else None,

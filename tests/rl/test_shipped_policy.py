@@ -56,6 +56,10 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     assert re.search(rf"sac_{chosen['steps']}_steps", chosen["chosen"]["policy"])
     # the reach it was chosen with is the one the shipped file runs (1: as trained)
     assert trained.residual_reach == chosen.get("reach", 1.0)
+    if chosen.get("fields"):  # a copy that moves only some of its trained fields
+        assert list(trained.residual_fields) == chosen["fields"]
+    else:
+        assert list(trained.residual_fields) == list(stored.env_config().residual_fields)
     with (SHIPPED / "progress.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert int(rows[-1]["time/total_timesteps"]) >= 0.95 * repo.train.total_steps
