@@ -25,7 +25,7 @@ the start and at the end (the machine is shared; compare only numbers of one run
 the first solver's call alone on the recorded problems, plain (CasADi matrices in and
 out) against through NumPy buffers as `MPC.solve` calls it (alternating the order).
 
-    python benchmarks/mpc_solve.py [--steps 500] [--seed 0] [--solvers fatrop,ipopt]
+    python benchmarks/mpc_solve.py [--steps 500] [--seed 0] [--solvers fatrop,ipopt] [--sqp-max-iter N]
 """
 
 from __future__ import annotations
@@ -117,6 +117,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--solvers", default="fatrop", help="comma-separated mpc.solver values; the first drives")
+    ap.add_argument("--sqp-max-iter", type=int, default=None, help="mpc.sqp_max_iter (default: ours)")
     args = ap.parse_args()
     names = [n.strip() for n in args.solvers.split(",") if n.strip()]
     for n in names:
@@ -128,7 +129,8 @@ def main() -> None:
 
     geom = MergeGeometry()
     lim = VehicleLimits()
-    mpcs = {n: MPC(geom, lim, settings=MPCSettings(solver=n)) for n in names}
+    extra = {} if args.sqp_max_iter is None else {"sqp_max_iter": args.sqp_max_iter}
+    mpcs = {n: MPC(geom, lim, settings=MPCSettings(solver=n, **extra)) for n in names}
     mpc = mpcs[names[0]]
     t0 = time.perf_counter()
     for m in mpcs.values():

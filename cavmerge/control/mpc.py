@@ -102,7 +102,7 @@ class MPCSettings:
     fatrop_max_iter: int = 60  # fatrop iteration cap (IPOPT retries beyond it)
     fatrop_tol_acceptable: float = 1e-3  # fatrop's acceptable tolerance
     tol: float = 1e-6  # solver tolerance (fatrop fails to converge to 1e-8 here)
-    sqp_max_iter: int = 20  # "sqp": Gauss-Newton SQP iteration cap (then fatrop decides)
+    sqp_max_iter: int = 40  # "sqp": Gauss-Newton SQP iteration cap (then fatrop decides)
     sqp_step_tol: float = 1e-4  # "sqp": converged when the largest step component is below this
     jit: bool = True  # JIT-compile the NLP (only if a C compiler is found)
     heading_lookahead_m: float = 8.0  # [m] look-ahead of the heading CLF reference
