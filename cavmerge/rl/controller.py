@@ -80,6 +80,11 @@ class TrainedPolicy:
         return float(self.residual_scale**self.residual_reach)
 
 
+def _is_reach(value: object) -> bool:
+    """Whether ``value`` is a reach: a number (not a bool) in (0, 1]."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value <= 1
+
+
 def load_policy(path: str | Path) -> TrainedPolicy:
     """Load a policy file written by ``cavmerge train``; `ConfigError` (one line) if it is
     missing, unreadable, not an SB3 model or made for other observation/action spaces."""
@@ -105,7 +110,7 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     settings = getattr(model, "observation_settings", None) or {}
     acts = getattr(model, "action_settings", None) or {}
     reach = acts.get("residual_reach", 1.0)
-    if isinstance(reach, bool) or not isinstance(reach, (int, float)) or not 0 < reach <= 1:
+    if not _is_reach(reach):
         raise ConfigError(f"policy file {p}: residual_reach must be a number in (0, 1], got {reach!r}")
     policy = model.policy
     policy.set_training_mode(False)
@@ -134,7 +139,7 @@ def write_reach(
     non-empty subset of the fields it moves. `ConfigError` otherwise."""
     from cavmerge.io import atomic_save
 
-    if isinstance(reach, bool) or not isinstance(reach, (int, float)) or not 0 < reach <= 1:
+    if not _is_reach(reach):
         raise ConfigError(f"--reach must be a number in (0, 1], got {reach!r}")
     trained = load_policy(src)  # checks the file first
     if trained.action_map != "residual":
