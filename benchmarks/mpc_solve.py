@@ -5,8 +5,9 @@ leader that brakes hard and a vehicle merging from the other road; θ changes ev
 step like an RL policy's action, a random walk in [-1, 1]^13). At each step the same
 problem is solved twice, in this process:
 
-* ours: `cavmerge.control.mpc.MPC.solve` (NLP built once, fatrop+JIT, warm start);
-  with ``--solvers fatrop,ipopt`` one `MPC` per primary solver (``mpc.solver``), each
+* ours: `cavmerge.control.mpc.MPC.solve` (NLP built once, JIT, warm start); one `MPC`
+  per primary solver of ``--solvers`` (``mpc.solver``; default ``sqp,fatrop``: the
+  default fast path beside the fatrop path that was the default until 2026-12-18), each
   solving the same problem of every step, side by side, warm-started from its own
   previous solution; the first one drives the plant;
 * reference: a fresh ``casadi.Opti`` with hard CBFs and default IPOPT, rebuilt every
@@ -25,7 +26,7 @@ the start and at the end (the machine is shared; compare only numbers of one run
 the first solver's call alone on the recorded problems, plain (CasADi matrices in and
 out) against through NumPy buffers as `MPC.solve` calls it (alternating the order).
 
-    python benchmarks/mpc_solve.py [--steps 500] [--seed 0] [--solvers fatrop,ipopt] [--sqp-max-iter N]
+    python benchmarks/mpc_solve.py [--steps 500] [--seed 0] [--solvers sqp,fatrop,ipopt] [--sqp-max-iter N]
 """
 
 from __future__ import annotations
@@ -116,7 +117,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--solvers", default="fatrop", help="comma-separated mpc.solver values; the first drives")
+    ap.add_argument(
+        "--solvers", default="sqp,fatrop", help="comma-separated mpc.solver values; the first drives"
+    )
     ap.add_argument("--sqp-max-iter", type=int, default=None, help="mpc.sqp_max_iter (default: ours)")
     args = ap.parse_args()
     names = [n.strip() for n in args.solvers.split(",") if n.strip()]

@@ -22,7 +22,7 @@ Prints a few readable lines, then ONE line of JSON: ``wall_s`` and ``run_wall_s`
 the run's median wall time (compiled solver reused), ``wall_incl_build_s`` adds the
 build, ``target_wall_s`` is the target for ``wall_s``.
 
-``--solvers fatrop,ipopt`` runs the scenario once per ``mpc.solver`` in this process
+``--solvers sqp,fatrop`` runs the scenario once per ``mpc.solver`` in this process
 (the repeats interleaved: solver 1, solver 2, solver 1, ...) and adds ``solvers``
 (per solver: wall, vehicle-steps/s, solve times, breaches, infeasible steps) and
 ``vehicle_steps_per_s_ratio`` (each solver's rate over the first one's) to the JSON;
@@ -30,7 +30,7 @@ the top-level numbers are the first solver's. The load average (``uptime``) at t
 start and the end is in the JSON too: the machine may be shared.
 
     .venv/bin/python benchmarks/run_paper.py [--controller moderately-conservative] [--seed 0] [--repeat 1]
-        [--solvers fatrop]
+        [--solvers sqp,fatrop]   (without it: the scenario's solver, the default sqp)
 """
 
 from __future__ import annotations

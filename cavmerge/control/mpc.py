@@ -93,7 +93,7 @@ class MPCSettings:
 
     horizon: int = 5  # N
     dt_s: float = 0.2  # [s] Δ
-    solver: SolverName = "fatrop"
+    solver: SolverName = "sqp"
     slack_weight: float = 1e6  # ρ, exact-penalty weight per unit of CBF violation
     slack_tol: float = 1e-3  # a slack above this marks the step infeasible
     boundary_slack_factor: float = 100.0  # boundary slacks cost this many times more

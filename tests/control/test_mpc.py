@@ -19,7 +19,12 @@ LIM = VehicleLimits()
 PRM = bf.BarrierParams()
 THETA = preset("moderately-conservative")
 DT = 0.2
-GOLDEN = Path(__file__).parent / "golden" / "mpc_steps.json"
+GOLDEN_DIR = Path(__file__).parent / "golden"
+GOLDEN_SOLVERS = ("sqp", "fatrop")  # the default path and the one behind it
+
+
+def golden_path(solver: str) -> Path:
+    return GOLDEN_DIR / f"mpc_steps_{solver}.json"
 
 
 @pytest.fixture(scope="module")
@@ -171,14 +176,20 @@ def _golden_run(mpc):
     return rows
 
 
-def test_golden_closed_loop_steps(mpc):
-    """A few closed-loop steps of two vehicles against a stored run. The test only reads the
-    golden file; after an intended change regenerate it with
+def test_the_default_solver_has_a_golden_run():
+    assert MPCSettings().solver in GOLDEN_SOLVERS
+
+
+@pytest.mark.parametrize("solver", GOLDEN_SOLVERS)
+def test_golden_closed_loop_steps(solver):
+    """A few closed-loop steps of two vehicles against a stored run of each solver (they
+    stop at different points of the flat free-road problem, docs/control.md). The test only
+    reads the golden files; after an intended change regenerate them with
     ``python -m tests.control.regenerate_golden`` and say why in the commit."""
     if os.environ.get("CAVMERGE_UPDATE_GOLDEN"):
         pytest.fail("the golden test never rewrites its file: run python -m tests.control.regenerate_golden")
-    rows = _golden_run(mpc)
-    golden = json.loads(GOLDEN.read_text())
+    rows = _golden_run(MPC(GEOM, LIM, PRM, MPCSettings(solver=solver)))
+    golden = json.loads(golden_path(solver).read_text())
     assert len(rows) == len(golden)
     for got, want in zip(rows, golden, strict=True):
         for key in want:
@@ -222,7 +233,7 @@ def test_state_barriers_inside_lets_the_merge_gain_decide_outside_the_safe_set()
 
 def test_buffered_solver_call_equals_the_plain_call(mpc):
     """`_Problem.call` (NumPy buffers) returns the plain call's numbers and its own stats."""
-    name = mpc.settings.solver
+    name = "fatrop"  # the NLP solver behind the default sqp path
     plain, buffered = mpc.problem.solver(name), mpc.problem.call(name)
     cases = []
     for road, s, lead in (("merge", 30.0, 45.0), ("main", 0.0, None)):
@@ -303,7 +314,7 @@ def test_sqp_falls_back_to_fatrop_when_it_does_not_converge():
     """With one SQP iteration allowed the fast path cannot converge from a cold start:
     fatrop decides (status and solver say so) and the result is fatrop's."""
     cold = MPC(GEOM, LIM, PRM, MPCSettings(solver="sqp", sqp_max_iter=1))
-    ref = MPC(GEOM, LIM, PRM, MPCSettings())
+    ref = MPC(GEOM, LIM, PRM, MPCSettings(solver="fatrop"))
     x0 = start("main", 20.0, 12.0)
     r, want = cold.solve("a", x0, "main", THETA), ref.solve("a", x0, "main", THETA)
     assert r.success and r.solver == "fatrop" and r.status.startswith("fatrop:")

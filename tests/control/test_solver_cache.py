@@ -48,16 +48,18 @@ def test_second_process_loads_the_compiled_solver(tmp_path):
     if shutil.which("gcc") is None and shutil.which("cc") is None:
         pytest.skip("no C compiler: the solver is not JIT-compiled, nothing is cached")
     first, err1 = run(tmp_path)
-    files = list((tmp_path / "jit").glob("mpc_fatrop_*.casadi"))
-    assert len(files) == 1 and "loaded the compiled fatrop solver" not in err1
+    # the default path (sqp) builds what its solves use: the SQP without slacks here
+    files = sorted((tmp_path / "jit").glob("mpc_*.casadi"))
+    assert files and "built sqp_hard solver" in err1 and "loaded the compiled" not in err1
     second, err2 = run(tmp_path)
-    assert "loaded the compiled fatrop solver from the cache" in err2
+    assert "loaded the compiled sqp_hard solver from the cache" in err2 and "built " not in err2
     assert second == pytest.approx(first, abs=1e-9)
-    files[0].write_bytes(b"not a casadi file")
+    for f in files:
+        f.write_bytes(b"not a casadi file")
     third, err3 = run(tmp_path)
     assert "ignoring unreadable solver cache" in err3
     assert third == pytest.approx(first, abs=1e-9)
-    assert files[0].stat().st_size > 1000  # replaced by a good one
+    assert all(f.stat().st_size > 1000 for f in files)  # replaced by good ones
 
 
 def _square():

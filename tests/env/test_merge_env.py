@@ -156,7 +156,7 @@ def test_every_reward_term_in_info(make_env) -> None:
     for key in ("infeasible", "breach", "breached", "mpc_status", "fallback", "is_success", "safety"):
         assert key in info, key
     assert isinstance(info["infeasible"], bool) and isinstance(info["breach"], bool)
-    assert info["mpc_status"].startswith(("fatrop:", "ipopt:"))
+    assert info["mpc_status"].startswith(("sqp:", "fatrop:", "ipopt:"))
     assert info["theta"] == Theta.from_action(a, env.theta_bounds).as_dict()
 
 

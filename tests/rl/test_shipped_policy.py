@@ -43,7 +43,14 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     assert stored.env_config().episodes == "study"
     assert stored.env_config().action_map == "residual" and trained.action_map == "residual"
     assert trained.residual_base == stored.env_config().residual_base == "scheduled"
-    assert stored.load_scenario() == load_scenario(ROOT / "scenarios" / "paper.toml")
+    # trained when fatrop was the MPC's default solver (until 2026-12-18); apart from that
+    # the scenario it was trained under is the default one
+    trained_under, default = stored.load_scenario(), load_scenario(ROOT / "scenarios" / "paper.toml")
+    assert trained_under.mpc.solver == "fatrop" and default.mpc.solver == "sqp"
+    assert (
+        trained_under.model_copy(update={"mpc": trained_under.mpc.model_copy(update={"solver": "sqp"})})
+        == default
+    )
     # the run went to its end within the 2.5-h budget; the shipped model is the checkpoint
     # chosen on the validation seeds (its step count in chosen.json), and the curves cover it
     info = json.loads((SHIPPED / "train.json").read_text())
