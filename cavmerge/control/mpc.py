@@ -32,20 +32,21 @@ expression, so its row becomes ``0 + s >= 0`` -- met by the slack's own bound at
 ``s = 0`` and without any influence on the other variables (no far-away dummy vehicle,
 and no free row, which fatrop handles badly).
 
-Solvers: ``fatrop`` (structure-exploiting interior point, default) or ``ipopt``; if
-the primary solver fails, the other one retries from a cold start before the step is
-declared a solver failure. Measured on 300 closed-loop steps (benchmark scenario),
+Solvers: ``sqp`` (the default since 2026-12-18, below), ``fatrop``
+(structure-exploiting interior point; the default before) or ``ipopt``; if fatrop or
+IPOPT as the primary solver fails, the other one retries from a cold start before the
+step is declared a solver failure. Measured on 300 closed-loop steps (benchmark scenario),
 fatrop with ``tol_acceptable = 1e-3`` converged in 296 and agreed with IPOPT's
 verdict in all of them; it may end in a different local minimum than IPOPT (both
 pass the check above). JIT compilation (``-O3``, ~7 s once per process) is used when
 a C compiler is present.
 
-``sqp`` (opt-in): a Gauss-Newton SQP on the condensed problem (`_CondensedSQP`, dense
+``sqp`` (the default): a Gauss-Newton SQP on the condensed problem (`_CondensedSQP`, dense
 QPs by daqp), warm-started from the shifted plan and its multipliers, first without
 the slacks (accepted only where the slacks' multipliers certify that it is also the
 exact-penalty problem's point), else with them; a solution is accepted only when the
 SQP converged and it passes the same own check. Otherwise fatrop solves the step as
-the default path would (warm), then IPOPT (cold). docs/control.md has the numbers.
+the ``fatrop`` path would (warm), then IPOPT (cold). docs/control.md has the numbers.
 """
 
 from __future__ import annotations
@@ -814,7 +815,7 @@ class MPC:
         order: list[SolverName] = {
             "fatrop": ["fatrop", "ipopt"],
             "ipopt": ["ipopt", "fatrop"],
-            "sqp": ["sqp", "fatrop", "ipopt"],  # fatrop as the default path would, then IPOPT
+            "sqp": ["sqp", "fatrop", "ipopt"],  # fatrop as the "fatrop" path would, then IPOPT
         }[primary]
         t0 = time.perf_counter()
         iterations = 0
@@ -829,7 +830,7 @@ class MPC:
                 if accepted is not None:
                     break
                 continue
-            # a retry starts cold; fatrop behind "sqp" warm, as the default path does
+            # a retry starts cold; fatrop behind "sqp" warm, as the "fatrop" path does
             warm_start = i == 0 or (i == 1 and order[0] == "sqp")
             x_init = guess if warm_start else self._initial_guess(object(), road, x0)
             solve = pb.call(name)
