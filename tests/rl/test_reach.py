@@ -37,7 +37,8 @@ def _views() -> list[VehicleView]:
 
 def test_a_reach_copy_runs_the_same_network_with_the_residual_scaled(tmp_path: Path) -> None:
     sc = Scenario()
-    full = RLController(None, sc)
+    # the shipped policy at its trained reach (it ships at a reach of its own)
+    full = RLController(write_reach(DEFAULT_POLICY, tmp_path / "one.zip", 1.0), sc)
     assert full.trained.action_map == "residual" and full.trained.residual_reach == 1.0
     half = RLController(write_reach(DEFAULT_POLICY, tmp_path / "half.zip", 0.5), sc)
     t = half.trained
@@ -80,7 +81,7 @@ def test_a_policy_file_with_a_bad_reach_is_refused_with_one_line(tmp_path: Path)
 
 def test_a_fields_copy_moves_only_those_fields_and_refuses_others(tmp_path: Path) -> None:
     sc = Scenario()
-    full = RLController(None, sc)
+    full = RLController(write_reach(DEFAULT_POLICY, tmp_path / "one.zip", 1.0), sc)
     moved = full.trained.residual_fields
     assert len(moved) >= 2  # the shipped policy moves several fields: narrowing them shows
     keep = moved[:1]
