@@ -210,20 +210,31 @@ def _cli(args: list[str], cwd: Path, tmpdir: Path) -> subprocess.Popen:
     )  # fmt: skip
 
 
-RUN = ["run", str(TINY), "--out", "out", "--steps", "--seed", "3"]
+N_LONG = 40  # vehicles: a run long enough to be stopped part-way (tiny's 6 take < 1 s)
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory) -> Path:
+def long_run(tmp_path_factory) -> list[str]:
+    """``cavmerge run`` of tiny.toml with N_LONG vehicles, seed 3, writing steps.csv."""
+    text = TINY.read_text()
+    assert "n_vehicles = 6\n" in text
+    path = tmp_path_factory.mktemp("scenario") / "tiny_long.toml"
+    path.write_text(text.replace("n_vehicles = 6\n", f"n_vehicles = {N_LONG}\n"))
+    return ["run", str(path), "--out", "out", "--steps", "--seed", "3"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, long_run) -> Path:
     """The steps.csv of the run, uninterrupted."""
     cwd = tmp_path_factory.mktemp("reference")
-    proc = _cli([*RUN, "--quiet"], cwd, cwd)
+    proc = _cli([*long_run, "--quiet"], cwd, cwd)
     assert proc.wait(timeout=900) == 0, proc.stderr.read().decode()[-500:]  # type: ignore[union-attr]
     return cwd / "out" / "steps.csv"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
-def test_a_run_stopped_while_streaming_leaves_no_steps_csv(uninterrupted, tmp_path, sig):
+def test_a_run_stopped_while_streaming_leaves_no_steps_csv(uninterrupted, long_run, tmp_path, sig):
+    RUN = long_run
     work, tmpdir = tmp_path / "cwd", tmp_path / "tmp"
     work.mkdir()
     tmpdir.mkdir()
@@ -231,7 +242,9 @@ def test_a_run_stopped_while_streaming_leaves_no_steps_csv(uninterrupted, tmp_pa
     err = b""
     deadline = time.monotonic() + 600
     os.set_blocking(proc.stderr.fileno(), False)  # type: ignore[union-attr]
-    while not re.findall(rb"vehicles:.*\b[2-4]/6", err):  # part-way through the vehicles
+    # part-way through the vehicles (far from the end, where the simulation closes and
+    # removes its scratch folder before the run folder is written)
+    while not re.findall(rb"vehicles:.*\b([2-9]|1[0-9])/%d" % N_LONG, err):
         assert proc.poll() is None and time.monotonic() < deadline, err.decode()[-500:]
         err += proc.stderr.read() or b""  # type: ignore[union-attr]
         time.sleep(0.05)
