@@ -3,7 +3,8 @@
 Each checkpoint (``sac_<N>_steps.zip`` of the given training folders, and any extra policy
 files) runs `scenarios/paper.toml` (the default protocol) as controller ``rl`` on the
 validation seeds; one row of JSON per candidate (means over the seeds of the runs' means;
-infeasible steps per run; breaches and collisions summed), then ONE line with all of them
+infeasible steps per run; breaches and collisions summed; the MPC solver they ran with,
+``mpc_solver``: rows of different solvers are never chosen among together), then ONE line with all of them
 and the chosen one. Rule, fixed before looking at any number: among the candidates with 0
 breaches and 0 collisions, those within 1 infeasible step per run of the fewest; among them
 the lowest ½u² + polynomial fuel whose travel time is within 1 % of ``--travel-ref`` (the best
@@ -57,7 +58,7 @@ def one(job: tuple[str, int]) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         ctrl = controllers.make("scheduled", sc) if policy == SCHEDULE else controllers.make("rl", sc, policy)
         s = run_scenario(sc, ctrl, seed, Path(tmp) / "run").summary
-    return {"policy": policy, "seed": seed, **{k: s[k] for k in KEYS}}
+    return {"policy": policy, "seed": seed, "mpc_solver": sc.mpc.solver, **{k: s[k] for k in KEYS}}
 
 
 def candidates(folders: list[Path], every: int) -> list[str]:
@@ -110,7 +111,7 @@ def main() -> None:
     cands = []
     for p in pols:
         rs = [r for r in rows if r["policy"] == p]
-        c = {"policy": p}
+        c = {"policy": p, "mpc_solver": rs[0]["mpc_solver"]}
         for k in KEYS:
             tot = sum(r[k] for r in rs)
             c[k] = round(tot / n, 4) if k.endswith("_mean") or k == "infeasible_total" else tot
@@ -120,7 +121,19 @@ def main() -> None:
 
 
 def choose(cands: list[dict], travel_ref: float | None, schedule_tol: float | None = None) -> dict | None:
-    """The rule of the module doc over candidate rows (rule 2 with ``schedule_tol``)."""
+    """The rule of the module doc over candidate rows (rule 2 with ``schedule_tol``).
+
+    Rows measured with different MPC solvers (``mpc_solver``; rows of before 2026-12-18 do
+    not say) are not compared: the solvers' systematic differences are as large as the
+    near-ties the rule decides."""
+    solvers = sorted({c["mpc_solver"] for c in cands if c.get("mpc_solver")})
+    if len(solvers) > 1:
+        count = {n: sum(c.get("mpc_solver") == n for c in cands) for n in solvers}
+        raise SystemExit(
+            "select_policy: candidate rows of different MPC solvers ("
+            + ", ".join(f"{n}: {k}" for n, k in count.items())
+            + "); choose among rows of one solver"
+        )
     if schedule_tol is not None:
         return choose_by_schedule(cands, travel_ref, schedule_tol)
     safe = [c for c in cands if c["breaches"] == 0 and c["collisions"] == 0]

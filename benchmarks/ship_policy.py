@@ -86,6 +86,8 @@ def main() -> None:
         "config": config.group(1) if config else None,
         "seed": int(seed.group(1)) if seed else None,
         "note": args.note,
+        # the MPC solver the rows were measured with (rows of before 2026-12-18 do not say)
+        "mpc_solver": next((c["mpc_solver"] for c in cands if c.get("mpc_solver")), None),
     }
     print(json.dumps({k: doc[k] for k in ("chosen", "steps", "run")}))
     print(f"{len(cands)} candidates")

@@ -54,3 +54,14 @@ def test_rule_2_needs_the_schedules_row_and_rule_1_is_unchanged() -> None:
     cands = [row("fast", 12.0, 6.0, 14.0), row("smooth", 12.1, 4.0, 12.0), row("slower", 12.2, 3.0, 11.0)]
     assert choose(cands, 12.0)["policy"] == "smooth"  # lowest ½u² + fuel within 1 % of 12.0
     assert choose(cands, None)["policy"] == "fast"  # no reference: the fastest
+
+
+def test_rows_of_different_mpc_solvers_are_not_chosen_among_together() -> None:
+    """The solvers differ systematically by about as much as the near-ties the rule decides
+    (docs/results.md): a --combine of rows from both is refused; rows that do not say
+    (measured before the field existed) go with either."""
+    sqp = [{**SCHED, "mpc_solver": "sqp"}, {**row("a", 12.001, 4.9, 12.9), "mpc_solver": "sqp"}]
+    assert choose(sqp, 12.0, 0.001)["policy"] == "a"
+    assert choose([*sqp, row("old", 12.0, 4.0, 12.0)], 12.0, 0.001)["policy"] == "old"
+    with pytest.raises(SystemExit, match=r"different MPC solvers \(fatrop: 1, sqp: 2\)"):
+        choose([*sqp, {**row("b", 12.0, 4.0, 12.0), "mpc_solver": "fatrop"}], 12.0, 0.001)
