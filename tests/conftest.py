@@ -105,3 +105,22 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         if reporter is not None:
             reporter.write_line("\n".join(lines), red=True)
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+@pytest.fixture(scope="session")
+def tiny_with_vehicles(tmp_path_factory: pytest.TempPathFactory):
+    """``n -> path``: scenarios/tiny.toml with ``n`` vehicles instead of 6 (a run long enough
+    to be stopped part-way: tiny's 6 take < 1 s), one file per ``n`` for the session."""
+    tiny = ROOT / "scenarios" / "tiny.toml"
+    made: dict[int, Path] = {}
+
+    def make(n: int) -> Path:
+        if n not in made:
+            text = tiny.read_text()
+            assert "n_vehicles = 6\n" in text
+            path = tmp_path_factory.mktemp("scenario") / f"tiny{n}.toml"
+            path.write_text(text.replace("n_vehicles = 6\n", f"n_vehicles = {n}\n"))
+            made[n] = path
+        return made[n]
+
+    return make

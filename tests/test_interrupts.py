@@ -98,11 +98,9 @@ def _no_child_left():
 
 
 @pytest.fixture(scope="module")
-def long_tiny(tmp_path_factory) -> Path:
-    """tiny.toml with 25 vehicles: ~3 s of simulation, most of it MPC solves."""
-    path = tmp_path_factory.mktemp("scen") / "tiny25.toml"
-    path.write_text(TINY.read_text().replace("n_vehicles = 6", "n_vehicles = 25"))
-    return path
+def long_tiny(tiny_with_vehicles) -> Path:
+    """tiny.toml with 25 vehicles: a few seconds of simulation, most of it MPC solves."""
+    return tiny_with_vehicles(25)
 
 
 @pytest.mark.parametrize("at_vehicle", [-1, 0, 3, 12, 22])

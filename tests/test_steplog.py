@@ -214,13 +214,9 @@ N_LONG = 40  # vehicles: a run long enough to be stopped part-way (tiny's 6 take
 
 
 @pytest.fixture(scope="module")
-def long_run(tmp_path_factory) -> list[str]:
+def long_run(tiny_with_vehicles) -> list[str]:
     """``cavmerge run`` of tiny.toml with N_LONG vehicles, seed 3, writing steps.csv."""
-    text = TINY.read_text()
-    assert "n_vehicles = 6\n" in text
-    path = tmp_path_factory.mktemp("scenario") / "tiny_long.toml"
-    path.write_text(text.replace("n_vehicles = 6\n", f"n_vehicles = {N_LONG}\n"))
-    return ["run", str(path), "--out", "out", "--steps", "--seed", "3"]
+    return ["run", str(tiny_with_vehicles(N_LONG)), "--out", "out", "--steps", "--seed", "3"]
 
 
 @pytest.fixture(scope="module")
@@ -234,11 +230,10 @@ def uninterrupted(tmp_path_factory, long_run) -> Path:
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
 def test_a_run_stopped_while_streaming_leaves_no_steps_csv(uninterrupted, long_run, tmp_path, sig):
-    RUN = long_run
     work, tmpdir = tmp_path / "cwd", tmp_path / "tmp"
     work.mkdir()
     tmpdir.mkdir()
-    proc = _cli(RUN, work, tmpdir)
+    proc = _cli(long_run, work, tmpdir)
     err = b""
     deadline = time.monotonic() + 600
     os.set_blocking(proc.stderr.fileno(), False)  # type: ignore[union-attr]
@@ -258,7 +253,7 @@ def test_a_run_stopped_while_streaming_leaves_no_steps_csv(uninterrupted, long_r
         return
     # a SIGKILL leaves the process's scratch folder (SUMO's inputs) until the next command
     assert len(scratch) == 1 and scratch[0].startswith(f"cavmerge_run_{proc.pid}-"), scratch
-    again = _cli([*RUN, "--quiet"], work, tmpdir)  # the same command again
+    again = _cli([*long_run, "--quiet"], work, tmpdir)  # the same command again
     assert again.wait(timeout=900) == 0, again.stderr.read().decode()[-500:]  # type: ignore[union-attr]
     assert sorted(p.name for p in (work / "out").iterdir()) == [
         "run.json", "scenario.toml", "steps.csv", "summary.csv", "vehicles.csv",
