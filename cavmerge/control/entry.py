@@ -164,12 +164,19 @@ def braking_viable(
     ics: tuple[Braking, ...] = (),
     travel_s: float = 0.0,
     accel_mps2: float = 0.0,
+    ic_rear_m: float = 0.0,
 ) -> bool:
     """Whether an ego at arc length ``s_m`` (on a road of arc length ``length_m``) with speed
     ``v_mps`` keeps every barrier while it brakes at ``decel_mps2`` to a stop and its
     neighbours brake as hard as they may (`Braking`): the rear-end barrier to ``ip`` at
-    every instant until both stand, and the merge barrier to each vehicle of ``ics`` (every
-    vehicle of the other road ahead of it in the order) while the ego is before MP.
+    every instant until both stand, the merge barrier to each vehicle of ``ics`` (every
+    vehicle of the other road ahead of it in the order) while the ego is before MP, and,
+    once the ego is past MP, the rear-end barrier to each of them too (on the exit it is a
+    leader of the ego's path; its rear point lies ``ic_rear_m`` behind its front: length plus
+    clearance). The merge barrier at MP leaves a gap of φ_r v + δ, which is short of the
+    rear-end barrier's sqrt(a_e²) v + ``ic_rear_m`` at high speed (1.2 v + 3.74 m against
+    1.22 v + 3.4 m with the defaults): without the last check, a manoeuvre that keeps the
+    merge barrier to MP can break the rear-end barrier just past it.
 
     This is the backup-set condition of the admission (`entry.check = "viable"`): braking
     is always available (the box holds ``a_min``), and a leader that brakes later or less
@@ -197,4 +204,9 @@ def braking_viable(
         b = d - d_c - barrier.phi_r_s * (length_m - d) / length_m * v - barrier.delta_m - VIABILITY_MARGIN_M
         if np.any(b[before] < -CONTRACT_TOL):
             return False
+        past = ~before  # the ego on the exit: the other-road vehicle is a rear-end leader there
+        if np.any(past):
+            gap = (d - d_c)[past] - ic_rear_m - VIABILITY_MARGIN_M
+            if np.any(gap < 0) or np.any(gap * gap / a2 - v[past] ** 2 < -CONTRACT_TOL):
+                return False
     return True

@@ -533,6 +533,7 @@ class MergeSimulation:
             veh.s_m, float(veh.x[3]), self.geom.road(veh.road).arc_length_m, -self.limits.a_min_mps2,
             self.barrier, ip, ics,
             travel_s=0.0 if accel_mps2 is None else self.dt, accel_mps2=accel_mps2 or 0.0,
+            ic_rear_m=self.length_m,
         )  # fmt: skip
 
     def _safety_filter(self, veh: Vehicle, res: MPCResult, applied: dict[str, MPCResult]) -> MPCResult:

@@ -14,6 +14,7 @@ from cavmerge.control.barriers import BarrierParams
 from cavmerge.control.entry import VIABILITY_MARGIN_M, Braking, braking_viable
 from cavmerge.controllers import make
 from cavmerge.cosim.demand import Arrival
+from cavmerge.cosim import simulation as sim_module
 from cavmerge.cosim.simulation import MergeSimulation
 from cavmerge.experiment import summarise
 from cavmerge.metrics import StepTally
@@ -52,6 +53,22 @@ def test_merge_entry_closing_on_the_other_roads_vehicle_is_not_viable():
     assert L - 100.0 - BARRIER.delta_m > 0
     assert not braking_viable(0.0, 15.0, L, 5.0, BARRIER, None, (ic,))
     assert braking_viable(0.0, 15.0, L, 5.0, BARRIER, None, (Braking(60.0, 15.0, 5.0),))
+
+
+def test_past_mp_the_other_roads_vehicle_is_a_rear_end_leader():
+    # the ego 1 m before MP at 12 m/s, the other road's vehicle at 12 m/s past MP, 1 m beyond
+    # the merge barrier's boundary. Holding +4 m/s^2 for the step then braking keeps the merge
+    # barrier to MP, but past MP the vehicle ahead is its rear-end leader, and the merge
+    # barrier's gap at MP (phi_r v + delta = 1.2 v + 3.74 m) is short of the rear-end barrier's
+    # (1.22 v + length and clearance, 3.4 m) at the speed the throttle adds
+    v, d, rear = 12.0, 1.0, 3.4
+    phi = BARRIER.phi_r_s * (L - d) / L * v
+    ic = Braking(-(phi + BARRIER.delta_m + VIABILITY_MARGIN_M - d) - 1.0, v, 5.0)
+    throttle = dict(travel_s=0.2, accel_mps2=4.0)
+    assert braking_viable(L - d, v, L, 5.0, BARRIER, None, (ic,), **throttle)  # the merge barrier alone
+    assert not braking_viable(L - d, v, L, 5.0, BARRIER, None, (ic,), **throttle, ic_rear_m=rear)
+    # braking through the step instead keeps both: the backup the safety filter applies
+    assert braking_viable(L - d, v, L, 5.0, BARRIER, None, (ic,), travel_s=0.2, accel_mps2=-5.0, ic_rear_m=rear)
 
 
 def test_holding_an_input_first_is_monotone_in_the_acceleration():
@@ -117,6 +134,19 @@ def test_the_backup_keeps_every_barrier_under_random_theta():
     backup = [r for r in rows if r.fallback == "backup"]
     assert backup and summary["infeasible_total"] > 0
     assert summary["breaches"] == 0 and summary["breaches_not_counted"] == 0 and summary["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_past_mp_check_removes_the_breach_traced_on_the_envelope(monkeypatch):
+    # random θ at 0.6 veh/s per road, seed 2 (envelope grid): merge.21 was let through at
+    # +4 m/s^2 just before MP and broke the rear-end barrier to the main road's vehicle ahead of
+    # it once past MP (b_rear = -5.0). Without the past-MP check the breach is back.
+    sc = load_scenario(PAPER, {"sequencing": "sdf", "demand.rate_main_vps": 0.6, "demand.rate_merge_vps": 0.6})
+    summary = _run(sc, "random", 2)[2]
+    assert summary["breaches"] + summary["breaches_not_counted"] == 0 and summary["collisions"] == 0
+    full = sim_module.braking_viable
+    monkeypatch.setattr(sim_module, "braking_viable", lambda *a, **k: full(*a, **{**k, "ic_rear_m": 0.0}))
+    assert _run(sc, "random", 2)[2]["breaches"] > 0
 
 
 def test_a_collision_counts_once_per_pair_in_vehicles_and_summary():
