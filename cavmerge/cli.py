@@ -115,7 +115,7 @@ def _plot(args: argparse.Namespace) -> int:
 
     for path in plot_folder(
         args.dir, x=args.x, time_s=args.time, vehicles=args.vehicles, out_dir=args.out,
-        animate=args.animate, stride=args.stride,
+        animate=args.animate, stride=args.stride, y=args.y,
     ):  # fmt: skip
         print(path)
     return 0
@@ -204,6 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
         "dir", help="sweep folder (cells.csv), run folder (steps.csv) or training folder (progress.csv)"
     )
     plt.add_argument("--x", help="sweep: x axis, a cells.csv column (default: total arrival rate [veh/s])")
+    plt.add_argument(
+        "--y",
+        help="sweep: heat maps over --x (default demand.rate_main_vps) x this cells.csv column "
+        "(e.g. demand.cav_share), one PNG per metric, a panel per controller",
+    )
     plt.add_argument("--time", type=float, help="run: time of the snapshot [s] (default: see README)")
     plt.add_argument("--vehicles", help="run: vehicle ids for the CBF and theta panels, comma separated")
     plt.add_argument("--out", help="folder for the PNGs (default: DIR)")

@@ -43,7 +43,7 @@ import pandas as pd
 
 from cavmerge.errors import ConfigError
 from cavmerge.io import atomic_save, check_output_dir
-from cavmerge.table import ITEMS, controller_order, numeric, read_cells
+from cavmerge.table import ITEMS, controller_order, numeric, read_cells, with_throughput
 from cavmerge.visual import VEHICLE_WIDTH_M
 
 TRAIL_S = 3.0  # track drawn behind each vehicle in the snapshot [s]
@@ -79,8 +79,11 @@ def plot_folder(
     out_dir: str | Path | None = None,
     animate: bool = False,
     stride: int = 1,
+    y: str | None = None,
 ) -> list[Path]:
     """Figures of a sweep folder (``cells.csv``) or a run folder (``steps.csv``); their paths.
+
+    A sweep with ``y``: heat maps over ``x`` x ``y`` (`plot_heatmaps`) instead of the lines.
 
     ``animate``: instead, the animation of a run folder (`cavmerge.animate`, ``stride``:
     one frame every N recorded steps)."""
@@ -95,6 +98,8 @@ def plot_folder(
 
         return animate_run(d, out, stride=stride)
     if (d / "cells.csv").is_file():
+        if y is not None:
+            return plot_heatmaps(d, out, x=x, y=y)
         return [plot_sweep(d, out, x=x)]
     if (d / "steps.csv").is_file():
         ids = vehicles.split(",") if isinstance(vehicles, str) else vehicles
@@ -241,6 +246,100 @@ def plot_sweep(folder: Path, out: Path, x: str | None = None) -> Path:
     atomic_save(lambda tmp: fig.savefig(tmp, dpi=DPI), path)
     plt.close(fig)
     return path
+
+
+# (name, title, cells.csv columns summed per run, how the runs of a point combine)
+HEATMAP_METRICS: tuple[tuple[str, str, tuple[str, ...], str], ...] = (
+    ("collisions", "collisions [Σ over runs, pairs, every vehicle]", ("collisions",), "sum"),
+    (
+        "breaches",
+        "breaches [Σ over runs, every CAV that entered]",
+        ("breaches", "breaches_not_counted"),
+        "sum",
+    ),
+    ("stuck", "vehicles left in the CZ at the time cap [Σ over runs]", ("in_zone_at_cap",), "sum"),
+    (
+        "infeasible",
+        "infeasible steps [per run, every CAV that entered]",
+        ("infeasible_total", "infeasible_not_counted"),
+        "mean",
+    ),
+    ("travel_time", "travel time, waits included [s]", ("travel_time_s_mean",), "mean"),
+    ("fuel", "fuel [mL]", ("fuel_ml_mean",), "mean"),
+    ("half_u2", "½u² [m²/s³]", ("half_u2_mean",), "mean"),
+    ("throughput", "throughput through MP [veh/h, every vehicle]", ("throughput_vph",), "mean"),
+    ("admission_wait", "admission wait [s]", ("admission_wait_s_mean",), "mean"),
+)
+
+
+def heatmap_values(cells: pd.DataFrame, x: str, y: str) -> pd.DataFrame:
+    """Per (controller, x, y) of the ok cells of a text cells.csv (with ``throughput_vph``,
+    `table.with_throughput`): one column per `HEATMAP_METRICS` name and ``runs``."""
+    ok = cells[cells["status"] == "ok"]
+    cols = sorted({c for _, _, parts, _ in HEATMAP_METRICS for c in parts})
+    vals = numeric(ok, cols)
+    data = pd.DataFrame({"controller": ok["controller"], x: numeric(ok, [x])[x], y: numeric(ok, [y])[y]})
+    for name, _, parts, _ in HEATMAP_METRICS:
+        per_run = vals[list(parts)]
+        data[name] = per_run.sum(axis=1, min_count=len(parts))
+    g = data.groupby(["controller", x, y], sort=False)
+    how = {name: h for name, _, _, h in HEATMAP_METRICS}
+    out = pd.DataFrame({name: getattr(g[name], how[name])() for name in how})
+    sums = [name for name, h in how.items() if h == "sum"]
+    out[sums] = g[sums].sum(min_count=1)
+    out["runs"] = g.size()
+    return out.reset_index()
+
+
+def plot_heatmaps(folder: Path, out: Path, x: str | None, y: str) -> list[Path]:
+    """``heatmap_<metric>.png`` for each of `HEATMAP_METRICS`: ``y`` (rows) x ``x`` (columns,
+    default ``demand.rate_main_vps``), one panel per controller, each point's value written in
+    its square (empty: no finished run there)."""
+    cells, meta = read_cells(folder)
+    x = x or RATE_KEYS[0]
+    for key, flag in ((x, "--x"), (y, "--y")):
+        if key not in cells.columns:
+            cols = ", ".join(c for c in cells.columns if c not in ("cell_id", "status", "error"))
+            raise ConfigError(f"{flag} {key!r}: not a column of cells.csv; choose one of: {cols}")
+    if not (cells["status"] == "ok").any():
+        raise ConfigError(f"{folder}: cells.csv has no finished (status ok) cell yet")
+    table = heatmap_values(with_throughput(cells, folder), x, y)
+    ctrls = controller_order(table["controller"])
+    xs, ys = sorted(table[x].unique()), sorted(table[y].unique(), reverse=True)
+    plt = _pyplot()
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, title, _, _ in HEATMAP_METRICS:
+        width = max(2.7 * len(ctrls) + 0.6, 5.0)
+        fig, axes = plt.subplots(1, len(ctrls), figsize=(width, 3.2), squeeze=False)
+        grid_all = [
+            table[table["controller"] == c]
+            .pivot(index=y, columns=x, values=name)
+            .reindex(index=ys, columns=xs)
+            for c in ctrls
+        ]
+        finite = np.concatenate([g.to_numpy(dtype=float).ravel() for g in grid_all])
+        finite = finite[np.isfinite(finite)]
+        lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+        for ax, ctrl, grid in zip(axes[0], ctrls, grid_all, strict=True):
+            arr = grid.to_numpy(dtype=float)
+            im = ax.imshow(arr, aspect="auto", cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1)
+            ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs], fontsize=7)
+            ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys], fontsize=7)
+            ax.set_title(ctrl, fontsize=8)
+            ax.set_xlabel(x, fontsize=7)
+            for (i, j), v in np.ndenumerate(arr):
+                if np.isfinite(v):
+                    text = f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
+                    ax.text(j, i, text, ha="center", va="center", fontsize=5.5, color="w")
+        axes[0][0].set_ylabel(y, fontsize=7)
+        fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
+        fig.suptitle(f"{meta.get('name', folder.name)}: {title}", fontsize=8)
+        path = out / f"heatmap_{name}.png"
+        atomic_save(lambda tmp, f=fig: f.savefig(tmp, dpi=DPI), path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
 
 
 # --------------------------------------------------------------------- runs

@@ -23,11 +23,16 @@ order of ``cells.csv``. Only cells with status ``ok`` count; every such cell is 
   means) have a row of their own, and so have the vehicles a run left in the CZ when it
   stopped at its time cap (a deadlock, not a result): every vehicle that entered counts.
 
+* Throughput through MP [veh/h]: mean ± std over the runs of each run's `throughput_vph`
+  (every vehicle of the run's vehicles.csv that crossed MP, human drivers too, over the
+  time from the first arrival to the last crossing; read from each cell's vehicles.csv).
+
 The std over runs is the sample standard deviation (ddof = 1; ``nan`` for one run).
 ``--by KEY`` writes one block per value of a ``cells.csv`` column (e.g.
-``demand.rate_main_vps``), into files of its own: ``table_by_KEY.md`` and ``.csv``.
-``table.csv`` is tidy for analysis: columns ``[KEY,] item, stat, <controllers>`` with stat
-``mean``, ``std``, ``sum`` and ``n`` (runs).
+``demand.rate_main_vps``), into files of its own: ``table_by_KEY.md`` and ``.csv``;
+``--by KEY1,KEY2`` one block per combination (e.g. rate x CAV share for the envelope).
+``table.csv`` is tidy for analysis: columns ``[KEY, ...] item, stat, <controllers>`` with
+stat ``mean``, ``std``, ``sum`` and ``n`` (runs).
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ import pandas as pd
 from cavmerge.errors import ConfigError
 from cavmerge.io import atomic_write, check_output_dir, csv_text
 
+GROUP_SEP = "|"  # joins the values of several --by keys into one group label
 PAPER_ORDER = ("conservative", "moderately-conservative", "moderately-aggressive", "aggressive")
 STATS = ("mean", "std", "sum", "n")
 
@@ -69,8 +75,43 @@ ITEMS: tuple[tuple[str, str, str, Shown], ...] = (
         "sum",
     ),
     ("collisions", "Collisions [Σ over runs]", "collisions", "sum"),
+    # every vehicle that crossed MP, human drivers too (`throughput_vph`, from vehicles.csv)
+    ("throughput", "Throughput through MP [veh/h]", "throughput_vph", "mean_std"),
     ("in_zone_at_cap", "Vehicles left in the CZ at the time cap [Σ over runs]", "in_zone_at_cap", "sum"),
 )
+
+
+def throughput_vph(arrival_s: Iterable[float], mp_s: Iterable[float]) -> float:
+    """Vehicles through MP per hour [veh/h]: the vehicles that crossed MP (``mp_s`` not NaN)
+    over the time from the first arrival to the last crossing; NaN below two crossings."""
+    arrivals = [float(a) for a in arrival_s]
+    crossed = [float(t) for t in mp_s if not math.isnan(float(t))]
+    if len(crossed) < 2 or not arrivals:
+        return math.nan
+    span = max(crossed) - min(arrivals)
+    return 3600.0 * len(crossed) / span if span > 0 else math.nan
+
+
+def with_throughput(cells: pd.DataFrame, sweep_dir: str | Path) -> pd.DataFrame:
+    """``cells`` (text) with a ``throughput_vph`` column from each ok cell's vehicles.csv
+    (`throughput_vph`; ``""`` where the cell has none)."""
+    d = Path(sweep_dir)
+    out = cells.copy()
+    values = []
+    for cid, status in zip(cells.get("cell_id", []), cells.get("status", []), strict=True):
+        path = d / "cells" / str(cid) / "vehicles.csv"
+        if status != "ok" or not path.is_file():
+            values.append("")
+            continue
+        v = pd.read_csv(path, usecols=["arrival_time_s", "mp_time_s"])
+        values.append(repr(throughput_vph(v["arrival_time_s"], v["mp_time_s"])))
+    out["throughput_vph"] = values
+    return out
+
+
+def by_keys(by: str | None) -> list[str]:
+    """The ``--by`` keys: none, one, or several separated by commas."""
+    return [k.strip() for k in by.split(",") if k.strip()] if by else []
 
 
 def read_cells(sweep_dir: str | Path) -> tuple[pd.DataFrame, dict]:
@@ -123,15 +164,19 @@ def build_table(cells: pd.DataFrame, by: str | None = None) -> tuple[list[str], 
     left out: mean, sample std (ddof 1), sum (NaN when no value) and n.
     ``failed``: index group, one column per controller, the cells not ok.
     """
-    if len(cells) and by is not None and by not in cells.columns:
-        cols = [c for c in cells.columns if c not in ("status", "error", "cell_id")]
-        raise ConfigError(f"--by {by!r}: not a column of cells.csv; choose one of: {', '.join(cols[:12])} …")
+    keys = by_keys(by)
+    for key in keys:
+        if len(cells) and key not in cells.columns:
+            cols = [c for c in cells.columns if c not in ("status", "error", "cell_id")]
+            raise ConfigError(
+                f"--by {key!r}: not a column of cells.csv; choose one of: {', '.join(cols[:12])} …"
+            )
     ok_mask = cells["status"] == "ok" if len(cells) else pd.Series(dtype=bool)
     if not ok_mask.any():
         raise ConfigError("cells.csv has no finished (status ok) cell yet")
     controllers = controller_order(cells["controller"])
-    group = cells[by] if by else pd.Series("", index=cells.index)
-    groups = sorted(set(group), key=_group_key)
+    group = cells[keys].agg(GROUP_SEP.join, axis=1) if keys else pd.Series("", index=cells.index)
+    groups = sorted(set(group), key=lambda g: tuple(_group_key(v) for v in g.split(GROUP_SEP)))
     item_of = {col: item for item, _, col, _ in ITEMS}
     values = numeric(cells, item_of).rename(columns=item_of)
     by_cell = values[ok_mask].groupby([group[ok_mask].rename("group"), cells["controller"][ok_mask]])
@@ -179,12 +224,18 @@ def write_table(sweep_dir: str | Path, by: str | None = None) -> list[Path]:
     d = Path(sweep_dir)
     cells, meta = read_cells(d)
     check_output_dir(d, "sweep folder")
+    cells = with_throughput(cells, d)
     controllers, table, failed = build_table(cells, by)
+    keys = by_keys(by)
     labels = {item: label for item, label, _, _ in ITEMS}
     shown = {item: s for item, _, _, s in ITEMS}
 
     tidy = table.rename_axis(columns=None).reset_index()
-    tidy = tidy.rename(columns={"group": by}) if by else tidy.drop(columns="group")
+    if keys:  # one column per --by key, in front
+        split = tidy["group"].str.split(GROUP_SEP, expand=True, regex=False)
+        tidy = pd.concat([split.set_axis(keys, axis=1), tidy.drop(columns="group")], axis=1)
+    else:
+        tidy = tidy.drop(columns="group")
     csv_path = d / f"{table_stem(by)}.csv"
     atomic_write(csv_path, csv_text(tidy))
 
@@ -201,15 +252,20 @@ def write_table(sweep_dir: str | Path, by: str | None = None) -> list[Path]:
     ]
     for g, per_group in table.groupby(level="group", sort=False):
         lines.append("")
-        if by:
-            lines += [f"## {by} = {g}", ""]
+        if keys:
+            lines += [
+                "## " + ", ".join(f"{k} = {v}" for k, v in zip(keys, g.split(GROUP_SEP), strict=True)),
+                "",
+            ]
         lines.append("| Item | " + " | ".join(controllers) + " |")
         lines.append("|---" * (len(controllers) + 1) + "|")
         for item in labels:
             st = per_group.xs(item, level="item").droplevel("group")
             cells_md = [_cell_text(*(st.at[k, c] for k in STATS), shown[item]) for c in controllers]
             lines.append(f"| {labels[item]} | " + " | ".join(cells_md) + " |")
-        n_runs = per_group.xs(("travel_time", "n"), level=("item", "stat")).iloc[0]
+        # the ok runs: counted by collisions, which every run has (an all-human run has no CAV
+        # travel time)
+        n_runs = per_group.xs(("collisions", "n"), level=("item", "stat")).iloc[0]
         runs = [
             f"{int(n_runs[c])}" + (f" ({failed.at[g, c]} failed)" if failed.at[g, c] else "")
             for c in controllers

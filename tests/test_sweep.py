@@ -274,6 +274,66 @@ def test_table_has_the_papers_rows(local_sweep, capsys):
     assert "--by 'nope'" in capsys.readouterr().err
 
 
+def test_table_by_two_keys_and_the_throughput_row(local_sweep):
+    _, out, _ = local_sweep
+    assert cli.main(["table", str(out), "--by", "demand.rate_main_vps,seed"]) == 0
+    md = (out / "table_by_demand.rate_main_vps_seed.md").read_text()
+    assert "## demand.rate_main_vps = 0.3, seed = 0" in md and "## demand.rate_main_vps = 0.5, seed = 1" in md
+    assert "| Throughput through MP [veh/h]" in md
+    table = read(out / "table_by_demand.rate_main_vps_seed.csv")
+    assert list(table[0])[:4] == ["demand.rate_main_vps", "seed", "item", "stat"]
+    cells = read(out / "cells.csv")
+    one = next(
+        r
+        for r in cells
+        if r["controller"] == "aggressive" and r["seed"] == "1" and r["demand.rate_main_vps"] == "0.5"
+    )
+    vehicles = read(out / "cells" / one["cell_id"] / "vehicles.csv")
+    arrivals = [float(v["arrival_time_s"]) for v in vehicles]
+    crossings = [float(v["mp_time_s"]) for v in vehicles if v["mp_time_s"] not in ("", "nan")]
+    want = 3600.0 * len(crossings) / (max(crossings) - min(arrivals))
+    row = next(
+        r for r in table
+        if (r["demand.rate_main_vps"], r["seed"], r["item"], r["stat"]) == ("0.5", "1", "throughput", "mean")
+    )  # fmt: skip
+    assert float(row["aggressive"]) == pytest.approx(want)
+
+
+def test_throughput_counts_the_crossings_over_first_arrival_to_last_crossing():
+    from cavmerge.table import throughput_vph
+
+    assert throughput_vph([0.0, 2.0, 4.0], [10.0, 12.0, float("nan")]) == pytest.approx(3600.0 * 2 / 12.0)
+    assert np.isnan(throughput_vph([0.0], [5.0]))  # one crossing: no rate
+
+
+def test_plot_heatmaps_one_png_per_metric_with_the_points_values(local_sweep, tmp_path):
+    from cavmerge.plot import HEATMAP_METRICS, heatmap_values
+    from cavmerge.table import read_cells, with_throughput
+
+    _, out, _ = local_sweep
+    assert cli.main(["plot", str(out), "--y", "seed", "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        f"heatmap_{m[0]}.png" for m in HEATMAP_METRICS
+    )
+    cells, _ = read_cells(out)
+    values = heatmap_values(with_throughput(cells, out), "demand.rate_main_vps", "seed")
+    assert len(values) == 8 and set(values["runs"]) == {1}
+    rows = read(out / "cells.csv")
+    one = next(
+        r
+        for r in rows
+        if r["controller"] == "conservative" and r["seed"] == "0" and r["demand.rate_main_vps"] == "0.3"
+    )
+    got = values[
+        (values["controller"] == "conservative")
+        & (values["seed"] == 0)
+        & (values["demand.rate_main_vps"] == 0.3)
+    ]
+    assert got["travel_time"].iloc[0] == pytest.approx(float(one["travel_time_s_mean"]))
+    assert got["breaches"].iloc[0] == int(one["breaches"]) + int(one["breaches_not_counted"])
+    assert cli.main(["plot", str(out), "--y", "nope"]) == 2
+
+
 def _plotted_lines(monkeypatch):
     """Record, for every figure saved, each axes' y label and its labelled lines' data."""
     from matplotlib.figure import Figure

@@ -13,8 +13,8 @@ from cavmerge.config import load_scenario
 from cavmerge.control.barriers import BarrierParams
 from cavmerge.control.entry import VIABILITY_MARGIN_M, Braking, braking_viable
 from cavmerge.controllers import make
-from cavmerge.cosim.demand import Arrival
 from cavmerge.cosim import simulation as sim_module
+from cavmerge.cosim.demand import Arrival
 from cavmerge.cosim.simulation import MergeSimulation
 from cavmerge.experiment import summarise
 from cavmerge.metrics import StepTally
@@ -68,7 +68,9 @@ def test_past_mp_the_other_roads_vehicle_is_a_rear_end_leader():
     assert braking_viable(L - d, v, L, 5.0, BARRIER, None, (ic,), **throttle)  # the merge barrier alone
     assert not braking_viable(L - d, v, L, 5.0, BARRIER, None, (ic,), **throttle, ic_rear_m=rear)
     # braking through the step instead keeps both: the backup the safety filter applies
-    assert braking_viable(L - d, v, L, 5.0, BARRIER, None, (ic,), travel_s=0.2, accel_mps2=-5.0, ic_rear_m=rear)
+    assert braking_viable(
+        L - d, v, L, 5.0, BARRIER, None, (ic,), travel_s=0.2, accel_mps2=-5.0, ic_rear_m=rear
+    )
 
 
 def test_holding_an_input_first_is_monotone_in_the_acceleration():
@@ -141,7 +143,9 @@ def test_past_mp_check_removes_the_breach_traced_on_the_envelope(monkeypatch):
     # random θ at 0.6 veh/s per road, seed 2 (envelope grid): merge.21 was let through at
     # +4 m/s^2 just before MP and broke the rear-end barrier to the main road's vehicle ahead of
     # it once past MP (b_rear = -5.0). Without the past-MP check the breach is back.
-    sc = load_scenario(PAPER, {"sequencing": "sdf", "demand.rate_main_vps": 0.6, "demand.rate_merge_vps": 0.6})
+    sc = load_scenario(
+        PAPER, {"sequencing": "sdf", "demand.rate_main_vps": 0.6, "demand.rate_merge_vps": 0.6}
+    )
     summary = _run(sc, "random", 2)[2]
     assert summary["breaches"] + summary["breaches_not_counted"] == 0 and summary["collisions"] == 0
     full = sim_module.braking_viable
