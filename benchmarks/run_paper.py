@@ -29,8 +29,22 @@ build, ``target_wall_s`` is the target for ``wall_s``.
 the top-level numbers are the first solver's. The load average (``uptime``) at the
 start and the end is in the JSON too: the machine may be shared.
 
+``--against REV`` (issue 28) compares this tree with the git revision REV (e.g. the main
+commit before a change): it makes a temporary git worktree of REV, then runs
+`benchmarks/paper_child.py` (one timed run of the paper scenario per process, the MPC built
+before the clock starts) alternately on this tree and on REV's (this, REV, REV, this, ...:
+``--repeat`` pairs), each in a fresh process with ``PYTHONPATH`` at its tree. Its JSON line
+gives per tree the median wall time, vehicle-steps per second, the share of the wall time
+inside the compiled solver code (``compiled_share``: the compiled CasADi calls and daqp's QPs,
+timed by wrappers) and inside the MPC solver path as ``MPCResult.solve_ms`` times it
+(``solve_share``), and the counts; then ``speedup_vs_against`` (this tree's vehicle-steps/s
+over REV's), ``counts_equal`` (infeasible steps, breaches, collisions), and
+``vehicles_csv_byte_equal`` / ``vehicles_csv_max_abs_diff`` (the first runs' vehicles.csv of
+the two trees). Uncommitted changes of this tree are timed as they are (``this_dirty``).
+
     .venv/bin/python benchmarks/run_paper.py [--controller moderately-conservative] [--seed 0] [--repeat 1]
         [--solvers sqp,fatrop]   (without it: the scenario's solver, the default sqp)
+        [--against REV]          (one solver only)
 """
 
 from __future__ import annotations
@@ -38,7 +52,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -47,7 +64,9 @@ from cavmerge import experiment
 from cavmerge.config import load_scenario
 from cavmerge.control.mpc import MPC, SOLVERS
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = ROOT / "scenarios" / "paper.toml"
+CHILD = ROOT / "benchmarks" / "paper_child.py"
 TARGET_WALL_S = 20.0
 
 
@@ -57,6 +76,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--solvers", default="", help="mpc.solver values, comma-separated")
+    ap.add_argument("--against", default="", help="a git revision to compare this tree with")
     args = ap.parse_args()
     if args.repeat < 1:
         ap.error("--repeat must be >= 1")
@@ -64,6 +84,11 @@ def main() -> None:
     for n in names:
         if n not in SOLVERS or names.count(n) > 1:
             ap.error(f"--solvers: unknown or repeated solver {n!r} ({', '.join(SOLVERS)})")
+    if args.against:
+        if len(names) > 1:
+            ap.error("--against compares one solver: give at most one in --solvers")
+        print(json.dumps(against(args.against, names[0], args.controller, args.seed, args.repeat)))
+        return
     load_start = os.getloadavg()[0]
 
     scenarios = {n: load_scenario(SCENARIO, {"mpc.solver": n}) for n in names}
@@ -180,6 +205,117 @@ def main() -> None:
             )
     print(f"load average: {out['load_avg_start']} at the start, {out['load_avg_end']} at the end")
     print(json.dumps(out))
+
+
+def _git(*args: str, cwd: Path = ROOT) -> str:
+    return subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
+
+
+def _child(tree: Path, out: Path, solver: str, controller: str, seed: int) -> dict:
+    """One timed run in a fresh process on ``tree`` (`benchmarks/paper_child.py`)."""
+    cmd = [
+        sys.executable,
+        str(CHILD),
+        "--scenario",
+        str(tree / "scenarios" / "paper.toml"),
+        "--out",
+        str(out),
+    ]
+    cmd += ["--solver", solver, "--controller", controller, "--seed", str(seed)]
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"run on {tree} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    rec = json.loads(proc.stdout.strip().splitlines()[-1])
+    if Path(rec["cavmerge"]) != (tree / "cavmerge").resolve():
+        raise SystemExit(f"the run on {tree} imported cavmerge from {rec['cavmerge']}")
+    return rec
+
+
+def _vehicles_diff(a: Path, b: Path) -> tuple[bool, float]:
+    """(byte-equal, largest absolute difference of the numeric columns) of two vehicles.csv."""
+    import pandas as pd
+
+    if a.read_bytes() == b.read_bytes():
+        return True, 0.0
+    A, B = pd.read_csv(a), pd.read_csv(b)
+    if list(A.columns) != list(B.columns) or len(A) != len(B):
+        return False, float("inf")
+    worst = 0.0
+    for c in A.columns:
+        if pd.api.types.is_numeric_dtype(A[c]) and pd.api.types.is_numeric_dtype(B[c]):
+            d = (A[c].astype(float) - B[c].astype(float)).abs().max()
+            worst = max(worst, float(d) if d == d else 0.0)
+        elif not A[c].equals(B[c]):
+            return False, float("inf")
+    return False, worst
+
+
+def _summary(recs: list[dict]) -> dict:
+    wall = statistics.median(r["wall_s"] for r in recs)
+    first = recs[0]
+    return {
+        "run_wall_s": round(wall, 3),
+        "walls_s": [round(r["wall_s"], 3) for r in recs],
+        "vehicle_steps": first["vehicle_steps"],
+        "vehicle_steps_per_s": round(first["vehicle_steps"] / wall, 1),
+        "compiled_share": round(statistics.median(r["compiled_s"] / r["wall_s"] for r in recs), 3),
+        "solve_share": round(statistics.median(r["solve_s"] / r["wall_s"] for r in recs), 3),
+        "solve_ms_median": round(statistics.median(r["solve_ms_median"] for r in recs), 3),
+        "solve_ms_p95": round(statistics.median(r["solve_ms_p95"] for r in recs), 3),
+        "collisions": first["collisions"],
+        "breaches": first["breaches"],
+        "infeasible_total": first["infeasible_total"],
+        "counts_stable": len({(r["collisions"], r["breaches"], r["infeasible_total"]) for r in recs}) == 1,
+    }
+
+
+def against(rev: str, solver: str, controller: str, seed: int, repeat: int) -> dict:
+    """This tree against git revision ``rev``: runs alternated, one process each (module doc)."""
+    load_start = os.getloadavg()[0]
+    commit = _git("rev-parse", "--verify", f"{rev}^{{commit}}")
+    tmp = Path(tempfile.mkdtemp(prefix="cavmerge_against_"))
+    base_tree = tmp / "tree"
+    recs: dict[str, list[dict]] = {"this": [], "against": []}
+    try:
+        _git("worktree", "add", "--detach", str(base_tree), commit)
+        trees = {"this": ROOT, "against": base_tree}
+        for k in range(repeat):
+            for label in ("this", "against") if k % 2 == 0 else ("against", "this"):
+                out = tmp / "runs" / f"{label}-{k}"
+                recs[label].append(_child(trees[label], out, solver, controller, seed))
+                print(f"run {k + 1}/{repeat} ({label}): {recs[label][-1]['wall_s']:.2f} s", file=sys.stderr)
+        equal, max_diff = _vehicles_diff(
+            tmp / "runs" / "this-0" / "vehicles.csv", tmp / "runs" / "against-0" / "vehicles.csv"
+        )
+    finally:
+        if base_tree.exists():
+            subprocess.run(
+                ["git", "worktree", "remove", "--force", str(base_tree)], cwd=ROOT, capture_output=True
+            )
+        shutil.rmtree(tmp, ignore_errors=True)
+    this, base = _summary(recs["this"]), _summary(recs["against"])
+    counts = ("collisions", "breaches", "infeasible_total")
+    return {
+        "against": rev,
+        "against_commit": commit,
+        "this_commit": _git("rev-parse", "HEAD"),
+        "this_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "solver": solver,
+        "controller": controller,
+        "seed": seed,
+        "repeat": repeat,
+        "this": this,
+        "against_run": base,
+        "speedup_vs_against": round(this["vehicle_steps_per_s"] / base["vehicle_steps_per_s"], 3),
+        "compiled_share": this["compiled_share"],
+        "solve_share": this["solve_share"],
+        "counts_equal": all(this[c] == base[c] for c in counts),
+        "vehicles_csv_byte_equal": equal,
+        "vehicles_csv_max_abs_diff": max_diff,
+        "load_avg_start": round(load_start, 2),
+        "load_avg_end": round(os.getloadavg()[0], 2),
+    }
 
 
 if __name__ == "__main__":

@@ -133,25 +133,37 @@ class Braking:
 
 
 def _hold_then_brake(
-    v0: float, hold: float, t_hold: float, decel: float, t: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+    v0: float, hold: float | np.ndarray, t_hold: float, decel: float, t: np.ndarray, speed: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
     """(distance travelled, speed) at times ``t`` of a vehicle that holds the acceleration
-    ``hold`` for ``t_hold`` (no lower than standstill), then brakes at ``decel`` to a stop."""
-    if hold < 0 and v0 + hold * t_hold < 0:
-        t_hold = v0 / -hold
+    ``hold`` for ``t_hold`` (no lower than standstill), then brakes at ``decel`` to a stop
+    (``speed=False``: the distance only, the speed None).
+
+    ``hold`` may be a column (k, 1) against times ``t`` (k, m): k manoeuvres at once, each
+    row computed by the same floating-point operations as a scalar ``hold`` would be."""
+    if np.ndim(hold) == 0:
+        if hold < 0 and v0 + hold * t_hold < 0:
+            t_hold = v0 / -hold
+    else:
+        stops = (hold < 0) & (v0 + hold * t_hold < 0)
+        t_hold = np.where(stops, v0 / np.where(stops, -hold, 1.0), t_hold)
     v1 = v0 + hold * t_hold
     th = np.minimum(t, t_hold)
-    tb = np.clip(t - t_hold, 0.0, v1 / decel)
+    tb = np.minimum(np.maximum(t - t_hold, 0.0), v1 / decel)  # np.clip's operations, less overhead
     dist = v0 * th + 0.5 * hold * th * th + v1 * tb - 0.5 * decel * tb * tb
-    speed = np.where(t < t_hold, v0 + hold * th, np.maximum(v1 - decel * tb, 0.0))
-    return dist, speed
+    if not speed:
+        return dist, None
+    return dist, np.where(t < t_hold, v0 + hold * th, np.maximum(v1 - decel * tb, 0.0))
 
 
 def _motion(n: Braking, travel_s: float, t: np.ndarray) -> np.ndarray:
-    """Distance travelled at times ``t`` by neighbour ``n`` in the check's manoeuvre."""
+    """Distance travelled at times ``t`` (>= 0) by neighbour ``n`` in the check's manoeuvre."""
     if n.hold_mps2 is None or travel_s <= 0:
-        return _hold_then_brake(n.v_mps, 0.0, 0.0, n.decel_mps2, t)[0]
-    return _hold_then_brake(n.v_mps, n.hold_mps2, travel_s, n.decel_mps2, t)[0]
+        # `_hold_then_brake(v, 0, 0, decel, t)`: its hold terms are 0 at t >= 0, the rest the same
+        # operations (a zero's sign aside, which no comparison of the check sees)
+        tb = np.minimum(t, n.v_mps / n.decel_mps2)
+        return n.v_mps * tb - 0.5 * n.decel_mps2 * tb * tb
+    return _hold_then_brake(n.v_mps, n.hold_mps2, travel_s, n.decel_mps2, t, speed=False)[0]
 
 
 def braking_viable(
@@ -187,26 +199,105 @@ def braking_viable(
     (the step an input is applied for) and brakes after it, against neighbours that hold
     their own input of the step where it is known and brake after it (else brake from now):
     the safety filter of `cosim.simulation` (is the MPC's input safe to apply?)."""
+    return bool(
+        braking_viable_many(
+            s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, np.array([accel_mps2]), ic_rear_m
+        )[0]
+    )
+
+
+def braking_viable_many(
+    s_m: float,
+    v_mps: float,
+    length_m: float,
+    decel_mps2: float,
+    barrier: bf.BarrierParams,
+    ip: Braking | None,
+    ics: tuple[Braking, ...],
+    travel_s: float,
+    accels_mps2: np.ndarray,
+    ic_rear_m: float = 0.0,
+) -> np.ndarray:
+    """`braking_viable` for each acceleration of ``accels_mps2`` (k,) held over ``travel_s``:
+    a (k,) bool array, in one vectorised evaluation (the safety filter's bisection asks for
+    many). Each row is checked at the times `braking_viable` would check it alone
+    (``VIABILITY_SAMPLE_S`` apart up to that row's stop, and the stop), with the same
+    floating-point operations, so each verdict is the scalar check's."""
     neighbours = ((ip,) if ip else ()) + tuple(ics)
-    t_end = travel_s + max(v_mps + max(accel_mps2, 0.0) * travel_s, 0.0) / decel_mps2
-    t_stop = max([t_end, *(travel_s + n.v_mps / n.decel_mps2 + 1.0 for n in neighbours)])
-    t = np.append(np.arange(0.0, t_stop, VIABILITY_SAMPLE_S), t_stop)
-    travelled, v = _hold_then_brake(v_mps, accel_mps2, travel_s, decel_mps2, t)
+    acc = np.asarray(accels_mps2, dtype=float)[:, None]  # (k, 1)
+    t_end = travel_s + np.maximum(v_mps + np.maximum(acc, 0.0) * travel_s, 0.0) / decel_mps2
+    t_stop = t_end
+    for n in neighbours:
+        t_stop = np.maximum(t_stop, travel_s + n.v_mps / n.decel_mps2 + 1.0)
+    # each row's samples: arange(0, its t_stop, VIABILITY_SAMPLE_S) (a prefix of the longest
+    # row's: numpy's arange is start + i * step, of length ceil(t_stop / step)), padded with its
+    # own t_stop (a repeated sample changes no verdict), then its t_stop
+    if acc.shape[0] == 1:
+        t = np.append(np.arange(0.0, float(t_stop[0, 0]), VIABILITY_SAMPLE_S), t_stop[0])[None, :]
+    else:
+        grid = np.arange(0.0, float(t_stop.max()), VIABILITY_SAMPLE_S)
+        t = np.where(np.arange(grid.size) < np.ceil(t_stop / VIABILITY_SAMPLE_S), grid, t_stop)
+        t = np.concatenate((t, t_stop), axis=1)
+    travelled, v = _hold_then_brake(v_mps, acc, travel_s, decel_mps2, t)
     a2 = barrier.ellipse_a2_s2
+    bad = np.zeros(acc.shape[0], dtype=bool)
     if ip is not None:
         gap = ip.pos_m + _motion(ip, travel_s, t) - (s_m + travelled) - VIABILITY_MARGIN_M
-        if np.any(gap < 0) or np.any(gap * gap / a2 - v * v < -CONTRACT_TOL):
-            return False
+        bad |= (gap < 0).any(axis=1) | (gap * gap / a2 - v * v < -CONTRACT_TOL).any(axis=1)
     d = length_m - (s_m + travelled)
     before = d > 0
     for ic in ics:
         d_c = ic.pos_m - _motion(ic, travel_s, t)
         b = d - d_c - barrier.phi_r_s * (length_m - d) / length_m * v - barrier.delta_m - VIABILITY_MARGIN_M
-        if np.any(b[before] < -CONTRACT_TOL):
-            return False
+        bad |= ((b < -CONTRACT_TOL) & before).any(axis=1)
         past = ~before  # the ego on the exit: the other-road vehicle is a rear-end leader there
-        if np.any(past):
-            gap = (d - d_c)[past] - ic_rear_m - VIABILITY_MARGIN_M
-            if np.any(gap < 0) or np.any(gap * gap / a2 - v[past] ** 2 < -CONTRACT_TOL):
-                return False
-    return True
+        if past.any():
+            gap = (d - d_c) - ic_rear_m - VIABILITY_MARGIN_M
+            bad |= ((gap < 0) & past).any(axis=1) | ((gap * gap / a2 - v**2 < -CONTRACT_TOL) & past).any(
+                axis=1
+            )
+    return ~bad
+
+
+def bisect_viable(
+    s_m: float,
+    v_mps: float,
+    length_m: float,
+    decel_mps2: float,
+    barrier: bf.BarrierParams,
+    neighbours: tuple[Braking | None, tuple[Braking, ...]],
+    travel_s: float,
+    lo: float,
+    hi: float,
+    bisections: int,
+    ic_rear_m: float = 0.0,
+) -> float:
+    """The largest viable acceleration held over ``travel_s`` in [``lo``, ``hi``] by bisection
+    (the safety filter's): ``lo`` when ``lo`` itself is not viable; else ``bisections`` halvings,
+    each keeping the upper half when its midpoint is viable (`braking_viable` with
+    ``neighbours`` = (i_p, the other road's vehicles ahead)).
+
+    Every midpoint the bisection could visit (a tree of 2^bisections - 1, each computed as
+    the sequential bisection computes it) is checked with ``lo`` in ONE `braking_viable_many`
+    call, then the tree is walked: the sequential bisection's result bit for bit, in one
+    vectorised call instead of ``bisections + 1`` (``tests/control/test_viability_batch.py``)."""
+    mids: list[float] = []  # heap order: node j's halves are 2j + 1 (lower) and 2j + 2 (upper)
+    bounds = [(lo, hi)]
+    for j in range(2**bisections - 1):
+        a, b = bounds[j]
+        mid = 0.5 * (a + b)
+        mids.append(mid)
+        bounds += [(a, mid), (mid, b)]
+    ip, ics = neighbours
+    ok = braking_viable_many(
+        s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, np.array([lo, *mids]), ic_rear_m
+    )
+    if not ok[0]:
+        return lo
+    j = 0
+    for _ in range(bisections):
+        if ok[1 + j]:
+            lo, j = mids[j], 2 * j + 2
+        else:
+            j = 2 * j + 1
+    return lo

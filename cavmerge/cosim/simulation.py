@@ -57,7 +57,7 @@ import numpy as np
 from cavmerge.config import Scenario
 from cavmerge.control import barriers as bf
 from cavmerge.control.dynamics import plant_step
-from cavmerge.control.entry import Braking, EntryCheck, braking_viable, check_entry
+from cavmerge.control.entry import Braking, EntryCheck, bisect_viable, braking_viable, check_entry
 from cavmerge.control.geometry import RoadName, boundary_margins
 from cavmerge.control.mpc import MPC, MPCResult
 from cavmerge.control.prediction import MergeNeighbour, merge_neighbour, predict_states
@@ -550,12 +550,10 @@ class MergeSimulation:
         nb = self._braking_neighbours(veh, applied)  # once: the bisection only moves the ego's input
         if self._viable(veh, a0, nb):
             return res
-        lo, hi = a_min, a0  # viability is monotone in the acceleration: bisect for the largest
-        if self._viable(veh, lo, nb):
-            for _ in range(FILTER_BISECTIONS):
-                mid = 0.5 * (lo + hi)
-                lo, hi = (mid, hi) if self._viable(veh, mid, nb) else (lo, mid)
-        a = lo
+        a = bisect_viable(  # viability is monotone in the acceleration: bisect for the largest
+            veh.s_m, float(veh.x[3]), self.geom.road(veh.road).arc_length_m, -a_min, self.barrier, nb,
+            self.dt, a_min, a0, FILTER_BISECTIONS, self.length_m,
+        )  # fmt: skip
         # the backup's steer keeps the lane (the braking fallback's): the MPC's steer was chosen
         # for its own acceleration and plan, which the trimmed input no longer follows
         steer = float(self.mpc.brake_input(veh.road, veh.x)[1])
