@@ -20,12 +20,17 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
-import casadi as ca
 import numpy as np
 
 from cavmerge.errors import ConfigError
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import casadi as ca
+else:
+    ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
 
 ClassK = Callable[[Any, Any], Any]
 ClassKName = Literal["linear", "quadratic", "cubic"]
@@ -152,7 +157,7 @@ def lateral_offset(xi: Any, radius: Any, is_line: Any, xp: ModuleType = ca) -> A
 
 
 # ----------------------------------------------------- Lie derivatives, HOCBF
-Motion = Sequence[tuple[ca.SX, ca.SX]]  # (symbol, its time derivative) pairs
+Motion = Sequence[tuple["ca.SX", "ca.SX"]]  # (symbol, its time derivative) pairs
 
 
 def time_derivative(expr: ca.SX, motion: Motion) -> ca.SX:

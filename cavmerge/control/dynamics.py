@@ -14,13 +14,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import casadi as ca
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from cavmerge.errors import ConfigError
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import casadi as ca
+else:
+    ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
 
 NX = 4  # state dimension
 NU = 2  # input dimension
@@ -143,6 +147,8 @@ def plant_step(
 def _integrate(X: np.ndarray, U: np.ndarray, dt: float, wb: float, rtol: float) -> np.ndarray:
     if dt <= 0:
         return X.copy()
+    from scipy.integrate import solve_ivp  # here: scipy.integrate takes ~0.8 s to import
+
     n = X.shape[1]
 
     def f(_t: float, z: np.ndarray) -> np.ndarray:

@@ -23,12 +23,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
-import casadi as ca
 import numpy as np
 
 from cavmerge.control import barriers as bf
 from cavmerge.control.dynamics import NU, NX, VehicleLimits, drift_and_input_matrix
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import casadi as ca
+else:
+    ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
 
 CONTRACT_TOL = 1e-9  # numerical slack of the checks (values are in m^2/s^2 and m)
 
@@ -225,6 +231,8 @@ def braking_viable_many(
     floating-point operations, so each verdict is the scalar check's."""
     neighbours = ((ip,) if ip else ()) + tuple(ics)
     acc = np.asarray(accels_mps2, dtype=float)[:, None]  # (k, 1)
+    if not neighbours:  # nothing to keep a barrier to
+        return np.ones(acc.shape[0], dtype=bool)
     t_end = travel_s + np.maximum(v_mps + np.maximum(acc, 0.0) * travel_s, 0.0) / decel_mps2
     t_stop = t_end
     for n in neighbours:
@@ -244,6 +252,8 @@ def braking_viable_many(
     if ip is not None:
         gap = ip.pos_m + _motion(ip, travel_s, t) - (s_m + travelled) - VIABILITY_MARGIN_M
         bad |= (gap < 0).any(axis=1) | (gap * gap / a2 - v * v < -CONTRACT_TOL).any(axis=1)
+        if bad.all():
+            return ~bad
     d = length_m - (s_m + travelled)
     before = d > 0
     for ic in ics:
@@ -256,6 +266,8 @@ def braking_viable_many(
             bad |= ((gap < 0) & past).any(axis=1) | ((gap * gap / a2 - v**2 < -CONTRACT_TOL) & past).any(
                 axis=1
             )
+        if bad.all():
+            break
     return ~bad
 
 

@@ -57,9 +57,8 @@ import time
 from collections.abc import Hashable
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
-import casadi as ca
 import numpy as np
 
 from cavmerge.control import barriers as bf
@@ -70,6 +69,12 @@ from cavmerge.control.params import STAGE, Layout, pack, problem_layout
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 from cavmerge.errors import ConfigError
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import casadi as ca
+else:
+    ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
 
 log = logging.getLogger(__name__)
 

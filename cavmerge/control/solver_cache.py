@@ -26,10 +26,15 @@ import shutil
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-
-import casadi as ca
+from typing import TYPE_CHECKING
 
 from cavmerge.io import atomic_save, temporary_dir
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import casadi as ca
+else:
+    ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
 
 log = logging.getLogger(__name__)
 

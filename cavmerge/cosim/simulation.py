@@ -61,6 +61,7 @@ from cavmerge.control.entry import Braking, EntryCheck, bisect_viable, braking_v
 from cavmerge.control.geometry import RoadName, boundary_margins
 from cavmerge.control.mpc import MPC, MPCResult
 from cavmerge.control.prediction import MergeNeighbour, merge_neighbour, predict_states
+from cavmerge.control.theta import Theta
 from cavmerge.controllers import Controller, VehicleView
 from cavmerge.cosim import fez
 from cavmerge.cosim.bridge import SumoBridge
@@ -722,13 +723,41 @@ class MergeSimulation:
         return self._safety(self.vehicles[vid], ip, ic)
 
     def step(self) -> None:
-        """One co-simulation step of ``dt``."""
+        """One co-simulation step of ``dt``, in its named phases: admission; the CAVs' θ, MPC
+        solves and safety filter (`_solve_cavs`); the inputs applied (`_applied`); the step rows
+        (`_rows`); the FEZ; the plant and the poses to SUMO (`_plant`); SUMO's step; collisions
+        (`_count_collisions`); every vehicle moved to the next sample (`_advance_all`); the
+        recorders."""
         if not self._started:
             raise RuntimeError("MergeSimulation.step() before start()")
         self.admit()
         t = self.time_s
         nb = self._neighbours()
         cavs = [v for v in self.vehicles.values() if v.is_cav]
+        results, theta_of = self._solve_cavs(cavs, nb)
+        applied = self._applied(results)
+        rows = self._rows(t, nb, results, applied, theta_of)
+        if self.sc.entry.mode == "fez":
+            self._fez_step()
+        plant_next = self._plant(cavs, applied)
+        self.bridge.step()
+        self._admit_pending = True
+        self.time_s = self.bridge.time
+        self._count_collisions(rows)
+        done = self._advance_all(t, rows, plant_next)
+        self._last = {
+            vid: CavStep(rows[vid], res, applied[vid], plant_next[vid]) for vid, res in results.items()
+        }
+        self.last_rows = done
+        for record in self.recorders:
+            record(done)
+
+    def _solve_cavs(
+        self, cavs: list[Vehicle], nb: dict[str, tuple[Vehicle | None, Vehicle | None]]
+    ) -> tuple[dict[str, MPCResult], dict[str, Theta]]:
+        """The controller's θ for every CAV, then their MPC-CBFs in the order through MP, leaders
+        first (a neighbour solved before is predicted by its fresh plan), each through the safety
+        filter when it is on: (results by id, θ by id)."""
         views = [self._view(v, *nb[v.vid]) for v in cavs]
         thetas = self.controller.thetas(views) if views else []
         theta_of = dict(zip((v.vid for v in cavs), thetas, strict=True))
@@ -744,11 +773,26 @@ class MergeSimulation:
                 self._merge_pred(ic, results),
             )
             results[veh.vid] = self._safety_filter(veh, res, results) if self.sc.mpc.safety_filter else res
+        return results, theta_of
+
+    def _applied(self, results: dict[str, MPCResult]) -> dict[str, np.ndarray]:
+        """The input each CAV's plant integrates: its result's, through ``perturb_input`` (clipped)."""
         applied: dict[str, np.ndarray] = {vid: res.u for vid, res in results.items()}
         if self.perturb_input is not None:
             for vid, u in applied.items():
                 applied[vid] = self.limits.clip_input(self.perturb_input(vid, u.copy()))
+        return applied
 
+    def _rows(
+        self,
+        t: float,
+        nb: dict[str, tuple[Vehicle | None, Vehicle | None]],
+        results: dict[str, MPCResult],
+        applied: dict[str, np.ndarray],
+        theta_of: dict[str, Theta],
+    ) -> dict[str, StepRow]:
+        """Every vehicle's `StepRow` of the step starting at ``t`` (its state, the input held,
+        the MPC's verdict, the real safety values), by id."""
         rows: dict[str, StepRow] = {}
         for veh in self.vehicles.values():
             ip, ic = nb[veh.vid]
@@ -782,10 +826,11 @@ class MergeSimulation:
                 b_right=safety["b_right"],
                 theta=theta,
             )
+        return rows
 
-        if self.sc.entry.mode == "fez":
-            self._fez_step()
-        # plant: all CAVs in one solve_ivp call, then the poses to SUMO
+    def _plant(self, cavs: list[Vehicle], applied: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """All CAVs integrated at once over the step (`dynamics.plant_step`), their poses written
+        to SUMO: the next plant state by id."""
         plant_next: dict[str, np.ndarray] = {}
         if cavs:
             X = np.stack([v.x for v in cavs])
@@ -795,11 +840,11 @@ class MergeSimulation:
                 plant_next[veh.vid] = xn
                 veh.u_prev = u.copy()
                 self.bridge.set_pose(veh.vid, xn[0], xn[1], xn[2], xn[3])
-        self.bridge.step()
-        self._admit_pending = True
-        self.time_s = self.bridge.time
-        # one event per colliding pair: SUMO reports an overlap at every step it lasts, and
-        # the row of the step it begins counts it, for each of the two
+        return plant_next
+
+    def _count_collisions(self, rows: dict[str, StepRow]) -> None:
+        """One event per colliding pair: SUMO reports an overlap at every step it lasts, and the
+        row of the step it begins counts it, for each of the two."""
         for col in self.bridge.collisions():
             pair = tuple(sorted((col.collider, col.victim)))
             if pair in self.collision_pairs:
@@ -811,6 +856,11 @@ class MergeSimulation:
                 if vid in self.vehicles:
                     self.vehicles[vid].collisions += 1
 
+    def _advance_all(
+        self, t: float, rows: dict[str, StepRow], plant_next: dict[str, np.ndarray]
+    ) -> list[StepRow]:
+        """SUMO's fuel into the rows, then every vehicle to its next sample (a CAV's plant state,
+        a human driver's SUMO pose; one SUMO let arrive leaves): the step's rows, in order."""
         gone = set(self.bridge.arrived())
         done: list[StepRow] = []
         for veh in list(self.vehicles.values()):
@@ -825,12 +875,7 @@ class MergeSimulation:
                 x_next = np.array(self.bridge.pose(veh.vid))
                 x_next[2] = unwrap_near(x_next[2], veh.x[2])
             self._advance(veh, t, x_next, gone)
-        self._last = {
-            vid: CavStep(rows[vid], res, applied[vid], plant_next[vid]) for vid, res in results.items()
-        }
-        self.last_rows = done
-        for record in self.recorders:
-            record(done)
+        return done
 
     def last_step(self, vid: str) -> CavStep | None:
         """CAV ``vid``'s last step (its row, MPC result, applied input and next plant state), or

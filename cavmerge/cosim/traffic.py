@@ -141,8 +141,9 @@ def rear_point(geom: MergeGeometry, road: RoadName, states: np.ndarray, length_m
     vehicle's yaw; using the lane tangent here keeps our gap equal to SUMO's even for a
     leader that stands at an angle (a creeping vehicle, say)."""
     out = np.array(states, dtype=float, copy=True)
-    for row in out.reshape(-1, 4):
-        row[2] = geom.heading(road, geom.arc_length(road, row[0], row[1]))
+    flat = out.reshape(-1, 4)
+    # Python floats (the same doubles): the geometry's scalar math without NumPy scalars' overhead
+    flat[:, 2] = [geom.heading(road, geom.arc_length(road, x, y)) for x, y in flat[:, :2].tolist()]
     return rear_bumper(out, length_m)
 
 
