@@ -195,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     tab.add_argument("dir", help="sweep folder (with cells.csv)")
     tab.add_argument(
         "--by",
-        help="one table per value of this cells.csv column (e.g. demand.rate_main_vps), written to "
-        "table_by_COLUMN.md and .csv (table.md stays as it is)",
+        help="one table per value of this cells.csv column (e.g. demand.rate_main_vps), or per "
+        "combination of several (comma separated), written to table_by_COLUMN.md and .csv (table.md "
+        "stays as it is)",
     )
     tab.set_defaults(func=_table)
     plt = sub.add_parser("plot", help="PNG figures of a sweep folder or of a run folder with steps.csv")
@@ -209,8 +210,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="sweep: heat maps over --x (default demand.rate_main_vps) x this cells.csv column "
         "(e.g. demand.cav_share), one PNG per metric, a panel per controller",
     )
-    plt.add_argument("--time", type=float, help="run: time of the snapshot [s] (default: see README)")
-    plt.add_argument("--vehicles", help="run: vehicle ids for the CBF and theta panels, comma separated")
+    plt.add_argument(
+        "--time",
+        type=float,
+        help="run: time of the snapshot [s] (default: the first infeasible step, else the time with the "
+        "most vehicles)",
+    )
+    plt.add_argument(
+        "--vehicles",
+        help="run: vehicle ids for the CBF and theta panels, comma separated (default: the two CAVs with the "
+        "most infeasible steps)",
+    )
     plt.add_argument("--out", help="folder for the PNGs (default: DIR)")
     plt.add_argument(
         "--animate", action="store_true", help="run: an animated GIF of the run (and MP4 where ffmpeg is)"

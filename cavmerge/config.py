@@ -82,6 +82,8 @@ def settings_model(
     exclude: frozenset[str] = frozenset(),
     nested: dict[str, type[SettingsModel]] | None = None,
     only_here: dict[str, tuple[str | None, Any, FieldInfo]] | None = None,
+    describe: dict[str, str] | None = None,
+    allowed: dict[str, str] | None = None,
     module: str = __name__,
 ) -> type[SettingsModel]:
     """The pydantic model of a scenario table made from the control dataclass ``params_type``.
@@ -90,9 +92,11 @@ def settings_model(
     no scenario keys), with the dataclass's types and defaults; a field whose value is
     another dataclass becomes the table ``nested[name]``. ``only_here`` adds keys the
     dataclass does not have: ``name -> (after, type, Field(...))``, placed after the field
-    ``after`` (None: first). ``name`` is the model's name in ``module`` (for pickle)."""
+    ``after`` (None: first). ``describe`` gives each dataclass field its one-line description
+    and ``allowed`` the range its dataclass checks, in words (both shown in docs/reference.md,
+    `tools/gen_reference.py`). ``name`` is the model's name in ``module`` (for pickle)."""
     hints = get_type_hints(params_type)
-    nested, only_here = nested or {}, only_here or {}
+    nested, only_here, describe, allowed = nested or {}, only_here or {}, describe or {}, allowed or {}
     defs: dict[str, Any] = {}
 
     def add_after(after: str | None) -> None:
@@ -113,7 +117,12 @@ def settings_model(
                 default = tp(**dataclasses.asdict(default))
         lax = get_origin(tp) is tuple  # a TOML array
         default = ... if default is dataclasses.MISSING else default
-        defs[f.name] = (tp, Field(default, strict=False) if lax else default)
+        extra = {"allowed": allowed[f.name]} if f.name in allowed else None
+        lax_kw = {"strict": False} if lax else {}
+        defs[f.name] = (
+            tp,
+            Field(default, description=describe.get(f.name), json_schema_extra=extra, **lax_kw),
+        )
         add_after(f.name)
     model = create_model(name, __base__=SettingsModel, __doc__=doc, __module__=module, **defs)
     model._params_type = params_type
@@ -121,28 +130,78 @@ def settings_model(
     return model
 
 
-ArcConfig = settings_model("ArcConfig", Arc, "``[geometry.main]``, ``[geometry.merge]``: one approach road.")
+ArcConfig = settings_model(
+    "ArcConfig",
+    Arc,
+    "``[geometry.main]``, ``[geometry.merge]``: one approach road, a circular arc ending tangent at MP.",
+    describe={
+        "radius_m": "arc radius of the road [m]",
+        "arc_length_m": "arc length from the road's origin to MP [m]",
+    },
+    allowed={
+        "radius_m": "> 0, > the usable half lane width, differs from the other road's",
+        "arc_length_m": "> 0, arc_length_m / radius_m < π/2",
+    },
+)
 GeometryConfig = settings_model(
     "GeometryConfig",
     MergeGeometry,
-    "``[geometry]`` (SPEC §1); defaults are the reference geometry.",
+    "``[geometry]`` (SPEC §1); defaults are the reference geometry: two arcs ending tangent at "
+    "MP, then one straight exit lane.",
     nested={"main": ArcConfig, "merge": ArcConfig},
+    describe={
+        "main": "the main road (a table)",
+        "merge": "the merging road (a table)",
+        "exit_length_m": "straight exit lane after MP [m]",
+        "lane_width_m": "lane width [m]",
+        "boundary_margin_m": (
+            "vehicle half width subtracted from each side of the lane (0: the vehicle is its centre) [m]"
+        ),
+    },
+    allowed={"exit_length_m": "> 0", "lane_width_m": "> 0", "boundary_margin_m": "[0, lane_width_m / 2)"},
 )
 
 
 class DemandConfig(StrictModel):
     """SPEC §3: Poisson arrivals per road (SUMO flows) or an explicit arrival table."""
 
-    rate_main_vps: float = Field(0.3, ge=0, le=5, description="Poisson rate, main road [veh/s]")
-    rate_merge_vps: float = Field(0.3, ge=0, le=5, description="Poisson rate, merging road [veh/s]")
-    n_vehicles: int = Field(50, ge=1, le=100_000, description="the run ends when this many have left")
-    v0_min_mps: float = Field(5.0, ge=0, description="initial speed ~ U[v0_min, v0_max] [m/s]")
-    v0_max_mps: float = Field(15.0, ge=0, description="[m/s]")
-    cav_share: float = Field(1.0, ge=0, le=1, description="share of CAVs; the rest are human-driven")
+    rate_main_vps: float = Field(0.3, ge=0, le=5, description="Poisson arrival rate on the main road [veh/s]")
+    rate_merge_vps: float = Field(
+        0.3,
+        ge=0,
+        le=5,
+        description=(
+            "Poisson arrival rate on the merging road [veh/s]; the two rates must sum to > 0 "
+            "unless arrivals_csv is given"
+        ),
+    )
+    n_vehicles: int = Field(
+        50,
+        ge=1,
+        le=100_000,
+        description=(
+            "the run ends when this many vehicles have left the CZ (with Poisson demand also the "
+            "cap of arrivals per road)"
+        ),
+    )
+    v0_min_mps: float = Field(
+        5.0, ge=0, description="initial speed v0 ~ U[v0_min, v0_max] (Poisson demand) [m/s]; <= v0_max_mps"
+    )
+    v0_max_mps: float = Field(15.0, ge=0, description="upper end of the initial speed range [m/s]")
+    cav_share: float = Field(
+        1.0,
+        ge=0,
+        le=1,
+        description="share of CAVs among the arrivals; the rest are human-driven (SUMO's Krauss model)",
+    )
     arrivals_csv: Path | None = Field(
         None,
         strict=False,
-        description="explicit arrivals: time_s, road, v0_mps[, lateral_offset_m, heading_offset_rad]",
+        description=(
+            "explicit arrival table instead of the Poisson flows (relative to the scenario file): "
+            "columns time_s, road (main/merge), v0_mps, optional lateral_offset_m, "
+            "heading_offset_rad, cav (1/0, default 1)"
+        ),
     )
     time_cap_s: float = Field(3600.0, gt=0, description="the run also ends at this simulated time [s]")
 
@@ -158,7 +217,27 @@ class DemandConfig(StrictModel):
 VehicleConfig = settings_model(
     "VehicleConfig",
     VehicleLimits,
-    "``[vehicle]``: SPEC §2 limits, and the vehicle's length in SUMO.",
+    "``[vehicle]``: SPEC §2 limits (kinematic bicycle model), and the vehicle's length in SUMO.",
+    describe={
+        "l_f_m": "centre of mass to front axle [m]",
+        "l_r_m": "centre of mass to rear axle [m]",
+        "a_min_mps2": "lowest acceleration (strongest braking) [m/s²]",
+        "a_max_mps2": "highest acceleration [m/s²]",
+        "steer_max_rad": "steering bound, |φ| <= steer_max [rad]",
+        "v_min_mps": "lower speed bound (speed CBF) [m/s]",
+        "v_max_mps": "upper speed bound (speed CBF); the CAVs' max speed in SUMO [m/s]",
+        "v_des_mps": "desired speed (speed CLF); the human drivers' max speed in SUMO [m/s]",
+    },
+    allowed={
+        "l_f_m": "> 0",
+        "l_r_m": "> 0",
+        "a_min_mps2": "< 0",
+        "a_max_mps2": "> 0",
+        "steer_max_rad": "(0, π/2)",
+        "v_min_mps": ">= 0, < v_des_mps",
+        "v_max_mps": ">= v_des_mps",
+        "v_des_mps": "> v_min_mps, <= v_max_mps",
+    },
     only_here={
         "length_m": (
             "v_des_mps",
@@ -167,7 +246,10 @@ VehicleConfig = settings_model(
                 3.0,
                 gt=0,
                 le=20,
-                description="vehicle length [m]; 3 m keeps the paper's delta = 3.74 m collision-free",
+                description=(
+                    "vehicle length in SUMO [m]; the rear-end barrier runs from the follower's front "
+                    "to the leader's rear bumper; 3 m keeps the merge spacing (δ = 3.74 m) overlap-free"
+                ),
             ),
         ),
         "hdv_predicted_decel_mps2": (
@@ -188,7 +270,19 @@ VehicleConfig = settings_model(
 BarrierConfig = settings_model(
     "BarrierConfig",
     BarrierParams,
-    "``[barriers]``: the barriers' constants, and the co-simulation's rear clearance.",
+    "``[barriers]`` (SPEC §4): the barriers' constants, and the co-simulation's rear clearance.",
+    describe={
+        "ellipse_a2_s2": "rear-end ellipse a_e², longitudinal axis [s²]",
+        "ellipse_b2_s2": "rear-end ellipse b_e², lateral axis [s²]",
+        "phi_r_s": "merge reaction time at MP, Φ(s) = φ_r s / L [s]",
+        "delta_m": "minimum merge distance δ [m]",
+        "class_k": "class-K family of every CBF and HOCBF",
+        "rear_frame": (
+            "rear-end barrier: the gap along the leader's heading (Δ_long²/a_e² − v², lane) or SPEC's "
+            "x-y ellipse (xy: lets a CAV swerve to the lane edge to gain b1; docs/control.md)"
+        ),
+    },
+    allowed={"ellipse_a2_s2": "> 0", "ellipse_b2_s2": "> 0", "phi_r_s": ">= 0", "delta_m": ">= 0"},
     only_here={
         "rear_clearance_m": (
             "delta_m",
@@ -217,8 +311,52 @@ MPC_INTERNAL = frozenset(
 MPCConfig = settings_model(
     "MPCConfig",
     MPCSettings,
-    "``[mpc]``: the MPC-CBF's settings, and the co-simulation's safety filter.",
+    "``[mpc]`` (SPEC §5): the MPC-CBF's settings, and the co-simulation's safety filter.",
     exclude=MPC_INTERNAL,
+    describe={
+        "horizon": "prediction horizon N [steps]",
+        "dt_s": "MPC step = co-simulation step = SUMO step length [s]",
+        "solver": (
+            "primary solver: sqp (default since 2026-12-18) = a warm-started Gauss-Newton SQP on the "
+            "condensed problem (daqp QPs) with fatrop then IPOPT behind it when it does not converge "
+            "or fails the check; fatrop = fatrop + JIT, IPOPT retrying from a cold start; ipopt = "
+            "IPOPT, fatrop retrying (docs/control.md)"
+        ),
+        "slack_weight": "exact-penalty weight ρ per unit of CBF violation",
+        "slack_tol": "a slack above this marks the (vehicle, step) infeasible",
+        "jit": "JIT-compile the primary solver (only if a C compiler is found; ~7 s once per process)",
+        "heading_lookahead_m": "look-ahead of the heading CLF reference [m]",
+        "w_lateral": "cost weight on the lateral offset² (not learnt) [1/m²]",
+        "barrier_backoff": (
+            "the barriers on the predicted states must hold with this margin (b_rear in m²/s², "
+            "b_merge in m), so that a plan does not ride on the edge of a safe set"
+        ),
+        "boundary_backoff_m": (
+            "the MPC's road boundaries lie this far inside the lane (the metrics use the lane edge) [m]"
+        ),
+        "heading_error_max_rad": "hard bound on |ψ − lane tangent| on stages 1..N−1 [rad]",
+        "fallback": (
+            "input applied on an infeasible step: the least-violation solution, the previous plan's "
+            "next input, or maximum braking with lane-keeping steer"
+        ),
+        "state_barriers": (
+            "the barriers themselves (b >= 0) on the predicted states of stages 1..N−1, beside the CBF "
+            "conditions (a guard against the 0.2 s discretisation): inside = each only while it holds "
+            "at the current state (an ego outside a safe set returns at the rate its CBF condition and "
+            "class-K gain set, the paper's problem); always = at every stage (docs/control.md)"
+        ),
+    },
+    allowed={
+        "horizon": "an integer in [1, 50]",
+        "dt_s": "(0, 1]",
+        "slack_weight": "> 0",
+        "slack_tol": "> 0",
+        "heading_lookahead_m": "> 0",
+        "w_lateral": ">= 0",
+        "barrier_backoff": ">= 0",
+        "boundary_backoff_m": "[0, 1)",
+        "heading_error_max_rad": "(0, π/2)",
+    },
     only_here={
         "safety_filter": (
             "state_barriers",
@@ -227,8 +365,9 @@ MPCConfig = settings_model(
                 True,
                 description=(
                     "apply the MPC's input only if the CAV can still brake to a stop keeping its "
-                    "barriers after it, else the largest acceleration that can (the backup); "
-                    "false: the MPC's input as it is"
+                    "barriers after it, else the largest acceleration down to a_min that can (the "
+                    "backup, fallback = backup in steps.csv; docs/method.md §3.1); false: the MPC's "
+                    "input as it is"
                 ),
             ),
         )
@@ -248,7 +387,16 @@ class EntryConfig(StrictModel):
     origin, where a longitudinal planner brings the vehicle into the contract (its time
     there is reported apart)."""
 
-    mode: Literal["admission", "open", "fez"] = "admission"
+    mode: Literal["admission", "open", "fez"] = Field(
+        "admission",
+        description=(
+            "admission = a vehicle waits at its origin (FIFO per road, the wait counts in its travel "
+            "time) until its entry passes the check; open = inserted as SUMO allows (the old "
+            "default; v0 capped to start inside the rear-end safe set); fez = a feasibility "
+            "enforcement zone before the origin, in which an IDM planner follows the nearer of the "
+            "same-road leader and the other road's predecessor (mapped by distance to MP)"
+        ),
+    )
     check: Literal["viable", "contract"] = Field(
         "viable",
         description=(
@@ -256,7 +404,12 @@ class EntryConfig(StrictModel):
             "brake (every vehicle; CAVs also the contract); contract = the contract only (CAVs)"
         ),
     )
-    fez_length_m: float = Field(60.0, gt=0, le=1000, description="length of the FEZ before each origin [m]")
+    fez_length_m: float = Field(
+        60.0,
+        gt=0,
+        le=1000,
+        description="length of the FEZ before each origin (mode = fez; its time is fez_time_s) [m]",
+    )
 
 
 class SumoConfig(StrictModel):
@@ -266,7 +419,12 @@ class SumoConfig(StrictModel):
     ``emission`` (every vehicle's emissions and fuel each step)."""
 
     outputs: tuple[Literal["fcd", "tripinfo", "emission"], ...] = Field(
-        (), strict=False, description="SUMO outputs to write: any of fcd, tripinfo, emission"
+        (),
+        strict=False,
+        description=(
+            "SUMO's XML outputs written into the run folder as sumo_<kind>.xml (--sumo-output "
+            "replaces the list)"
+        ),
     )
 
     @model_validator(mode="after")
@@ -279,8 +437,14 @@ class SumoConfig(StrictModel):
 ThetaBoundsConfig = settings_model(
     "ThetaBoundsConfig",
     ThetaBounds,
-    "``[theta_bounds]``: [lower, upper] of every class-K gain [1/s] and of every weight [-].",
+    "``[theta_bounds]`` (SPEC §6): bounds of θ for the affine map from an RL action in [−1, 1]¹³ "
+    "(`Theta.from_action`); the baseline controllers use fixed θ and ignore them.",
     exclude=frozenset({"overrides"}),
+    describe={
+        "gains": "[lower, upper] of the class-K gains and CLF rates (θ_c) [1/s]",
+        "weights": "[lower, upper] of the cost and penalty weights (θ_o, θ_e)",
+    },
+    allowed={"gains": "[lower, upper], 0 < lower < upper", "weights": "[lower, upper], 0 < lower < upper"},
 )
 
 
@@ -291,12 +455,24 @@ class Scenario(StrictModel):
         "scenario",
         pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$",
         max_length=100,
-        description="run name: letters, digits, _ . + - (a name, not a path: no / or ..)",
+        description=(
+            "scenario name: letters, digits, _ . + - (a name, not a path); the default run folder "
+            "is results/<name>-<controller>-seed<N>"
+        ),
     )
-    seed: int = Field(0, ge=0, le=SEED_MAX, description="default seed (SUMO --seed and the run's RNG)")
-    controller: str = Field("moderately-conservative", description="default controller name")
+    seed: int = Field(
+        0, ge=0, le=SEED_MAX, description="default seed: SUMO --seed and the run's RNG (--seed overrides)"
+    )
+    controller: str = Field(
+        "moderately-conservative",
+        description="default controller, a name from cavmerge controllers (--controller overrides)",
+    )
     sequencing: Literal["fifo", "fifo_entry", "sdf"] = Field(
-        "fifo_entry", description="order through MP: FIFO by entry into the CZ, by scheduled arrival, or SDF"
+        "fifo_entry",
+        description=(
+            "order through MP: first in first out by the real entry into the CZ (fifo_entry), by "
+            "scheduled arrival (fifo, the old default), or shortest distance to MP first (sdf)"
+        ),
     )
     geometry: GeometryConfig = GeometryConfig()
     demand: DemandConfig = DemandConfig()

@@ -75,6 +75,139 @@ SUMMARY_COLUMNS = (
 )  # fmt: skip
 
 
+# docs/reference.md's tables (`tools/gen_reference.py`): column -> (unit, meaning), in column order
+VEHICLE_COLUMN_DOCS: dict[str, tuple[str, str]] = {
+    "vehicle_id": ("–", "SUMO vehicle id"),
+    "road": ("–", "main or merge"),
+    "is_cav": ("0/1", "1 for a CAV, 0 for a human-driven vehicle"),
+    "arrival_time_s": (
+        "s",
+        "scheduled arrival (the CZ arrival of the metrics; fez: the arrival at the origin)",
+    ),
+    "depart_time_s": ("s", "the actual entry into the CZ (SUMO's insertion)"),
+    "mp_time_s": ("s", "MP crossing time, interpolated within its step (nan if none)"),
+    "exit_time_s": ("s", "CZ exit time, interpolated within its step"),
+    "travel_time_s": ("s", "exit − arrival (SUMO's insertion delay and the admission wait count)"),
+    "time_to_merge_s": ("s", "MP crossing − arrival"),
+    "half_u2": ("m²/s³", "Σ ½ a² dt over the vehicle's steps"),
+    "fuel_ml": ("mL", "polynomial (Kamal) fuel, Σ f(v, a) dt with v at the start of the step"),
+    "fuel_sumo_mg": (
+        "mg",
+        "SUMO's emission device (HBEFA4/default) on the speed and acceleration written to SUMO, "
+        "summed over the steps in the CZ",
+    ),
+    "infeasible_steps": ("steps", "steps whose MPC-CBF was infeasible"),
+    **{
+        f"infeasible_{c}": (
+            "steps",
+            f"infeasible steps whose {c} slack exceeded mpc.slack_tol (a step can count for several)",
+        )
+        for c in SAFETY
+    },
+    "infeasible_solver": ("steps", "infeasible steps without a solution (solver failure)"),
+    "infeasible_at_entry": (
+        "steps",
+        "the part of infeasible_steps in the unbroken run of infeasible steps from the vehicle's first "
+        "step in the CZ: mostly an arrival that starts outside a safe set, or just inside and closing "
+        "fast, which no θ makes feasible at once",
+    ),
+    "admission_wait_s": (
+        "s",
+        "time held at the origin by the admission (entry.mode = admission; 0 otherwise)",
+    ),
+    "fez_time_s": ("s", "time in the feasibility enforcement zone (entry.mode = fez; nan otherwise)"),
+    **{
+        f"unsafe_at_entry_{b}": (
+            "0/1",
+            f"the first state in the CZ lies outside the {b} barrier's safe set (b < −1e-6)",
+        )
+        for b in ENTRY_BARRIERS
+    },
+    "entry_contract_ok": (
+        "0/1",
+        "the entry contract held at the first state in the CZ (`control.entry`: inside the rear-end and "
+        "merge safe sets, first-step CBF conditions satisfiable for some θ within the bounds; checked for "
+        "every vehicle, enforced for CAVs under admission)",
+    ),
+    "min_b_rear": (
+        "m²/s²",
+        "minimum rear-end barrier b1 to the real i_p, from the first state inside its safe set on (nan if "
+        "never one)",
+    ),
+    "b_merge_at_mp": (
+        "m",
+        "merge barrier b2 against the real i_c, interpolated to the MP crossing (nan if no i_c, or never "
+        "inside the merge safe set before MP)",
+    ),
+    "min_boundary_margin_m": (
+        "m",
+        "minimum exact distance to the left or right road boundary, from the first state inside the lane on",
+    ),
+    "collisions": ("–", "SUMO-reported collisions the vehicle took part in (the vehicles it collided with)"),
+    "breaches": ("–", "how many of min_b_rear, b_merge_at_mp, min_boundary_margin_m are below −1e-6"),
+    "steps": ("steps", "number of recorded vehicle-steps (its rows in steps.csv)"),
+}
+
+SUMMARY_COLUMN_DOCS: dict[str, tuple[str, str]] = {
+    "controller": ("–", "controller name"),
+    "seed": ("–", "seed of the run"),
+    "n_vehicles": ("veh", "CAVs that left the CZ (among the first demand.n_vehicles vehicles to leave)"),
+    "travel_time_s_mean": ("s", "travel time, mean over the CAVs"),
+    "travel_time_s_std": ("s", "travel time, sample std (ddof 1) over the CAVs"),
+    "time_to_merge_s_mean": ("s", "time to merge, mean"),
+    "half_u2_mean": ("m²/s³", "½u², mean"),
+    "half_u2_std": ("m²/s³", "½u², sample std"),
+    "fuel_ml_mean": ("mL", "polynomial fuel, mean"),
+    "fuel_ml_std": ("mL", "polynomial fuel, sample std"),
+    "fuel_sumo_mg_mean": ("mg", "SUMO fuel, mean"),
+    "fuel_sumo_mg_std": ("mg", "SUMO fuel, sample std"),
+    "infeasible_total": ("steps", "Σ infeasible_steps"),
+    **{f"infeasible_{c}": ("steps", f"Σ of the vehicles' infeasible_{c}") for c in (*SAFETY, "solver")},
+    "infeasible_at_entry": ("steps", "Σ of the vehicles' infeasible_at_entry"),
+    "admission_wait_s_mean": ("s", "admission wait, mean"),
+    "admission_wait_s_max": ("s", "admission wait, maximum"),
+    "fez_time_s_mean": ("s", "time in the FEZ, mean (nan unless entry.mode = fez)"),
+    "unsafe_at_entry": (
+        "–",
+        "Σ of the unsafe_at_entry_* columns: (vehicle, barrier) pairs that entered outside the safe set",
+    ),
+    "entry_contract_violations": ("veh", "CAVs whose entry did not meet the contract"),
+    "breaches": ("–", "Σ breaches: (vehicle, constraint) pairs that breached"),
+    "collisions": (
+        "–",
+        "colliding pairs SUMO reported during the run, one event per pair (all vehicles, human-driven "
+        "included)",
+    ),
+    "cavs_not_counted": (
+        "veh",
+        "CAVs that entered but are not among the first n_vehicles to leave (still in the CZ at the end, or "
+        "left later)",
+    ),
+    "infeasible_not_counted": (
+        "steps",
+        "their infeasible steps: infeasible_total + infeasible_not_counted is every infeasible CAV step of "
+        "the run",
+    ),
+    "breaches_not_counted": ("–", "their breaches"),
+    "in_zone_at_cap": (
+        "veh",
+        "vehicles still in the CZ when the run stopped at time_cap_s before n_vehicles had left (a deadlock "
+        "or "
+        "a queue that did not clear: a failure, not a result; also said on stderr)",
+    ),
+    "min_b_rear": ("m²/s²", "minimum of the vehicles' min_b_rear"),
+    "min_b_merge_at_mp": ("m", "minimum of the vehicles' b_merge_at_mp"),
+    "min_boundary_margin_m": ("m", "minimum of the vehicles' min_boundary_margin_m"),
+    "solve_ms_median": ("ms", "median MPC solve time of these CAVs (timing)"),
+    "solve_ms_p95": ("ms", "95th percentile of the MPC solve times (timing)"),
+    "wall_s": (
+        "s",
+        "wall time of the simulation, from its set-up (SUMO start) to its end, metrics and writing excluded "
+        "(timing)",
+    ),
+}
+
+
 def fuel_rate_ml_s(v: float, a: float) -> float:
     """Kamal polynomial fuel rate [mL/s]: cruise always, acceleration term for a > 0."""
     w0, w1, w2, w3 = POLY_OMEGA

@@ -31,6 +31,49 @@ STEP_COLUMNS = (
     "b_rear", "b_merge", "b_left", "b_right", "fuel_sumo_mg", "collisions",
     *(f"theta_{n}" for n in Theta.names()),
 )  # fmt: skip
+# docs/reference.md's table (`tools/gen_reference.py`): column -> (unit, meaning), in column order
+STEP_COLUMN_DOCS: dict[str, tuple[str, str]] = {
+    "time_s": ("s", "simulated time of the sample (the state at time_s, the input held until the next step)"),
+    "vehicle_id": ("–", "SUMO vehicle id, as in vehicles.csv"),
+    "road": ("–", "main or merge"),
+    "is_cav": ("0/1", "1 for a CAV"),
+    "x_m": ("m", "position x (MP at the origin)"),
+    "y_m": ("m", "position y (MP at the origin)"),
+    "psi_rad": ("rad", "heading"),
+    "v_mps": ("m/s", "speed"),
+    "a_mps2": ("m/s²", "acceleration input (human-driven: SUMO's acceleration)"),
+    "steer_rad": ("rad", "steering input (nan for a human-driven vehicle)"),
+    "s_m": ("m", "arc length travelled from the road's origin"),
+    "d_mp_m": ("m", "arc length still to go to MP (negative past MP)"),
+    "ip_id": ("–", "id of i_p, the nearest vehicle ahead in the lane (empty if none)"),
+    "ic_id": ("–", "id of i_c, the vehicle merging ahead from the other road (empty if none)"),
+    "status": ("–", "<solver>:<return status> of the MPC solve (the last solver tried), or human"),
+    "infeasible": ("0/1", "the MPC-CBF was infeasible this step"),
+    "violated": (
+        "–",
+        "safety constraints whose slack exceeded mpc.slack_tol, joined by | (empty if none or on a solver "
+        "failure)",
+    ),
+    "fallback": (
+        "–",
+        "fallback applied (least_violation, shifted_previous, brake, creep; backup when the safety filter "
+        "trimmed the input, <fallback>+backup after a fallback) or empty",
+    ),
+    "solve_ms": ("ms", "wall time of the MPC solve call(s) (timing; nan for a human-driven vehicle)"),
+    "b_rear": ("m²/s²", "rear-end barrier b1 to the real i_p (nan if none)"),
+    "b_merge": ("m", "merge barrier b2 to the real i_c (nan if none)"),
+    "b_left": ("m", "exact distance to the left road boundary (>= 0 inside the lane)"),
+    "b_right": ("m", "exact distance to the right road boundary (>= 0 inside the lane)"),
+    "fuel_sumo_mg": ("mg", "SUMO fuel over this step"),
+    "collisions": ("–", "SUMO collisions the vehicle took part in during this step"),
+    **{
+        f"theta_{n}": (
+            "–",
+            f"θ field {n} the controller gave (units in cavmerge/control/theta.py; nan if human)",
+        )
+        for n in Theta.names()
+    },
+}
 _TEXT = ("vehicle_id", "road", "ip_id", "ic_id", "status", "violated", "fallback")
 _INTEGER = ("is_cav", "infeasible", "collisions")  # flags as 0/1
 BATCH_ROWS = 4096  # rows held before they are appended to the file

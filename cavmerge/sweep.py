@@ -121,6 +121,14 @@ log = logging.getLogger(__name__)
 Backend = Literal["local", "ray"]
 
 STATUS_COLUMNS = ("status", "error", "cell_wall_s")
+# docs/reference.md's table of cells.csv (`tools/gen_reference.py`): column -> (unit, meaning)
+CELL_COLUMN_DOCS: dict[str, tuple[str, str]] = {
+    "cell_id": ("–", "the cell's id: key=value per grid key joined by __ (its folder cells/<cell_id>/)"),
+    "<grid keys>": ("–", "the grid's dotted keys, in sweep-file order (booleans 0/1, lists as JSON)"),
+    "status": ("–", "ok or failed"),
+    "error": ("–", "one line, empty when ok"),
+    "cell_wall_s": ("s", "wall time of the cell in its worker (timing)"),
+}
 TIMING_COLUMNS = frozenset({"solve_ms_median", "solve_ms_p95", "wall_s", "cell_wall_s"})
 THREAD_ENV = {
     "OMP_NUM_THREADS": "1",

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from cavmerge.config import Scenario, parse_scenario
+from cavmerge.config import parse_scenario
 from cavmerge.errors import ConfigError
 from cavmerge.sweep import load_sweep
 
@@ -270,25 +270,6 @@ def test_seed_out_of_sumos_range_and_a_folder_as_scenario(tmp_path):
     assert_clean_error(cli("run", tmp_path, "--out", tmp_path / "o"), "is a folder")
     assert_clean_error(cli("check", tmp_path), "is a folder")
     assert not (tmp_path / "o").exists()
-
-
-def _keys(model: type, prefix: str = "") -> list[str]:
-    out = []
-    for name, field in model.model_fields.items():
-        sub = field.annotation
-        if isinstance(sub, type) and hasattr(sub, "model_fields"):
-            out += _keys(sub, f"{prefix}{name}.")
-        else:
-            out.append(f"{prefix}{name}")
-    return out
-
-
-def test_every_scenario_key_is_in_the_readme():
-    readme = (ROOT / "README.md").read_text()
-    keys = _keys(Scenario)
-    assert "mpc.barrier_backoff" in keys and len(keys) > 40
-    missing = [k for k in keys if f"`{k.rsplit('.', 1)[-1]}`" not in readme]
-    assert missing == [], f"scenario keys not in the README's key tables: {missing}"
 
 
 @pytest.mark.slow

@@ -45,7 +45,8 @@ def _train(args: argparse.Namespace) -> int:
 def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``train`` to an ``add_subparsers()`` object; returns its parser."""
     p = subparsers.add_parser(
-        "train", help="train the SAC policy that tunes θ (three-vehicle env) and write its training folder"
+        "train",
+        help="train a SAC policy that tunes θ (three-vehicle or study episodes) and write its folder",
     )
     p.add_argument("config", help="training config (TOML), e.g. configs/train_sac.toml")
     p.add_argument(

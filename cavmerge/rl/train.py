@@ -144,7 +144,7 @@ class TrainSettings(StrictModel):
     checkpoint_freq_steps: int = Field(10_000, ge=1, description="checkpoint every this many env steps")
     keep_checkpoints: int = Field(3, ge=1, description="checkpoints kept (the newest)")
     log_interval_episodes: int = Field(4, ge=1, description="a progress.csv row every this many episodes")
-    progress_bar: bool = True
+    progress_bar: bool = Field(True, description="show a progress bar (--quiet turns it off)")
 
 
 class SACSettings(StrictModel):
@@ -156,7 +156,7 @@ class SACSettings(StrictModel):
     actor_lr: float = Field(1e-5, gt=0, le=1, description="actor learning rate (paper)")
     critic_lr: float = Field(1e-4, gt=0, le=1, description="critic learning rate (paper)")
     ent_coef_lr: float = Field(1e-4, gt=0, le=1, description="entropy-coefficient learning rate")
-    batch_size: int = Field(256, ge=1)
+    batch_size: int = Field(256, ge=1, description="transitions per gradient update")
     buffer_size: int = Field(300_000, ge=1, description="replay buffer capacity [transitions]")
     learning_starts: int = Field(5_000, ge=0, description="uniformly random actions for this many steps")
     train_freq_steps: int = Field(1, ge=1, description="a training call every this many env steps")
@@ -233,7 +233,7 @@ class TrainConfig(StrictModel):
     scenario: Path | None = Field(
         None, strict=False, description="scenario file (TOML), relative to the config"
     )
-    seed: int = Field(0, ge=0, le=2**32 - 1)
+    seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the training run (--seed overrides)")
     device: str = Field("cpu", min_length=1, description="torch device: cpu, cuda, cuda:N, auto")
     torch_threads: int = Field(1, ge=1, le=1024, description="torch.set_num_threads")
     train: TrainSettings = TrainSettings()
