@@ -14,7 +14,7 @@ In a notebook::
     cells.groupby(["controller", "demand.rate_main_vps"])["travel_time_s_mean"].agg(["mean", "std"])
 
 The CLI (`cavmerge run`, `cavmerge table`, ...) calls the same functions. Every table
-has the columns of its CSV (README "Run folder"); flags are 0/1 integers, a missing
+has the columns of its CSV (docs/reference.md, "CSV columns"); flags are 0/1 integers, a missing
 number is NaN and a missing id (``ip_id``, ``ic_id``, ``violated``, ``fallback``) is ``""``.
 Importing :mod:`cavmerge` stays light: this module (and pandas, SUMO, CasADi) is loaded
 on the first use of one of these names.

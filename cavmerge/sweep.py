@@ -17,7 +17,7 @@ A sweep file (TOML) names a base scenario and the keys to vary::
     demand.rate_main_vps = [0.1, 0.2]   # one axis of the product (here: equal rates
     demand.rate_merge_vps = [0.1, 0.2]  # on both roads)
 
-Every key is a dotted scenario key (README "Scenario keys"); ``controller`` and
+Every key is a dotted scenario key (docs/reference.md, "Scenario keys"); ``controller`` and
 ``seed`` are the scenario's own top-level keys. Everything is validated before any run:
 the sweep file's own keys, the controller names, and every cell's scenario
 (`load_scenario` with the cell's overrides), so a typo exits with one error line and
