@@ -13,7 +13,7 @@ problem is solved twice, in this process:
 * reference: a fresh ``casadi.Opti`` with hard CBFs and default IPOPT, rebuilt every
   step, seeded with the same initial guess (`cavmerge.control.reference`).
 
-The plant (solve_ivp) is driven by our input. The closed loop runs first with our
+The plant (`dynamics.plant_step`) is driven by our input. The closed loop runs first with our
 MPC(s) alone (timed as a controller runs), recording every step's problem; the
 reference then solves each recorded step (so its garbage does not pollute our
 timings). Prints median / p95 of both (the full call, parameter set-up included), the

@@ -5,8 +5,8 @@ revision it is compared against): it imports only ``cavmerge`` API that both hav
 (`config.load_scenario`, `control.mpc.MPC`, `experiment.run_scenario`), so the same file
 times an older tree too. It builds the MPC first (untimed, as ``run_paper.py`` does), then
 times one `run_scenario` call into ``--out``, and prints ONE line of JSON: the run's wall
-time, vehicle-steps, the summary's counts, and the time spent inside compiled code of the
-solver: every evaluation of a compiled CasADi function through NumPy buffers
+time and the process's CPU time over it, vehicle-steps, the summary's counts, and the time
+spent inside compiled code of the solver: every evaluation of a compiled CasADi function through NumPy buffers
 (``control.mpc._BufferedCall``: the SQP's derivatives and check, fatrop, IPOPT) and every
 daqp QP solve, timed by wrappers installed here (~0.3 us per call, in both trees alike), and
 the sum of the MPC results' own ``solve_ms`` (the solver path, its Python included).
@@ -82,15 +82,16 @@ def main() -> None:
     mpc.problem.prepare(mpc.settings.solver)
     for k in tot:
         tot[k] = 0  # the build's calls are not the run's
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = experiment.run_scenario(
         sc, controller=args.controller, seed=args.seed, out_dir=Path(args.out), steps=False, quiet=True
     )
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     s = res.summary
     out = {
         "cavmerge": str(Path(cavmerge.__file__).resolve().parent),
         "wall_s": wall,
+        "cpu_s": cpu,
         "vehicle_steps": int(sum(int(v["steps"]) for v in res.vehicles)),
         "solve_ms_median": float(s["solve_ms_median"]),
         "solve_ms_p95": float(s["solve_ms_p95"]),

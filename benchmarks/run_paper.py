@@ -38,7 +38,9 @@ gives per tree the median wall time, vehicle-steps per second, the share of the 
 inside the compiled solver code (``compiled_share``: the compiled CasADi calls and daqp's QPs,
 timed by wrappers) and inside the MPC solver path as ``MPCResult.solve_ms`` times it
 (``solve_share``), and the counts; then ``speedup_vs_against`` (this tree's vehicle-steps/s
-over REV's), ``counts_equal`` (infeasible steps, breaches, collisions), and
+over REV's, wall time) and ``cpu_speedup_vs_against`` (the same per second of the run's process
+CPU time: on a shared machine the wall time is mostly time-slicing, the CPU time much less
+so), ``counts_equal`` (infeasible steps, breaches, collisions), and
 ``vehicles_csv_byte_equal`` / ``vehicles_csv_max_abs_diff`` (the first runs' vehicles.csv of
 the two trees). Uncommitted changes of this tree are timed as they are (``this_dirty``).
 
@@ -259,6 +261,10 @@ def _summary(recs: list[dict]) -> dict:
         "walls_s": [round(r["wall_s"], 3) for r in recs],
         "vehicle_steps": first["vehicle_steps"],
         "vehicle_steps_per_s": round(first["vehicle_steps"] / wall, 1),
+        "run_cpu_s": round(statistics.median(r["cpu_s"] for r in recs), 3),
+        "vehicle_steps_per_cpu_s": round(
+            first["vehicle_steps"] / statistics.median(r["cpu_s"] for r in recs), 1
+        ),
         "compiled_share": round(statistics.median(r["compiled_s"] / r["wall_s"] for r in recs), 3),
         "solve_share": round(statistics.median(r["solve_s"] / r["wall_s"] for r in recs), 3),
         "solve_ms_median": round(statistics.median(r["solve_ms_median"] for r in recs), 3),
@@ -308,6 +314,7 @@ def against(rev: str, solver: str, controller: str, seed: int, repeat: int) -> d
         "this": this,
         "against_run": base,
         "speedup_vs_against": round(this["vehicle_steps_per_s"] / base["vehicle_steps_per_s"], 3),
+        "cpu_speedup_vs_against": round(this["vehicle_steps_per_cpu_s"] / base["vehicle_steps_per_cpu_s"], 3),
         "compiled_share": this["compiled_share"],
         "solve_share": this["solve_share"],
         "counts_equal": all(this[c] == base[c] for c in counts),

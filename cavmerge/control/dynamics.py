@@ -4,9 +4,15 @@ State ``x = (x, y, psi, v)`` [m, m, rad, m/s], input ``u = (a, phi)`` [m/s^2, ra
 
     xdot = v cos(psi),  ydot = v sin(psi),  psidot = v phi / (l_f + l_r),  vdot = a
 
-`rhs` is written once against an array namespace (CasADi or NumPy), so the MPC's
-RK4 predictor (CasADi SX) and the plant (scipy ``solve_ivp`` on NumPy arrays,
-vectorised over all vehicles) evaluate the very same expressions.
+`rhs` is written once against an array namespace (CasADi or NumPy): the MPC's RK4
+predictor (CasADi SX) evaluates it. The plant (`plant_step`) is the exact solution of the
+same ODE with the input held: ``v = v0 + a t`` and ``psi = psi0 + (phi / wheelbase)(v0 t +
+a t^2 / 2)`` in closed form, the position by Gauss-Legendre quadrature of ``v cos psi``,
+``v sin psi`` (`PLANT_NODES` nodes per panel of at most `PLANT_PANEL_RAD` of turning), all
+vehicles at once in NumPy. It agrees with scipy's ``solve_ivp`` of `rhs` at a tight
+tolerance to ~1e-12 m over a step (`PLANT_TOL_M` is what the tests hold it to,
+``tests/control/test_dynamics.py``), and replaced ``solve_ivp`` (DOP853, rtol 1e-8, whose
+own error was ~3e-8 m per step) in 2026-12 (issue 28: 10x less time, no SciPy import).
 """
 
 from __future__ import annotations
@@ -30,6 +36,10 @@ NX = 4  # state dimension
 NU = 2  # input dimension
 STATE_NAMES = ("x_m", "y_m", "psi_rad", "v_mps")
 INPUT_NAMES = ("a_mps2", "steer_rad")
+PLANT_NODES = 16  # Gauss-Legendre nodes per panel of the plant's position integrals
+PLANT_PANEL_RAD = 1.0  # [rad] a panel's largest heading change (more panels on a longer turn)
+PLANT_TOL_M = 1e-9  # [m] the plant against solve_ivp of `rhs` (rtol 1e-12), per 0.2-s step
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(PLANT_NODES)
 
 
 @dataclass(frozen=True)
@@ -110,51 +120,44 @@ def rk4_step(x: Any, u: Any, dt: float, wheelbase: float) -> Any:
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def plant_step(
-    x0: np.ndarray, u: np.ndarray, dt: float, limits: VehicleLimits, rtol: float = 1e-8
-) -> np.ndarray:
-    """Integrate the plant over ``dt`` with ``u`` held (scipy DOP853).
+def plant_step(x0: np.ndarray, u: np.ndarray, dt: float, limits: VehicleLimits) -> np.ndarray:
+    """The plant over ``dt`` with ``u`` held: the exact solution of `rhs` (module doc).
 
     ``x0`` (4,) with ``u`` (2,) for one vehicle, or (n, 4) with (n, 2) for n vehicles
-    integrated together in one call. The speed is kept in ``[0, v_max]`` by the
-    integration: a braking vehicle stops at v = 0 instead of reversing (the hold
-    of ``a < 0`` ends at standstill, as in SUMO).
+    integrated together in one call. A braking vehicle stops at v = 0 instead of reversing
+    (the hold of ``a < 0`` ends at standstill, as in SUMO) and stands for the rest of the step.
     """
     x0 = np.asarray(x0, dtype=float)
     u = np.asarray(u, dtype=float)
     single = x0.ndim == 1
-    X = np.atleast_2d(x0).T.copy()  # (4, n)
-    U = np.atleast_2d(u).T.copy()  # (2, n)
-    wb = limits.wheelbase_m
-    # A vehicle that would reach v < 0 within dt brakes only until it stops.
-    t_stop = np.where(U[0] < 0, X[3] / np.maximum(-U[0], 1e-12), np.inf)
+    X, U = np.atleast_2d(x0), np.atleast_2d(u)
+    v0, psi0 = X[:, 3], X[:, 2]
+    a, k = U[:, 0], U[:, 1] / limits.wheelbase_m  # k: heading change per metre travelled
+    # a vehicle that would reach v < 0 within dt brakes only until it stops
+    t_stop = np.where(a < 0, v0 / np.maximum(-a, 1e-12), np.inf)
     stops = t_stop < dt
-    if np.any(stops):
-        out = np.empty_like(X)
-        for idx in np.flatnonzero(stops):
-            xi = _integrate(X[:, [idx]], U[:, [idx]], float(t_stop[idx]), wb, rtol)
-            xi[3] = 0.0
-            out[:, idx] = xi[:, 0]
-        keep = np.flatnonzero(~stops)
-        if keep.size:
-            out[:, keep] = _integrate(X[:, keep], U[:, keep], dt, wb, rtol)
-        X = out
-    else:
-        X = _integrate(X, U, dt, wb, rtol)
-    return X[:, 0] if single else X.T
+    T = np.maximum(np.minimum(dt, t_stop), 0.0)  # how long each vehicle moves
 
+    def travelled(t: np.ndarray) -> np.ndarray:  # arc length at times t (n, ...) [m]
+        return v0[:, None] * t + 0.5 * a[:, None] * t * t
 
-def _integrate(X: np.ndarray, U: np.ndarray, dt: float, wb: float, rtol: float) -> np.ndarray:
-    if dt <= 0:
-        return X.copy()
-    from scipy.integrate import solve_ivp  # here: scipy.integrate takes ~0.8 s to import
-
-    n = X.shape[1]
-
-    def f(_t: float, z: np.ndarray) -> np.ndarray:
-        return rhs(z.reshape(NX, n), U, wb, np).ravel()
-
-    sol = solve_ivp(f, (0.0, dt), X.ravel(), method="DOP853", rtol=rtol, atol=1e-9)
-    if not sol.success:  # pragma: no cover - DOP853 on this smooth ODE does not fail
-        raise RuntimeError(f"plant integration failed: {sol.message}")
-    return sol.y[:, -1].reshape(NX, n)
+    s_end = travelled(T[:, None])[:, 0]
+    # panels enough for the sharpest turn the limits allow over dt (so a vehicle's result does not
+    # depend on the others integrated with it), or for this call's sharpest if that is sharper
+    turn = max(
+        (limits.v_max_mps + limits.a_max_mps2 * dt) * limits.steer_max_rad / limits.wheelbase_m * dt,
+        float(np.max(np.abs(k * s_end), initial=0.0)),
+    )
+    panels = max(1, math.ceil(turn / PLANT_PANEL_RAD))
+    # nodes and weights of `panels` equal panels of [0, T], each with the Gauss-Legendre rule
+    frac = ((np.arange(panels)[:, None] + 0.5 * (_GL_NODES[None, :] + 1.0)) / panels).ravel()
+    tau = T[:, None] * frac[None, :]
+    w = (0.5 / panels) * T[:, None] * np.tile(_GL_WEIGHTS, panels)[None, :]
+    speed = v0[:, None] + a[:, None] * tau
+    psi = psi0[:, None] + k[:, None] * travelled(tau)
+    out = np.empty_like(X)
+    out[:, 0] = X[:, 0] + np.sum(w * speed * np.cos(psi), axis=1)
+    out[:, 1] = X[:, 1] + np.sum(w * speed * np.sin(psi), axis=1)
+    out[:, 2] = psi0 + k * s_end
+    out[:, 3] = np.where(stops, 0.0, v0 + a * T)
+    return out[0] if single else out

@@ -18,7 +18,7 @@ step of ``dt`` (0.2 s):
    neighbour that is a CAV already solved this step is predicted by its fresh plan
    (CAVs are connected: they share plans), any other one at constant speed along its
    lane (`control.prediction`);
-4. the plant integrates all CAVs at once (`solve_ivp`), the poses go to SUMO, SUMO
+4. the plant integrates all CAVs at once (`dynamics.plant_step`), the poses go to SUMO, SUMO
    steps (human drivers move, fuel and collisions are computed);
 5. a vehicle whose arc length passes the end of the exit has left the CZ (the exit
    time is interpolated within the step) and is removed from SUMO.

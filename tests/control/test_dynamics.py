@@ -4,7 +4,14 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from cavmerge.control.dynamics import VehicleLimits, drift_and_input_matrix, plant_step, rhs, rk4_step
+from cavmerge.control.dynamics import (
+    PLANT_TOL_M,
+    VehicleLimits,
+    drift_and_input_matrix,
+    plant_step,
+    rhs,
+    rk4_step,
+)
 
 LIM = VehicleLimits()
 
@@ -50,9 +57,9 @@ def test_limits_validation():
 
 
 def test_plant_step_is_accurate_to_its_tolerance_over_a_long_turn():
-    """A 4 s hold of a = 0.5 m/s² and φ = 0.3 rad from 8 m/s: the plant's state against a
-    fine classical RK4 of the same right-hand side (20 000 steps, error ~1e-13), to 1e-6 --
-    what ``rtol = 1e-8`` buys (SciPy's default 1e-3 is off by more)."""
+    """A 4 s hold of a = 0.5 m/s² and φ = 0.3 rad from 8 m/s (14 rad of turning): the plant's
+    state against a fine classical RK4 of the same right-hand side (20 000 steps, error
+    ~1e-13), to `PLANT_TOL_M` (the quadrature's panels follow the turn)."""
     x0, u, T, n = np.array([0.0, 0.0, 0.1, 8.0]), np.array([0.5, 0.3]), 4.0, 20_000
     x, h = x0.copy(), T / n
     for _ in range(n):
@@ -61,4 +68,49 @@ def test_plant_step_is_accurate_to_its_tolerance_over_a_long_turn():
         k3 = rhs(x + h / 2 * k2, u, LIM.wheelbase_m, np)
         k4 = rhs(x + h * k3, u, LIM.wheelbase_m, np)
         x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    assert np.allclose(plant_step(x0, u, T, LIM), x, rtol=0, atol=1e-6)
+    assert np.allclose(plant_step(x0, u, T, LIM), x, rtol=0, atol=PLANT_TOL_M)
+
+
+def _solve_ivp_step(x0, u, dt):
+    """The plant step by scipy's DOP853 on `rhs` at a tight tolerance (the plant before issue 28,
+    at rtol 1e-12 instead of 1e-8), stopping at v = 0 as the plant does."""
+    from scipy.integrate import solve_ivp
+
+    t_stop = x0[3] / -u[0] if u[0] < 0 else np.inf
+    T = min(dt, t_stop)
+    out = x0.copy()
+    if T > 0:
+        f = lambda _t, z: rhs(z, u, LIM.wheelbase_m, np)
+        out = solve_ivp(f, (0.0, T), x0, method="DOP853", rtol=1e-12, atol=1e-13).y[:, -1].copy()
+    if t_stop < dt:
+        out[3] = 0.0
+    return out
+
+
+def test_plant_step_equals_solve_ivp_across_the_control_box():
+    """Random states and inputs over the whole box (speeds 0-20 m/s, full steer, full braking:
+    stops within the step included), one 0.2-s step: the closed-form plant against solve_ivp,
+    every component within `PLANT_TOL_M` (measured: 2.3e-12 m)."""
+    rng = np.random.default_rng(28)
+    n = 400
+    X = np.column_stack(
+        [rng.uniform(-40, 105, n), rng.uniform(-3, 50, n), rng.uniform(2.0, 4.5, n), rng.uniform(0, 20, n)]
+    )
+    X[:40, 3] = rng.uniform(0, 0.5, 40)  # slow: most of these stop within the step
+    U = np.column_stack([rng.uniform(-5, 4, n), rng.uniform(-np.pi / 4, np.pi / 4, n)])
+    got = plant_step(X, U, 0.2, LIM)
+    want = np.array([_solve_ivp_step(X[i], U[i], 0.2) for i in range(n)])
+    assert np.abs(got - want).max() <= PLANT_TOL_M
+    assert np.sum(got[:, 3] == 0.0) >= 20  # the stop branch was exercised
+
+
+def test_plant_step_of_one_vehicle_is_bitwise_its_row_in_a_batch():
+    """The quadrature does not depend on the other vehicles of the call: same scenario and
+    seed give the same CSVs whichever CAVs share a step."""
+    rng = np.random.default_rng(1)
+    X = np.column_stack(
+        [rng.uniform(0, 100, 25), rng.uniform(0, 30, 25), rng.uniform(2, 4, 25), rng.uniform(0, 20, 25)]
+    )
+    U = np.column_stack([rng.uniform(-5, 4, 25), rng.uniform(-0.7, 0.7, 25)])
+    batch = plant_step(X, U, 0.2, LIM)
+    assert all(np.array_equal(plant_step(X[i], U[i], 0.2, LIM), batch[i]) for i in range(25))

@@ -1,4 +1,4 @@
-"""The MPC-CBF in closed loop with the solve_ivp plant (real CasADi solves, no mocks)."""
+"""The MPC-CBF in closed loop with the plant (`dynamics.plant_step`) (real CasADi solves, no mocks)."""
 
 import json
 import os
