@@ -289,6 +289,9 @@ class MergeSimulation:
             outputs=self.bridge.output_paths(self.work_dir, self.sc.sumo.outputs),
         )
         self.time_s = self.bridge.time
+        # no warm start carries over from a run before (an MPC given to several runs: a
+        # vehicle id of this run may have been solved in the last one)
+        self.mpc.reset()
         self._started = True
         self._admit_pending = True
 
@@ -542,7 +545,9 @@ class MergeSimulation:
         can still brake to a stop after it, keeping its barriers while its neighbours brake
         (`braking_viable`; ``applied``: the results of the CAVs solved before it this step);
         else the largest acceleration down to ``a_min`` that keeps that (bisection), with
-        lane-keeping steer, marked ``fallback = "backup"``. From a state that passes, braking
+        lane-keeping steer, marked ``fallback = "backup"``; on an infeasible step whose
+        least-violation solution passes, its acceleration with lane-keeping steer (also
+        ``"backup"``): that solution's steer is not held by the boundary barriers. From a state that passes, braking
         always passes again (a neighbour that brakes later or less is only further ahead), so a
         CAV that entered viable keeps its barriers whatever θ and the MPC's verdict, under the
         assumptions of docs/method.md §3.1."""
@@ -550,7 +555,14 @@ class MergeSimulation:
         a0 = float(res.u[0])
         nb = self._braking_neighbours(veh, applied)  # once: the bisection only moves the ego's input
         if self._viable(veh, a0, nb):
-            return res
+            if res.fallback != "least_violation":
+                return res
+            # an infeasible step's steer is not held by the boundary barriers (the least-violation
+            # solution trades them against the violated condition): lane-keeping steer instead
+            # (a CAV entering closing on its i_c swerved 2.5 m to the left edge over three such
+            # steps and crossed it by 0.16 m)
+            steer = float(self.mpc.brake_input(veh.road, veh.x)[1])
+            return replace(res, u=self.limits.clip_input(np.array([a0, steer])), fallback="backup")
         a = bisect_viable(  # viability is monotone in the acceleration: bisect for the largest
             veh.s_m, float(veh.x[3]), self.geom.road(veh.road).arc_length_m, -a_min, self.barrier, nb,
             self.dt, a_min, a0, FILTER_BISECTIONS, self.length_m,

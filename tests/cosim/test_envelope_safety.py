@@ -135,6 +135,10 @@ def test_the_backup_keeps_every_barrier_under_random_theta():
     _sim, _vehicles, summary, rows = _run(sc, "random", 1)
     backup = [r for r in rows if r.fallback == "backup"]
     assert backup and summary["infeasible_total"] > 0
+    # an infeasible step's least-violation steer is never applied: its boundary barriers do not
+    # hold it (the filter keeps its acceleration if viable, with lane-keeping steer)
+    assert not [r for r in rows if r.fallback == "least_violation"]
+    assert any(r.infeasible and r.fallback == "backup" for r in rows)
     assert summary["breaches"] == 0 and summary["breaches_not_counted"] == 0 and summary["collisions"] == 0
 
 
@@ -151,6 +155,29 @@ def test_past_mp_check_removes_the_breach_traced_on_the_envelope(monkeypatch):
     full = sim_module.braking_viable
     monkeypatch.setattr(sim_module, "braking_viable", lambda *a, **k: full(*a, **{**k, "ic_rear_m": 0.0}))
     assert _run(sc, "random", 2)[2]["breaches"] > 0
+
+
+@pytest.mark.slow
+def test_an_mpc_given_to_several_runs_carries_no_warm_start_over(tmp_path):
+    # a pure-CAV run, then a 50 %-CAV run with the same MPC object (benchmarks/envelope_cost.py
+    # does that): the second equals a fresh run. Before the reset at start, merge.24 got the last
+    # run's warm start, three infeasible steps followed and their least-violation steer took it
+    # 0.16 m over the left edge.
+    from cavmerge.control.mpc import MPC
+    from cavmerge.experiment import run_scenario
+
+    pure = load_scenario(PAPER, {"sequencing": "sdf"})
+    mixed = load_scenario(PAPER, {"sequencing": "sdf", "demand.cav_share": 0.5})
+    mpc = MPC(pure.geometry_params(), pure.limits(), pure.barrier_params(), pure.mpc_settings())
+    run_scenario(pure, controller="moderately-conservative", seed=0, out_dir=tmp_path / "a", mpc=mpc)
+    shared = run_scenario(mixed, controller="moderately-conservative", seed=0, out_dir=tmp_path / "b", mpc=mpc)
+    fresh = run_scenario(mixed, controller="moderately-conservative", seed=0, out_dir=tmp_path / "c")
+    import pandas as pd
+
+    b, c = (pd.read_csv(tmp_path / d / "vehicles.csv") for d in ("b", "c"))
+    timing = [col for col in b.columns if col.startswith("solve_ms")]
+    pd.testing.assert_frame_equal(b.drop(columns=timing), c.drop(columns=timing))
+    assert shared.summary["breaches"] == fresh.summary["breaches"] == 0
 
 
 def test_a_collision_counts_once_per_pair_in_vehicles_and_summary():
