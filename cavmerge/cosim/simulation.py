@@ -547,10 +547,10 @@ class MergeSimulation:
         else the largest acceleration down to ``a_min`` that keeps that (bisection), with
         lane-keeping steer, marked ``fallback = "backup"``; on an infeasible step whose
         least-violation solution passes, its acceleration with lane-keeping steer (also
-        ``"backup"``): that solution's steer is not held by the boundary barriers. From a state that passes, braking
-        always passes again (a neighbour that brakes later or less is only further ahead), so a
-        CAV that entered viable keeps its barriers whatever θ and the MPC's verdict, under the
-        assumptions of docs/method.md §3.1."""
+        ``"backup"``): that solution's steer is not held by the boundary barriers. From a
+        state that passes, braking always passes again (a neighbour that brakes later or less
+        is only further ahead), so a CAV that entered viable keeps its barriers whatever θ and
+        the MPC's verdict, under the assumptions of docs/method.md §3.1."""
         a_min = self.limits.a_min_mps2
         a0 = float(res.u[0])
         nb = self._braking_neighbours(veh, applied)  # once: the bisection only moves the ego's input

@@ -170,7 +170,9 @@ def test_an_mpc_given_to_several_runs_carries_no_warm_start_over(tmp_path):
     mixed = load_scenario(PAPER, {"sequencing": "sdf", "demand.cav_share": 0.5})
     mpc = MPC(pure.geometry_params(), pure.limits(), pure.barrier_params(), pure.mpc_settings())
     run_scenario(pure, controller="moderately-conservative", seed=0, out_dir=tmp_path / "a", mpc=mpc)
-    shared = run_scenario(mixed, controller="moderately-conservative", seed=0, out_dir=tmp_path / "b", mpc=mpc)
+    shared = run_scenario(
+        mixed, controller="moderately-conservative", seed=0, out_dir=tmp_path / "b", mpc=mpc
+    )
     fresh = run_scenario(mixed, controller="moderately-conservative", seed=0, out_dir=tmp_path / "c")
     import pandas as pd
 
