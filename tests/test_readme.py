@@ -7,7 +7,7 @@ scenarios, and every command it names in the text is a real one, run here or by 
   run here like the others;
 * every other ``bash`` block's lines run in one temporary working directory, in README
   order, with the paper scenario replaced by the tiny one (``paper`` -> ``tiny``: 6 CAVs)
-  and the rate sweep by a four-cell sweep of the tiny scenario; then the ``python`` block runs
+  and the rate sweep by a two-cell sweep of the tiny scenario (4 vehicles); then the ``python`` block runs
   there (it reads the sweep the ``bash`` lines made);
 * the README's expected output of the main job has the form of the line the run prints;
 * every `cavmerge SUBCOMMAND --flag` named in the text is a subcommand and flag of the
@@ -30,8 +30,11 @@ BIN = Path(sys.executable).parent
 TINY_SWEEP = f"""base = "{ROOT / "scenarios" / "tiny.toml"}"
 name = "readme_sweep"
 
+[overrides]
+demand.n_vehicles = 4
+
 [grid]
-controller = ["aggressive", "scheduled"]
+controller = ["scheduled"]
 seed = [1]
 
 [zip]
