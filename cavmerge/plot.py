@@ -311,7 +311,7 @@ def plot_heatmaps(folder: Path, out: Path, x: str | None, y: str) -> list[Path]:
     paths = []
     for name, title, _, _ in HEATMAP_METRICS:
         width = max(2.7 * len(ctrls) + 0.6, 5.0)
-        fig, axes = plt.subplots(1, len(ctrls), figsize=(width, 3.2), squeeze=False)
+        fig, axes = plt.subplots(1, len(ctrls), figsize=(width, 3.2), squeeze=False, layout="constrained")
         grid_all = [
             table[table["controller"] == c]
             .pivot(index=y, columns=x, values=name)
