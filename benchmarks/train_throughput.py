@@ -36,7 +36,7 @@ import torch
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from cavmerge.rl.train import EnvFactory, build_model, load_train_config
+from cavmerge.rl.train import EnvFactory, build_model, load_train_config, torch_cache_scratch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -160,4 +160,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with torch_cache_scratch():  # torch's compile cache in a scratch folder, not left in the temp dir
+        main()

@@ -283,10 +283,12 @@ def heatmap_values(cells: pd.DataFrame, x: str, y: str) -> pd.DataFrame:
         per_run = vals[list(parts)]
         data[name] = per_run.sum(axis=1, min_count=len(parts))
     g = data.groupby(["controller", x, y], sort=False)
-    how = {name: h for name, _, _, h in HEATMAP_METRICS}
-    out = pd.DataFrame({name: getattr(g[name], how[name])() for name in how})
-    sums = [name for name, h in how.items() if h == "sum"]
-    out[sums] = g[sums].sum(min_count=1)
+    out = pd.DataFrame(
+        {
+            name: g[name].sum(min_count=1) if how == "sum" else g[name].mean()
+            for name, _, _, how in HEATMAP_METRICS
+        }
+    )
     out["runs"] = g.size()
     return out.reset_index()
 

@@ -558,15 +558,15 @@ class MergeSimulation:
             if res.fallback != "least_violation":
                 return res
             # an infeasible step's steer is not held by the boundary barriers (the least-violation
-            # solution trades them against the violated condition): lane-keeping steer instead
-            # (a CAV entering closing on its i_c swerved 2.5 m to the left edge over three such
-            # steps and crossed it by 0.16 m)
-            steer = float(self.mpc.brake_input(veh.road, veh.x)[1])
-            return replace(res, u=self.limits.clip_input(np.array([a0, steer])), fallback="backup")
-        a = bisect_viable(  # viability is monotone in the acceleration: bisect for the largest
-            veh.s_m, float(veh.x[3]), self.geom.road(veh.road).arc_length_m, -a_min, self.barrier, nb,
-            self.dt, a_min, a0, FILTER_BISECTIONS, self.length_m,
-        )  # fmt: skip
+            # solution trades them against the violated condition): its acceleration, with
+            # lane-keeping steer (a CAV entering closing on its i_c swerved 2.5 m to the left edge
+            # over three such steps and crossed it by 0.16 m)
+            a = a0
+        else:
+            a = bisect_viable(  # viability is monotone in the acceleration: bisect for the largest
+                veh.s_m, float(veh.x[3]), self.geom.road(veh.road).arc_length_m, -a_min, self.barrier, nb,
+                self.dt, a_min, a0, FILTER_BISECTIONS, self.length_m,
+            )  # fmt: skip
         # the backup's steer keeps the lane (the braking fallback's): the MPC's steer was chosen
         # for its own acceleration and plan, which the trimmed input no longer follows
         steer = float(self.mpc.brake_input(veh.road, veh.x)[1])

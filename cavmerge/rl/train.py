@@ -116,7 +116,7 @@ from cavmerge.io import (
     git_commit,
     read_toml,
     remove_stale_temporaries,
-    temporary_dir,
+    scratch_env_dir,
     versions,
 )
 from cavmerge.io import toml_text as scenario_toml
@@ -928,16 +928,9 @@ def torch_cache_scratch() -> Iterator[None]:
     """torch makes its compile cache folder, ``$TMPDIR/torchinductor_<user>``, when the
     first optimiser is built (it imports ``torch._dynamo``) and leaves it, empty, in the
     temp dir. Unless ``TORCHINDUCTOR_CACHE_DIR`` is set, it points at a scratch folder of
-    this process (`cavmerge.io.temporary_dir`: a killed process's is removed by the next)."""
-    if os.environ.get("TORCHINDUCTOR_CACHE_DIR"):
+    this process (`cavmerge.io.scratch_env_dir`: a killed process's is removed by the next)."""
+    with scratch_env_dir("TORCHINDUCTOR_CACHE_DIR", "cavmerge_torch_"):
         yield
-        return
-    with temporary_dir("cavmerge_torch_") as folder:
-        os.environ["TORCHINDUCTOR_CACHE_DIR"] = folder
-        try:
-            yield
-        finally:
-            os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
 
 
 def _train(
