@@ -98,7 +98,7 @@ class ScheduledController:
     upper bound when the ego is outside the safe set (``b <= 0``). The input weights stay
     the base preset's. ``base`` = conservative and ``factor`` = 1.5 were chosen on the
     validation seeds 100-109 among {conservative, moderately-conservative} x {1, 1.5, 2, 3}
-    (``benchmarks/tune_scheduled.py``, docs/results.md); linear class-K functions only.
+    (``studies/tune_scheduled.py``, docs/results.md); linear class-K functions only.
     """
 
     def __init__(self, scenario: Scenario, base: str = "conservative", factor: float = 1.5) -> None:

@@ -10,7 +10,7 @@ and vehicles left in the zone at the time cap; the all-human column's collisions
 lowest ratio of a controller's mean throughput through MP to the all-human reference's at
 the same demand, and the points below 0.99 of it (``--tolerance``) with both values.
 
-    .venv/bin/python benchmarks/envelope_report.py results/envelope [MORE_FOLDERS ...] [--no-files]
+    .venv/bin/python studies/envelope_report.py results/envelope [MORE_FOLDERS ...] [--no-files]
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ Each seed runs in its own process (libsumo: one simulation per process), ``--wor
 at a time. Prints a row per seed, totals, and ONE line of JSON: the totals, the ratio
 oracle / base of the infeasible steps, and the issue's target ratio (0.5).
 
-    .venv/bin/python benchmarks/theta_oracle.py [--seeds 0 1 2 ...] [--base moderately-aggressive]
+    .venv/bin/python studies/theta_oracle.py [--seeds 0 1 2 ...] [--base moderately-aggressive]
         [--scenario S] [--entry open] [--state-barriers always] [--sequencing fifo] [--random 20]
         [--rule GAIN:DIST] [--workers 2]
 """

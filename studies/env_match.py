@@ -14,7 +14,7 @@ For each quantity: the means and the two-sample Kolmogorov-Smirnov statistic (an
 p-value) of each env against the study; for the infeasible share, the two-proportion z
 statistic. Prints a row per quantity and ONE line of JSON.
 
-    .venv/bin/python benchmarks/env_match.py [--study-seeds 1000 1001 1002] [--episodes 40]
+    .venv/bin/python studies/env_match.py [--study-seeds 1000 1001 1002] [--episodes 40]
         [--controller scheduled]
 """
 

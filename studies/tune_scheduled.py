@@ -7,7 +7,7 @@ candidate and ONE line of JSON with every candidate's totals and the chosen one.
 the fewest infeasible steps; ties (within 1 step per run) by the lower ½u² + polynomial fuel
 (mean per vehicle). The test seeds (0-9) are never run here.
 
-    .venv/bin/python benchmarks/tune_scheduled.py [--seeds 100 ... 109] [--workers 2]
+    .venv/bin/python studies/tune_scheduled.py [--seeds 100 ... 109] [--workers 2]
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ Poisson arrivals do (`MergeSimulation(cap_table_v0=True)`). Each run is its own 
 (libsumo), ``--workers`` at a time. Prints a row per variant and controller and ONE JSON
 line.
 
-    .venv/bin/python benchmarks/spaced_arrivals.py [--seeds 0 1 ...] [--gaps 0 1 2] [--workers 2]
+    .venv/bin/python studies/spaced_arrivals.py [--seeds 0 1 ...] [--gaps 0 1 2] [--workers 2]
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ lower bound above V); ``alpha:F`` multiplies the schedule's base rear-end and me
 (its floors, conservative's 0.5) by F. Prints one JSON row per (variant, seed) and then
 ONE line with the means per variant.
 
-    .venv/bin/python benchmarks/cv_shape.py --variants global:1 global:0.7 shape:0.35 alpha:0.6+global:1.1 \\
+    .venv/bin/python studies/cv_shape.py --variants global:1 global:0.7 shape:0.35 alpha:0.6+global:1.1 \\
         --seeds 100 101 102 [--workers 2]
 """
 
