@@ -147,7 +147,7 @@ def _hold_then_brake(
 
     ``hold`` may be a column (k, 1) against times ``t`` (k, m): k manoeuvres at once, each
     row computed by the same floating-point operations as a scalar ``hold`` would be."""
-    if np.ndim(hold) == 0:
+    if isinstance(hold, float | int):
         if hold < 0 and v0 + hold * t_hold < 0:
             t_hold = v0 / -hold
     else:
@@ -233,20 +233,23 @@ def braking_viable_many(
     acc = np.asarray(accels_mps2, dtype=float)[:, None]  # (k, 1)
     if not neighbours:  # nothing to keep a barrier to
         return np.ones(acc.shape[0], dtype=bool)
-    t_end = travel_s + np.maximum(v_mps + np.maximum(acc, 0.0) * travel_s, 0.0) / decel_mps2
-    t_stop = t_end
-    for n in neighbours:
-        t_stop = np.maximum(t_stop, travel_s + n.v_mps / n.decel_mps2 + 1.0)
-    # each row's samples: arange(0, its t_stop, VIABILITY_SAMPLE_S) (a prefix of the longest
-    # row's: numpy's arange is start + i * step, of length ceil(t_stop / step)), padded with its
-    # own t_stop (a repeated sample changes no verdict), then its t_stop
-    if acc.shape[0] == 1:
-        t = np.append(np.arange(0.0, float(t_stop[0, 0]), VIABILITY_SAMPLE_S), t_stop[0])[None, :]
+    t_neighbours = max(travel_s + n.v_mps / n.decel_mps2 + 1.0 for n in neighbours)
+    hold: float | np.ndarray
+    if acc.shape[0] == 1:  # one row: Python floats where the scalar check had them (fewer NumPy calls)
+        hold = float(acc[0, 0])
+        t_stop1 = max(travel_s + max(v_mps + max(hold, 0.0) * travel_s, 0.0) / decel_mps2, t_neighbours)
+        t = np.append(np.arange(0.0, t_stop1, VIABILITY_SAMPLE_S), t_stop1)[None, :]
     else:
+        hold = acc
+        t_end = travel_s + np.maximum(v_mps + np.maximum(acc, 0.0) * travel_s, 0.0) / decel_mps2
+        t_stop = np.maximum(t_end, t_neighbours)
+        # each row's samples: arange(0, its t_stop, VIABILITY_SAMPLE_S) (a prefix of the longest
+        # row's: numpy's arange is start + i * step, of length ceil(t_stop / step)), padded with
+        # its own t_stop (a repeated sample changes no verdict), then its t_stop
         grid = np.arange(0.0, float(t_stop.max()), VIABILITY_SAMPLE_S)
         t = np.where(np.arange(grid.size) < np.ceil(t_stop / VIABILITY_SAMPLE_S), grid, t_stop)
         t = np.concatenate((t, t_stop), axis=1)
-    travelled, v = _hold_then_brake(v_mps, acc, travel_s, decel_mps2, t)
+    travelled, v = _hold_then_brake(v_mps, hold, travel_s, decel_mps2, t)
     a2 = barrier.ellipse_a2_s2
     bad = np.zeros(acc.shape[0], dtype=bool)
     if ip is not None:

@@ -83,6 +83,10 @@ NS = len(SAFETY)
 NE = 2  # CLF relaxations (e_v, e_psi)
 NW = NU + NE + NS  # per-stage "input" block
 NPS = STAGE.size  # per-stage parameters (named in `params.STAGE`)
+# the stage fields' indices, looked up once (`MPC.parameters` writes them for every stage of every solve)
+_IP, _REAR_ON, _D_C, _V_C, _MERGE_ON, _LEFT, _RIGHT, _SEG_LINE, _SEG_R = (
+    STAGE[n] for n in ("ip", "rear_on", "d_c", "v_c", "merge_on", "left", "right", "seg_line", "seg_r")
+)
 Fallback = Literal["least_violation", "shifted_previous", "brake"]  # configurable; "creep" is automatic
 FALLBACKS: tuple[str, ...] = get_args(Fallback)
 SolverName = Literal["fatrop", "ipopt", "sqp"]
@@ -771,26 +775,29 @@ class MPC:
         arc = geom.road(road)
         stages = np.zeros((N, STAGE.size))
         if ip is not None:
-            stages[:, STAGE["ip"]] = ip[:N]
-            stages[:, STAGE["rear_on"]] = 1.0
+            stages[:, _IP] = ip[:N]
+            stages[:, _REAR_ON] = 1.0
         else:  # a placeholder 100 m behind (its CBF row is switched off)
-            stages[:, STAGE["ip"]] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
-        # arc length of the point one step back and of the guess's states 0..N-1
+            stages[:, _IP] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
+        # arc length of the point one step back and of the guess's states 0..N-1 (Python floats:
+        # the same doubles, the geometry's scalar math without NumPy scalars)
         dx, dy = _step_back(x0, self.settings.dt_s)
-        s_prev = geom.arc_length(road, x0[0] - dx, x0[1] - dy)
-        for h in range(N):
-            xh = v_guess[pb.ix[h]]
-            s_h = geom.arc_length(road, xh[0], xh[1])
+        s_prev = geom.arc_length(road, float(x0[0] - dx), float(x0[1] - dy))
+        ic_d = ic_v = None
+        if ic is not None:
+            ic_d, ic_v = ic.d_m.tolist(), ic.v_mps.tolist()
+        for h, (xh, yh) in enumerate(v_guess[pb.ix_all[:N, :2]].tolist()):
+            s_h = geom.arc_length(road, xh, yh)
             row = stages[h]
             # merge CBF on until the first sample at or past MP (so the crossing itself
             # lies inside a constrained interval): the previous stage is still before MP
-            if ic is not None and s_prev < arc.arc_length_m:
-                row[STAGE["d_c"]], row[STAGE["v_c"]], row[STAGE["merge_on"]] = ic.d_m[h], ic.v_mps[h], 1.0
+            if ic_d is not None and s_prev < arc.arc_length_m:
+                row[_D_C], row[_V_C], row[_MERGE_ON] = ic_d[h], ic_v[h], 1.0
             seg = self._segment(road, s_h)
-            row[STAGE["left"]] = seg.left
-            row[STAGE["right"]] = seg.right
-            row[STAGE["seg_line"]] = seg.is_line
-            row[STAGE["seg_r"]] = seg.radius_m
+            row[_LEFT] = seg.left
+            row[_RIGHT] = seg.right
+            row[_SEG_LINE] = seg.is_line
+            row[_SEG_R] = seg.radius_m
             s_prev = s_h
         return pack(
             pb.layout, theta=theta.to_array(), x0=x0, road=[arc.radius_m, arc.arc_length_m], stages=stages
