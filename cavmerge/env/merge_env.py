@@ -187,7 +187,9 @@ class MergeEnvConfig:
     # where the episodes come from: "hand" (this env's drawn arrival tables, above) or "study"
     # (`cavmerge.env.study_env.StudyMergeEnv`: the ego is one CAV of a full co-simulation run of
     # the scenario on a training seed; the settings below, and the reward in the study's units)
-    episodes: Literal["hand", "study"] = "hand"
+    # or "fleet" (`cavmerge.rl.fleet`: every CAV of such runs over the operating envelope an
+    # agent, one transition per CAV and step, the study's reward; `cavmerge train` only)
+    episodes: Literal["hand", "study", "fleet"] = "hand"
     study_seeds: tuple[int, int] = (1000, 100_999)  # SUMO seeds of the training runs (inclusive)
     study_behaviours: tuple[str, ...] = (  # the other CAVs' controller (registry names) ...
         "conservative", "moderately-conservative", "moderately-aggressive", "aggressive", "scheduled",
@@ -259,8 +261,8 @@ class MergeEnvConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
-        if self.episodes not in ("hand", "study"):
-            raise ConfigError(f"env.episodes must be 'hand' or 'study', got {self.episodes!r}")
+        if self.episodes not in ("hand", "study", "fleet"):
+            raise ConfigError(f"env.episodes must be 'hand', 'study' or 'fleet', got {self.episodes!r}")
         _interval("study_seeds", self.study_seeds)
         if not (self.study_behaviours and all(isinstance(b, str) for b in self.study_behaviours)):
             raise ConfigError(
@@ -308,8 +310,8 @@ class MergeEnvConfig:
                 f"env.time_price = 'budget' starts from env.w_time, which must be in (0, time_price_max = "
                 f"{self.time_price_max}], got {self.w_time}"
             )
-        if self.time_price == "budget" and self.episodes != "study":
-            raise ConfigError("env.time_price = 'budget' needs env.episodes = 'study'")
+        if self.time_price == "budget" and self.episodes not in ("study", "fleet"):
+            raise ConfigError("env.time_price = 'budget' needs env.episodes = 'study' or 'fleet'")
         if self.time_budget_source == "study" and self.time_price != "budget":
             raise ConfigError("env.time_budget_source = 'study' needs env.time_price = 'budget'")
         if self.time_cost not in ("per_step", "progress"):
@@ -319,8 +321,8 @@ class MergeEnvConfig:
                 "env.residual_floor and env.residual_fields must be lists of θ field names, got "
                 f"{self.residual_floor} and {self.residual_fields}"
             )
-        if self.action_map == "residual" and self.episodes != "study":
-            raise ConfigError("env.action_map = 'residual' needs env.episodes = 'study'")
+        if self.action_map == "residual" and self.episodes not in ("study", "fleet"):
+            raise ConfigError("env.action_map = 'residual' needs env.episodes = 'study' or 'fleet'")
         _interval("v0_mps", self.v0_mps)
         _interval("headway_s", self.headway_s)
         _interval("human_speed_mps", self.human_speed_mps)

@@ -93,7 +93,7 @@ import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -226,6 +226,35 @@ class SACSettings(StrictModel):
         return self.gradient_steps / self.train_freq_steps
 
 
+class FleetSettings(StrictModel):
+    """``[fleet]``: the operating envelope of ``[env] episodes = "fleet"`` (`cavmerge.rl.fleet`):
+    each co-simulation run draws its point uniformly from these ranges (inclusive)."""
+
+    rate_vps: tuple[float, float] = Field((0.1, 0.6), strict=False, description="demand per road [veh/s]")
+    cav_share: tuple[float, float] = Field((0.3, 1.0), strict=False, description="share of CAVs")
+    lane_width_m: tuple[float, float] = Field((4.0, 5.0), strict=False, description="lane width [m]")
+    merge_radius_m: tuple[float, float] = Field(
+        (70.0, 100.0), strict=False, description="merging road's radius [m]"
+    )
+    sequencing: tuple[Literal["fifo", "fifo_entry", "sdf"], ...] = Field(
+        ("fifo_entry", "sdf"), strict=False, min_length=1, description="orders through MP, one drawn per run"
+    )
+
+    @field_validator("rate_vps", "cav_share", "lane_width_m", "merge_radius_m")
+    @classmethod
+    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not (math.isfinite(v[0]) and math.isfinite(v[1]) and 0 <= v[0] <= v[1]):
+            raise ValueError(f"must be [low, high] with 0 <= low <= high, got {list(v)}")
+        return v
+
+    def envelope(self) -> Any:
+        from cavmerge.rl.fleet import Envelope
+
+        return Envelope(
+            self.rate_vps, self.cav_share, self.lane_width_m, self.merge_radius_m, self.sequencing
+        )
+
+
 class TrainConfig(StrictModel):
     """One training config file (see the module doc)."""
 
@@ -238,6 +267,7 @@ class TrainConfig(StrictModel):
     torch_threads: int = Field(1, ge=1, le=1024, description="torch.set_num_threads")
     train: TrainSettings = TrainSettings()
     sac: SACSettings = SACSettings()
+    fleet: FleetSettings = FleetSettings()
     env: dict[str, Any] = Field(default_factory=dict, description="MergeEnvConfig overrides")
 
     def env_config(self) -> MergeEnvConfig:
@@ -260,6 +290,7 @@ class TrainConfig(StrictModel):
         d["scenario"] = scenario_file
         d["train"]["eval_seed"] = self.eval_seed()
         d["sac"]["net_arch"] = list(self.sac.net_arch)
+        d["fleet"] = {k: list(v) for k, v in d["fleet"].items()}
         d["env"] = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.env_config()).items()}
         return d
 
@@ -290,6 +321,15 @@ def parse_train_config(
         env = cfg.env_config()
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
+    if env.episodes in ("study", "fleet"):  # training seeds never meet validation / test seeds
+        from cavmerge.rl.fleet import check_training_seeds
+
+        try:
+            check_training_seeds(env.study_seeds, "env.study_seeds")
+            for s in env.time_budget_seeds:
+                check_training_seeds((s, s), "env.time_budget_seeds")
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
     if env.time_price == "budget" and cfg.train.eval_freq_steps == 0:
         raise ConfigError(
             f"{source}: env.time_price = 'budget' is measured at the evaluations: train.eval_freq_steps "
@@ -367,14 +407,35 @@ class EnvFactory:
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if self.config.episodes == "study":
             return Monitor(StudyMergeEnv(self.scenario, config=self.config))
+        if self.config.episodes == "fleet":  # evaluated on study episodes of the base scenario
+            return Monitor(StudyMergeEnv(self.scenario, config=replace(self.config, episodes="study")))
         return Monitor(ThreeVehicleMergeEnv(self.scenario, config=self.config))
+
+
+def model_class(cfg: TrainConfig) -> type[DualRateSAC]:
+    """`FleetSAC` for ``[env] episodes = "fleet"``, else `DualRateSAC`."""
+    if cfg.env_config().episodes == "fleet":
+        from cavmerge.rl.fleet import FleetSAC
+
+        return FleetSAC
+    return DualRateSAC
+
+
+def train_env_of(cfg: TrainConfig, scenario: Scenario, env_cfg: MergeEnvConfig) -> VecEnv:
+    """The training env: the study or three-vehicle env in this process (`DummyVecEnv`), or
+    for ``episodes = "fleet"`` the `FleetCollector` of the envelope (`FleetVecEnv`)."""
+    if env_cfg.episodes == "fleet":
+        from cavmerge.rl.fleet import FleetCollector, FleetVecEnv
+
+        return FleetVecEnv(FleetCollector(scenario, env_cfg, envelope=cfg.fleet.envelope(), seed=cfg.seed))
+    return DummyVecEnv([EnvFactory(scenario, env_cfg)])
 
 
 def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu") -> DualRateSAC:
     """A fresh `DualRateSAC` with every hyperparameter from ``cfg`` (seeded by ``cfg.seed``)."""
     s = cfg.sac
     arch = list(s.net_arch)
-    model = DualRateSAC(
+    model = model_class(cfg)(
         "MlpPolicy",
         env,
         actor_lr=s.actor_lr,
@@ -972,7 +1033,7 @@ def _train(
             )
     check_output_dir(out)
     env_cfg = cfg.env_config()
-    train_env = DummyVecEnv([EnvFactory(scenario, env_cfg)])  # the env's own checks raise ConfigError here
+    train_env = train_env_of(cfg, scenario, env_cfg)  # the env's own checks raise ConfigError here
     eval_env: VecEnv | None = None
     logger: Logger | None = None
     try:
@@ -980,14 +1041,14 @@ def _train(
         if ckpt is None:
             model = build_model(cfg, train_env, dev)
         else:
-            model = _load_checkpoint(ckpt, train_env, dev)
+            model = _load_checkpoint(ckpt, train_env, dev, model_class(cfg))
             model.set_random_seed(
                 int(np.random.SeedSequence([cfg.seed, RESUME_STREAM, ckpt.steps]).generate_state(1)[0])
             )
             log.info("resumed from %s (step %d)", ckpt.model, ckpt.steps)
 
         # study episodes: the other CAVs follow the policy being trained in a share of them
-        for e in train_env.envs:
+        for e in getattr(train_env, "envs", []):
             if isinstance(e.unwrapped, StudyMergeEnv):
                 e.unwrapped.set_behaviour_policy(lambda obs, m=model: m.predict(obs, deterministic=True)[0])
         if ckpt is None:  # a run stopped before its first checkpoint left nothing to continue
@@ -1124,10 +1185,12 @@ def _close(logger: Logger | None, *envs: VecEnv | None) -> None:
                 log.warning("closing an env failed: %s", exc)
 
 
-def _load_checkpoint(ckpt: Checkpoint, env: VecEnv, device: torch.device) -> DualRateSAC:
+def _load_checkpoint(
+    ckpt: Checkpoint, env: VecEnv, device: torch.device, cls: type[DualRateSAC] = DualRateSAC
+) -> DualRateSAC:
     """A checkpoint's model with its replay buffer, on ``env``; `ConfigError` if unreadable."""
     try:
-        model = DualRateSAC.load(ckpt.model, env=env, device=device)
+        model = cls.load(ckpt.model, env=env, device=device)
         model.load_replay_buffer(ckpt.replay_buffer)
     except (
         ValueError,

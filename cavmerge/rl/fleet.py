@@ -1,0 +1,554 @@
+"""Every CAV an agent (issue 27): a collector of one transition per CAV and step.
+
+`FleetCollector` runs full co-simulation runs (`MergeSimulation`, as `cavmerge run`: SUMO
+through libsumo, the entry protocol, every CAV's MPC-CBF and the safety filter) in which
+EVERY CAV takes its θ from the one shared policy (parameter sharing), and turns each CAV's
+step into a transition ``(obs, action, reward, next_obs, terminated)`` of its own:
+
+* observation: the 14 values of `ObservationEncoder` of the CAV's own view (ego, i_p, i_c
+  as the core gives them), encoded for the run's geometry; all CAVs of a step are encoded
+  and acted for in one batched policy call;
+* action: the policy's action for that observation; `controllers.ActionMap` turns it
+  into the θ the CAV's MPC solves with (the one the step rows record);
+* reward: `StudyMergeEnv`'s per-step reward in the study's units, for that CAV -- ½ a² dt
+  [m²/s³], the polynomial fuel [mL], the time term (dt or dt - Δs / v_des [s]), infeasible
+  steps and breaches, the deviation pull -- and the time the CAV costs the others this
+  step (``w_others_time``): dt - Δs / v_des of every vehicle in the CZ (CAV or human) whose
+  i_p or i_c it is, plus dt for each road whose next entrant waits at its origin while it
+  is the latest vehicle to have entered on that road or on either road, so that waits and
+  slowdowns are charged to the vehicle that causes them (the study env counts only CAVs
+  behind the ego; here human drivers behind count too);
+* terminated: the CAV left the CZ (next_obs: its state at the exit) or breached (the
+  termination penalty; its later steps give no transitions, it drives on with the
+  policy). There is no time limit per CAV (the CZ bounds it); a CAV still in the CZ
+  when a run ends gives its last transition as a non-terminal one (bootstrapped).
+
+Runs: each run draws a point of the operating envelope (`Envelope`: demand rate per road,
+CAV share, lane width, merging-road radius, sequencing) around the base scenario and a
+SUMO seed from the training seeds (`check_training_seeds`: disjoint from the validation
+seeds 100-109 and the test seeds 0-9, 200-229), runs until ``demand.n_vehicles`` have
+left (or the time cap), and the next run starts at once.
+
+`FleetCollector.step` advances the current run by one co-simulation step and returns that
+step's transitions; `FleetSAC` (`cavmerge.rl.fleet_sac`) writes them into SB3's replay
+buffer, one env step per transition.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.type_aliases import RolloutReturn, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.vec_env import VecEnv
+
+from cavmerge.config import Scenario
+from cavmerge.control.mpc import MPC
+from cavmerge.control.theta import Theta
+from cavmerge.controllers import ActionMap, VehicleView
+from cavmerge.cosim.simulation import MergeSimulation, StepRow
+from cavmerge.env.merge_env import (
+    OBS_NAMES,
+    MergeEnvConfig,
+    ObservationEncoder,
+    _check_free,
+    _claim,
+    _release,
+)
+from cavmerge.env.study_env import STUDY_REWARD_TERMS
+from cavmerge.errors import ConfigError
+from cavmerge.io import temporary_dir
+from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
+from cavmerge.rl.sac import DualRateSAC
+
+# seeds that a choice (validation) or a result (test, held-out) is measured on: never trained on
+VALIDATION_SEEDS = tuple(range(100, 110))
+TEST_SEEDS = (*range(0, 10), *range(200, 230))
+RESERVED_SEEDS = frozenset(VALIDATION_SEEDS + TEST_SEEDS)
+
+ActFn = Callable[[np.ndarray], np.ndarray]  # observations (n, 14) -> actions (n, |θ|) in [-1, 1]
+
+
+def check_training_seeds(seeds: tuple[int, int], key: str = "env.study_seeds") -> None:
+    """Refuse a training seed range (inclusive) that meets a validation or test seed."""
+    lo, hi = int(seeds[0]), int(seeds[1])
+    if lo > hi:
+        raise ConfigError(f"{key}: [{lo}, {hi}] is empty (low > high)")
+    hit = sorted(s for s in RESERVED_SEEDS if lo <= s <= hi)
+    if hit:
+        raise ConfigError(
+            f"{key}: [{lo}, {hi}] holds validation/test seeds ({', '.join(map(str, hit[:5]))}"
+            f"{', ...' if len(hit) > 5 else ''}); training seeds must avoid 0-9, 100-109 and 200-229"
+        )
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """The operating envelope a training run's episodes are drawn over (uniform in each
+    range; the two roads get the same rate, as on the envelope grid)."""
+
+    rate_vps: tuple[float, float] = (0.1, 0.6)  # Poisson rate per road [veh/s]
+    cav_share: tuple[float, float] = (0.3, 1.0)
+    lane_width_m: tuple[float, float] = (4.0, 5.0)  # scenarios/generalisation/lane4 .. paper
+    merge_radius_m: tuple[float, float] = (70.0, 100.0)  # scenarios/generalisation/radius70 .. paper
+    sequencing: tuple[str, ...] = ("fifo_entry", "sdf")  # the paper's protocol, the envelope grid's
+
+    def draw(self, base: Scenario, rng: np.random.Generator) -> tuple[Scenario, dict[str, Any]]:
+        """A scenario at a random point of the envelope and the point drawn."""
+
+        def u(lo_hi: tuple[float, float]) -> float:
+            lo, hi = lo_hi
+            return float(lo if lo == hi else rng.uniform(lo, hi))
+
+        point: dict[str, Any] = {
+            "rate_vps": round(u(self.rate_vps), 4),
+            "cav_share": round(u(self.cav_share), 4),
+            "lane_width_m": round(u(self.lane_width_m), 3),
+            "merge_radius_m": round(u(self.merge_radius_m), 2),
+            "sequencing": self.sequencing[int(rng.integers(len(self.sequencing)))],
+        }
+        geom = base.geometry.model_copy(
+            update={
+                "lane_width_m": point["lane_width_m"],
+                "merge": base.geometry.merge.model_copy(update={"radius_m": point["merge_radius_m"]}),
+            }
+        )
+        demand = base.demand.model_copy(
+            update={
+                "rate_main_vps": point["rate_vps"],
+                "rate_merge_vps": point["rate_vps"],
+                "cav_share": point["cav_share"],
+            }
+        )
+        data = base.model_copy(update={"geometry": geom, "demand": demand, "sequencing": point["sequencing"]})
+        # validated as a file would be (the geometry's own consistency checks run)
+        return Scenario.model_validate(data.model_dump()), point
+
+
+@dataclass
+class Transition:
+    """One CAV's step."""
+
+    vid: str
+    obs: np.ndarray
+    action: np.ndarray
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class _Agent:
+    """A CAV's book-keeping between steps."""
+
+    obs: np.ndarray | None = None
+    action: np.ndarray | None = None
+    theta: Theta | None = None
+    safety: dict[str, float] | None = None
+    prev_row: StepRow | None = None
+    ret: float = 0.0
+    steps: int = 0
+    done: bool = False  # breached: no more transitions
+
+
+class _FleetController:
+    """θ for every CAV from the shared policy (one batched call), noting each CAV's obs,
+    action and θ for its transition."""
+
+    name = "rl-fleet"
+
+    def __init__(self, collector: FleetCollector) -> None:
+        self.c = collector
+
+    def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
+        c = self.c
+        if not views:
+            return []
+        obs = np.stack([c.encoder.encode(v) for v in views]).astype(np.float32)
+        actions = np.asarray(c.act(obs), dtype=np.float32).reshape(len(views), -1)
+        if actions.shape[1] != Theta.size() or not np.all(np.isfinite(actions)):
+            raise ValueError(f"policy actions of shape {actions.shape}: need (n, {Theta.size()}), finite")
+        thetas = c.action_map.thetas(views, actions)
+        for v, o, a, th in zip(views, obs, actions, thetas, strict=True):
+            ag = c.agents.setdefault(v.vid, _Agent())
+            ag.obs, ag.action, ag.theta = o, a, th
+        return thetas
+
+
+class FleetCollector:
+    """Co-simulation runs over ``envelope`` in which every CAV acts with ``act`` (see the
+    module doc). One per process (libsumo)."""
+
+    def __init__(
+        self,
+        base: Scenario,
+        config: MergeEnvConfig,
+        act: ActFn | None = None,
+        envelope: Envelope | None = None,
+        seed: int = 0,
+        recorders: Sequence[Callable[[list[StepRow]], None]] = (),
+    ) -> None:
+        check_training_seeds(config.study_seeds)
+        self.base, self.config = base, config
+        self.envelope = envelope if envelope is not None else Envelope()
+        self.rng = np.random.default_rng(seed)
+        self.act: ActFn = act if act is not None else self._random
+        self.recorders = list(recorders)  # given every run's step rows (e.g. a `StepTally`'s add)
+        self.time_price = float(config.w_time)
+        self.sim: MergeSimulation | None = None
+        self.agents: dict[str, _Agent] = {}
+        self.run: dict[str, Any] = {}
+        self.runs = 0
+        self.sim_steps = 0  # co-simulation steps, all runs
+        self.vehicle_steps = 0  # CAV-steps solved, all runs (each one a transition unless breached)
+        self.transitions = 0  # transitions given, all runs
+        self._tmp: tempfile.TemporaryDirectory | None = None
+        self.n_episodes = 0  # CAVs that left the CZ or breached, all runs
+        self._t0 = time.perf_counter()
+
+    def _random(self, obs: np.ndarray) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, (len(obs), Theta.size())).astype(np.float32)
+
+    def set_policy(self, act: ActFn | None) -> None:
+        self.act = act if act is not None else self._random
+
+    def set_time_price(self, w_time: float) -> None:
+        if not (np.isfinite(w_time) and w_time >= 0):
+            raise ValueError(f"time price must be a finite number >= 0, got {w_time}")
+        self.time_price = float(w_time)
+
+    # ----------------------------------------------------------------- runs
+    def _new_run(self) -> list[Transition]:
+        out = self._close_run()
+        _check_free(self)  # type: ignore[arg-type]
+        cfg = self.config
+        sc, point = self.envelope.draw(self.base, self.rng)
+        seed = int(self.rng.integers(cfg.study_seeds[0], cfg.study_seeds[1] + 1))
+        self.scenario = sc
+        self.dt = sc.mpc.dt_s
+        self.v_des = sc.limits().v_des_mps
+        self.encoder = ObservationEncoder.from_scenario(sc, cfg.obs_margin_m, cfg.obs_heading_margin_rad)
+        self.action_map = ActionMap(
+            sc, cfg.action_map, cfg.residual_base, cfg.residual_scale, cfg.residual_floor,
+            cfg.residual_fields, cfg.residual_on,
+        )  # fmt: skip
+        if self._tmp is None:
+            self._tmp = temporary_dir("cavmerge_fleet_")
+        mpc = MPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
+        self.sim = MergeSimulation(
+            sc,
+            _FleetController(self),
+            seed=seed,
+            work_dir=Path(self._tmp.name),
+            mpc=mpc,
+            recorders=self.recorders,
+        )
+        self.sim.start()
+        _claim(self, self.sim)  # type: ignore[arg-type]
+        self.agents = {}
+        self.runs += 1
+        self.run = {"sumo_seed": seed, **point, "run": self.runs}
+        return out
+
+    def _close_run(self) -> list[Transition]:
+        """End the current run: nothing pending (every transition was given at its step)."""
+        if self.sim is not None:
+            self.sim.close()
+            self.sim = None
+            _release(self)  # type: ignore[arg-type]
+        return []
+
+    # ----------------------------------------------------------------- steps
+    def step(self) -> list[Transition]:
+        """One co-simulation step of the current run (a new run first if there is none or
+        it has ended); the transitions of every CAV the step controlled."""
+        if self.sim is None or self.sim.done:
+            self._new_run()
+        sim = self.sim
+        assert sim is not None
+        cfg = self.config
+        sim.admit()
+        w_others = cfg.w_others_time > 0
+        before = self._behind(sim) if w_others else {}
+        pos = {vid: (sim.time_s, v.s_m, v.collisions) for vid, v in sim.vehicles.items() if v.is_cav}
+        for ag in self.agents.values():
+            ag.action = None
+        sim.step()
+        sim.admit()
+        self.sim_steps += 1
+        nb = sim._neighbours()
+        out: list[Transition] = []
+        weights = {
+            "half_u2": cfg.w_half_u2,
+            "fuel": cfg.w_fuel,
+            "time": self.time_price,
+            "others_time": self.time_price * cfg.w_others_time,
+            "infeasibility": cfg.infeasible_penalty,
+            "termination": cfg.termination_penalty,
+            "deviation": cfg.w_deviation,
+        }
+        for vid, (t_before, s_before, coll_before) in pos.items():
+            last = sim.last_step(vid)
+            ag = self.agents.get(vid)
+            if last is None or ag is None or ag.action is None:
+                raise RuntimeError(f"FleetCollector: CAV {vid} was not controlled in its step")
+            self.vehicle_steps += 1
+            if ag.done:
+                continue
+            veh = sim.vehicles.get(vid)
+            exited = veh is None
+            if exited:
+                veh = next(v for v in reversed(sim.finished) if v.vid == vid)
+            row, res = last.row, last.result
+            breached: list[str] = []
+            if veh.collisions > coll_before:
+                breached.append("collision")
+            if not exited:
+                prev, now = ag.safety, sim._safety(veh, *nb[vid])
+                ag.safety = now
+                if prev is None:
+                    prev = {k: getattr(row, k) for k in ("b_rear", "b_merge", "b_left", "b_right")}
+                for b, key in (("rear", "b_rear"), ("left", "b_left"), ("right", "b_right")):
+                    if now[key] < -BREACH_TOL and not (prev[key] < -BREACH_TOL):
+                        breached.append(b)
+                if ag.prev_row is not None:
+                    crossing = merge_value_at_crossing([ag.prev_row, row])
+                    if crossing < -BREACH_TOL and ag.prev_row.b_merge >= -BREACH_TOL:
+                        breached.append("merge")
+            ag.prev_row = row
+            breach = bool(breached)
+            a = ag.action
+            dt = self.dt
+            if cfg.time_cost == "per_step":
+                time_term = dt
+            elif exited:
+                total = sim.geom.total_length(veh.road)
+                time_term = (veh.exit_s - t_before) - (total - s_before) / self.v_des
+            else:
+                time_term = dt - (veh.s_m - s_before) / self.v_des
+            raw = {
+                "half_u2": 0.5 * row.a_mps2**2 * dt,
+                "fuel": fuel_rate_ml_s(row.v_mps, row.a_mps2) * dt,
+                "time": time_term,
+                "others_time": self._others_lost(sim, before.get(vid)) if w_others else 0.0,
+                "infeasibility": float(res.infeasible),
+                "termination": float(breach),
+                "deviation": self.action_map.deviation(a),
+            }
+            terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
+            reward = float(sum(terms.values()))
+            if exited:
+                view = VehicleView(
+                    vid=vid, road=veh.road, x=last.x_next.copy(), u_prev=last.u.copy(),
+                    ip=None, ic=None, ic_road=None, time_s=round(float(sim.time_s), 6),
+                )  # fmt: skip
+            else:
+                view = sim._view(veh, *nb[vid])
+            terminated = bool(exited or breach)
+            ag.ret += reward
+            ag.steps += 1
+            info = {
+                "reward_terms": terms,
+                "reward_raw": raw,
+                "infeasible": bool(res.infeasible),
+                "breach": breach,
+                "breached": tuple(breached),
+                "is_success": bool(exited),
+                "theta": ag.theta.as_dict() if ag.theta is not None else {},
+                "time_s": round(float(row.time_s), 6),
+                "run": self.runs,
+            }
+            self.transitions += 1
+            next_obs = self.encoder.encode(view).astype(np.float32)
+            out.append(Transition(vid, ag.obs, a, reward, next_obs, terminated, info))
+            if terminated:  # as SB3's Monitor gives an episode's end
+                ag.done = True
+                self.n_episodes += 1
+                info["episode"] = {"r": ag.ret, "l": ag.steps, "t": round(time.perf_counter() - self._t0, 6)}
+        for vid in [v for v in self.agents if v not in sim.vehicles]:
+            del self.agents[vid]
+        return out
+
+    # -------------------------------------------------------------- others' time
+    @staticmethod
+    def _behind(sim: MergeSimulation) -> dict[str, tuple[dict[str, float], int]]:
+        """Before a step, per CAV: the arc positions of the vehicles in the CZ whose i_p or
+        i_c it is, and the number of roads whose next entrant waits while it is the latest
+        vehicle to have entered the CZ on that road or on either road."""
+        out: dict[str, tuple[dict[str, float], int]] = {
+            vid: ({}, 0) for vid, v in sim.vehicles.items() if v.is_cav
+        }
+        for vid, (ip, ic) in sim._neighbours().items():
+            for n in {getattr(ip, "vid", None), getattr(ic, "vid", None)} - {None, vid}:
+                if n in out:
+                    out[n][0][vid] = sim.vehicles[vid].s_m
+        order = list(sim.vehicles)  # insertion order = order of entry into the CZ
+        if order:
+            latest = order[-1]
+            for road, queue in sim.waiting.items():
+                if not queue:
+                    continue
+                on_road = [v for v in order if sim.vehicles[v].road == road]
+                for vid in {latest, *(on_road[-1:])}:
+                    if vid in out:
+                        behind, waits = out[vid]
+                        out[vid] = (behind, waits + 1)
+        return out
+
+    def _others_lost(self, sim: MergeSimulation, before: tuple[dict[str, float], int] | None) -> float:
+        if before is None:
+            return 0.0
+        behind, waits = before
+        lost = waits * self.dt
+        for vid, s0 in behind.items():
+            v = sim.vehicles.get(vid)
+            if v is not None and v.exit_s is None:
+                lost += self.dt - (v.s_m - s0) / self.v_des
+        return float(lost)
+
+    # ----------------------------------------------------------------- close
+    def close(self) -> None:
+        self._close_run()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def mean_cavs_per_step(collector: FleetCollector) -> float:
+    """Transitions per co-simulation step so far (CAVs in the CZ per step)."""
+    return collector.vehicle_steps / collector.sim_steps if collector.sim_steps else math.nan
+
+
+# ------------------------------------------------------------------ SB3's side
+class FleetVecEnv(VecEnv):
+    """The training env SB3 sees for a `FleetCollector`: one slot, whose spaces are the
+    study env's; `FleetSAC` takes the transitions from ``collector`` itself (SB3's own
+    ``step`` is not used). ``env_method("set_time_price", w)`` and ``seed`` reach the
+    collector."""
+
+    def __init__(self, collector: FleetCollector) -> None:
+        self.collector = collector
+        obs_space = spaces.Box(-1.0, 1.0, shape=(len(OBS_NAMES),), dtype=np.float32)
+        act_space = spaces.Box(-1.0, 1.0, shape=(Theta.size(),), dtype=np.float32)
+        super().__init__(1, obs_space, act_space)
+
+    def reset(self) -> np.ndarray:
+        return np.zeros((1, *self.observation_space.shape), dtype=np.float32)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        raise RuntimeError("FleetVecEnv is stepped by FleetSAC's collector, not by SB3's env.step")
+
+    def step_wait(self):  # type: ignore[override]
+        raise RuntimeError("FleetVecEnv is stepped by FleetSAC's collector, not by SB3's env.step")
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        """Re-seed the collector's draws (envelope points, SUMO seeds); the run in progress
+        is dropped, the next step starts a new one."""
+        if seed is not None:
+            self.collector.rng = np.random.default_rng(seed)
+            self.collector._close_run()
+        return [seed]
+
+    def close(self) -> None:
+        self.collector.close()
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        if attr_name == "render_mode":
+            return [None]
+        return [getattr(self.collector, attr_name)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        setattr(self.collector, attr_name, value)
+
+    def env_method(self, method_name: str, *args: Any, indices: Any = None, **kwargs: Any) -> list[Any]:
+        return [getattr(self.collector, method_name)(*args, **kwargs)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        return [False]
+
+
+class FleetSAC(DualRateSAC):
+    """`DualRateSAC` whose rollouts come from a `FleetCollector` (the env: `FleetVecEnv`):
+    every CAV's transition is one env step -- written to SB3's replay buffer, counted in
+    ``num_timesteps``, seen by every callback (``locals["infos"]``: its info) -- so SB3's
+    ``learn`` loop (``train_freq_steps`` transitions, then ``gradient_steps`` updates),
+    checkpoints, evaluations and ``--resume`` work as for one env. Before
+    ``learning_starts`` the CAVs act uniformly at random (as SB3 does), then with the
+    stochastic policy, all CAVs of a step in one batched call. A co-simulation step's
+    transitions beyond the ``train_freq_steps`` asked for wait for the next rollout (not
+    saved in a checkpoint: a resumed run starts a new co-simulation run)."""
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_fleet_pending"]
+
+    def _fleet_act(self, obs: np.ndarray) -> np.ndarray:
+        if self.num_timesteps < self.learning_starts:
+            return np.stack([self.action_space.sample() for _ in range(len(obs))]).astype(np.float32)
+        actions, _ = self.policy.predict(obs, deterministic=False)
+        return np.asarray(actions, dtype=np.float32)
+
+    def collect_rollouts(  # type: ignore[override]
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        train_freq: TrainFreq,
+        replay_buffer: ReplayBuffer,
+        action_noise: Any = None,
+        learning_starts: int = 0,
+        log_interval: int | None = None,
+    ) -> RolloutReturn:
+        if not isinstance(env, FleetVecEnv):
+            raise TypeError("FleetSAC needs a FleetVecEnv")
+        if train_freq.unit != TrainFrequencyUnit.STEP:
+            raise ValueError("FleetSAC collects by steps (transitions), not episodes")
+        self.policy.set_training_mode(False)
+        collector = env.collector
+        collector.set_policy(self._fleet_act)
+        pending: deque[Transition] = getattr(self, "_fleet_pending", None) or deque()
+        self._fleet_pending = pending
+        n_steps = n_episodes = 0
+        # never past the total (SB3's loop would overshoot it after a resume at an odd step)
+        want = max(1, min(train_freq.frequency, self._total_timesteps - self.num_timesteps))
+        callback.on_rollout_start()
+        while n_steps < want:
+            while not pending:
+                pending.extend(collector.step())
+            tr = pending.popleft()
+            info = dict(tr.info)
+            dones = np.array([tr.terminated])
+            self.num_timesteps += 1
+            n_steps += 1
+            # stored before the callbacks see it: a checkpoint (or a Ctrl-C) at step N holds N transitions
+            replay_buffer.add(
+                tr.obs[None], tr.next_obs[None], tr.action[None], np.array([tr.reward]), dones, [info]
+            )
+            self._update_info_buffer([info], dones)
+            callback.update_locals({"infos": [info], "dones": dones, "new_obs": tr.next_obs[None]})
+            if not callback.on_step():
+                return RolloutReturn(n_steps, n_episodes, continue_training=False)
+            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+            self._on_step()
+            if tr.terminated:
+                n_episodes += 1
+                self._episode_num += 1
+                if log_interval is not None and self._episode_num % log_interval == 0:
+                    self.dump_logs()
+        callback.on_rollout_end()
+        return RolloutReturn(n_steps, n_episodes, continue_training=True)

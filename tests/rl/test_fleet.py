@@ -1,0 +1,322 @@
+"""Every CAV an agent (`cavmerge.rl.fleet`, issue 27), on real SUMO, CasADi and SB3 updates.
+
+One in-process `FleetSAC` training (module fixture: ~1000 transitions over several tiny
+co-simulation runs drawn from the envelope, SAC updates after 300) records every step row
+the runs log, every finished vehicle and every transition the collector gave; the tests
+hold them against each other. A CLI run interrupted by SIGINT is resumed (slow).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.save_util import load_from_pkl
+
+from cavmerge.config import Scenario, load_scenario, read_toml
+from cavmerge.control.theta import Theta
+from cavmerge.env import MergeEnvConfig
+from cavmerge.errors import ConfigError
+from cavmerge.metrics import StepTally
+from cavmerge.rl.fleet import (
+    RESERVED_SEEDS,
+    Envelope,
+    FleetCollector,
+    FleetSAC,
+    FleetVecEnv,
+    check_training_seeds,
+)
+from cavmerge.rl.train import build_model, latest_checkpoint, load_train_config, parse_train_config
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ROOT / "scenarios" / "tiny.toml"
+N = 1000  # transitions of the fixture's training
+CONFIG = {
+    "name": "fleet-test",
+    "seed": 4,
+    "train": {"total_steps": N, "eval_freq_steps": 0, "checkpoint_freq_steps": 10_000, "progress_bar": False},
+    "sac": {"net_arch": [32, 32], "batch_size": 32, "buffer_size": 5000, "learning_starts": 300,
+            "train_freq_steps": 4, "gradient_steps": 1},
+    "fleet": {"rate_vps": [0.3, 0.5], "cav_share": [0.5, 1.0]},
+    "env": {"episodes": "fleet", "time_cost": "progress", "w_time": 2.0, "w_fuel": 3.0,
+            "w_others_time": 0.5, "infeasible_penalty": 50.0},
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def fleet_run():
+    cfg = parse_train_config(CONFIG)
+    sc = load_scenario(TINY)
+    rows: list = []  # (run, step row)
+    finished: list = []
+    holder: list = []
+    collector = FleetCollector(
+        sc, cfg.env_config(), envelope=cfg.fleet.envelope(), seed=11,
+        recorders=[lambda rs: rows.extend((holder[0].runs, r) for r in rs)],
+    )  # fmt: skip
+    holder.append(collector)
+    seen: list = []
+    step, close_run = collector.step, collector._close_run
+
+    def recording_step():
+        out = step()
+        seen.extend(out)
+        return out
+
+    def recording_close():
+        if collector.sim is not None:
+            finished.extend((collector.run["run"], collector.scenario, v) for v in collector.sim.finished)
+        return close_run()
+
+    collector.step, collector._close_run = recording_step, recording_close
+    env = FleetVecEnv(collector)
+    model = build_model(cfg, env)
+    assert isinstance(model, FleetSAC)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    acted: list = []
+    act = model._fleet_act
+
+    def recording_act(obs):
+        a = act(obs)
+        acted.append((obs.copy(), a.copy()))
+        return a
+
+    model._fleet_act = recording_act
+    model.learn(total_timesteps=N)
+    recording_close()  # the vehicles of the run in progress
+    runs = collector.runs
+    env.close()
+    return {"cfg": cfg, "model": model, "rows": rows, "finished": finished, "seen": seen, "acted": acted,
+            "runs": runs, "collector": collector}  # fmt: skip
+
+
+def _by_vehicle(seen):
+    out = defaultdict(list)
+    for tr in seen:
+        out[(tr.info["run"], tr.vid)].append(tr)
+    return out
+
+
+def _key(run_row) -> tuple:
+    run, r = run_row
+    return (run, r.vehicle_id, round(r.time_s, 6))
+
+
+def _tkey(tr) -> tuple:
+    return (tr.info["run"], tr.vid, tr.info["time_s"])
+
+
+def test_every_cavs_transition_reaches_the_replay_buffer(fleet_run) -> None:
+    rows, seen, model = fleet_run["rows"], fleet_run["seen"], fleet_run["model"]
+    assert fleet_run["runs"] >= 2  # a run ended and the next one started
+    cav_rows = [rr for rr in rows if rr[1].is_cav]
+    # every CAV-step the runs logged is a transition (none breached: no steps after a breach)
+    assert not any(tr.info["breach"] for tr in seen)
+    assert len(seen) == len(cav_rows) == fleet_run["collector"].vehicle_steps
+    assert sorted(map(_key, cav_rows)) == sorted(map(_tkey, seen))  # each CAV-step once
+    assert len(cav_rows) > 1.5 * len({(run, r.time_s) for run, r in rows})  # > 1.5 CAVs per step
+    buf = model.replay_buffer
+    assert buf.pos == N == model.num_timesteps
+    assert len(model._fleet_pending) == len(seen) - N  # the rest of the last step waits
+    for i, tr in enumerate(seen[:N]):  # in order, exactly as collected
+        assert np.array_equal(buf.observations[i, 0], tr.obs)
+        assert np.array_equal(buf.next_observations[i, 0], tr.next_obs)
+        assert np.array_equal(buf.actions[i, 0], tr.action)
+        assert buf.rewards[i, 0] == np.float32(tr.reward)
+        assert bool(buf.dones[i, 0]) == tr.terminated and not buf.timeouts[i, 0]
+    assert model._n_updates > 0  # SAC trained on them
+
+
+def test_the_policys_actions_are_the_theta_each_cavs_mpc_used(fleet_run) -> None:
+    rows, seen, acted = fleet_run["rows"], fleet_run["seen"], fleet_run["acted"]
+    sc = load_scenario(TINY)
+    bounds = sc.theta_bounds_params()
+    theta_of = {_key(rr): rr[1].theta for rr in rows if rr[1].is_cav}
+    for tr in seen:
+        row_theta = theta_of[_tkey(tr)]
+        assert row_theta == tr.info["theta"]
+        want = Theta.from_action(tr.action, bounds).as_dict()  # the absolute map of the config
+        assert row_theta == pytest.approx(want, rel=1e-12, abs=1e-12)
+    # the actions are the ones the policy gave for those observations, one call per step
+    given = [(o.tobytes(), a.tobytes()) for obs, act in acted for o, a in zip(obs, act, strict=True)]
+    assert [(t.obs.tobytes(), t.action.tobytes()) for t in seen] == given
+    assert any(len(obs) > 1 for obs, _ in acted)  # batched over the CAVs of a step
+    # random before learning_starts, the policy's (stochastic, in [-1, 1]) after
+    assert all(np.all(np.abs(a) <= 1) for _, a in acted)
+
+
+def test_per_vehicle_rewards_are_the_study_metrics(fleet_run) -> None:
+    cfg, rows, seen, finished = fleet_run["cfg"], fleet_run["rows"], fleet_run["seen"], fleet_run["finished"]
+    env = cfg.env_config()
+    tallies: dict = defaultdict(lambda: StepTally(0.2))
+    first = {}
+    for run, r in rows:
+        tallies[run].add([r])
+        first.setdefault((run, r.vehicle_id), r)
+    by_vid = _by_vehicle(seen)
+    checked = 0
+    for run, sc, veh in finished:
+        if not veh.is_cav or veh.exit_s is None:
+            continue
+        trs = by_vid[(run, veh.vid)]
+        m = tallies[run].vehicle_metrics([veh])[0]
+        raw = {k: sum(t.info["reward_raw"][k] for t in trs) for k in trs[0].info["reward_raw"]}
+        assert raw["half_u2"] == pytest.approx(m["half_u2"], rel=1e-12)
+        assert raw["fuel"] == pytest.approx(m["fuel_ml"], rel=1e-12)
+        assert raw["infeasibility"] == m["infeasible_steps"]
+        # the time term's sum: the time in the CZ (the travel time less the wait and insertion
+        # delay before the origin, which are charged to the vehicles that cause them) less path / v_des
+        row0 = first[(run, veh.vid)]
+        assert row0.time_s == pytest.approx(veh.depart_s, abs=1e-9)
+        path = sc.geometry_params().total_length(veh.road) - row0.s_m
+        in_zone = m["exit_time_s"] - m["depart_time_s"]
+        assert in_zone <= m["travel_time_s"] - m["admission_wait_s"] + 1e-9
+        assert raw["time"] == pytest.approx(in_zone - path / sc.limits().v_des_mps, abs=1e-9)
+        # the reward is minus the weighted metrics (and the time this vehicle cost the others)
+        want = -(
+            env.w_half_u2 * m["half_u2"] + env.w_fuel * m["fuel_ml"] + env.w_time * raw["time"]
+            + env.infeasible_penalty * m["infeasible_steps"] + env.w_time * env.w_others_time * raw["others_time"]
+        )  # fmt: skip
+        assert sum(t.reward for t in trs) == pytest.approx(want, rel=1e-9)
+        checked += 1
+    assert checked >= 10
+    # waits and slowdowns are charged: some vehicle was charged for others in this traffic
+    assert any(t.info["reward_raw"]["others_time"] > 0 for t in seen)
+
+
+def test_episodes_end_at_the_exit_and_follow_each_vehicle(fleet_run) -> None:
+    seen, finished = fleet_run["seen"], fleet_run["finished"]
+    exited = {(run, v.vid) for run, _, v in finished if v.is_cav and v.exit_s is not None}
+    for vid, trs in _by_vehicle(seen).items():
+        times = [t.info["time_s"] for t in trs]
+        assert np.allclose(np.diff(times), 0.2)  # one transition per step, none missing
+        for a, b in itertools.pairwise(trs):  # each next observation is the next step's
+            assert np.array_equal(a.next_obs, b.obs) and not a.terminated
+        assert trs[-1].terminated == (vid in exited) == trs[-1].info["is_success"]
+        if trs[-1].terminated:
+            assert trs[-1].info["episode"]["l"] == len(trs)
+            assert trs[-1].info["episode"]["r"] == pytest.approx(sum(t.reward for t in trs))
+    assert {r for r, _, _ in finished} >= {1, 2}  # vehicles of more than one run left the CZ
+
+
+def test_runs_are_drawn_over_the_envelope_on_training_seeds() -> None:
+    base = load_scenario(TINY)
+    env = Envelope()
+    rng = np.random.default_rng(0)
+    pts = [env.draw(base, rng) for _ in range(300)]
+    for sc, p in pts:
+        assert sc.demand.rate_main_vps == sc.demand.rate_merge_vps == p["rate_vps"]
+        assert 0.1 <= p["rate_vps"] <= 0.6 and 0.3 <= p["cav_share"] <= 1.0
+        assert sc.geometry.lane_width_m == p["lane_width_m"] and 4.0 <= p["lane_width_m"] <= 5.0
+        assert sc.geometry.merge.radius_m == p["merge_radius_m"] and 70 <= p["merge_radius_m"] <= 100
+        assert sc.sequencing == p["sequencing"]
+        assert sc.demand.n_vehicles == base.demand.n_vehicles and sc.mpc == base.mpc
+    for key, lo, hi in (("rate_vps", 0.1, 0.6), ("cav_share", 0.3, 1.0), ("merge_radius_m", 70, 100)):
+        vals = [p[key] for _, p in pts]
+        assert min(vals) < lo + 0.05 * (hi - lo) and max(vals) > hi - 0.05 * (hi - lo)  # the whole range
+    assert {p["sequencing"] for _, p in pts} == {"fifo_entry", "sdf"}
+
+
+def test_training_seeds_never_meet_validation_or_test_seeds(tmp_path: Path) -> None:
+    # the seeds of every packaged validation / test / held-out sweep are reserved
+    for name in ("paper_validation", "paper_table", "paper_heldout"):
+        grid = read_toml(ROOT / "cavmerge" / "scenarios" / f"{name}.toml", "sweep")["grid"]["seed"]
+        assert set(grid) <= RESERVED_SEEDS, name
+    check_training_seeds((1000, 100_999))
+    for bad in ((0, 3), (95, 100), (109, 150), (150, 250), (5, 5)):
+        with pytest.raises(ConfigError, match=r"env\.study_seeds"):
+            check_training_seeds(bad)
+    with pytest.raises(ConfigError, match=r"env\.study_seeds"):
+        env = MergeEnvConfig(episodes="fleet", study_seeds=(50, 150))
+        FleetCollector(Scenario(), env)
+    # a config file with them: one line naming the file and the key, exit 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[env]\nepisodes = "fleet"\nstudy_seeds = [205, 300]\n')
+    p = subprocess.run([sys.executable, "-m", "cavmerge.cli", "train", str(bad), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    assert str(bad) in p.stderr and "env.study_seeds" in p.stderr and "205" in p.stderr
+    assert not (tmp_path / "o").exists()
+    for fleet in ({"rate_vps": [0.6, 0.1]}, {"cav_share": [-0.1, 1.0]}, {"sequencing": ["zip"]}):
+        bad.write_text(
+            '[env]\nepisodes = "fleet"\n[fleet]\n'
+            + "".join(f"{k} = {json.dumps(v)}\n" for k, v in fleet.items())
+        )
+        with pytest.raises(ConfigError, match=rf"fleet\.{next(iter(fleet))}"):
+            load_train_config(bad)
+
+
+RESUME_CONFIG = """\
+name = "fleet-resume"
+scenario = "{scenario}"
+seed = 2
+[train]
+total_steps = 1600
+eval_freq_steps = 0
+checkpoint_freq_steps = 400
+keep_checkpoints = 2
+log_interval_episodes = 5
+progress_bar = false
+[sac]
+net_arch = [32, 32]
+batch_size = 32
+buffer_size = 5000
+learning_starts = 200
+train_freq_steps = 2
+gradient_steps = 1
+[env]
+episodes = "fleet"
+time_cost = "progress"
+"""
+
+
+@pytest.mark.slow
+def test_an_interrupted_fleet_training_resumes(tmp_path: Path) -> None:
+    cfg = tmp_path / "fleet.toml"
+    cfg.write_text(RESUME_CONFIG.format(scenario=TINY.as_posix()))
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cavmerge.cli", "train", str(cfg), "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tempfile.gettempdir(), start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "checkpoints" / "sac_800_steps.zip").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1]
+            time.sleep(0.2)
+        os.kill(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    stopped = latest_checkpoint(out).steps
+    assert 800 <= stopped < 1600
+    assert load_from_pkl(latest_checkpoint(out).replay_buffer).pos == stopped  # every transition kept
+    assert not (out / "policy.zip").exists()
+    p = subprocess.run([*cmd[:-1], "--resume", str(out), "--quiet"], capture_output=True, text=True,
+                       cwd=tempfile.gettempdir(), timeout=300)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert f"steps {stopped} -> 1600" in p.stdout
+    buf = load_from_pkl(latest_checkpoint(out).replay_buffer)
+    assert buf.pos == 1600 and latest_checkpoint(out).steps == 1600
+    runs = json.loads((out / "train.json").read_text())["invocations"]
+    assert [(r["steps_start"], r["steps_end"], r["interrupted"]) for r in runs] == [
+        (0, stopped, True), (stopped, 1600, False),
+    ]  # fmt: skip
+    assert (out / "policy.zip").is_file() and math.isfinite(runs[-1]["wall_s"])
