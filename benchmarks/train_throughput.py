@@ -19,6 +19,23 @@ Prints the numbers, then ONE line of JSON.
 
     python benchmarks/train_throughput.py [--config configs/train_sac.toml] [--env-steps 600]
         [--updates 300] [--total 300000] [--threads N]
+
+Fleet mode (a config with ``[env] episodes = "fleet"``, e.g. ``configs/train_sac_fleet.toml``;
+issue 27): in this process, ``--rounds`` alternated rounds of (a) the study env of
+``--study-config`` (default ``configs/train_sac_residual_r2.toml``, today's training env)
+for ``--study-steps`` random-action steps from a fresh run, resets included, and (b) the
+`FleetCollector` for ``--fleet-sim-steps`` co-simulation steps of a fresh run at a drawn
+envelope point, random actions (libsumo holds one simulation per process, so each round
+starts a run of each); medians of the rounds' rates: ``transitions_per_s`` (the fleet's),
+``study_env_steps_per_s`` (one transition each) and their ratio. Then the fleet config's
+SAC updates/s, a short real training (``--train-steps`` transitions through `FleetSAC`:
+collection with the policy, updates at the config's update-to-data ratio from a tenth of
+it on) and a checkpoint of the full-size buffer; the projection of ``train.total_steps``
+(or ``--total``) is the short run's time per transition (its untrained tenth topped up
+with updates) x the total, plus the evaluations (at the study env's measured rate, 65-step
+episodes) and checkpoints, with the sum of the parts (collection + updates) beside it.
+
+    python benchmarks/train_throughput.py --config configs/train_sac_fleet.toml [--rounds 5]
 """
 
 from __future__ import annotations
@@ -44,9 +61,24 @@ ROOT = Path(__file__).resolve().parents[1]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "train_sac.toml"))
+    ap.add_argument(
+        "--study-config",
+        default=str(ROOT / "configs" / "train_sac_residual_r2.toml"),
+        help="fleet mode: the study-env training config measured beside the fleet",
+    )
+    ap.add_argument("--rounds", type=int, default=5, help="fleet mode: alternated rounds")
+    ap.add_argument("--study-steps", type=int, default=400, help="fleet mode: study env steps per round")
+    ap.add_argument(
+        "--fleet-sim-steps", type=int, default=300, help="fleet mode: co-simulation steps per round"
+    )
+    ap.add_argument(
+        "--train-steps", type=int, default=6000, help="fleet mode: transitions of the short training"
+    )
     ap.add_argument("--env-steps", type=int, default=600, help="random-action env steps to time")
     ap.add_argument("--updates", type=int, default=300, help="gradient updates to time")
-    ap.add_argument("--total", type=int, default=300_000, help="env steps of the projected run")
+    ap.add_argument(
+        "--total", type=int, help="env steps of the projected run (300 000; fleet: train.total_steps)"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, help="torch threads (default: the config's torch_threads)")
     args = ap.parse_args()
@@ -55,6 +87,10 @@ def main() -> None:
     if args.threads is not None:
         cfg = cfg.model_copy(update={"torch_threads": args.threads})
     torch.set_num_threads(cfg.torch_threads)
+    if cfg.env_config().episodes == "fleet":
+        fleet_main(args, cfg)
+        return
+    args.total = 300_000 if args.total is None else args.total
     scenario, env_cfg = cfg.load_scenario(), cfg.env_config()
     vec = DummyVecEnv([EnvFactory(scenario, env_cfg)])
     env = vec.envs[0]
@@ -154,6 +190,146 @@ def main() -> None:
         "projected_wall_h": round(t_total / 3600, 3),
         "projected_env_h": round(t_env / 3600, 3),
         "projected_updates_h": round(t_upd / 3600, 3),
+        "projected_eval_h": round(t_eval / 3600, 3),
+    }
+    print(json.dumps(out))
+
+
+def _updates_per_s(cfg, vec, n_updates: int, rng: np.random.Generator) -> float:
+    """Gradient updates/s of ``cfg``'s SAC on a buffer of random transitions."""
+    model = build_model(cfg, vec, "cpu")
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    s, buf = cfg.sac, model.replay_buffer
+    for _ in range(max(4 * s.batch_size, 1000)):
+        buf.add(
+            rng.uniform(-1, 1, (1, 14)).astype(np.float32), rng.uniform(-1, 1, (1, 14)).astype(np.float32),
+            rng.uniform(-1, 1, (1, vec.action_space.shape[0])).astype(np.float32), np.array([rng.normal()]),
+            np.array([False]), [{}],
+        )  # fmt: skip
+    model.actor_delay_updates = 0
+    model.train(gradient_steps=10, batch_size=s.batch_size)  # warm-up
+    t0 = time.perf_counter()
+    model.train(gradient_steps=n_updates, batch_size=s.batch_size)
+    return n_updates / (time.perf_counter() - t0)
+
+
+def fleet_main(args: argparse.Namespace, cfg) -> None:
+    """Fleet mode (``[env] episodes = "fleet"``): the collector beside the study env, alternated
+    in this process (libsumo: one simulation at a time, so each round starts a fresh run of
+    each), the SAC updates of the fleet config, a short real training run, the projection."""
+    from cavmerge.env import StudyMergeEnv
+    from cavmerge.rl.fleet import FleetCollector, FleetVecEnv
+
+    study_cfg = load_train_config(args.study_config)
+    rng = np.random.default_rng(args.seed)
+    scenario, env_cfg = cfg.load_scenario(), cfg.env_config()
+    collector = FleetCollector(scenario, env_cfg, envelope=cfg.fleet.envelope(), seed=args.seed)
+    study = StudyMergeEnv(study_cfg.load_scenario(), config=study_cfg.env_config())
+    study_sps, fleet_tps, fleet_per_step = [], [], []
+    try:
+        for r in range(args.rounds):
+            # the study env with random actions, resets (and their waits) included
+            study.reset(seed=args.seed + r)
+            t0 = time.perf_counter()
+            for _ in range(args.study_steps):
+                a = rng.uniform(-1.0, 1.0, study.action_space.shape).astype(np.float32)
+                _, _, terminated, truncated, _ = study.step(a)
+                if terminated or truncated:
+                    study.reset()
+            study_sps.append(args.study_steps / (time.perf_counter() - t0))
+            study.close()
+            # the fleet with random actions: a fresh run of a drawn envelope point
+            n = 0
+            t0 = time.perf_counter()
+            for _ in range(args.fleet_sim_steps):
+                n += len(collector.step())
+            fleet_tps.append(n / (time.perf_counter() - t0))
+            fleet_per_step.append(n / args.fleet_sim_steps)
+            collector._close_run()
+            print(
+                f"round {r}: study env {study_sps[-1]:.1f} steps/s, fleet {fleet_tps[-1]:.1f} transitions/s "
+                f"({fleet_per_step[-1]:.1f} per co-simulation step, {collector.run})"
+            )
+    finally:
+        study.close()
+        collector.close()
+    tps, sps = float(np.median(fleet_tps)), float(np.median(study_sps))
+    print(f"median: fleet {tps:.1f} transitions/s, study env {sps:.1f} steps/s: {tps / sps:.1f}x")
+
+    vec = FleetVecEnv(FleetCollector(scenario, env_cfg, envelope=cfg.fleet.envelope(), seed=args.seed))
+    ups = _updates_per_s(cfg, vec, args.updates, rng)
+    s = cfg.sac
+    print(f"updates: {ups:.1f}/s (SAC {'x'.join(map(str, s.net_arch))}, batch {s.batch_size}, "
+          f"{cfg.torch_threads} torch thread(s))")  # fmt: skip
+
+    # a short real training: collection with the policy, updates at the config's ratio, checkpoint
+    n_train = args.train_steps
+    short = cfg.model_copy(
+        update={
+            "sac": s.model_copy(
+                update={"learning_starts": n_train // 10, "buffer_size": n_train, "actor_delay_updates": 0}
+            )
+        }
+    )
+    model = build_model(short, vec, "cpu")
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=n_train)
+    train_s = time.perf_counter() - t0
+    vec.close()
+    train_tps = n_train / train_s
+    # measured at the short run's update share: (n - learning_starts) / n of its steps trained
+    utd = s.updates_per_step
+    frac = (n_train - n_train // 10) / n_train
+    per_t = train_s / n_train  # s per transition, updates at utd over `frac` of them
+    t_upd_short = (n_train - n_train // 10) * utd / ups
+    per_t_full = per_t + (1 - frac) * utd / ups  # as if every transition were trained on
+    print(f"short training: {n_train} transitions in {train_s:.1f} s ({train_tps:.1f}/s; "
+          f"of it ~{t_upd_short:.1f} s of updates at update-to-data {utd:g})")  # fmt: skip
+
+    with tempfile.TemporaryDirectory() as tmp:
+        big = build_model(cfg, FleetVecEnv(FleetCollector(scenario, env_cfg, seed=args.seed)), "cpu")
+        t0 = time.perf_counter()
+        big.save(Path(tmp) / "m.zip")
+        big.save_replay_buffer(Path(tmp) / "b.pkl")
+        ckpt_s = time.perf_counter() - t0
+        del big
+
+    total = args.total if args.total is not None else cfg.train.total_steps
+    t_train = total * per_t_full
+    n_eval = total // cfg.train.eval_freq_steps if cfg.train.eval_freq_steps else 0
+    ep_len = 65.0  # [steps] a study episode of the paper scenario (the evaluation's)
+    t_eval = n_eval * cfg.train.eval_episodes * ep_len / sps
+    t_ckpt = (total // cfg.train.checkpoint_freq_steps + 1) * ckpt_s
+    t_total = t_train + t_eval + t_ckpt
+    t_parts = total / tps + total * utd / ups
+    print(
+        f"projected {total} transitions: {t_total / 3600:.2f} h = training {t_train / 3600:.2f} h "
+        f"(from the short run) + eval {t_eval / 3600:.2f} h + checkpoints {t_ckpt / 3600:.3f} h; "
+        f"from the parts (collection + updates): {t_parts / 3600:.2f} h"
+    )
+    out = {
+        "config": os.path.relpath(Path(args.config).resolve(), ROOT),
+        "study_config": os.path.relpath(Path(args.study_config).resolve(), ROOT),
+        "cpu": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "torch_threads": cfg.torch_threads,
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+        "rounds": args.rounds,
+        "transitions_per_s": round(tps, 1),
+        "study_env_steps_per_s": round(sps, 1),
+        "transitions_ratio": round(tps / sps, 2),
+        "transitions_per_sim_step": round(float(np.median(fleet_per_step)), 2),
+        "updates_per_s": round(ups, 2),
+        "net_arch": list(s.net_arch),
+        "batch_size": s.batch_size,
+        "update_to_data": utd,
+        "training_transitions_per_s": round(train_tps, 1),
+        "training_short_steps": n_train,
+        "checkpoint_s": round(ckpt_s, 3),
+        "projected_steps": total,
+        "projected_wall_h": round(t_total / 3600, 3),
+        "projected_parts_h": round(t_parts / 3600, 3),
         "projected_eval_h": round(t_eval / 3600, 3),
     }
     print(json.dumps(out))
