@@ -81,6 +81,7 @@ def main() -> None:
     )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, help="torch threads (default: the config's torch_threads)")
+    ap.add_argument("--workers", type=int, help="fleet mode: collection workers (default: fleet.workers)")
     args = ap.parse_args()
 
     cfg = load_train_config(args.config)
@@ -88,6 +89,8 @@ def main() -> None:
         cfg = cfg.model_copy(update={"torch_threads": args.threads})
     torch.set_num_threads(cfg.torch_threads)
     if cfg.env_config().episodes == "fleet":
+        if args.workers is not None:
+            cfg = cfg.model_copy(update={"fleet": cfg.fleet.model_copy(update={"workers": args.workers})})
         fleet_main(args, cfg)
         return
     args.total = 300_000 if args.total is None else args.total
@@ -217,13 +220,21 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
     """Fleet mode (``[env] episodes = "fleet"``): the collector beside the study env, alternated
     in this process (libsumo: one simulation at a time, so each round starts a fresh run of
     each), the SAC updates of the fleet config, a short real training run, the projection."""
+    from types import SimpleNamespace
+
     from cavmerge.env import StudyMergeEnv
-    from cavmerge.rl.fleet import FleetCollector, FleetVecEnv
+    from cavmerge.rl.fleet import FleetCollector, FleetVecEnv, ParallelFleet
+    from cavmerge.rl.train import train_env_of
 
     study_cfg = load_train_config(args.study_config)
     rng = np.random.default_rng(args.seed)
     scenario, env_cfg = cfg.load_scenario(), cfg.env_config()
     collector = FleetCollector(scenario, env_cfg, envelope=cfg.fleet.envelope(), seed=args.seed)
+    workers = cfg.fleet.workers
+    probe = build_model(cfg, FleetVecEnv(collector), "cpu")
+    fake = SimpleNamespace(
+        num_timesteps=0, learning_starts=1, policy_kwargs=probe.policy_kwargs, actor=probe.actor
+    )
     study = StudyMergeEnv(study_cfg.load_scenario(), config=study_cfg.env_config())
     study_sps, fleet_tps, fleet_per_step = [], [], []
     try:
@@ -240,12 +251,25 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
             study.close()
             # the fleet with random actions: a fresh run of a drawn envelope point
             n = 0
-            t0 = time.perf_counter()
-            for _ in range(args.fleet_sim_steps):
-                n += len(collector.step())
-            fleet_tps.append(n / (time.perf_counter() - t0))
-            fleet_per_step.append(n / args.fleet_sim_steps)
-            collector._close_run()
+            if workers == 0:
+                t0 = time.perf_counter()
+                for _ in range(args.fleet_sim_steps):
+                    n += len(collector.step())
+                fleet_tps.append(n / (time.perf_counter() - t0))
+                fleet_per_step.append(n / args.fleet_sim_steps)
+                collector._close_run()
+            else:  # timed from the first batch on (the workers' start and imports left out)
+                pf = ParallelFleet(scenario, env_cfg, workers, cfg.fleet.envelope(), seed=args.seed + r)
+                try:
+                    pf.transitions(fake)
+                    k0 = pf.total("sim_steps")
+                    t0 = time.perf_counter()
+                    while pf.total("sim_steps") - k0 < args.fleet_sim_steps * workers:
+                        n += len(pf.transitions(fake))
+                    fleet_tps.append(n / (time.perf_counter() - t0))
+                    fleet_per_step.append(pf.total("transitions") / pf.total("sim_steps"))
+                finally:
+                    pf.close()
             print(
                 f"round {r}: study env {study_sps[-1]:.1f} steps/s, fleet {fleet_tps[-1]:.1f} transitions/s "
                 f"({fleet_per_step[-1]:.1f} per co-simulation step, {collector.run})"
@@ -254,9 +278,12 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
         study.close()
         collector.close()
     tps, sps = float(np.median(fleet_tps)), float(np.median(study_sps))
-    print(f"median: fleet {tps:.1f} transitions/s, study env {sps:.1f} steps/s: {tps / sps:.1f}x")
+    print(
+        f"median: fleet ({workers} worker process(es)) {tps:.1f} transitions/s, study env {sps:.1f} "
+        f"steps/s: {tps / sps:.1f}x"
+    )
 
-    vec = FleetVecEnv(FleetCollector(scenario, env_cfg, envelope=cfg.fleet.envelope(), seed=args.seed))
+    vec = train_env_of(cfg, scenario, env_cfg)
     ups = _updates_per_s(cfg, vec, args.updates, rng)
     s = cfg.sac
     print(f"updates: {ups:.1f}/s (SAC {'x'.join(map(str, s.net_arch))}, batch {s.batch_size}, "
@@ -316,6 +343,7 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
         "torch_threads": cfg.torch_threads,
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "rounds": args.rounds,
+        "fleet_workers": workers,
         "transitions_per_s": round(tps, 1),
         "study_env_steps_per_s": round(sps, 1),
         "transitions_ratio": round(tps / sps, 2),

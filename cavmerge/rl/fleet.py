@@ -30,13 +30,17 @@ seeds 100-109 and the test seeds 0-9, 200-229), runs until ``demand.n_vehicles``
 left (or the time cap), and the next run starts at once.
 
 `FleetCollector.step` advances the current run by one co-simulation step and returns that
-step's transitions; `FleetSAC` (`cavmerge.rl.fleet_sac`) writes them into SB3's replay
-buffer, one env step per transition.
+step's transitions; `FleetSAC` writes them into SB3's replay buffer, one env step per
+transition, under SB3's own ``learn`` loop (`FleetVecEnv` is the env SB3 sees).
+`ParallelFleet` runs ``[fleet] workers`` collectors in worker processes (each its own
+SUMO, a copy of the actor sent with each command), served round-robin, so that
+collection goes on while the learner updates and a seed still gives one buffer.
 """
 
 from __future__ import annotations
 
 import math
+import signal
 import tempfile
 import time
 from collections import deque
@@ -443,7 +447,7 @@ class FleetVecEnv(VecEnv):
     ``step`` is not used). ``env_method("set_time_price", w)`` and ``seed`` reach the
     collector."""
 
-    def __init__(self, collector: FleetCollector) -> None:
+    def __init__(self, collector: FleetCollector | ParallelFleet) -> None:
         self.collector = collector
         obs_space = spaces.Box(-1.0, 1.0, shape=(len(OBS_NAMES),), dtype=np.float32)
         act_space = spaces.Box(-1.0, 1.0, shape=(Theta.size(),), dtype=np.float32)
@@ -462,8 +466,12 @@ class FleetVecEnv(VecEnv):
         """Re-seed the collector's draws (envelope points, SUMO seeds); the run in progress
         is dropped, the next step starts a new one."""
         if seed is not None:
-            self.collector.rng = np.random.default_rng(seed)
-            self.collector._close_run()
+            c = self.collector
+            if isinstance(c, ParallelFleet):
+                c.reseed(seed)
+            else:
+                c.rng = np.random.default_rng(seed)
+                c._close_run()
         return [seed]
 
     def close(self) -> None:
@@ -520,7 +528,13 @@ class FleetSAC(DualRateSAC):
             raise ValueError("FleetSAC collects by steps (transitions), not episodes")
         self.policy.set_training_mode(False)
         collector = env.collector
-        collector.set_policy(self._fleet_act)
+        if isinstance(collector, ParallelFleet):
+
+            def fetch() -> list[Transition]:
+                return collector.transitions(self)
+        else:
+            collector.set_policy(self._fleet_act)
+            fetch = collector.step
         pending: deque[Transition] = getattr(self, "_fleet_pending", None) or deque()
         self._fleet_pending = pending
         n_steps = n_episodes = 0
@@ -529,7 +543,7 @@ class FleetSAC(DualRateSAC):
         callback.on_rollout_start()
         while n_steps < want:
             while not pending:
-                pending.extend(collector.step())
+                pending.extend(fetch())
             tr = pending.popleft()
             info = dict(tr.info)
             dones = np.array([tr.terminated])
@@ -552,3 +566,184 @@ class FleetSAC(DualRateSAC):
                     self.dump_logs()
         callback.on_rollout_end()
         return RolloutReturn(n_steps, n_episodes, continue_training=True)
+
+
+# ------------------------------------------------------------- worker processes
+def _worker_main(conn: Any, base: Scenario, config: MergeEnvConfig, envelope: Envelope, seed: int,
+                 policy_kwargs: dict[str, Any], worker: int) -> None:  # fmt: skip
+    """A collection worker: its own `FleetCollector` (its own SUMO) and a copy of the actor.
+
+    Commands: ``("collect", n_sim_steps, actor_state | None, random, time_price)`` ->
+    ``(transitions, counters)``; ``("close",)`` or a closed pipe: close and exit. Ctrl-C
+    and SIGTERM are ignored (the learner closes its workers)."""
+    import torch
+    from stable_baselines3.sac.policies import SACPolicy
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)  # the policy's exploration noise
+    collector = FleetCollector(base, config, envelope=envelope, seed=seed)
+    obs_space = spaces.Box(-1.0, 1.0, shape=(len(OBS_NAMES),), dtype=np.float32)
+    act_space = spaces.Box(-1.0, 1.0, shape=(Theta.size(),), dtype=np.float32)
+    policy = SACPolicy(obs_space, act_space, lambda _: 0.0, **policy_kwargs)
+    policy.set_training_mode(False)
+    use_random = [True]
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        if use_random[0]:
+            return collector.rng.uniform(-1.0, 1.0, (len(obs), Theta.size())).astype(np.float32)
+        with torch.no_grad():
+            return policy.actor(torch.as_tensor(obs), deterministic=False).numpy().astype(np.float32)
+
+    collector.set_policy(act)
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                return
+            if msg[0] != "collect":
+                return
+            _, n, state, random, price = msg
+            if state is not None:
+                policy.actor.load_state_dict(state)
+            use_random[0] = bool(random)
+            collector.set_time_price(price)
+            out: list[Transition] = []
+            for _ in range(n):
+                out.extend(collector.step())
+            for tr in out:
+                tr.info["worker"] = worker
+            counters = {"sim_steps": collector.sim_steps, "vehicle_steps": collector.vehicle_steps,
+                        "transitions": collector.transitions, "runs": collector.runs}  # fmt: skip
+            try:
+                conn.send((out, counters))
+            except (BrokenPipeError, OSError):
+                return
+    finally:
+        collector.close()
+
+
+class ParallelFleet:
+    """``workers`` `FleetCollector` processes (spawned; each with its own SUMO and a seed from
+    (seed, worker)), served round-robin so that a seed gives the same transitions in the same
+    order: each worker always has one command in flight, so collection runs while the
+    learner updates. A worker acts with the actor weights it was sent with its command (at
+    most one batch behind the learner), or at random before ``learning_starts``."""
+
+    def __init__(
+        self,
+        base: Scenario,
+        config: MergeEnvConfig,
+        workers: int,
+        envelope: Envelope | None = None,
+        seed: int = 0,
+        sim_steps_per_batch: int = 10,
+    ) -> None:
+        check_training_seeds(config.study_seeds)
+        if workers < 1:
+            raise ConfigError(f"fleet.workers: need >= 1 worker process, got {workers}")
+        self.base, self.config, self.n = base, config, int(workers)
+        self.envelope = envelope if envelope is not None else Envelope()
+        self.seed_value = int(seed)
+        self.batch = int(sim_steps_per_batch)
+        self.time_price = float(config.w_time)
+        self._procs: list[Any] = []
+        self._conns: list[Any] = []
+        self._next = 0
+        self.counters: list[dict[str, int]] = []
+
+    # the FleetCollector attributes SB3's side reads
+    def set_time_price(self, w_time: float) -> None:
+        if not (np.isfinite(w_time) and w_time >= 0):
+            raise ValueError(f"time price must be a finite number >= 0, got {w_time}")
+        self.time_price = float(w_time)
+
+    def reseed(self, seed: int) -> None:
+        """Workers seeded from (seed, worker) from now on (running ones are restarted)."""
+        self.close()
+        self.seed_value = int(seed)
+
+    def _start(self, model: Any) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        kwargs = dict(model.policy_kwargs)
+        for i in range(self.n):
+            seed = int(np.random.SeedSequence([self.seed_value, i]).generate_state(1)[0])
+            parent, child = ctx.Pipe()
+            p = ctx.Process(
+                target=_worker_main,
+                args=(child, self.base, self.config, self.envelope, seed, kwargs, i),
+                daemon=True,
+                name=f"cavmerge-fleet-{i}",
+            )
+            mask = signal.pthread_sigmask(
+                signal.SIG_BLOCK, {signal.SIGINT}
+            )  # the child starts with it blocked
+            try:
+                p.start()
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            child.close()
+            self._procs.append(p)
+            self._conns.append(parent)
+        self.counters = [{} for _ in range(self.n)]
+        for i in range(self.n):
+            self._send(i, model)
+
+    def _send(self, i: int, model: Any) -> None:
+        random = model.num_timesteps < model.learning_starts
+        state = None if random else {k: v.detach().cpu().clone() for k, v in model.actor.state_dict().items()}
+        self._conns[i].send(("collect", self.batch, state, random, self.time_price))
+
+    def transitions(self, model: Any) -> list[Transition]:
+        """The next worker's batch (round-robin); that worker gets its next command at once."""
+        if not self._procs:
+            self._start(model)
+        i = self._next
+        self._next = (i + 1) % self.n
+        conn = self._conns[i]
+        try:
+            out, counters = conn.recv()
+        except (EOFError, OSError):
+            code = self._procs[i].exitcode
+            raise RuntimeError(f"fleet worker {i} stopped (exit code {code})") from None
+        self.counters[i] = counters
+        self._send(i, model)
+        return out
+
+    def total(self, key: str) -> int:
+        return int(sum(c.get(key, 0) for c in self.counters))
+
+    def close(self) -> None:
+        """Stop the workers: each finishes the batch in flight (read and dropped here), reads
+        the close command and closes its SUMO; one that does not within 60 s is killed."""
+        for conn in self._conns:
+            try:
+                conn.send(("close",))
+            except (BrokenPipeError, OSError):
+                pass
+        deadline = time.monotonic() + 60.0
+        for p, conn in zip(self._procs, self._conns, strict=True):
+            while p.is_alive() and time.monotonic() < deadline:
+                try:
+                    if conn.poll(0.1):
+                        conn.recv()
+                except (EOFError, OSError):
+                    p.join(timeout=max(deadline - time.monotonic(), 0.1))
+                    break
+            p.join(timeout=max(deadline - time.monotonic(), 0.1))
+            if p.is_alive():
+                p.kill()
+                p.join(timeout=10)
+        for conn in self._conns:
+            conn.close()
+        self._procs, self._conns, self._next = [], [], 0
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass

@@ -70,7 +70,7 @@ The training folder (``--out DIR``):
 ``--resume DIR`` loads DIR's latest checkpoint (model with its step count and
 optimiser states, replay buffer) and trains on to ``train.total_steps`` (``--steps``);
 the config must equal DIR's ``config.toml`` except ``train.total_steps``, ``device``,
-``torch_threads`` and ``train.progress_bar``. The resumed training env is seeded from
+``torch_threads``, ``train.progress_bar`` and ``fleet.workers``. The resumed training env is seeded from
 (seed, step count), so it does not replay the episodes of step 0; a resumed run is a
 continuation, not bit-identical to an uninterrupted one (the episode in progress at the
 checkpoint is dropped and the RNG streams differ).
@@ -129,7 +129,7 @@ _CKPT_RE = re.compile(rf"^{CKPT_PREFIX}_(\d+)_steps\.zip$")
 EVAL_STREAM = 1  # SeedSequence stream of the default evaluation seed
 RESUME_STREAM = 2  # SeedSequence stream of a resumed training env's seed
 # keys that may differ between a run's config.toml and the config of its --resume
-RESUME_MAY_CHANGE = ("train.total_steps", "train.progress_bar", "device", "torch_threads")
+RESUME_MAY_CHANGE = ("train.total_steps", "train.progress_bar", "device", "torch_threads", "fleet.workers")
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -239,6 +239,9 @@ class FleetSettings(StrictModel):
     sequencing: tuple[Literal["fifo", "fifo_entry", "sdf"], ...] = Field(
         ("fifo_entry", "sdf"), strict=False, min_length=1, description="orders through MP, one drawn per run"
     )
+    workers: int = Field(
+        0, ge=0, le=64, description="collection worker processes (0: the collector runs in this process)"
+    )
 
     @field_validator("rate_vps", "cav_share", "lane_width_m", "merge_radius_m")
     @classmethod
@@ -290,7 +293,7 @@ class TrainConfig(StrictModel):
         d["scenario"] = scenario_file
         d["train"]["eval_seed"] = self.eval_seed()
         d["sac"]["net_arch"] = list(self.sac.net_arch)
-        d["fleet"] = {k: list(v) for k, v in d["fleet"].items()}
+        d["fleet"] = {k: list(v) if isinstance(v, (list, tuple)) else v for k, v in d["fleet"].items()}
         d["env"] = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.env_config()).items()}
         return d
 
@@ -425,9 +428,12 @@ def train_env_of(cfg: TrainConfig, scenario: Scenario, env_cfg: MergeEnvConfig) 
     """The training env: the study or three-vehicle env in this process (`DummyVecEnv`), or
     for ``episodes = "fleet"`` the `FleetCollector` of the envelope (`FleetVecEnv`)."""
     if env_cfg.episodes == "fleet":
-        from cavmerge.rl.fleet import FleetCollector, FleetVecEnv
+        from cavmerge.rl.fleet import FleetCollector, FleetVecEnv, ParallelFleet
 
-        return FleetVecEnv(FleetCollector(scenario, env_cfg, envelope=cfg.fleet.envelope(), seed=cfg.seed))
+        envelope, w = cfg.fleet.envelope(), cfg.fleet.workers
+        if w > 0:
+            return FleetVecEnv(ParallelFleet(scenario, env_cfg, w, envelope=envelope, seed=cfg.seed))
+        return FleetVecEnv(FleetCollector(scenario, env_cfg, envelope=envelope, seed=cfg.seed))
     return DummyVecEnv([EnvFactory(scenario, env_cfg)])
 
 

@@ -3,7 +3,8 @@
 One in-process `FleetSAC` training (module fixture: ~1000 transitions over several tiny
 co-simulation runs drawn from the envelope, SAC updates after 300) records every step row
 the runs log, every finished vehicle and every transition the collector gave; the tests
-hold them against each other. A CLI run interrupted by SIGINT is resumed (slow).
+hold them against each other. Two trainings with worker processes give the same buffer
+(slow); a CLI run with workers interrupted by SIGINT is resumed (slow).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from cavmerge.rl.fleet import (
     FleetCollector,
     FleetSAC,
     FleetVecEnv,
+    ParallelFleet,
     check_training_seeds,
 )
 from cavmerge.rl.train import build_model, latest_checkpoint, load_train_config, parse_train_config
@@ -261,6 +263,52 @@ def test_training_seeds_never_meet_validation_or_test_seeds(tmp_path: Path) -> N
             load_train_config(bad)
 
 
+def _parallel_training(seed: int, n: int):
+    cfg = parse_train_config({**CONFIG, "seed": seed, "fleet": {**CONFIG["fleet"], "workers": 2}})
+    env = FleetVecEnv(
+        ParallelFleet(load_scenario(TINY), cfg.env_config(), 2, cfg.fleet.envelope(), seed=seed)
+    )
+    got: list = []
+    fetch = env.collector.transitions
+
+    def recording(model):
+        out = fetch(model)
+        got.extend(out)
+        return out
+
+    env.collector.transitions = recording
+    model = build_model(
+        cfg.model_copy(update={"train": cfg.train.model_copy(update={"total_steps": n})}), env
+    )
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    try:
+        model.learn(total_timesteps=n)
+        counters = [dict(c) for c in env.collector.counters]
+    finally:
+        env.close()
+    assert not env.collector._procs  # the workers are gone
+    return model, got, counters
+
+
+@pytest.mark.slow
+def test_worker_processes_feed_the_buffer_in_a_fixed_order() -> None:
+    n = 500
+    model, got, counters = _parallel_training(7, n)
+    assert {t.info["worker"] for t in got} == {0, 1}
+    assert len(got) == sum(c["transitions"] for c in counters)  # every transition given was received
+    assert sum(c["vehicle_steps"] for c in counters) == len(got)  # one per CAV-step (no breach)
+    buf = model.replay_buffer
+    assert buf.pos == n and len(model._fleet_pending) == len(got) - n
+    for i, tr in enumerate(got[:n]):
+        assert np.array_equal(buf.observations[i, 0], tr.obs) and np.array_equal(buf.actions[i, 0], tr.action)
+        assert buf.rewards[i, 0] == np.float32(tr.reward) and bool(buf.dones[i, 0]) == tr.terminated
+    assert model._n_updates > 0
+    # the same seed: the same transitions in the same order (round-robin over the workers)
+    model2, _, _ = _parallel_training(7, n)
+    assert np.array_equal(model2.replay_buffer.observations[:n], buf.observations[:n])
+    assert np.array_equal(model2.replay_buffer.actions[:n], buf.actions[:n])
+
+
 RESUME_CONFIG = """\
 name = "fleet-resume"
 scenario = "{scenario}"
@@ -279,6 +327,8 @@ buffer_size = 5000
 learning_starts = 200
 train_freq_steps = 2
 gradient_steps = 1
+[fleet]
+workers = 2
 [env]
 episodes = "fleet"
 time_cost = "progress"
