@@ -230,14 +230,11 @@ class ActionMap:
         if self.on == "base":
             sched = self.base
             assert isinstance(sched, ScheduledController)  # checked in __init__
-            b0, s, lo_hi = sched.base, self.scale, self.bounds
-            moved = [Theta.from_residual(a, b0, s, lo_hi, self.floor, self.fields) for a in actions]
+            b0 = np.broadcast_to(sched.base.to_array(), actions.shape)
+            moved = Theta.from_residual_many(actions, b0, self.scale, self.bounds, self.floor, self.fields)
             return [sched.theta_for(v, b) for v, b in zip(views, moved, strict=True)]
-        bases = self.base.thetas(views)
-        return [
-            Theta.from_residual(a, b, self.scale, self.bounds, self.floor, self.fields)
-            for a, b in zip(actions, bases, strict=True)
-        ]
+        bases = np.array([b.to_array() for b in self.base.thetas(views)]).reshape(actions.shape)
+        return Theta.from_residual_many(actions, bases, self.scale, self.bounds, self.floor, self.fields)
 
 
 ControllerFactory = Callable[["Scenario", "Path | None"], Controller]

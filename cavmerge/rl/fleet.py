@@ -179,7 +179,8 @@ class _FleetController:
         c = self.c
         if not views:
             return []
-        obs = np.stack([c.encoder.encode(v) for v in views]).astype(np.float32)
+        # one scaling of the stacked raw values: the same float32s as encoding each view
+        obs = c.encoder.scale(np.stack([c.encoder.raw(v) for v in views]))
         actions = np.asarray(c.act(obs), dtype=np.float32).reshape(len(views), -1)
         if actions.shape[1] != Theta.size() or not np.all(np.isfinite(actions)):
             raise ValueError(f"policy actions of shape {actions.shape}: need (n, {Theta.size()}), finite")

@@ -122,3 +122,19 @@ def test_from_residual_scales_near_one_other_bounds_and_both_clips() -> None:
     # a result below its lower bound is raised to it: 0.5 / 100 -> 0.1; 0.1 / 100 = 1e-3 stays
     low = Theta.from_residual(-np.ones(13), base, 100.0)
     assert low.alpha_rear == 0.1 and low.w_accel == pytest.approx(1e-3)
+
+
+def test_the_batched_residual_map_gives_each_row_the_single_maps_doubles() -> None:
+    """`from_residual_many` (the fleet's and the rl controller's path) == one `from_residual`
+    per row, exactly, for floors, field subsets, clipped actions and several bases."""
+    rng = np.random.default_rng(4)
+    bases = [preset(n) for n in ("conservative", "aggressive", "moderately-aggressive")]
+    actions = rng.uniform(-1.6, 1.6, (9, Theta.size()))
+    rows = np.array([bases[i % 3].to_array() for i in range(9)])
+    for floor, fields in (((), ()), (("alpha_rear",), ()), ((), ("alpha_rear", "alpha_merge", "c_v"))):
+        many = Theta.from_residual_many(actions, rows, 2.0, ThetaBounds(), floor, fields)
+        one = [Theta.from_residual(a, bases[i % 3], 2.0, ThetaBounds(), floor, fields) for i, a in enumerate(actions)]
+        assert many == one
+        assert any(t != bases[i % 3] for i, t in enumerate(many))
+    with pytest.raises(ValueError, match="shape"):
+        Theta.from_residual_many(actions[:, :3], rows[:, :3], 2.0)
