@@ -101,13 +101,13 @@ class ScheduledController:
     (``studies/tune_scheduled.py``, docs/results.md); linear class-K functions only.
     """
 
-    def __init__(self, scenario: Scenario, base: str = "conservative", factor: float = 1.5) -> None:
+    def __init__(self, scenario: Scenario, base: str | Theta = "conservative", factor: float = 1.5) -> None:
         if scenario.barriers.class_k != "linear":
             raise ConfigError("controller 'scheduled' needs barriers.class_k = 'linear'")
         if not factor > 0:
             raise ConfigError(f"controller 'scheduled': factor must be > 0, got {factor}")
         self.name = "scheduled"
-        self.base = preset(base)
+        self.base = base if isinstance(base, Theta) else preset(base)  # a θ: the schedule around it
         self.factor = float(factor)
         self.lo, self.hi = scenario.theta_bounds.gains
         self.geom = scenario.geometry_params()

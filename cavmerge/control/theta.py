@@ -136,7 +136,9 @@ class Theta:
         a = np.clip(np.asarray(actions, dtype=float), -1.0, 1.0)
         base = np.asarray(bases, dtype=float)
         if a.ndim != 2 or a.shape[1] != cls.size() or base.shape != a.shape:
-            raise ValueError(f"θ batch needs actions and bases of shape (n, {cls.size()}), got {a.shape}, {base.shape}")
+            raise ValueError(
+                f"θ batch needs actions and bases of shape (n, {cls.size()}), got {a.shape}, {base.shape}"
+            )
         if floor:
             a = np.where(floor_mask, np.maximum(a, 0.0), a)
         if fields:

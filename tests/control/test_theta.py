@@ -133,7 +133,10 @@ def test_the_batched_residual_map_gives_each_row_the_single_maps_doubles() -> No
     rows = np.array([bases[i % 3].to_array() for i in range(9)])
     for floor, fields in (((), ()), (("alpha_rear",), ()), ((), ("alpha_rear", "alpha_merge", "c_v"))):
         many = Theta.from_residual_many(actions, rows, 2.0, ThetaBounds(), floor, fields)
-        one = [Theta.from_residual(a, bases[i % 3], 2.0, ThetaBounds(), floor, fields) for i, a in enumerate(actions)]
+        one = [
+            Theta.from_residual(a, bases[i % 3], 2.0, ThetaBounds(), floor, fields)
+            for i, a in enumerate(actions)
+        ]
         assert many == one
         assert any(t != bases[i % 3] for i, t in enumerate(many))
     with pytest.raises(ValueError, match="shape"):

@@ -336,3 +336,19 @@ def test_study_time_budget_prices_the_policys_own_co_simulation(tmp_path: Path) 
 def test_study_time_budget_settings_are_checked(over: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         MergeEnvConfig(**{"episodes": "study", **over})
+
+
+def test_a_schedule_around_a_given_theta_is_the_schedule_of_that_base() -> None:
+    """`ScheduledController(sc, theta)` (the schedule family of studies/headroom.py): the
+    preset's name and its θ give the same schedule; another base moves the free view's θ
+    and the schedule still raises the closing view's rear-end gain above it."""
+    sc = Scenario()
+    closing = _closing_view()
+    free = replace(closing, ip=None, ip_rear=None)
+    assert ScheduledController(sc, preset("conservative")).thetas([closing, free]) == ScheduledController(
+        sc
+    ).thetas([closing, free])
+    low = replace(preset("conservative"), alpha_rear=0.25, alpha_merge=0.25, c_v=2.0)
+    th_closing, th_free = ScheduledController(sc, low).thetas([closing, free])
+    assert th_free == low
+    assert th_closing.alpha_rear > low.alpha_rear and th_closing.c_v == 2.0

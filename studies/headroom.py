@@ -1,0 +1,265 @@
+"""Where can any θ still beat the gain schedule? The headroom over the envelope (issue 27, item 4).
+
+Two questions, asked at every point of an envelope grid (demand rate per road x CAV share,
+``scenarios/paper.toml`` with the envelope's ``sequencing = "sdf"``) on the VALIDATION seeds
+(default 100, 101: nothing here is a test result):
+
+* **Infeasibility.** The θ oracle (``studies/theta_oracle.py``) with the schedule as its
+  base: the ``scheduled`` controller's θ first; whenever a CAV's solve with it is
+  infeasible, the same step is solved again with each candidate θ in turn (the schedule's
+  base preset moved to the gain bounds, the four presets, ``--random`` random θ) and the
+  first feasible one is kept. ``oracle`` / ``schedule`` infeasible steps is the most a
+  per-step θ choice can cut them by (a greedy bound, not a strict one).
+* **The ½u²-travel trade.** A family of schedules: the schedule (base rear-end and merge
+  gain ``g``, speed-CLF rate ``c_v``, factor 1.5) at every ``--gains`` x ``--cv``
+  (default g in 0.25 .. 1.0 at c_v = 1, the shipped schedule g = 0.5, and c_v in 0.5, 2 at
+  g = 0.5: the range the residual policy's fields move in at scale 2). Each schedule is a
+  point (mean travel time, mean ½u²) per demand level and over the envelope; the lower-left
+  envelope of those points is the **schedule front**, the fair comparison for a learned θ
+  (a policy that only trades travel time for smoothness lies on it; one that beats it lies
+  below it at equal travel time).
+
+Writes into ``--out``: ``runs.csv`` (a row per run, appended as runs finish: ``--resume``
+continues a stopped study), ``front.csv`` (each schedule's means per demand level and over
+the envelope, ``on_front`` marking the front's points), ``headroom.csv`` (schedule vs oracle
+infeasible steps per point) and ``front.png`` (a panel per demand level and the envelope
+mean). Prints the totals and ONE line of JSON.
+
+    python studies/headroom.py --out results/headroom [--rates 0.1 0.2 ...] [--shares 1.0 0.7 0.3]
+        [--seeds 100 101] [--gains 0.25 0.35 0.5 0.7 1.0] [--cv 0.5 2.0] [--random 10]
+        [--workers 2] [--resume]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import signal
+import sys
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "scenarios" / "paper.toml"
+SCHEDULE_G, SCHEDULE_CV = 0.5, 1.0  # the shipped schedule's base (conservative)
+METRICS = ("infeasible_total", "breaches", "collisions", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")
+KEY = ("spec", "rate_vps", "cav_share", "seed")
+
+
+def spec_name(g: float | None, cv: float | None) -> str:
+    return "oracle" if g is None else f"schedule g={g:g} cv={cv:g}"
+
+
+def one_run(job: tuple) -> dict:
+    """One run: a schedule of the family (``g``, ``cv``) or, with ``g`` None, the oracle
+    around the shipped schedule."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the pool
+    scenario, rate, share, seed, g, cv, n_random = job
+    from cavmerge.config import load_scenario
+    from cavmerge.control.theta import preset
+    from cavmerge.controllers import ScheduledController
+    from cavmerge.experiment import run_scenario
+
+    overrides = {
+        "sequencing": "sdf",
+        "demand.rate_main_vps": rate,
+        "demand.rate_merge_vps": rate,
+        "demand.cav_share": share,
+    }
+    sc = load_scenario(scenario, overrides)
+    base = preset("conservative")
+    counts = {"first_infeasible": 0, "rescued": 0}
+    mpc = None
+    if g is None:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from theta_oracle import candidates, oracle_mpc
+
+        mpc = oracle_mpc(sc, candidates("conservative", n_random, sc.theta_bounds_params()), counts)
+        controller = ScheduledController(sc, base)
+    else:
+        controller = ScheduledController(sc, replace(base, alpha_rear=g, alpha_merge=g, c_v=cv))
+    with tempfile.TemporaryDirectory() as tmp:
+        s = run_scenario(sc, controller, seed, Path(tmp) / "run", mpc=mpc).summary
+    return {
+        "spec": spec_name(g, cv),
+        "g": g,
+        "cv": cv,
+        "rate_vps": rate,
+        "cav_share": share,
+        "seed": seed,
+        **{k: s[k] for k in METRICS},
+        **counts,
+    }
+
+
+def pareto(points: list[tuple[float, float]]) -> list[bool]:
+    """Which (travel, ½u²) points no other point beats in both (lower is better)."""
+    return [not any(t2 <= t and u2 <= u and (t2, u2) != (t, u) for t2, u2 in points) for t, u in points]
+
+
+def summarise(runs, out: Path) -> dict:
+    import pandas as pd
+
+    from cavmerge.io import atomic_write, csv_text
+
+    fam = runs[runs.spec != "oracle"]
+    rows = []
+    for level, part in [
+        *((f"{r:g}", fam[fam.rate_vps == r]) for r in sorted(fam.rate_vps.unique())),
+        ("envelope", fam),
+    ]:
+        m = part.groupby(["spec", "g", "cv"], as_index=False)[list(METRICS)].mean()
+        m.insert(0, "rate_vps", level)
+        m["on_front"] = pareto(list(zip(m.travel_time_s_mean, m.half_u2_mean, strict=True)))
+        rows.append(m)
+    front = pd.concat(rows, ignore_index=True)
+    atomic_write(out / "front.csv", csv_text(front))
+    shipped = runs[runs.spec == spec_name(SCHEDULE_G, SCHEDULE_CV)]
+    both = shipped.merge(
+        runs[runs.spec == "oracle"], on=["rate_vps", "cav_share", "seed"], suffixes=("", "_oracle")
+    )
+    head = both.groupby(["rate_vps", "cav_share"], as_index=False)[
+        ["infeasible_total", "infeasible_total_oracle", "rescued_oracle", "first_infeasible_oracle"]
+    ].sum()
+    atomic_write(out / "headroom.csv", csv_text(head))
+    _plot(front, out / "front.png")
+    env = front[front.rate_vps == "envelope"]
+    return {
+        "runs": len(runs),
+        "points": int(runs.groupby(["rate_vps", "cav_share"]).ngroups),
+        "seeds": sorted(int(s) for s in runs.seed.unique()),
+        "breaches": int(runs.breaches.sum()),
+        "collisions": int(runs.collisions.sum()),
+        "infeasible_schedule": int(both.infeasible_total.sum()),
+        "infeasible_oracle": int(both.infeasible_total_oracle.sum()),
+        "oracle_ratio": round(both.infeasible_total_oracle.sum() / max(both.infeasible_total.sum(), 1), 3),
+        "front_envelope": [
+            {"spec": r.spec, "travel_s": round(r.travel_time_s_mean, 3), "half_u2": round(r.half_u2_mean, 3)}
+            for r in env[env.on_front].sort_values("travel_time_s_mean").itertuples()
+        ],
+    }
+
+
+def _plot(front, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cavmerge.io import atomic_save
+
+    levels = list(dict.fromkeys(front.rate_vps))
+    cols = min(4, len(levels))
+    fig, axes = plt.subplots(
+        -(-len(levels) // cols),
+        cols,
+        figsize=(3.6 * cols, 3.2 * -(-len(levels) // cols)),
+        squeeze=False,
+        layout="constrained",
+    )
+    for ax, level in zip(axes.flat, levels, strict=False):
+        part = front[front.rate_vps == level]
+        on = part[part.on_front].sort_values("travel_time_s_mean")
+        ax.plot(on.travel_time_s_mean, on.half_u2_mean, "-", color="0.6", zorder=1, label="schedule front")
+        for cv, marker in zip(sorted(part.cv.unique()), "os^v", strict=False):
+            p = part[part.cv == cv]
+            sc = ax.scatter(
+                p.travel_time_s_mean,
+                p.half_u2_mean,
+                c=p.g,
+                cmap="viridis",
+                marker=marker,
+                vmin=front.g.min(),
+                vmax=front.g.max(),
+                label=f"c_v = {cv:g}",
+                zorder=2,
+            )
+        ship = part[(part.g == SCHEDULE_G) & (part.cv == SCHEDULE_CV)]
+        ax.scatter(
+            ship.travel_time_s_mean,
+            ship.half_u2_mean,
+            s=120,
+            facecolors="none",
+            edgecolors="red",
+            label="shipped schedule",
+            zorder=3,
+        )
+        ax.set_title("over the envelope" if level == "envelope" else f"{level} veh/s per road")
+        ax.set_xlabel("mean travel time [s]")
+        ax.set_ylabel("mean ½u² [m²/s³]")
+    for ax in list(axes.flat)[len(levels) :]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.colorbar(sc, ax=axes, label="base rear-end and merge gain g [1/s]", shrink=0.6)
+    atomic_save(lambda p: fig.savefig(p, dpi=110, format="png"), path)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--scenario", type=Path, default=SCENARIO)
+    ap.add_argument("--rates", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
+    ap.add_argument("--shares", type=float, nargs="+", default=[1.0, 0.7, 0.3])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101])
+    ap.add_argument("--gains", type=float, nargs="+", default=[0.25, 0.35, 0.5, 0.7, 1.0])
+    ap.add_argument(
+        "--cv", type=float, nargs="+", default=[0.5, 2.0], help="c_v values at g = 0.5 (c_v = 1 always)"
+    )
+    ap.add_argument("--random", type=int, default=10, help="random θ candidates of the oracle")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--resume", action="store_true", help="keep the runs already in OUT/runs.csv")
+    args = ap.parse_args()
+    bad = [s for s in args.seeds if not 100 <= s <= 109]
+    if bad:
+        ap.error(f"--seeds: {bad} are not validation seeds (100-109); the headroom is measured on those only")
+    import pandas as pd
+
+    from cavmerge.io import atomic_write, csv_text
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs_path = args.out / "runs.csv"
+    if runs_path.exists() and not args.resume:
+        ap.error(f"--out: {runs_path} exists; pass --resume to continue it")
+    done = pd.read_csv(runs_path) if runs_path.exists() else pd.DataFrame(columns=[*KEY])
+    have = {tuple(r) for r in done[list(KEY)].itertuples(index=False)}
+    specs = [(g, SCHEDULE_CV) for g in args.gains] + [(SCHEDULE_G, cv) for cv in args.cv] + [(None, None)]
+    specs = list(dict.fromkeys(specs))
+    jobs = [
+        (args.scenario.resolve(), r, s, seed, g, cv, args.random)
+        for r in args.rates
+        for s in args.shares
+        for seed in args.seeds
+        for g, cv in specs
+        if (spec_name(g, cv), r, s, seed) not in have
+    ]
+    print(f"{len(jobs)} runs to do ({len(have)} kept), {args.workers} workers", flush=True)
+    rows = done.to_dict("records")
+    try:
+        with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
+            for row in pool.imap_unordered(one_run, jobs, chunksize=1):
+                rows.append(row)
+                atomic_write(runs_path, csv_text(pd.DataFrame(rows)))
+                if row["breaches"] or row["collisions"]:
+                    print(
+                        f"SAFETY: {row['spec']} at {row['rate_vps']} veh/s, share {row['cav_share']}, seed"
+                        f" {row['seed']}: {row['breaches']} breaches, {row['collisions']} collisions"
+                    )
+                print(
+                    f"{len(rows)}/{len(have) + len(jobs)} {row['spec']} "
+                    f"{row['rate_vps']} {row['cav_share']} s{row['seed']}: "
+                    f"infeasible {row['infeasible_total']}, "
+                    f"travel {row['travel_time_s_mean']:.3f}, ½u² {row['half_u2_mean']:.3f}",
+                    flush=True,
+                )
+    except KeyboardInterrupt:
+        print(f"interrupted: {len(rows)} runs kept in {runs_path} (--resume continues)", file=sys.stderr)
+        sys.exit(130)
+    out = summarise(pd.DataFrame(rows), args.out)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
