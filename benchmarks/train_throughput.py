@@ -35,7 +35,16 @@ it on) and a checkpoint of the full-size buffer; the projection of ``train.total
 with updates) x the total, plus the evaluations (at the study env's measured rate, 65-step
 episodes) and checkpoints, with the sum of the parts (collection + updates) beside it.
 
+Rates are given per second of wall time and per second of process CPU time (the workers'
+CPU included with ``--workers``): on a shared machine the wall time is mostly time-slicing.
+``--against REV`` (e.g. ``3a47cb2``, main when issue 27 was filed) also times, each round,
+the study env of git revision REV on a temporary worktree of it (its own code and its own
+``configs/train_sac_residual_r2.toml``, in a fresh process: `benchmarks/study_env_child.py`)
+and adds ``transitions_ratio_vs_against`` (the fleet's transitions/s over REV's study-env
+steps/s) and its per-CPU-second twin: the throughput against the study env as it was.
+
     python benchmarks/train_throughput.py --config configs/train_sac_fleet.toml [--rounds 5]
+        [--workers N] [--against REV]
 """
 
 from __future__ import annotations
@@ -44,6 +53,9 @@ import argparse
 import json
 import os
 import platform
+import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -82,6 +94,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, help="torch threads (default: the config's torch_threads)")
     ap.add_argument("--workers", type=int, help="fleet mode: collection workers (default: fleet.workers)")
+    ap.add_argument(
+        "--against",
+        metavar="REV",
+        help="fleet mode: also time the study env of git revision REV (its tree and study config) each round",
+    )
     args = ap.parse_args()
 
     cfg = load_train_config(args.config)
@@ -216,6 +233,24 @@ def _updates_per_s(cfg, vec, n_updates: int, rng: np.random.Generator) -> float:
     return n_updates / (time.perf_counter() - t0)
 
 
+def _git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=ROOT, check=True, capture_output=True, text=True).stdout.strip()
+
+
+def _study_child(tree: Path, steps: int, seed: int) -> dict:
+    """One study-env round on ``tree`` in a fresh process (`benchmarks/study_env_child.py`)."""
+    cfg = tree / "configs" / "train_sac_residual_r2.toml"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "study_env_child.py"), "--config", str(cfg)]
+    cmd += ["--steps", str(steps), "--seed", str(seed)]
+    proc = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"study env on {tree} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    rec = json.loads(proc.stdout.strip().splitlines()[-1])
+    if Path(rec["cavmerge"]) != (tree / "cavmerge").resolve():
+        raise SystemExit(f"the study env on {tree} imported cavmerge from {rec['cavmerge']}")
+    return rec
+
+
 def fleet_main(args: argparse.Namespace, cfg) -> None:
     """Fleet mode (``[env] episodes = "fleet"``): the collector beside the study env, alternated
     in this process (libsumo: one simulation at a time, so each round starts a fresh run of
@@ -237,36 +272,51 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
     )
     study = StudyMergeEnv(study_cfg.load_scenario(), config=study_cfg.env_config())
     study_sps, fleet_tps, fleet_per_step = [], [], []
+    study_cpu, fleet_cpu, against_sps, against_cpu = [], [], [], []
+    tmp_tree, base_tree, against_commit = None, None, None
+    if args.against:
+        against_commit = _git("rev-parse", "--verify", f"{args.against}^{{commit}}")
+        tmp_tree = Path(tempfile.mkdtemp(prefix="cavmerge_against_"))
+        base_tree = tmp_tree / "tree"
+        _git("worktree", "add", "--detach", str(base_tree), against_commit)
     try:
         for r in range(args.rounds):
             # the study env with random actions, resets (and their waits) included
             study.reset(seed=args.seed + r)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(args.study_steps):
                 a = rng.uniform(-1.0, 1.0, study.action_space.shape).astype(np.float32)
                 _, _, terminated, truncated, _ = study.step(a)
                 if terminated or truncated:
                     study.reset()
             study_sps.append(args.study_steps / (time.perf_counter() - t0))
+            study_cpu.append(args.study_steps / (time.process_time() - c0))
             study.close()
+            if base_tree is not None:  # REV's study env, in a process on its own tree
+                rec = _study_child(base_tree, args.study_steps, args.seed + r)
+                against_sps.append(rec["steps"] / rec["wall_s"])
+                against_cpu.append(rec["steps"] / rec["cpu_s"])
             # the fleet with random actions: a fresh run of a drawn envelope point
             n = 0
             if workers == 0:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 for _ in range(args.fleet_sim_steps):
                     n += len(collector.step())
                 fleet_tps.append(n / (time.perf_counter() - t0))
+                fleet_cpu.append(n / (time.process_time() - c0))
                 fleet_per_step.append(n / args.fleet_sim_steps)
                 collector._close_run()
             else:  # timed from the first batch on (the workers' start and imports left out)
                 pf = ParallelFleet(scenario, env_cfg, workers, cfg.fleet.envelope(), seed=args.seed + r)
                 try:
                     pf.transitions(fake)
-                    k0 = pf.total("sim_steps")
+                    k0, c0 = pf.total("sim_steps"), pf.total_cpu_s() + time.process_time()
                     t0 = time.perf_counter()
                     while pf.total("sim_steps") - k0 < args.fleet_sim_steps * workers:
                         n += len(pf.transitions(fake))
                     fleet_tps.append(n / (time.perf_counter() - t0))
+                    # the workers' CPU (as of their last batch) and the learner's
+                    fleet_cpu.append(n / (pf.total_cpu_s() + time.process_time() - c0))
                     fleet_per_step.append(pf.total("transitions") / pf.total("sim_steps"))
                 finally:
                     pf.close()
@@ -277,11 +327,30 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
     finally:
         study.close()
         collector.close()
+        if tmp_tree is not None:
+            subprocess.run(
+                ["git", "worktree", "remove", "--force", str(base_tree)], cwd=ROOT, capture_output=True
+            )
+            shutil.rmtree(tmp_tree, ignore_errors=True)
     tps, sps = float(np.median(fleet_tps)), float(np.median(study_sps))
+    tps_cpu, sps_cpu = float(np.median(fleet_cpu)), float(np.median(study_cpu))
     print(
         f"median: fleet ({workers} worker process(es)) {tps:.1f} transitions/s, study env {sps:.1f} "
-        f"steps/s: {tps / sps:.1f}x"
+        f"steps/s: {tps / sps:.1f}x; per CPU second {tps_cpu:.1f} vs {sps_cpu:.1f}: {tps_cpu / sps_cpu:.1f}x"
     )
+    against: dict[str, object] = {}
+    if against_sps:
+        a_sps, a_cpu = float(np.median(against_sps)), float(np.median(against_cpu))
+        against = {
+            "against": args.against,
+            "against_commit": against_commit,
+            "study_env_against_steps_per_s": round(a_sps, 1),
+            "study_env_against_steps_per_cpu_s": round(a_cpu, 1),
+            "transitions_ratio_vs_against": round(tps / a_sps, 2),
+            "transitions_cpu_ratio_vs_against": round(tps_cpu / a_cpu, 2),
+        }
+        print(f"study env at {args.against}: {a_sps:.1f} steps/s ({a_cpu:.1f} per CPU s): fleet "
+              f"{tps / a_sps:.1f}x (per CPU s {tps_cpu / a_cpu:.1f}x)")  # fmt: skip
 
     vec = train_env_of(cfg, scenario, env_cfg)
     ups = _updates_per_s(cfg, vec, args.updates, rng)
@@ -347,6 +416,10 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
         "transitions_per_s": round(tps, 1),
         "study_env_steps_per_s": round(sps, 1),
         "transitions_ratio": round(tps / sps, 2),
+        "transitions_per_cpu_s": round(tps_cpu, 1),
+        "study_env_steps_per_cpu_s": round(sps_cpu, 1),
+        "transitions_cpu_ratio": round(tps_cpu / sps_cpu, 2),
+        **against,
         "transitions_per_sim_step": round(float(np.median(fleet_per_step)), 2),
         "updates_per_s": round(ups, 2),
         "net_arch": list(s.net_arch),

@@ -617,7 +617,8 @@ def _worker_main(conn: Any, base: Scenario, config: MergeEnvConfig, envelope: En
             for tr in out:
                 tr.info["worker"] = worker
             counters = {"sim_steps": collector.sim_steps, "vehicle_steps": collector.vehicle_steps,
-                        "transitions": collector.transitions, "runs": collector.runs}  # fmt: skip
+                        "transitions": collector.transitions, "runs": collector.runs,
+                        "cpu_s": time.process_time()}  # fmt: skip
             try:
                 conn.send((out, counters))
             except (BrokenPipeError, OSError):
@@ -717,6 +718,10 @@ class ParallelFleet:
 
     def total(self, key: str) -> int:
         return int(sum(c.get(key, 0) for c in self.counters))
+
+    def total_cpu_s(self) -> float:
+        """The workers' process CPU seconds, as of their last batches."""
+        return float(sum(c.get("cpu_s", 0.0) for c in self.counters))
 
     def close(self) -> None:
         """Stop the workers: each finishes the batch in flight (read and dropped here), reads
