@@ -27,7 +27,12 @@ mean). Prints the totals and ONE line of JSON.
 
     python studies/headroom.py --out results/headroom [--rates 0.1 0.2 ...] [--shares 1.0 0.7 0.3]
         [--seeds 100 101] [--gains 0.25 0.35 0.5 0.7 1.0] [--cv 0.5 2.0] [--random 10]
-        [--workers 2] [--resume]
+        [--controllers rl moderately-aggressive] [--workers 2] [--resume]
+
+``--controllers`` adds registered controllers (the shipped ``rl`` policy, presets) at the same
+points; each gets its ``front_gap_pct``: its ½u² against the front's at its travel time (the
+front linear between its points), in %, per demand level and over the envelope (negative:
+below the front; issue 27 asks a learned policy for <= -3 % over the envelope).
 """
 
 from __future__ import annotations
@@ -46,9 +51,12 @@ SCENARIO = ROOT / "scenarios" / "paper.toml"
 SCHEDULE_G, SCHEDULE_CV = 0.5, 1.0  # the shipped schedule's base (conservative)
 METRICS = ("infeasible_total", "breaches", "collisions", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")
 KEY = ("spec", "rate_vps", "cav_share", "seed")
+TRAVEL_TOL = 0.002  # "equal travel time" (issue 27): within 0.2 %
 
 
-def spec_name(g: float | None, cv: float | None) -> str:
+def spec_name(g: float | None, cv: float | None, controller: str | None = None) -> str:
+    if controller is not None:
+        return controller
     return "oracle" if g is None else f"schedule g={g:g} cv={cv:g}"
 
 
@@ -56,7 +64,7 @@ def one_run(job: tuple) -> dict:
     """One run: a schedule of the family (``g``, ``cv``) or, with ``g`` None, the oracle
     around the shipped schedule."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the pool
-    scenario, rate, share, seed, g, cv, n_random = job
+    scenario, rate, share, seed, g, cv, n_random, named = job
     from cavmerge.config import load_scenario
     from cavmerge.control.theta import preset
     from cavmerge.controllers import ScheduledController
@@ -72,7 +80,9 @@ def one_run(job: tuple) -> dict:
     base = preset("conservative")
     counts = {"first_infeasible": 0, "rescued": 0}
     mpc = None
-    if g is None:
+    if named is not None:
+        controller = named  # a registered controller as `cavmerge run` builds it
+    elif g is None:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from theta_oracle import candidates, oracle_mpc
 
@@ -83,7 +93,7 @@ def one_run(job: tuple) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         s = run_scenario(sc, controller, seed, Path(tmp) / "run", mpc=mpc).summary
     return {
-        "spec": spec_name(g, cv),
+        "spec": spec_name(g, cv, named),
         "g": g,
         "cv": cv,
         "rate_vps": rate,
@@ -99,12 +109,28 @@ def pareto(points: list[tuple[float, float]]) -> list[bool]:
     return [not any(t2 <= t and u2 <= u and (t2, u2) != (t, u) for t2, u2 in points) for t, u in points]
 
 
+def front_gap_pct(on, travel: float, half_u2: float) -> float | None:
+    """How far (in % of the front's ½u²) a point lies above (+) or below (-) the schedule
+    front at its travel time: the front linear between its points, and flat for up to 0.2 %
+    of travel time beyond its ends (the issue's "equal travel time"); further out, None (no
+    schedule drives that fast or slow)."""
+    import numpy as np
+
+    on = on.sort_values("travel_time_s_mean")
+    t, u = on.travel_time_s_mean.to_numpy(), on.half_u2_mean.to_numpy()
+    if not t[0] * (1 - TRAVEL_TOL) <= travel <= t[-1] * (1 + TRAVEL_TOL):
+        return None
+    ref = float(np.interp(travel, t, u))
+    return round(100.0 * (half_u2 - ref) / ref, 2)
+
+
 def summarise(runs, out: Path) -> dict:
     import pandas as pd
 
     from cavmerge.io import atomic_write, csv_text
 
-    fam = runs[runs.spec != "oracle"]
+    fam = runs[runs.spec.str.startswith("schedule")]
+    named = runs[~runs.spec.str.startswith("schedule") & (runs.spec != "oracle")]
     rows = []
     for level, part in [
         *((f"{r:g}", fam[fam.rate_vps == r]) for r in sorted(fam.rate_vps.unique())),
@@ -113,7 +139,18 @@ def summarise(runs, out: Path) -> dict:
         m = part.groupby(["spec", "g", "cv"], as_index=False)[list(METRICS)].mean()
         m.insert(0, "rate_vps", level)
         m["on_front"] = pareto(list(zip(m.travel_time_s_mean, m.half_u2_mean, strict=True)))
+        m["front_gap_pct"] = float("nan")
         rows.append(m)
+        others = named if level == "envelope" else named[named.rate_vps == float(level)]
+        if len(others):
+            o = others.groupby("spec", as_index=False)[list(METRICS)].mean()
+            o.insert(0, "rate_vps", level)
+            o["on_front"] = False
+            on = m[m.on_front]
+            o["front_gap_pct"] = [
+                front_gap_pct(on, t, u) for t, u in zip(o.travel_time_s_mean, o.half_u2_mean, strict=True)
+            ]
+            rows.append(o)
     front = pd.concat(rows, ignore_index=True)
     atomic_write(out / "front.csv", csv_text(front))
     shipped = runs[runs.spec == spec_name(SCHEDULE_G, SCHEDULE_CV)]
@@ -126,6 +163,7 @@ def summarise(runs, out: Path) -> dict:
     atomic_write(out / "headroom.csv", csv_text(head))
     _plot(front, out / "front.png")
     env = front[front.rate_vps == "envelope"]
+    env_fam = env[env.spec.str.startswith("schedule")]
     return {
         "runs": len(runs),
         "points": int(runs.groupby(["rate_vps", "cav_share"]).ngroups),
@@ -135,9 +173,17 @@ def summarise(runs, out: Path) -> dict:
         "infeasible_schedule": int(both.infeasible_total.sum()),
         "infeasible_oracle": int(both.infeasible_total_oracle.sum()),
         "oracle_ratio": round(both.infeasible_total_oracle.sum() / max(both.infeasible_total.sum(), 1), 3),
+        "named_envelope": {
+            r.spec: {
+                "travel_s": round(r.travel_time_s_mean, 3),
+                "half_u2": round(r.half_u2_mean, 3),
+                "front_gap_pct": None if pd.isna(r.front_gap_pct) else r.front_gap_pct,
+            }
+            for r in env[~env.spec.str.startswith("schedule")].itertuples()
+        },
         "front_envelope": [
             {"spec": r.spec, "travel_s": round(r.travel_time_s_mean, 3), "half_u2": round(r.half_u2_mean, 3)}
-            for r in env[env.on_front].sort_values("travel_time_s_mean").itertuples()
+            for r in env_fam[env_fam.on_front].sort_values("travel_time_s_mean").itertuples()
         ],
     }
 
@@ -161,7 +207,13 @@ def _plot(front, path: Path) -> None:
     )
     for ax, level in zip(axes.flat, levels, strict=False):
         part = front[front.rate_vps == level]
+        others = part[~part.spec.str.startswith("schedule")]
+        part = part[part.spec.str.startswith("schedule")]
         on = part[part.on_front].sort_values("travel_time_s_mean")
+        for r in others.itertuples():
+            ax.scatter([r.travel_time_s_mean], [r.half_u2_mean], marker="x", color="black", zorder=4)
+            ax.annotate(r.spec, (r.travel_time_s_mean, r.half_u2_mean), fontsize=6, xytext=(3, 3),
+                        textcoords="offset points")  # fmt: skip
         ax.plot(on.travel_time_s_mean, on.half_u2_mean, "-", color="0.6", zorder=1, label="schedule front")
         for cv, marker in zip(sorted(part.cv.unique()), "os^v", strict=False):
             p = part[part.cv == cv]
@@ -209,6 +261,9 @@ def main() -> None:
         "--cv", type=float, nargs="+", default=[0.5, 2.0], help="c_v values at g = 0.5 (c_v = 1 always)"
     )
     ap.add_argument("--random", type=int, default=10, help="random θ candidates of the oracle")
+    ap.add_argument(
+        "--controllers", nargs="*", default=[], help="registered controllers run beside the family (e.g. rl)"
+    )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--resume", action="store_true", help="keep the runs already in OUT/runs.csv")
     args = ap.parse_args()
@@ -217,8 +272,15 @@ def main() -> None:
         ap.error(f"--seeds: {bad} are not validation seeds (100-109); the headroom is measured on those only")
     import pandas as pd
 
+    from cavmerge.controllers import check_name
+    from cavmerge.errors import ConfigError
     from cavmerge.io import atomic_write, csv_text
 
+    try:
+        for c in args.controllers:
+            check_name(c, "--controllers")
+    except ConfigError as exc:
+        ap.error(str(exc))
     args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "runs.csv"
     if runs_path.exists() and not args.resume:
@@ -226,14 +288,14 @@ def main() -> None:
     done = pd.read_csv(runs_path) if runs_path.exists() else pd.DataFrame(columns=[*KEY])
     have = {tuple(r) for r in done[list(KEY)].itertuples(index=False)}
     specs = [(g, SCHEDULE_CV) for g in args.gains] + [(SCHEDULE_G, cv) for cv in args.cv] + [(None, None)]
-    specs = list(dict.fromkeys(specs))
+    specs = [(g, cv, None) for g, cv in dict.fromkeys(specs)] + [(None, None, c) for c in args.controllers]
     jobs = [
-        (args.scenario.resolve(), r, s, seed, g, cv, args.random)
+        (args.scenario.resolve(), r, s, seed, g, cv, args.random, named)
         for r in args.rates
         for s in args.shares
         for seed in args.seeds
-        for g, cv in specs
-        if (spec_name(g, cv), r, s, seed) not in have
+        for g, cv, named in specs
+        if (spec_name(g, cv, named), r, s, seed) not in have
     ]
     print(f"{len(jobs)} runs to do ({len(have)} kept), {args.workers} workers", flush=True)
     rows = done.to_dict("records")
