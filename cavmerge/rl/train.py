@@ -97,7 +97,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat
@@ -143,8 +143,23 @@ class TrainSettings(StrictModel):
     eval_seed: int | None = Field(None, ge=0, description="eval env seed (default: derived from seed)")
     checkpoint_freq_steps: int = Field(10_000, ge=1, description="checkpoint every this many env steps")
     keep_checkpoints: int = Field(3, ge=1, description="checkpoints kept (the newest)")
+    keep_policies_every_steps: int = Field(
+        0,
+        ge=0,
+        description="also keep the model zip (not its replay buffer) of every checkpoint at a multiple of "
+        "this many env steps: the candidates of a selection (0: none; a multiple of checkpoint_freq_steps)",
+    )
     log_interval_episodes: int = Field(4, ge=1, description="a progress.csv row every this many episodes")
     progress_bar: bool = Field(True, description="show a progress bar (--quiet turns it off)")
+
+    @model_validator(mode="after")
+    def _policies_on_the_checkpoint_schedule(self) -> TrainSettings:
+        every, freq = self.keep_policies_every_steps, self.checkpoint_freq_steps
+        if every % freq != 0:
+            raise ValueError(
+                f"keep_policies_every_steps = {every} is not a multiple of checkpoint_freq_steps = {freq}"
+            )
+        return self
 
 
 class SACSettings(StrictModel):
@@ -765,9 +780,10 @@ class StepCheckpoints(CheckpointCallback):
     folder holds what an uninterrupted run's does. A replay buffer whose model zip never
     came (killed between the two renames) goes too."""
 
-    def __init__(self, save_freq: int, save_path: Path, keep: int) -> None:
+    def __init__(self, save_freq: int, save_path: Path, keep: int, keep_policies_every: int = 0) -> None:
         super().__init__(save_freq, str(save_path), name_prefix=CKPT_PREFIX, save_replay_buffer=True)
         self.keep = keep
+        self.keep_policies_every = keep_policies_every
         self.last_saved_step = -1
 
     def _on_step(self) -> bool:
@@ -788,8 +804,10 @@ class StepCheckpoints(CheckpointCallback):
         log.info("checkpoint at step %d: %s", self.num_timesteps, model_path)
         found = list_checkpoints(Path(self.save_path))
         off_schedule = [c for c in found[:-1] if c.steps % self.save_freq != 0]
+        every = self.keep_policies_every
         for old in off_schedule + [c for c in found if c not in off_schedule][: -self.keep]:
-            old.model.unlink(missing_ok=True)
+            if not (every and old.steps % every == 0):  # a selection candidate keeps its policy
+                old.model.unlink(missing_ok=True)
             old.replay_buffer.unlink(missing_ok=True)
         for buf in Path(self.save_path).glob(f"{CKPT_PREFIX}_replay_buffer_*_steps.pkl"):
             m = re.fullmatch(rf"{CKPT_PREFIX}_replay_buffer_(\d+)_steps\.pkl", buf.name)
@@ -1074,7 +1092,10 @@ def _train(
         model.set_logger(logger)
         start = int(model.num_timesteps)
         checkpoints = StepCheckpoints(
-            cfg.train.checkpoint_freq_steps, out / "checkpoints", cfg.train.keep_checkpoints
+            cfg.train.checkpoint_freq_steps,
+            out / "checkpoints",
+            cfg.train.keep_checkpoints,
+            cfg.train.keep_policies_every_steps,
         )
         callbacks: list[BaseCallback] = [StopOnInterrupt(), EnvStatsCallback(), checkpoints]
         budget = (

@@ -451,3 +451,31 @@ def test_checkpoints_off_the_schedule_go_once_a_newer_one_exists(tmp_path: Path)
         for n in (200, 250, 300)
         for kind, ext in (("", "zip"), ("replay_buffer_", "pkl"))
     )
+
+
+def test_checkpoints_keep_the_policies_at_the_selection_interval(tmp_path: Path) -> None:
+    """``keep_policies_every_steps``: beyond the newest ``keep``, the model zips at multiples
+    of it stay (their replay buffers go: not resumable, but selectable); others go whole.
+    A value off the checkpoint schedule is refused with the key named."""
+    from cavmerge.rl.train import StepCheckpoints, TrainSettings, list_checkpoints
+
+    class Model:
+        num_timesteps = 0
+
+        def save(self, path) -> None:
+            Path(path).write_bytes(b"zip")
+
+        def save_replay_buffer(self, path) -> None:
+            Path(path).write_bytes(b"pkl")
+
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    cb, model = StepCheckpoints(50, folder, keep=2, keep_policies_every=100), Model()
+    for n in range(50, 351, 50):
+        model.num_timesteps = n
+        cb.save(model)
+    assert [c.steps for c in list_checkpoints(folder)] == [300, 350]
+    zips = sorted(int(p.name.split("_")[1]) for p in folder.glob("sac_*_steps.zip"))
+    assert zips == [100, 200, 300, 350]
+    with pytest.raises(ValueError, match="keep_policies_every_steps = 75 is not a multiple"):
+        TrainSettings(checkpoint_freq_steps=50, keep_policies_every_steps=75)
