@@ -28,8 +28,8 @@ import pandas as pd
 
 from cavmerge.animate import animate_run
 from cavmerge.api import run_scenario
+from cavmerge.scenarios import PAPER
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 TARGET_S = 60.0
 
 
@@ -46,9 +46,9 @@ def main() -> None:
         run_s = None
         if run_dir is None:
             t0 = time.perf_counter()
-            run_dir = run_scenario(SCENARIO, out=Path(tmp) / "run", steps=True).folder
+            run_dir = run_scenario(PAPER, out=Path(tmp) / "run", steps=True).folder
             run_s = time.perf_counter() - t0
-            print(f"ran {SCENARIO.name} with --steps in {run_s:.1f} s")
+            print(f"ran {PAPER.name} with --steps in {run_s:.1f} s")
         steps = pd.read_csv(run_dir / "steps.csv")
         times = []
         for _ in range(args.repeat):

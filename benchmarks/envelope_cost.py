@@ -33,8 +33,7 @@ import pandas as pd
 from cavmerge import experiment
 from cavmerge.config import load_scenario
 from cavmerge.control.mpc import MPC
-
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+from cavmerge.scenarios import PAPER
 
 
 def main() -> None:
@@ -47,8 +46,8 @@ def main() -> None:
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
     cases = {
-        "pure_cav": load_scenario(SCENARIO, {"sequencing": "sdf"}),
-        "mixed": load_scenario(SCENARIO, {"sequencing": "sdf", "demand.cav_share": args.share}),
+        "pure_cav": load_scenario(PAPER, {"sequencing": "sdf"}),
+        "mixed": load_scenario(PAPER, {"sequencing": "sdf", "demand.cav_share": args.share}),
     }
     sc0 = cases["pure_cav"]
     mpc = MPC(sc0.geometry_params(), sc0.limits(), sc0.barrier_params(), sc0.mpc_settings())

@@ -65,9 +65,10 @@ from pathlib import Path
 from cavmerge import experiment
 from cavmerge.config import load_scenario
 from cavmerge.control.mpc import MPC, SOLVERS
+from cavmerge.scenarios import PAPER
 
 ROOT = Path(__file__).resolve().parent.parent
-SCENARIO = ROOT / "scenarios" / "paper.toml"
+SCENARIO = PAPER  # the default protocol (`cavmerge.scenarios.PAPER`)
 CHILD = ROOT / "benchmarks" / "paper_child.py"
 TARGET_WALL_S = 20.0
 

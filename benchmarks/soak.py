@@ -32,9 +32,9 @@ from pathlib import Path
 from cavmerge.config import load_scenario
 from cavmerge.errors import ConfigError
 from cavmerge.io import toml_text
+from cavmerge.scenarios import PAPER
 
 ROOT = Path(__file__).resolve().parent.parent
-SCENARIO = ROOT / "scenarios" / "paper.toml"
 RSS_TOLERANCE = 0.10  # the longest run's peak RSS within 10 % of the shortest's
 LINEAR_TOLERANCE = 0.25  # seconds per vehicle of the longest run within 25 % of the shortest's
 
@@ -92,7 +92,7 @@ def measure(scenario: Path, out: Path, seed: int, steps: bool) -> dict[str, floa
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--vehicles", type=int, nargs="+", default=[500, 5000], metavar="N")
-    ap.add_argument("--scenario", type=Path, default=SCENARIO)
+    ap.add_argument("--scenario", type=Path, default=PAPER)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--steps", action="store_true", help="also write steps.csv (the streamed writer)")
     args = ap.parse_args()

@@ -48,7 +48,8 @@ once the lock is held, so of two sweeps started at once the second is told that 
 sweep is writing.
 
 Parallelism: libsumo runs one simulation per process, so every cell runs in a worker
-*process*, never a thread. Backend ``local``: a `concurrent.futures.ProcessPoolExecutor`
+*process*, never a thread. Backend ``local``: the worker pool of `cavmerge.evaluation`
+(which `evaluation.evaluate` runs its runs in too): a `concurrent.futures.ProcessPoolExecutor`
 with the ``spawn`` start method, at most ``workers`` cells in flight; a worker runs its
 cells one after another (the MPC is built once per process). Backend ``ray``: one Ray
 task per cell (``num_cpus=1``, ``max_calls=1``: a fresh worker process per cell),
@@ -73,19 +74,13 @@ import itertools
 import json
 import logging
 import math
-import multiprocessing
 import os
 import re
-import signal
 import socket
 import sys
-import threading
 import time
 import tomllib
-import traceback
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -104,13 +99,14 @@ from cavmerge.config import (
     parse_scenario,
 )
 from cavmerge.errors import ConfigError
+from cavmerge.evaluation import THREAD_ENV, CellOutcome, CellTask, run_cell, run_cells, thread_env
+from cavmerge.evaluation import one_line as _one_line
 from cavmerge.io import (
     atomic_write,
     check_output_dir,
     csv_text,
     git_commit,
     read_toml_text,
-    temporary_dir,
     versions,
 )
 from cavmerge.io import toml_text as scenario_toml
@@ -130,13 +126,6 @@ CELL_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "cell_wall_s": ("s", "wall time of the cell in its worker (timing)"),
 }
 TIMING_COLUMNS = frozenset({"solve_ms_median", "solve_ms_p95", "wall_s", "cell_wall_s"})
-THREAD_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "NUMEXPR_NUM_THREADS": "1",
-    "VECLIB_MAXIMUM_THREADS": "1",
-}
 _MAX_ID_LEN = 120
 
 
@@ -166,27 +155,6 @@ class SweepPlan:
     keys: tuple[str, ...]  # grid columns of cells.csv, in file order (zip keys last)
     cells: tuple[Cell, ...]
     fingerprint: str  # SHA-256 over every cell's id and resolved scenario (not the paths given)
-
-
-@dataclass(frozen=True)
-class CellTask:
-    """What a worker needs to run one cell (picklable)."""
-
-    cell_id: str
-    scenario_toml: str
-    steps: bool
-    command: list[str] | None
-
-
-@dataclass(frozen=True)
-class CellOutcome:
-    """What a worker sends back: the run folder's files, or the error."""
-
-    cell_id: str
-    ok: bool
-    error: str  # one line ('' when ok)
-    files: dict[str, str]  # file name -> text (run folder, or error.txt)
-    wall_s: float  # wall time of the cell in its worker [s]
 
 
 @dataclass(frozen=True)
@@ -352,61 +320,6 @@ def _cell_toml(sc: Scenario, sweep: Path, cid: str) -> str:
 
 
 # ------------------------------------------------------------------- the worker
-def limit_threads() -> None:
-    """One BLAS/OpenMP/torch thread in this process.
-
-    The `THREAD_ENV` variables are set for libraries loaded from now on (torch reads
-    ``OMP_NUM_THREADS`` when it is imported: one intra-op thread); a torch that is
-    already imported gets ``torch.set_num_threads(1)``. torch is not imported here just
-    for that: it costs ~2 s per worker process and the baseline controllers never use it.
-    """
-    for k, v in THREAD_ENV.items():
-        os.environ.setdefault(k, v)
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.set_num_threads(1)
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or "(no message)"
-    return f"{type(exc).__name__}: {text}"[:500]
-
-
-def run_cell(task: CellTask) -> CellOutcome:
-    """Run one cell in a temporary folder (in a worker process); never raises.
-
-    A failed cell is data: any exception of the run is caught here, whatever its type,
-    and sent back as a one-line error plus the traceback (``error.txt``).
-    """
-    from cavmerge.experiment import run_scenario
-
-    limit_threads()
-    t0 = time.perf_counter()
-    try:
-        with temporary_dir("cavmerge_cell_") as tmp:
-            scen = Path(tmp) / "scenario.toml"
-            scen.write_text(task.scenario_toml)
-            out = Path(tmp) / "run"
-            run_scenario(scen, out_dir=out, steps=task.steps, quiet=True, command=task.command)
-            files = {f.name: f.read_text() for f in sorted(out.iterdir()) if f.is_file()}
-        return CellOutcome(task.cell_id, True, "", files, time.perf_counter() - t0)
-    except Exception as exc:  # a failed cell is data: recorded, never swallowed
-        return CellOutcome(
-            task.cell_id,
-            False,
-            _one_line(exc),
-            {"error.txt": traceback.format_exc()},
-            time.perf_counter() - t0,
-        )
-
-
-def _pool_initializer() -> None:
-    # Ctrl-C is the driver's to handle: it stops the workers (see `_run_local`)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    limit_threads()
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-
-
 # ------------------------------------------------------------------ the folder
 def cells_columns(plan: SweepPlan) -> list[str]:
     """Columns of ``cells.csv``: id, grid keys, status, error, cell wall time, summary."""
@@ -609,84 +522,6 @@ OnDone = Callable[[CellOutcome], None]
 CellRunner = Callable[[CellTask], CellOutcome]  # runs one cell in a worker (default `run_cell`)
 
 
-@contextlib.contextmanager
-def _thread_env() -> Iterator[None]:
-    """Set `THREAD_ENV` in this process's environment (inherited by the workers it starts)."""
-    saved = {k: os.environ.get(k) for k in THREAD_ENV}
-    os.environ.update(THREAD_ENV)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
-@contextlib.contextmanager
-def _workers_ignore_sigint() -> Iterator[None]:
-    """SIGINT ignored while worker processes are started: they inherit it through ``exec``,
-    so a Ctrl-C (sent to the whole process group) cannot hit one while it imports, before
-    `_pool_initializer` runs. The driver ignores it only for these few milliseconds."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old)
-
-
-def _run_local(
-    tasks: list[CellTask], workers: int, on_done: OnDone, runner: CellRunner | None = None
-) -> None:
-    """At most ``workers`` cells in flight in a spawn process pool; a dead worker fails its cells."""
-    pending = list(reversed(tasks))
-    ctx = multiprocessing.get_context("spawn")
-    while pending:
-        before = set(multiprocessing.active_children())
-        with _thread_env():
-            pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_initializer)
-        inflight: dict[Future[CellOutcome], CellTask] = {}
-        try:
-            broken = False
-            while (pending or inflight) and not broken:
-                while pending and len(inflight) < workers:
-                    t = pending.pop()
-                    with _workers_ignore_sigint():  # a submit may start a worker process
-                        inflight[pool.submit(runner or run_cell, t)] = t
-                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    t = inflight.pop(fut)
-                    try:
-                        outcome = fut.result()
-                    except BrokenProcessPool as exc:
-                        broken = True
-                        outcome = _died(t, exc)
-                    on_done(outcome)
-            for fut, t in list(inflight.items()):  # the pool broke: these died with it
-                try:
-                    outcome = fut.result()
-                except BrokenProcessPool as exc:
-                    outcome = _died(t, exc)
-                inflight.pop(fut)
-                on_done(outcome)
-        except BaseException:  # interrupted (Ctrl-C): stop this pool's workers, keep what is written
-            # SIGKILL, not SIGTERM: a worker inside a run records SIGTERM and would stop only
-            # at its next step boundary (`cavmerge.interrupts`), and may then wait for more
-            # work; the cells in flight are abandoned either way (rerun on resume)
-            for proc in set(multiprocessing.active_children()) - before:
-                proc.kill()
-                proc.join(timeout=10)
-            # then join the pool's own thread and queues: an abandoned pool leaves its
-            # semaphores to the resource tracker, which warns about them at exit
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
-        pool.shutdown(wait=True)
-
-
 def _died(t: CellTask, exc: BaseException) -> CellOutcome:
     msg = (
         f"a worker process died while this cell was in flight ({_one_line(exc)}); "
@@ -743,7 +578,7 @@ def _ray_session(
                     f"--ray-address {address}: cannot connect to Ray: {_one_line(exc)}"
                 ) from None
         else:
-            with _thread_env():  # the local workers inherit the environment of the raylet
+            with thread_env():  # the local workers inherit the environment of the raylet
                 ray.init(num_cpus=workers, **init)
     try:
         limit = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
@@ -844,7 +679,7 @@ def run_sweep(
                 if tasks and session is not None:
                     _run_ray(tasks, session, on_done)
                 elif tasks:
-                    _run_local(tasks, min(n_workers or 1, len(tasks)), on_done, cell_runner)
+                    run_cells(tasks, min(n_workers or 1, len(tasks)), on_done, cell_runner, died=_died)
     n_ok = sum(folder.finished(c.cell_id) for c in plan.cells)
     n_failed = sum(folder.rows.get(c.cell_id, {}).get("status") == "failed" for c in plan.cells)
     return SweepResult(out, len(plan.cells), n_skipped, n_ok, n_failed, time.perf_counter() - t0)

@@ -10,26 +10,28 @@ acceleration sqrt(2 K Δv) (capped at 4 m/s²) -- the energy-optimal profile tha
 v_des with a linearly falling acceleration, gentle far from v_des and firm near it --
 clipped to the θ bounds; ``shape:K@V`` the same towards the speed V < v_des (c_v at its
 lower bound above V); ``alpha:F`` multiplies the schedule's base rear-end and merge gains
-(its floors, conservative's 0.5) by F. Prints one JSON row per (variant, seed) and then
-ONE line with the means per variant.
+(its floors, conservative's 0.5) by F. Prints one JSON row per (variant, seed) as its run ends
+(`cavmerge.evaluation.evaluate` on ``scenarios/paper.toml`` or ``--scenario``) and then ONE
+line with the means per variant.
 
     .venv/bin/python studies/cv_shape.py --variants global:1 global:0.7 shape:0.35 alpha:0.6+global:1.1 \\
-        --seeds 100 101 102 [--workers 2]
+        --seeds 100 101 102 [--workers 2] [--scenario S]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
-import tempfile
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+from cavmerge.evaluation import evaluate
+from cavmerge.scenarios import PAPER
+
 KEYS = ("infeasible_total", "breaches", "collisions", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")
 A_CAP = 4.0  # [m/s²] the vehicle's acceleration bound
 
@@ -87,22 +89,12 @@ def parse(spec: str) -> list[tuple[str, float, float | None]]:
     return parts
 
 
-def one(job: tuple[str, int]) -> dict:
-    spec, seed = job
-    from cavmerge.config import load_scenario
-    from cavmerge.experiment import run_scenario
-
-    sc = load_scenario(SCENARIO)
-    with tempfile.TemporaryDirectory() as tmp:
-        s = run_scenario(sc, Variant(sc, spec), seed, Path(tmp) / "run").summary
-    return {"variant": spec, "seed": seed, **{k: float(s[k]) for k in KEYS}}
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variants", nargs="+", default=["global:1", "global:0.7", "global:1.4", "shape:0.35"])
     ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102])
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--scenario", type=Path, default=PAPER, help="default: scenarios/paper.toml")
     args = ap.parse_args()
     if any(0 <= s <= 9 for s in args.seeds):
         ap.error("the test seeds 0-9 are not for exploring")
@@ -111,12 +103,14 @@ def main() -> None:
             parse(v)
         except ValueError:
             ap.error(f"--variants: {v!r} is not parts global:F, shape:K[@V], alpha:F joined by +")
-    jobs = [(v, s) for v in args.variants for s in args.seeds]
-    rows = []
-    with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=4) as pool:
-        for r in pool.imap(one, jobs):
-            rows.append(r)
-            print(json.dumps(r), flush=True)
+
+    def row_of(run: dict) -> dict:
+        return {"variant": run["controller"], "seed": run["seed"], **{k: float(run[k]) for k in KEYS}}
+
+    variants = {v: partial(Variant, spec=v) for v in args.variants}
+    df = evaluate(args.scenario, variants, args.seeds, workers=args.workers,
+                  on_row=lambda run: print(json.dumps(row_of(run)), flush=True))  # fmt: skip
+    rows = [row_of(run) for run in df.to_dict("records")]  # variants x seeds, in that order
     means = {}
     for name in args.variants:
         rs = [r for r in rows if r["variant"] == name]

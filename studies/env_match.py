@@ -23,12 +23,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+from cavmerge.scenarios import PAPER
+
 QUANTITIES = ("b_rear", "b_merge", "v_entry", "gap_ip")
 
 
@@ -49,7 +49,7 @@ def study(seeds: list[int], controller: str) -> tuple[dict[str, list[float]], in
     from cavmerge.config import load_scenario
     from cavmerge.cosim.simulation import MergeSimulation
 
-    sc = load_scenario(SCENARIO)
+    sc = load_scenario(PAPER)
     vals: dict[str, list[float]] = {q: [] for q in QUANTITIES}
     inf = steps = 0
     for seed in seeds:
@@ -72,7 +72,7 @@ def env_episodes(kind: str, episodes: int, controller: str) -> tuple[dict[str, l
     from cavmerge.config import load_scenario
     from cavmerge.env import MergeEnvConfig, StudyMergeEnv, ThreeVehicleMergeEnv
 
-    sc = load_scenario(SCENARIO)
+    sc = load_scenario(PAPER)
     if kind == "study_env":
         env = StudyMergeEnv(sc, MergeEnvConfig(episodes="study", p_self=0.0, study_behaviours=(controller,)))
     else:

@@ -21,22 +21,23 @@ SUMO still inserts a vehicle only when its road's entry is free, so the entries 
 CZ can come close together again even when the schedule keeps them apart.
 
 Table arrivals get their v0 capped at the safe arrival speed behind the vehicle ahead, as
-Poisson arrivals do (`MergeSimulation(cap_table_v0=True)`). Each run is its own process
-(libsumo), ``--workers`` at a time. Prints a row per variant and controller and ONE JSON
-line.
+Poisson arrivals do (`MergeSimulation(cap_table_v0=True)`), so a run is a `MergeSimulation`
+of its own (not `evaluate`'s `run_scenario`), in the evaluation's worker pool
+(`cavmerge.evaluation.pool_map`), ``--workers`` at a time. Prints a row per variant and
+controller and ONE JSON line.
 
-    .venv/bin/python studies/spaced_arrivals.py [--seeds 0 1 ...] [--gaps 0 1 2] [--workers 2]
+    .venv/bin/python studies/spaced_arrivals.py [--seeds 0 1 ...] [--gaps 0 1 2] [--workers 2] [--scenario S]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import statistics
-from pathlib import Path
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+from cavmerge.evaluation import pool_map
+from cavmerge.scenarios import PAPER
+
 BASELINES = ("conservative", "moderately-conservative", "moderately-aggressive", "aggressive")
 
 
@@ -64,8 +65,8 @@ def draw_table(seed: int, rate: float, n_per_road: int, gap_s: float) -> list[tu
     return out
 
 
-def one_run(job: tuple[int, str, float, float]) -> dict:
-    seed, controller, gap_s, rate = job
+def one_run(job: tuple[int, str, float, float, str]) -> dict:
+    seed, controller, gap_s, rate, scenario = job
     from cavmerge.config import load_scenario
     from cavmerge.controllers import BaselineController
     from cavmerge.cosim.demand import Arrival
@@ -73,7 +74,7 @@ def one_run(job: tuple[int, str, float, float]) -> dict:
     from cavmerge.experiment import summarise
     from cavmerge.metrics import StepTally
 
-    sc = load_scenario(SCENARIO, {"sequencing": "fifo_entry"})
+    sc = load_scenario(scenario, {"sequencing": "fifo_entry"})
     table = draw_table(seed, rate, sc.demand.n_vehicles + 10, gap_s)
     arrivals = [Arrival(round(t, 3), road, v0) for t, road, v0 in table]  # type: ignore[arg-type]
     tally = StepTally(sc.mpc.dt_s)
@@ -94,12 +95,12 @@ def main() -> None:
     ap.add_argument("--gaps", type=float, nargs="+", default=[0.0, 1.0, 2.0])
     ap.add_argument("--rate", type=float, default=0.3, help="arrivals per second and road")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--scenario", default=str(PAPER), help="default: scenarios/paper.toml")
     args = ap.parse_args()
     if args.rate <= 0 or any(g < 0 for g in args.gaps):
         ap.error("--rate must be > 0 and --gaps >= 0")
-    jobs = [(s, c, g, args.rate) for g in args.gaps for c in BASELINES for s in args.seeds]
-    with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
-        rows = pool.map(one_run, jobs, chunksize=1)
+    jobs = [(s, c, g, args.rate, args.scenario) for g in args.gaps for c in BASELINES for s in args.seeds]
+    rows = pool_map(one_run, jobs, args.workers)
     out: dict[str, dict[str, dict[str, float]]] = {}
     print("gap [s]  controller                 infeasible/run (from arrival)  breaches  travel [s] ½u²  fuel")
     for g in args.gaps:

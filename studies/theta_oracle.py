@@ -24,9 +24,9 @@ can do about infeasibility with this MPC. ``--scenario`` (default ``scenarios/pa
 the default protocol) and, overriding its keys, ``--entry`` (``entry.mode``),
 ``--state-barriers`` (``mpc.state_barriers``) and ``--sequencing``.
 
-Each seed runs in its own process (libsumo: one simulation per process), ``--workers``
-at a time. Prints a row per seed, totals, and ONE line of JSON: the totals, the ratio
-oracle / base of the infeasible steps, and the issue's target ratio (0.5).
+The runs go through `cavmerge.evaluation.evaluate`, ``--workers`` at a time. Prints a
+row per seed, totals, and ONE line of JSON: the totals, the ratio oracle / base of the
+infeasible steps, and the issue's target ratio (0.5).
 
     .venv/bin/python studies/theta_oracle.py [--seeds 0 1 2 ...] [--base moderately-aggressive]
         [--scenario S] [--entry open] [--state-barriers always] [--sequencing fifo] [--random 20]
@@ -38,11 +38,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import multiprocessing
-import tempfile
+from functools import partial
 from pathlib import Path
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+from cavmerge.evaluation import Setup, evaluate
+from cavmerge.scenarios import PAPER
+
 TARGET_RATIO = 0.5  # issue 4: RL's total infeasibility <= 50 % of the best baseline's
 
 
@@ -126,36 +127,24 @@ def oracle_mpc(sc, cands: list, counts: dict):
     return OracleMPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
 
 
-def one_seed(job: tuple) -> dict:
-    scenario, seed, base_name, overrides, n_random, use_oracle, rule = job
-    from cavmerge.config import load_scenario
-    from cavmerge.experiment import run_scenario
+class Oracle:
+    """The oracle run (a controller factory for `evaluate`): the preset, solved by `oracle_mpc`,
+    its counts (``first_infeasible``, ``rescued``) the run's extra columns."""
 
-    sc = load_scenario(scenario, overrides)
-    counts = {"first_infeasible": 0, "rescued": 0}
-    controller, mpc = base_name, None
-    if use_oracle and rule is not None:
-        controller = MergeGainRule(base_name, *rule, sc)
-    elif use_oracle:
-        mpc = oracle_mpc(sc, candidates(base_name, n_random, sc.theta_bounds_params()), counts)
-    with tempfile.TemporaryDirectory() as tmp:
-        s = run_scenario(sc, controller, seed, Path(tmp) / "run", mpc=mpc).summary
-    keys = (
-        "infeasible_total",
-        "breaches",
-        "collisions",
-        "travel_time_s_mean",
-        "half_u2_mean",
-        "fuel_ml_mean",
-    )
-    return {"seed": seed, "oracle": use_oracle, **{k: s[k] for k in keys}, **counts}
+    def __init__(self, base_name: str, n_random: int) -> None:
+        self.base_name, self.n_random = base_name, n_random
+
+    def __call__(self, sc) -> Setup:
+        counts = {"first_infeasible": 0, "rescued": 0}
+        mpc = oracle_mpc(sc, candidates(self.base_name, self.n_random, sc.theta_bounds_params()), counts)
+        return Setup(self.base_name, mpc=mpc, columns=lambda: dict(counts))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     ap.add_argument("--base", default="moderately-aggressive")
-    ap.add_argument("--scenario", type=Path, default=SCENARIO, help="default: scenarios/paper.toml")
+    ap.add_argument("--scenario", type=Path, default=PAPER, help="default: scenarios/paper.toml")
     ap.add_argument("--state-barriers", choices=["always", "inside"], default=None)
     ap.add_argument("--sequencing", choices=["fifo", "fifo_entry", "sdf"], default=None)
     ap.add_argument("--entry", choices=["admission", "open", "fez"], default=None)
@@ -183,14 +172,12 @@ def main() -> None:
     from cavmerge.config import load_scenario
 
     sc = load_scenario(args.scenario, overrides)
-    jobs = [
-        (args.scenario.resolve(), s, args.base, overrides, args.random, second, rule)
-        for s in args.seeds
-        for second in (False, True)
-    ]
-    with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
-        rows = pool.map(one_seed, jobs, chunksize=1)
-    by = {(r["seed"], r["oracle"]): r for r in rows}
+    second_run = Oracle(args.base, args.random) if rule is None else partial(MergeGainRule, args.base, *rule)
+    df = evaluate(args.scenario, {"base": args.base, "second": second_run}, args.seeds, overrides=overrides,
+                  workers=args.workers)  # fmt: skip
+    counts = ["first_infeasible", "rescued"]  # the oracle's (0 for the base and a rule)
+    df[counts] = df.reindex(columns=counts).fillna(0).astype(int)
+    by = {(r["seed"], r["controller"] == "second"): r for r in df.to_dict("records")}
     second = f"rule {args.rule}" if rule else f"oracle, {args.random} random candidates"
     print(
         f"base {args.base}, entry {sc.entry.mode}, state_barriers {sc.mpc.state_barriers}, sequencing"

@@ -1,56 +1,47 @@
 """Choose the `scheduled` controller's settings on the validation seeds (100-109) only.
 
-Runs `scenarios/paper.toml` (the default protocol) for every (base preset, factor) of the
-grid below on the validation seeds, one process per ``--workers``, and prints one row per
+Runs `scenarios/paper.toml` (the default protocol; ``--scenario``) for every (base preset,
+factor) of the grid below on the validation seeds (`cavmerge.evaluation.evaluate`, ``--workers``
+at a time), and prints one row per
 candidate and ONE line of JSON with every candidate's totals and the chosen one. Rule
 (fixed before looking at any number): among the candidates with 0 breaches and 0 collisions,
 the fewest infeasible steps; ties (within 1 step per run) by the lower ½u² + polynomial fuel
 (mean per vehicle). The test seeds (0-9) are never run here.
 
-    .venv/bin/python studies/tune_scheduled.py [--seeds 100 ... 109] [--workers 2]
+    .venv/bin/python studies/tune_scheduled.py [--seeds 100 ... 109] [--workers 2] [--scenario S]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
-import tempfile
+from functools import partial
 from pathlib import Path
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+from cavmerge.controllers import ScheduledController
+from cavmerge.evaluation import evaluate
+from cavmerge.scenarios import PAPER
+
 BASES = ("conservative", "moderately-conservative")
 FACTORS = (1.0, 1.5, 2.0, 3.0)
 KEYS = ("infeasible_total", "breaches", "collisions", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")
-
-
-def one(job: tuple[str, float, int]) -> dict:
-    base, factor, seed = job
-    from cavmerge.config import load_scenario
-    from cavmerge.controllers import ScheduledController
-    from cavmerge.experiment import run_scenario
-
-    sc = load_scenario(SCENARIO)
-    with tempfile.TemporaryDirectory() as tmp:
-        s = run_scenario(sc, ScheduledController(sc, base, factor), seed, Path(tmp) / "run").summary
-    return {"base": base, "factor": factor, "seed": seed, **{k: s[k] for k in KEYS}}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(100, 110)))
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--scenario", type=Path, default=PAPER, help="default: scenarios/paper.toml")
     args = ap.parse_args()
     if any(0 <= s <= 9 for s in args.seeds):
         ap.error("the test seeds 0-9 are not for tuning")
-    jobs = [(b, f, s) for b in BASES for f in FACTORS for s in args.seeds]
-    with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=4) as pool:
-        rows = pool.map(one, jobs, chunksize=1)
+    grid = {f"{b} x{f}": partial(ScheduledController, base=b, factor=f) for b in BASES for f in FACTORS}
+    rows = evaluate(args.scenario, grid, args.seeds, workers=args.workers).to_dict("records")
     n = len(args.seeds)
     cands = []
     for b in BASES:
         for f in FACTORS:
-            rs = [r for r in rows if r["base"] == b and r["factor"] == f]
+            rs = [r for r in rows if r["controller"] == f"{b} x{f}"]
             c = {"base": b, "factor": f}
             for k in KEYS:
                 tot = sum(r[k] for r in rs)

@@ -639,22 +639,18 @@ _STUDY_CHILD = (
 def study_means(job: tuple[str, str, str | None, tuple[int, ...]]) -> dict[str, float]:
     """Means over ``seeds`` of full co-simulation runs of the scenario file as controller
     ``name`` (``policy``: an SB3 zip for ``rl``): `STUDY_KEYS` (breaches and collisions
-    summed). Runs in a child process (libsumo: one SUMO per process)."""
+    summed). Runs in a child process (libsumo: one SUMO per process), the runs one after
+    another in it (`cavmerge.evaluation.evaluate` with ``workers=0``)."""
     scenario_file, name, policy, seeds = job
-    import tempfile
+    from functools import partial
 
     from cavmerge import controllers
-    from cavmerge.experiment import run_scenario
+    from cavmerge.evaluation import evaluate
 
     torch.set_num_threads(1)
-    sc = load_scenario(scenario_file)
-    tot = dict.fromkeys(STUDY_KEYS, 0.0)
-    with tempfile.TemporaryDirectory(prefix="cavmerge-study-eval-") as tmp:
-        for seed in seeds:
-            ctrl = controllers.make(name, sc, policy)
-            s = run_scenario(sc, ctrl, seed, Path(tmp) / f"run{seed}", quiet=True).summary
-            for k in STUDY_KEYS:
-                tot[k] += float(s[k])
+    spec = partial(controllers.make, name, policy=policy) if policy is not None else name
+    df = evaluate(scenario_file, {name: spec}, seeds, workers=0)
+    tot = {k: sum(float(v) for v in df[k]) for k in STUDY_KEYS}
     return {k: v if k in ("breaches", "collisions") else v / len(seeds) for k, v in tot.items()}
 
 

@@ -18,8 +18,9 @@ from pathlib import Path
 from cavmerge.errors import ConfigError
 
 HERE = Path(__file__).resolve().parent
+PAPER = HERE / "paper.toml"  # the default protocol's scenario (the scripts' default, `evaluate`'s "paper")
 
-__all__ = ["HERE", "Entry", "catalog", "names", "resolve"]
+__all__ = ["HERE", "PAPER", "Entry", "catalog", "names", "resolve"]
 
 
 @dataclass(frozen=True)
