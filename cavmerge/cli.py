@@ -14,11 +14,11 @@ import os
 import signal
 import sys
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from cavmerge.errors import CavmergeError, ConfigError
 from cavmerge.interrupts import by_signal, exit_code, sigterm_raises
-from cavmerge.rl.cli import add_train_parser  # imports no torch
+from cavmerge.rl.cli import add_policy_parser, add_train_parser  # imports no torch
 
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE: the reader of stdout went away (`_reader_gone`)
 
@@ -153,6 +153,15 @@ def build_parser() -> argparse.ArgumentParser:
     chk = sub.add_parser("check", help="validate a scenario and print the resolved config")
     chk.add_argument("scenario", help="scenario file (TOML) or packaged name (cavmerge scenarios)")
     chk.set_defaults(func=_check)
+    _add_run_parser(sub)
+    _add_study_parsers(sub)
+    add_train_parser(sub)
+    add_policy_parser(sub)
+    return p
+
+
+def _add_run_parser(sub: Any) -> None:
+    """``run``."""
     run = sub.add_parser("run", help="run one merge scenario in SUMO and write its run folder")
     run.add_argument("scenario", help="scenario file (TOML) or packaged name, e.g. paper, tiny")
     run.add_argument("--controller", help="controller name (default: the scenario's)")
@@ -177,6 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the scenario's [sumo] outputs; '' for none)",
     )
     run.set_defaults(func=_run)
+
+
+def _add_study_parsers(sub: Any) -> None:
+    """``sweep``, ``table`` and ``plot``."""
     swp = sub.add_parser("sweep", help="run a grid of scenarios (a sweep file) in parallel into one folder")
     swp.add_argument(
         "sweep", help="sweep file (TOML: base scenario, [overrides], [grid], [zip]) or packaged name"
@@ -227,8 +240,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plt.add_argument("--stride", type=int, default=1, help="--animate: one frame every N steps (default 1)")
     plt.set_defaults(func=_plot)
-    add_train_parser(sub)
-    return p
 
 
 _SWEEP_KEYS = ("base", "overrides", "grid", "zip")  # a sweep file's keys; no scenario has them

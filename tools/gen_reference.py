@@ -190,19 +190,29 @@ def _cli(parser: argparse.ArgumentParser) -> Iterator[str]:
             yield f"| {_flag(a)} | {_arg_default(a)} | {_cell(a.help or '')} |"
     yield ""
     assert subs is not None
+    yield from _subcommands("cavmerge", subs)
+
+
+def _subcommands(prefix: str, subs: argparse._SubParsersAction) -> Iterator[str]:
+    """A section per subcommand (and per subcommand of one, ``cavmerge policy select``)."""
     helps = {c.dest: c.help for c in subs._choices_actions}
     for name, sub in subs.choices.items():
-        yield f"### `cavmerge {name}`\n"
+        yield f"### `{prefix} {name}`\n"
         yield f"{helps.get(name, '')}\n"
-        actions = [a for a in sub._actions if not isinstance(a, argparse._HelpAction)]
-        if not actions:
+        nested = [a for a in sub._actions if isinstance(a, argparse._SubParsersAction)]
+        actions = [a for a in sub._actions if not isinstance(a, argparse._HelpAction) and a not in nested]
+        if not actions and not nested:
             yield "No arguments.\n"
             continue
-        yield "| argument | default | meaning |"
-        yield "|---|---|---|"
-        for a in actions:
-            yield f"| {_flag(a)} | {_arg_default(a)} | {_cell(a.help or '')} |"
-        yield ""
+        if actions:
+            yield "| argument | default | meaning |"
+            yield "|---|---|---|"
+            for a in actions:
+                yield f"| {_flag(a)} | {_arg_default(a)} | {_cell(a.help or '')} |"
+            yield ""
+        for inner in nested:
+            yield f"Subcommands: {', '.join(f'`{n}`' for n in inner.choices)}.\n"
+            yield from _subcommands(f"{prefix} {name}", inner)
 
 
 def page() -> str:

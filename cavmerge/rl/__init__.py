@@ -8,5 +8,7 @@ run the ``rl`` controller), so ``cavmerge run`` with a baseline never pays for t
 * `cavmerge.rl.train`      -- the training config (TOML), `train`;
 * `cavmerge.rl.sac`        -- `DualRateSAC` (SB3's SAC with an actor and a critic learning rate);
 * `cavmerge.rl.controller` -- `RLController` (a `simulation.Controller`), `load_policy`;
-* `cavmerge.rl.cli`        -- the ``train`` subcommand (`add_train_parser`).
+* `cavmerge.rl.release`    -- policy release: reach copies, the validation rule, shipping;
+* `cavmerge.rl.cli`        -- the ``train`` and ``policy`` subcommands (`add_train_parser`,
+  `add_policy_parser`).
 """

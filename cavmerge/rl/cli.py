@@ -1,4 +1,5 @@
-"""The ``train`` subcommand: parses its arguments and calls `cavmerge.rl.train.train`.
+"""The ``train`` and ``policy`` subcommands: parse their arguments and call
+`cavmerge.rl.train.train` / `cavmerge.rl.release`.
 
 `add_train_parser` adds it to cavmerge's subcommands (``cavmerge train CONFIG ...``;
 `cavmerge.cli` owns the exit codes: 0 done, 2 bad input (one line on stderr), 130
@@ -66,4 +67,100 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--device", help="torch device: cpu, cuda, cuda:N or auto (default: the config's, cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
+    return p
+
+
+def _policy_reach(args: argparse.Namespace) -> int:
+    from cavmerge.rl.release import reach_copies
+
+    for path in reach_copies(args.checkpoints, args.reach, args.fields):
+        print(path)
+    return 0
+
+
+def _policy_select(args: argparse.Namespace) -> int:
+    import json
+
+    from cavmerge.errors import ConfigError
+    from cavmerge.rl.release import SCHEDULE, candidates, measure, read_rows, report
+
+    if args.combine is not None:
+        print(json.dumps(report(read_rows(args.combine), args.travel_ref, args.schedule_tol)))
+        return 0
+    if args.every < 1:
+        raise ConfigError(f"--every must be >= 1, got {args.every}")
+    pols = candidates(args.folders, args.every) + list(args.extra)
+    if args.schedule_tol is not None and SCHEDULE not in pols:
+        pols.append(SCHEDULE)
+    if not pols:
+        raise ConfigError("no candidates: no checkpoints in the folders given, and no --extra")
+    cands = measure(pols, args.scenario, args.seeds, args.workers)
+    for c in cands:
+        print(json.dumps(c), flush=True)
+    print(json.dumps(report(cands, args.travel_ref, args.schedule_tol, args.seeds)))
+    return 0
+
+
+def _policy_ship(args: argparse.Namespace) -> int:
+    import json
+
+    from cavmerge.rl.release import SHIPPED, read_rows, ship, shipping_record
+
+    into = args.into or SHIPPED
+    cands = read_rows(args.combine)
+    ckpt, run, doc = shipping_record(cands, args.travel_ref, args.schedule_tol, args.note)
+    print(json.dumps({k: doc[k] for k in ("chosen", "steps", "run")}))
+    print(f"{len(cands)} candidates")
+    if not args.dry_run:
+        ship(ckpt, run, doc, into)
+        print(f"shipped {ckpt} -> {into}")
+    return 0
+
+
+def add_policy_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``policy reach|select|ship`` (`cavmerge.rl.release`) to an ``add_subparsers()`` object."""
+    from pathlib import Path
+
+    from cavmerge.rl.release import SEEDS  # the module imports no torch, SUMO or CasADi
+
+    p = subparsers.add_parser(
+        "policy", help="policy release: reach copies of checkpoints, the validation rule, shipping its choice"
+    )
+    sub = p.add_subparsers(dest="policy_command", required=True, parser_class=type(p))
+    rch = sub.add_parser("reach", help="copies of checkpoints that move a share of their trained reach")
+    rch.add_argument("checkpoints", type=Path, nargs="+", help="training runs' checkpoints/sac_<N>_steps.zip")
+    rch.add_argument("--reach", type=float, nargs="+", required=True, metavar="KAPPA",
+                     help="the shares κ of the reach, in (0, 1]")  # fmt: skip
+    rch.add_argument("--fields", nargs="+", metavar="FIELD",
+                     help="move only these of the policy's fields (default: all)")  # fmt: skip
+    rch.set_defaults(func=_policy_reach)
+
+    sel = sub.add_parser("select", help="run candidates on the validation seeds; the rule's choice (JSON)")
+    sel.add_argument("folders", type=Path, nargs="*", help="training folders (checkpoints/sac_*_steps.zip)")
+    sel.add_argument("--extra", nargs="*", default=[], metavar="POLICY",
+                     help="more candidate policy files (or 'scheduled')")  # fmt: skip
+    sel.add_argument("--every", type=int, default=1, metavar="K",
+                     help="every k-th checkpoint, counted from the last")  # fmt: skip
+    sel.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS), metavar="S",
+                     help="validation seeds (default 100-109; 0-9 refused)")  # fmt: skip
+    sel.add_argument("--scenario", default="paper", help="scenario file or packaged name (default: paper)")
+    sel.add_argument("--workers", type=int, default=2, metavar="N", help="runs at once (0: in this process)")
+    sel.add_argument("--combine", nargs="*", type=Path, metavar="ROWS",
+                     help="apply the rule to the candidate rows of earlier runs' output (JSON lines), "
+                     "running nothing")  # fmt: skip
+
+    ship = sub.add_parser("ship", help="copy the rule's choice and its training record into the package")
+    ship.add_argument("--combine", nargs="+", type=Path, required=True, metavar="ROWS",
+                      help="select's output (JSON lines)")  # fmt: skip
+    ship.add_argument("--note", default="", help="a note for chosen.json")
+    ship.add_argument("--dry-run", action="store_true", help="print the choice, write nothing")
+    ship.add_argument("--into", type=Path, metavar="DIR",
+                      help="the folder to ship into (default: cavmerge/policies/sac)")  # fmt: skip
+    for q in (sel, ship):
+        q.add_argument("--travel-ref", type=float, required=q is ship, metavar="S",
+                       help="travel time reference [s]: the best safe preset's on these seeds")  # fmt: skip
+        q.add_argument("--schedule-tol", type=float, metavar="TOL",
+                       help="rule 2: the travel time allowed above the schedule's, a share")  # fmt: skip
+    sel.set_defaults(func=_policy_select)
+    ship.set_defaults(func=_policy_ship)
     return p
