@@ -11,7 +11,9 @@ the scenario of the run); a factory may also return a `Setup` (the controller, t
 solve with, extra columns read after the run). Objects and factories travel to the
 workers by pickle, so they must be defined at module level (a class, a function, a
 ``functools.partial`` of one). Given as a mapping ``{label: controller}``, the labels name
-the rows; given as a list, a name or the object's ``name`` does.
+the rows; given as a list, a name or the object's ``name`` does. `evaluate_cases` runs any
+list of `Case`s (a controller and a seed on a scenario with overrides, the row's own
+columns) in one pool: a grid over scenario keys, or what a resumed study still needs.
 
 The table has a row per (controller, seed), controllers in the order given and seeds
 within each: ``controller`` (the label), ``seed``, the run's `metrics.SUMMARY_COLUMNS` and
@@ -356,6 +358,20 @@ def _scenario_text(scenario: str | Path | Scenario, overrides: Mapping[str, Any]
     return text
 
 
+@dataclass(frozen=True)
+class Case:
+    """One run of `evaluate_cases`: a controller and a seed on a scenario (a file, a packaged
+    name or a `Scenario`; ``overrides``: dotted keys applied to the file), the row's label
+    (default: the controller's name) and columns of its own (e.g. the point of a grid)."""
+
+    controller: ControllerSpec
+    seed: int
+    scenario: str | Path | Scenario = "paper"
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    label: str | None = None
+    columns: Mapping[str, Any] = field(default_factory=dict)
+
+
 def evaluate(
     scenario: str | Path | Scenario,
     controllers: Sequence[ControllerSpec] | Mapping[str, ControllerSpec],
@@ -372,19 +388,40 @@ def evaluate(
     ``on_row(row)``: called with each run's row as it ends; ``check``: see the module doc.
     A failed run raises `EvaluationError` (its traceback in the notes) once the others
     in flight have ended."""
+    labelled = _labelled(controllers)
+    cases = [
+        Case(spec, int(s), scenario, dict(overrides or {}), label)
+        for label, spec in labelled.items()
+        for s in seeds
+    ]
+    return evaluate_cases(cases, workers=workers, on_row=on_row, check=check)
+
+
+def evaluate_cases(
+    cases: Sequence[Case],
+    *,
+    workers: int = 1,
+    on_row: Callable[[dict[str, Any]], None] | None = None,
+    check: Callable[[], None] | None = None,
+) -> pd.DataFrame:
+    """`evaluate` of any list of runs (scenarios, controllers and seeds need not make a
+    product: a grid over scenario keys, the runs a resumed study still needs), in one pool;
+    a row per case in their order: ``controller`` (the label), ``seed``, the case's
+    ``columns``, the summary and a `Setup`'s columns."""
     if workers < 0:
         raise ConfigError(f"evaluate: workers must be >= 0, got {workers}")
-    labelled = _labelled(controllers)
-    seeds = [int(s) for s in seeds]
-    text = _scenario_text(scenario, overrides)
+    texts: dict[str, str] = {}  # one resolved TOML per distinct scenario and overrides
     tasks: list[CellTask] = []
-    where: dict[str, tuple[str, int]] = {}  # task id -> (label, seed)
-    for label, spec in labelled.items():
-        for s in seeds:
-            tasks.append(
-                CellTask(f"{label} seed {s}", text, False, None, controller=spec, seed=s, files=False)
-            )
-            where[tasks[-1].cell_id] = (label, s)
+    meta: dict[str, tuple[str, Case]] = {}  # task id -> (label, case)
+    for i, c in enumerate(cases):
+        (label,) = _labelled({c.label: c.controller} if c.label is not None else [c.controller])
+        key = repr((c.scenario if isinstance(c.scenario, str | Path) else id(c.scenario),
+                    sorted(c.overrides.items())))  # fmt: skip
+        if key not in texts:
+            texts[key] = _scenario_text(c.scenario, c.overrides)
+        tid = f"{label} seed {c.seed} (run {i})"
+        tasks.append(CellTask(tid, texts[key], False, None, c.controller, int(c.seed), files=False))
+        meta[tid] = (label, c)
     rows: dict[str, dict[str, Any]] = {}
     failed: dict[str, CellOutcome] = {}
 
@@ -392,8 +429,9 @@ def evaluate(
         if not outcome.ok:
             failed[outcome.cell_id] = outcome
             return
-        label, seed = where[outcome.cell_id]
-        row = {**outcome.summary, "controller": label, "seed": seed}
+        label, c = meta[outcome.cell_id]
+        row = {"controller": label, "seed": int(c.seed), **c.columns, **outcome.summary}
+        row["controller"], row["seed"] = label, int(c.seed)
         rows[outcome.cell_id] = row
         if on_row is not None:
             on_row(row)

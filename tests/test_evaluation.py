@@ -14,7 +14,7 @@ import pytest
 from cavmerge.config import load_scenario
 from cavmerge.controllers import ScheduledController
 from cavmerge.errors import ConfigError
-from cavmerge.evaluation import EvaluationError, Setup, evaluate, pool_map
+from cavmerge.evaluation import Case, EvaluationError, Setup, evaluate, evaluate_cases, pool_map
 from cavmerge.experiment import run_scenario
 from cavmerge.metrics import SUMMARY_COLUMNS
 from cavmerge.sweep import TIMING_COLUMNS
@@ -77,7 +77,9 @@ def test_bad_controllers_and_a_failed_run_are_said() -> None:
         evaluate(TINY, [partial(ScheduledController, factor=2.0)], [1], workers=0)
     with pytest.raises(ValueError, match="given twice"):
         evaluate(TINY, ["aggressive", "aggressive"], [1], workers=0)
-    with pytest.raises(EvaluationError, match=r"aggressive seed -1 failed: ConfigError: --seed must be"):
+    with pytest.raises(
+        EvaluationError, match=r"aggressive seed -1 \(run 0\) failed: ConfigError: --seed must be"
+    ):
         evaluate(TINY, ["aggressive"], [-1], overrides=SMALL, workers=1)
 
 
@@ -87,3 +89,25 @@ def _square(x: int) -> int:
 
 def test_pool_map_keeps_the_jobs_order() -> None:
     assert pool_map(_square, list(range(7)), workers=2) == [x * x for x in range(7)]
+
+
+def test_evaluate_cases_runs_a_grid_of_scenarios_in_one_call() -> None:
+    cases = [
+        Case("aggressive", 1, TINY, SMALL, columns={"rate": 0.4}),
+        Case(
+            "aggressive",
+            1,
+            TINY,
+            {**SMALL, "demand.rate_main_vps": 0.1},
+            label="slow main",
+            columns={"rate": 0.1},
+        ),
+    ]
+    df = evaluate_cases(cases, workers=0)
+    assert list(df["controller"]) == ["aggressive", "slow main"] and list(df["rate"]) == [0.4, 0.1]
+    assert list(df["n_vehicles"]) == [3, 3]
+    # the first case is `evaluate`'s run of the same scenario
+    again = evaluate(TINY, ["aggressive"], [1], overrides=SMALL, workers=0).iloc[0]
+    for k in SUMMARY_COLUMNS:
+        if k not in TIMING_COLUMNS:
+            assert _same(df.iloc[0][k], again[k]), k
