@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cavmerge.control import barriers as bf
+from cavmerge.control import viability_kernel
 from cavmerge.control.dynamics import NU, NX, VehicleLimits, drift_and_input_matrix
 from cavmerge.lazy import lazy_module
 
@@ -120,6 +121,7 @@ VIABILITY_SAMPLE_S = 0.05  # [s] the braking manoeuvre is checked at this spacin
 # the rear-end barrier measures along the leader's heading (on the 100-m arc the two drift
 # apart by ~0.1 m over a step at 20 m of gap: 0.1 m left a breach of -0.002 under random θ)
 VIABILITY_MARGIN_M = 0.15
+_KERNEL_CONSTANTS = (VIABILITY_MARGIN_M, CONTRACT_TOL, VIABILITY_SAMPLE_S)  # `viability_kernel`'s
 
 
 @dataclass(frozen=True)
@@ -223,16 +225,27 @@ def braking_viable_many(
     travel_s: float,
     accels_mps2: np.ndarray,
     ic_rear_m: float = 0.0,
+    *,
+    compiled: bool = True,
 ) -> np.ndarray:
     """`braking_viable` for each acceleration of ``accels_mps2`` (k,) held over ``travel_s``:
     a (k,) bool array, in one vectorised evaluation (the safety filter's bisection asks for
     many). Each row is checked at the times `braking_viable` would check it alone
     (``VIABILITY_SAMPLE_S`` apart up to that row's stop, and the stop), with the same
-    floating-point operations, so each verdict is the scalar check's."""
+    floating-point operations, so each verdict is the scalar check's. By the compiled kernel
+    (`viability_kernel`: the same operations in C, no NumPy call per term) where it is
+    available, else (or with ``compiled=False``: the kernel's oracle in the tests) NumPy."""
     neighbours = ((ip,) if ip else ()) + tuple(ics)
     acc = np.asarray(accels_mps2, dtype=float)[:, None]  # (k, 1)
     if not neighbours:  # nothing to keep a barrier to
         return np.ones(acc.shape[0], dtype=bool)
+    if compiled:
+        out = viability_kernel.viable_rows(
+            s_m, v_mps, length_m, decel_mps2, barrier, ip, tuple(ics), travel_s, acc[:, 0], ic_rear_m,
+            _KERNEL_CONSTANTS,
+        )  # fmt: skip
+        if out is not None:
+            return out
     t_neighbours = max(travel_s + n.v_mps / n.decel_mps2 + 1.0 for n in neighbours)
     hold: float | np.ndarray
     if acc.shape[0] == 1:  # one row: Python floats where the scalar check had them (fewer NumPy calls)
@@ -286,6 +299,8 @@ def bisect_viable(
     hi: float,
     bisections: int,
     ic_rear_m: float = 0.0,
+    *,
+    compiled: bool = True,
 ) -> float:
     """The largest viable acceleration held over ``travel_s`` in [``lo``, ``hi``] by bisection
     (the safety filter's): ``lo`` when ``lo`` itself is not viable; else ``bisections`` halvings,
@@ -295,7 +310,17 @@ def bisect_viable(
     Every midpoint the bisection could visit (a tree of 2^bisections - 1, each computed as
     the sequential bisection computes it) is checked with ``lo`` in ONE `braking_viable_many`
     call, then the tree is walked: the sequential bisection's result bit for bit, in one
-    vectorised call instead of ``bisections + 1`` (``tests/control/test_viability_batch.py``)."""
+    vectorised call instead of ``bisections + 1`` (``tests/control/test_viability_batch.py``).
+    The compiled kernel (`viability_kernel`, where available and ``compiled``) runs the
+    sequential bisection itself: ``bisections + 1`` rows, the same result."""
+    ip, ics = neighbours
+    if compiled and (ip is not None or ics):
+        res = viability_kernel.bisect(
+            s_m, v_mps, length_m, decel_mps2, barrier, ip, tuple(ics), travel_s, lo, hi, bisections,
+            ic_rear_m, _KERNEL_CONSTANTS,
+        )  # fmt: skip
+        if res is not None:
+            return res
     mids: list[float] = []  # heap order: node j's halves are 2j + 1 (lower) and 2j + 2 (upper)
     bounds = [(lo, hi)]
     for j in range(2**bisections - 1):
@@ -303,10 +328,10 @@ def bisect_viable(
         mid = 0.5 * (a + b)
         mids.append(mid)
         bounds += [(a, mid), (mid, b)]
-    ip, ics = neighbours
     ok = braking_viable_many(
-        s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, np.array([lo, *mids]), ic_rear_m
-    )
+        s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, np.array([lo, *mids]), ic_rear_m,
+        compiled=compiled,
+    )  # fmt: skip
     if not ok[0]:
         return lo
     j = 0

@@ -249,6 +249,10 @@ class MergeSimulation:
         self._fez_entrants: dict[str, Entrant] = {}
         self.gain_max = scenario.theta_bounds.gains[1]
         self._last: dict[str, CavStep] = {}  # the last step of each CAV solved in it (`last_step`)
+        # current-state values asked for many times a step (each CAV's neighbours, filter, rows), by
+        # (kind, road, the state's bytes): a pure function of its key, so a hit is the same value;
+        # emptied at every step
+        self._memo: dict[tuple[str, str, bytes], object] = {}
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -514,9 +518,14 @@ class MergeSimulation:
 
     def _lane_speed(self, road: RoadName, x: np.ndarray) -> float:
         """The speed along its lane [m/s] of a vehicle of ``road`` in state ``x``: v cos(heading -
-        lane tangent), its progress."""
-        tangent = self.geom.heading(road, self.geom.arc_length(road, float(x[0]), float(x[1])))
-        return float(x[3]) * max(math.cos(float(x[2]) - tangent), 0.0)
+        lane tangent), its progress (memoised per state, `_memo`)."""
+        key = ("lane", road, x.tobytes())
+        v = self._memo.get(key) if x.dtype == np.float64 else None
+        if v is None:
+            xf = x.tolist()
+            tangent = self.geom.heading(road, self.geom.arc_length(road, xf[0], xf[1]))
+            v = self._memo[key] = xf[3] * max(math.cos(xf[2] - tangent), 0.0)
+        return v  # type: ignore[return-value]
 
     def _rear_gap(self, veh: Vehicle, road: RoadName, x: np.ndarray) -> float:
         """The gap [m] from ``veh``'s front to the rear point of a leader of ``road`` in state
@@ -644,8 +653,16 @@ class MergeSimulation:
         return 0.8 * math.sqrt(max(float(bf.rear_end(at_rest, lead, self.barrier)), 0.0))
 
     def _rear_point(self, road: RoadName, states: np.ndarray) -> np.ndarray:
-        """The leader's point in the rear-end barrier (`traffic.rear_point`)."""
-        return rear_point(self.geom, road, states, self.length_m)
+        """The leader's point in the rear-end barrier (`traffic.rear_point`); a single state's is
+        memoised (`_memo`: the rear-end gap, the view and the step row of a step ask for it), and
+        a fresh copy returned."""
+        if states.shape != (4,) or states.dtype != np.float64:
+            return rear_point(self.geom, road, states, self.length_m)
+        key = ("rear", road, states.tobytes())
+        rp = self._memo.get(key)
+        if rp is None:
+            rp = self._memo[key] = rear_point(self.geom, road, states, self.length_m)
+        return rp.copy()  # type: ignore[union-attr]
 
     def _order_key(self, v: Vehicle) -> tuple:
         """Position in the order through MP (`traffic.order_key`, the scenario's sequencing)."""
@@ -742,6 +759,7 @@ class MergeSimulation:
         recorders."""
         if not self._started:
             raise RuntimeError("MergeSimulation.step() before start()")
+        self._memo.clear()  # bounded: one step's states (a hit is exact at any time)
         self.admit()
         t = self.time_s
         nb = self._neighbours()

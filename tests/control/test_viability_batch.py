@@ -91,25 +91,33 @@ def _case(rng):
     return s, v, ip, ics
 
 
-def test_the_vectorised_check_gives_the_scalar_checks_verdicts():
+@pytest.mark.parametrize("compiled", [True, False], ids=["kernel", "numpy"])
+def test_the_vectorised_check_gives_the_scalar_checks_verdicts(compiled):
     rng = np.random.default_rng(28)
     verdicts = []
     for _ in range(400):
         s, v, ip, ics = _case(rng)
         accels = np.concatenate(([-5.0], rng.uniform(-5, 4, 15), [0.0, 4.0]))
         for travel, rear in ((0.0, 0.0), (0.2, 0.0), (0.0, 3.4), (0.2, 3.4)):
-            many = braking_viable_many(s, v, L, 5.0, BARRIER, ip, ics, travel, accels, rear)
+            many = braking_viable_many(
+                s, v, L, 5.0, BARRIER, ip, ics, travel, accels, rear, compiled=compiled
+            )
             ref = [_reference(s, v, L, 5.0, BARRIER, ip, ics, travel, float(a), rear) for a in accels]
             assert many.tolist() == ref
-            one = [braking_viable(s, v, L, 5.0, BARRIER, ip, ics, travel, float(a), rear) for a in accels]
+            args = (s, v, L, 5.0, BARRIER, ip, ics, travel)
+            one = [bool(braking_viable_many(*args, [a], rear, compiled=compiled)[0]) for a in accels]
             assert one == ref
+            assert [
+                braking_viable(s, v, L, 5.0, BARRIER, ip, ics, travel, float(a), rear) for a in accels
+            ] == ref
             verdicts += ref
     # both verdicts occur often: the cases straddle the boundary
     assert 0.2 < np.mean(verdicts) < 0.8
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["kernel", "numpy"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_the_filters_batched_bisection_is_the_sequential_bisection(seed):
+def test_the_filters_batched_bisection_is_the_sequential_bisection(seed, compiled):
     from cavmerge.cosim import simulation
 
     rng = np.random.default_rng(seed)
@@ -127,7 +135,30 @@ def test_the_filters_batched_bisection_is_the_sequential_bisection(seed):
                 viable = _reference(s, v, L, 5.0, BARRIER, ip, ics, 0.2, mid, 3.4)
                 lo, hi = (mid, hi) if viable else (lo, mid)
         n = simulation.FILTER_BISECTIONS
-        batched = bisect_viable(s, v, L, 5.0, BARRIER, (ip, ics), 0.2, -5.0, a0, n, 3.4)
+        batched = bisect_viable(s, v, L, 5.0, BARRIER, (ip, ics), 0.2, -5.0, a0, n, 3.4, compiled=compiled)
         assert batched == lo  # bit for bit
         checked += 1
     assert checked > 20
+
+
+def test_the_compiled_kernel_is_built_and_used_where_a_compiler_is():
+    """The kernel exists on a machine with a C compiler (else every check above ran NumPy twice),
+    and a non-finite input goes to the NumPy path (None from the kernel's wrapper)."""
+    import shutil
+
+    from cavmerge.control import viability_kernel
+
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("no C compiler: the NumPy path decides")
+    assert viability_kernel.kernel() is not None
+    ip = Braking(30.0, 10.0, 5.0, None)
+    consts = (VIABILITY_MARGIN_M, CONTRACT_TOL, VIABILITY_SAMPLE_S)
+    out = viability_kernel.viable_rows(
+        0.0, 10.0, L, 5.0, BARRIER, ip, (), 0.2, np.array([0.0, 4.0]), 0.0, consts
+    )
+    assert out is not None and out.dtype == bool and out.shape == (2,)
+    nan_ip = Braking(float("nan"), 10.0, 5.0, None)
+    assert (
+        viability_kernel.viable_rows(0.0, 10.0, L, 5.0, BARRIER, nan_ip, (), 0.2, np.zeros(1), 0.0, consts)
+        is None
+    )
