@@ -111,3 +111,22 @@ def test_evaluate_cases_runs_a_grid_of_scenarios_in_one_call() -> None:
     for k in SUMMARY_COLUMNS:
         if k not in TIMING_COLUMNS:
             assert _same(df.iloc[0][k], again[k]), k
+
+
+def test_check_stops_the_runs_in_flight_and_leaves_no_worker() -> None:
+    """``check`` raising (training's deferred Ctrl-C) stops the pool at once: its workers are
+    killed, the exception raised, no run finished."""
+    import multiprocessing
+
+    calls = []
+
+    def check() -> None:
+        calls.append(1)
+        if len(calls) >= 2:
+            raise KeyboardInterrupt
+
+    before = set(multiprocessing.active_children())
+    rows = []
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(TINY, ["aggressive"], [1, 2], workers=2, on_row=rows.append, check=check)
+    assert rows == [] and set(multiprocessing.active_children()) <= before
