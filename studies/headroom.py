@@ -124,6 +124,11 @@ def front_gap_pct(on, travel: float, half_u2: float) -> float | None:
     return round(100.0 * (half_u2 - ref) / ref, 2)
 
 
+def _mean_or_none(values) -> float | None:
+    """The mean of a column of gaps, None if any level had none (outside its front)."""
+    return None if values.isna().any() else round(float(values.mean()), 2)
+
+
 def summarise(runs, out: Path) -> dict:
     import pandas as pd
 
@@ -180,6 +185,13 @@ def summarise(runs, out: Path) -> dict:
                 "front_gap_pct": None if pd.isna(r.front_gap_pct) else r.front_gap_pct,
             }
             for r in env[~env.spec.str.startswith("schedule")].itertuples()
+        },
+        # the gap at each demand level against that level's front, averaged over the levels
+        "named_gap_pct_mean_over_levels": {
+            spec: _mean_or_none(g.front_gap_pct)
+            for spec, g in front[
+                (front.rate_vps != "envelope") & ~front.spec.str.startswith("schedule")
+            ].groupby("spec")
         },
         "front_envelope": [
             {"spec": r.spec, "travel_s": round(r.travel_time_s_mean, 3), "half_u2": round(r.half_u2_mean, 3)}
