@@ -270,7 +270,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101])
     ap.add_argument("--gains", type=float, nargs="+", default=[0.25, 0.35, 0.5, 0.7, 1.0])
     ap.add_argument(
-        "--cv", type=float, nargs="+", default=[0.5, 2.0], help="c_v values at g = 0.5 (c_v = 1 always)"
+        "--cv", type=float, nargs="*", default=[0.5, 2.0], help="c_v values at g = 0.5 (c_v = 1 always)"
     )
     ap.add_argument("--random", type=int, default=10, help="random θ candidates of the oracle")
     ap.add_argument(
@@ -299,7 +299,9 @@ def main() -> None:
         ap.error(f"--out: {runs_path} exists; pass --resume to continue it")
     done = pd.read_csv(runs_path) if runs_path.exists() else pd.DataFrame(columns=[*KEY])
     have = {tuple(r) for r in done[list(KEY)].itertuples(index=False)}
-    specs = [(g, SCHEDULE_CV) for g in args.gains] + [(SCHEDULE_G, cv) for cv in args.cv] + [(None, None)]
+    # the shipped schedule always (the oracle's base), then the family, then the oracle
+    specs = [(SCHEDULE_G, SCHEDULE_CV), *((g, SCHEDULE_CV) for g in args.gains)]
+    specs += [*((SCHEDULE_G, cv) for cv in args.cv), (None, None)]
     specs = [(g, cv, None) for g, cv in dict.fromkeys(specs)] + [(None, None, c) for c in args.controllers]
     jobs = [
         (args.scenario.resolve(), r, s, seed, g, cv, args.random, named)

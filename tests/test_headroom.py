@@ -1,0 +1,64 @@
+"""studies/headroom.py: the schedule front, the gap to it, and a real (tiny) study."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "studies" / "headroom.py"
+
+
+def _study():
+    spec = importlib.util.spec_from_file_location("headroom_study", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_front_is_the_points_no_other_beats_in_both() -> None:
+    h = _study()
+    pts = [(10.0, 5.0), (11.0, 4.0), (11.5, 4.5), (12.0, 3.0), (10.0, 5.5)]
+    assert h.pareto(pts) == [True, True, False, True, False]
+
+
+def test_the_gap_is_measured_at_equal_travel_time_on_the_front() -> None:
+    h = _study()
+    on = pd.DataFrame({"travel_time_s_mean": [12.0, 10.0], "half_u2_mean": [3.0, 5.0]})
+    assert h.front_gap_pct(on, 11.0, 3.6) == pytest.approx(-10.0)  # front at 11 s: 4.0
+    assert h.front_gap_pct(on, 10.0, 5.5) == pytest.approx(10.0)
+    assert h.front_gap_pct(on, 12.02, 3.0) == pytest.approx(0.0)  # within 0.2 % beyond the end
+    assert h.front_gap_pct(on, 12.1, 3.0) is None  # slower than any schedule
+    assert h.front_gap_pct(on, 9.9, 5.0) is None
+
+
+@pytest.mark.slow
+def test_a_tiny_study_writes_its_tables_and_refuses_test_seeds(tmp_path: Path) -> None:
+    out = tmp_path / "hr"
+    cmd = [
+        sys.executable,
+        str(SCRIPT),
+        "--out",
+        str(out),
+        "--scenario",
+        str(ROOT / "scenarios" / "tiny.toml"),
+    ]
+    cmd += ["--rates", "0.3", "--shares", "1.0", "--seeds", "100", "--gains", "0.35", "--cv", "--random", "1"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    runs = pd.read_csv(out / "runs.csv")
+    # g 0.35 and the shipped 0.5 (c_v 1), the oracle: one run each
+    assert sorted(runs.spec) == ["oracle", "schedule g=0.35 cv=1", "schedule g=0.5 cv=1"]
+    assert res["runs"] == 3 and res["breaches"] == 0 and res["collisions"] == 0
+    assert {"front.csv", "headroom.csv", "front.png", "runs.csv"} <= {f.name for f in out.iterdir()}
+    # the oracle never has more infeasible steps than the schedule it starts from
+    assert res["infeasible_oracle"] <= res["infeasible_schedule"]
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "--resume" in again.stderr
+    bad = subprocess.run([*cmd[:3], str(tmp_path / "x"), "--seeds", "3"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "validation seeds" in bad.stderr
