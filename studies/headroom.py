@@ -27,9 +27,10 @@ mean). Prints the totals and ONE line of JSON.
 
     python studies/headroom.py --out results/headroom [--rates 0.1 0.2 ...] [--shares 1.0 0.7 0.3]
         [--seeds 100 101] [--gains 0.25 0.35 0.5 0.7 1.0] [--cv 0.5 2.0] [--random 10]
-        [--controllers rl moderately-aggressive] [--workers 2] [--resume]
+        [--controllers rl moderately-aggressive] [--policies LABEL=PATH ...] [--workers 2] [--resume]
 
-``--controllers`` adds registered controllers (the shipped ``rl`` policy, presets) at the same
+``--controllers`` adds registered controllers (the shipped ``rl`` policy, presets) and
+``--policies LABEL=PATH`` policy files (checkpoints, run as the ``rl`` controller) at the same
 points; each gets its ``front_gap_pct``: its ½u² against the front's at its travel time (the
 front linear between its points), in %, per demand level and over the envelope (negative:
 below the front; issue 27 asks a learned policy for <= -3 % over the envelope).
@@ -80,7 +81,11 @@ def one_run(job: tuple) -> dict:
     base = preset("conservative")
     counts = {"first_infeasible": 0, "rescued": 0}
     mpc = None
-    if named is not None:
+    if named is not None and "=" in named:  # LABEL=PATH: the rl controller with that policy
+        from cavmerge.controllers import make
+
+        controller = make("rl", sc, policy=named.partition("=")[2])
+    elif named is not None:
         controller = named  # a registered controller as `cavmerge run` builds it
     elif g is None:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -93,7 +98,7 @@ def one_run(job: tuple) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         s = run_scenario(sc, controller, seed, Path(tmp) / "run", mpc=mpc).summary
     return {
-        "spec": spec_name(g, cv, named),
+        "spec": spec_name(g, cv, named and named.partition("=")[0]),
         "g": g,
         "cv": cv,
         "rate_vps": rate,
@@ -276,6 +281,9 @@ def main() -> None:
     ap.add_argument(
         "--controllers", nargs="*", default=[], help="registered controllers run beside the family (e.g. rl)"
     )
+    ap.add_argument(
+        "--policies", nargs="*", default=[], metavar="LABEL=PATH", help="policy files run as controller rl"
+    )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--resume", action="store_true", help="keep the runs already in OUT/runs.csv")
     args = ap.parse_args()
@@ -293,6 +301,12 @@ def main() -> None:
             check_name(c, "--controllers")
     except ConfigError as exc:
         ap.error(str(exc))
+    for p in args.policies:
+        label, _, path = p.partition("=")
+        if not (label and path) or label.startswith("schedule") or label == "oracle":
+            ap.error(f"--policies: {p!r} is not LABEL=PATH (a label of its own)")
+        if not Path(path).is_file():
+            ap.error(f"--policies: {path}: no such policy file")
     args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "runs.csv"
     if runs_path.exists() and not args.resume:
@@ -302,14 +316,18 @@ def main() -> None:
     # the shipped schedule always (the oracle's base), then the family, then the oracle
     specs = [(SCHEDULE_G, SCHEDULE_CV), *((g, SCHEDULE_CV) for g in args.gains)]
     specs += [*((SCHEDULE_G, cv) for cv in args.cv), (None, None)]
-    specs = [(g, cv, None) for g, cv in dict.fromkeys(specs)] + [(None, None, c) for c in args.controllers]
+    specs = [(g, cv, None) for g, cv in dict.fromkeys(specs)]
+    specs += [(None, None, c) for c in args.controllers]
+    specs += [
+        (None, None, f"{p.partition('=')[0]}={Path(p.partition('=')[2]).resolve()}") for p in args.policies
+    ]
     jobs = [
         (args.scenario.resolve(), r, s, seed, g, cv, args.random, named)
         for r in args.rates
         for s in args.shares
         for seed in args.seeds
         for g, cv, named in specs
-        if (spec_name(g, cv, named), r, s, seed) not in have
+        if (spec_name(g, cv, named and named.partition("=")[0]), r, s, seed) not in have
     ]
     print(f"{len(jobs)} runs to do ({len(have)} kept), {args.workers} workers", flush=True)
     rows = done.to_dict("records")
