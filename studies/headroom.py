@@ -40,15 +40,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
-import signal
 import sys
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENARIO = ROOT / "scenarios" / "paper.toml"
+from cavmerge.evaluation import Case, Setup, evaluate_cases
+from cavmerge.scenarios import PAPER
+
 SCHEDULE_G, SCHEDULE_CV = 0.5, 1.0  # the shipped schedule's base (conservative)
 METRICS = ("infeasible_total", "breaches", "collisions", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")
 KEY = ("spec", "rate_vps", "cav_share", "seed")
@@ -61,52 +59,86 @@ def spec_name(g: float | None, cv: float | None, controller: str | None = None) 
     return "oracle" if g is None else f"schedule g={g:g} cv={cv:g}"
 
 
-def one_run(job: tuple) -> dict:
-    """One run: a schedule of the family (``g``, ``cv``) or, with ``g`` None, the oracle
-    around the shipped schedule."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the pool
-    scenario, rate, share, seed, g, cv, n_random, named = job
-    from cavmerge.config import load_scenario
-    from cavmerge.control.theta import preset
-    from cavmerge.controllers import ScheduledController
-    from cavmerge.experiment import run_scenario
+class Family:
+    """A controller factory for `evaluate_cases`: a schedule of the family (``g``, ``cv``),
+    with ``g`` None the oracle around the shipped schedule, or a registered controller
+    (``named``, as `cavmerge run` builds it; ``LABEL=PATH``: the ``rl`` controller with
+    that policy file); the oracle's counts (``first_infeasible``,
+    ``rescued``; 0 for the others) are the run's extra columns."""
 
-    overrides = {
+    def __init__(self, g: float | None, cv: float | None, n_random: int, named: str | None = None) -> None:
+        self.g, self.cv, self.n_random, self.named = g, cv, n_random, named
+
+    def __call__(self, sc) -> Setup:
+        from cavmerge.control.theta import preset
+        from cavmerge.controllers import ScheduledController
+
+        base = preset("conservative")
+        counts = {"first_infeasible": 0, "rescued": 0}
+        mpc = None
+        if self.named is not None and "=" in self.named:  # LABEL=PATH: the rl controller with that policy
+            from cavmerge.controllers import make
+
+            controller = make("rl", sc, policy=self.named.partition("=")[2])
+        elif self.named is not None:
+            controller = self.named
+        elif self.g is None:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from theta_oracle import candidates, oracle_mpc
+
+            mpc = oracle_mpc(sc, candidates("conservative", self.n_random, sc.theta_bounds_params()), counts)
+            controller = ScheduledController(sc, base)
+        else:
+            theta = replace(base, alpha_rear=self.g, alpha_merge=self.g, c_v=self.cv)
+            controller = ScheduledController(sc, theta)
+        return Setup(controller, mpc=mpc, columns=lambda: dict(counts))
+
+
+def point(rate: float, share: float) -> dict:
+    """The scenario keys of an envelope point."""
+    return {
         "sequencing": "sdf",
         "demand.rate_main_vps": rate,
         "demand.rate_merge_vps": rate,
         "demand.cav_share": share,
     }
-    sc = load_scenario(scenario, overrides)
-    base = preset("conservative")
-    counts = {"first_infeasible": 0, "rescued": 0}
-    mpc = None
-    if named is not None and "=" in named:  # LABEL=PATH: the rl controller with that policy
-        from cavmerge.controllers import make
 
-        controller = make("rl", sc, policy=named.partition("=")[2])
-    elif named is not None:
-        controller = named  # a registered controller as `cavmerge run` builds it
-    elif g is None:
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from theta_oracle import candidates, oracle_mpc
 
-        mpc = oracle_mpc(sc, candidates("conservative", n_random, sc.theta_bounds_params()), counts)
-        controller = ScheduledController(sc, base)
-    else:
-        controller = ScheduledController(sc, replace(base, alpha_rear=g, alpha_merge=g, c_v=cv))
-    with tempfile.TemporaryDirectory() as tmp:
-        s = run_scenario(sc, controller, seed, Path(tmp) / "run", mpc=mpc).summary
+def runs_row(run: dict) -> dict:
+    """A runs.csv row from `evaluate_cases`'s row."""
     return {
-        "spec": spec_name(g, cv, named and named.partition("=")[0]),
-        "g": g,
-        "cv": cv,
-        "rate_vps": rate,
-        "cav_share": share,
-        "seed": seed,
-        **{k: s[k] for k in METRICS},
-        **counts,
+        "spec": run["controller"],
+        **{k: run[k] for k in ("g", "cv", "rate_vps", "cav_share", "seed")},
+        **{k: run[k] for k in METRICS},
+        "first_infeasible": run["first_infeasible"],
+        "rescued": run["rescued"],
     }
+
+
+def run_cases(cases: list[Case], rows: list[dict], runs_path: Path, total: int, workers: int) -> None:
+    """Every case through `evaluate_cases`, each finished run appended to ``rows`` and runs.csv."""
+    import pandas as pd
+
+    from cavmerge.io import atomic_write, csv_text
+
+    def record(run: dict) -> None:
+        row = runs_row(run)
+        rows.append(row)
+        atomic_write(runs_path, csv_text(pd.DataFrame(rows)))
+        if row["breaches"] or row["collisions"]:
+            print(
+                f"SAFETY: {row['spec']} at {row['rate_vps']} veh/s, share {row['cav_share']}, seed"
+                f" {row['seed']}: {row['breaches']} breaches, {row['collisions']} collisions"
+            )
+        print(
+            f"{len(rows)}/{total} {row['spec']} "
+            f"{row['rate_vps']} {row['cav_share']} s{row['seed']}: "
+            f"infeasible {row['infeasible_total']}, "
+            f"travel {row['travel_time_s_mean']:.3f}, ½u² {row['half_u2_mean']:.3f}",
+            flush=True,
+        )
+
+    evaluate_cases(cases, workers=workers, on_row=record)
 
 
 def pareto(points: list[tuple[float, float]]) -> list[bool]:
@@ -269,7 +301,7 @@ def _plot(front, path: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--scenario", type=Path, default=SCENARIO)
+    ap.add_argument("--scenario", type=Path, default=PAPER)
     ap.add_argument("--rates", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
     ap.add_argument("--shares", type=float, nargs="+", default=[1.0, 0.7, 0.3])
     ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101])
@@ -294,7 +326,6 @@ def main() -> None:
 
     from cavmerge.controllers import check_name
     from cavmerge.errors import ConfigError
-    from cavmerge.io import atomic_write, csv_text
 
     try:
         for c in args.controllers:
@@ -321,33 +352,25 @@ def main() -> None:
     specs += [
         (None, None, f"{p.partition('=')[0]}={Path(p.partition('=')[2]).resolve()}") for p in args.policies
     ]
-    jobs = [
-        (args.scenario.resolve(), r, s, seed, g, cv, args.random, named)
+    cases = [
+        Case(
+            Family(g, cv, args.random, named),
+            seed,
+            args.scenario.resolve(),
+            point(r, s),
+            label=spec_name(g, cv, named and named.partition("=")[0]),
+            columns={"g": g, "cv": cv, "rate_vps": r, "cav_share": s},
+        )
         for r in args.rates
         for s in args.shares
         for seed in args.seeds
         for g, cv, named in specs
         if (spec_name(g, cv, named and named.partition("=")[0]), r, s, seed) not in have
     ]
-    print(f"{len(jobs)} runs to do ({len(have)} kept), {args.workers} workers", flush=True)
+    print(f"{len(cases)} runs to do ({len(have)} kept), {args.workers} workers", flush=True)
     rows = done.to_dict("records")
     try:
-        with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
-            for row in pool.imap_unordered(one_run, jobs, chunksize=1):
-                rows.append(row)
-                atomic_write(runs_path, csv_text(pd.DataFrame(rows)))
-                if row["breaches"] or row["collisions"]:
-                    print(
-                        f"SAFETY: {row['spec']} at {row['rate_vps']} veh/s, share {row['cav_share']}, seed"
-                        f" {row['seed']}: {row['breaches']} breaches, {row['collisions']} collisions"
-                    )
-                print(
-                    f"{len(rows)}/{len(have) + len(jobs)} {row['spec']} "
-                    f"{row['rate_vps']} {row['cav_share']} s{row['seed']}: "
-                    f"infeasible {row['infeasible_total']}, "
-                    f"travel {row['travel_time_s_mean']:.3f}, ½u² {row['half_u2_mean']:.3f}",
-                    flush=True,
-                )
+        run_cases(cases, rows, runs_path, len(have) + len(cases), args.workers)
     except KeyboardInterrupt:
         print(f"interrupted: {len(rows)} runs kept in {runs_path} (--resume continues)", file=sys.stderr)
         sys.exit(130)
