@@ -139,7 +139,7 @@ def render_frames(folder: str | Path, stride: int = 1) -> tuple[list[Any], float
     corners = canvas.px(_bodies(steps, length, VEHICLE_WIDTH_M))
     colour = steps["_state"].cat.codes.to_numpy() + len(PALETTE) - len(STATES)
     times = np.sort(steps["time_s"].unique())
-    dt = float(np.median(np.diff(times))) if len(times) > 1 else 0.2
+    dt = float(np.median(np.diff(times))) if len(times) > 1 else float(meta["scenario"]["mpc"]["dt_s"])
     last_seen = steps.groupby("vehicle_id")["time_s"].max()
     left_at = np.sort(last_seen.to_numpy())  # a vehicle has left after its last recorded step
     order = np.argsort(steps["time_s"].to_numpy(), kind="stable")

@@ -196,7 +196,7 @@ def run_scenario(
     record = steps or return_steps
     with deferred_sigint(raise_pending=False), _run_folder(out, record) as (stage, log):
         t0 = time.perf_counter()
-        tally = StepTally(sc.mpc.dt_s)
+        tally = StepTally((mpc.settings if mpc is not None else sc.mpc).dt_s)  # the MPC's step
         recorders = [tally.add] if log is None else [tally.add, log.add]
         # SUMO's own outputs go to a scratch folder of this run, read back into the run folder's files
         from cavmerge.io import temporary_dir

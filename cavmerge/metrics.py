@@ -300,6 +300,67 @@ class _MinSinceInside:
             self.value = v
 
 
+class Breaches:
+    """The breach detector: one vehicle's real safety values, one sample at a time in time
+    order, breached as the metrics define it (module doc): ``b_rear`` and the boundary margin
+    ``min(b_left, b_right)`` once their minimum since the vehicle was first inside that safe
+    set falls below ``-BREACH_TOL``; ``b_merge`` when its value interpolated to the MP crossing
+    is below it after a sample inside before MP. Each constraint breaches at most once per
+    vehicle. The metrics (`VehicleSteps`, over the step rows), the study env and the
+    three-vehicle env (over the ego's states) use this one class."""
+
+    __slots__ = ("_crossed", "_margin", "_merge_at_mp", "_merge_inside", "_prev", "_rear")
+
+    NAMES = ("rear", "merge", "boundary")  # what `add` returns (the env's ``info["breached"]``)
+
+    def __init__(self) -> None:
+        self._rear = _MinSinceInside()
+        self._margin = _MinSinceInside()
+        self._merge_inside = False  # inside the merge safe set at a sample before MP
+        self._crossed = False
+        self._merge_at_mp = math.nan
+        self._prev: tuple[float, float] | None = None  # (d_mp_m, b_merge) of the last sample
+
+    def add(self, d_mp_m: float, b_rear: float, b_merge: float, b_left: float, b_right: float) -> list[str]:
+        """The next sample: [m] to MP, b_rear [m^2/s^2], b_merge, b_left, b_right [m] (NaN: no
+        neighbour). Returns the constraints (`NAMES`) that breach at this sample."""
+        out = []
+        if _crosses(self._rear, b_rear):
+            out.append("rear")
+        d, b = d_mp_m, b_merge
+        if d > 0 and not math.isnan(b) and b >= -BREACH_TOL:
+            self._merge_inside = True
+        if self._prev is not None and not self._crossed and self._prev[0] > 0 >= d:
+            self._crossed = True
+            self._merge_at_mp = value_at_mp(*self._prev, d, b)
+            if self.b_merge_at_mp < -BREACH_TOL:
+                out.append("merge")
+        self._prev = (d, b)
+        if _crosses(self._margin, min(b_left, b_right)):
+            out.append("boundary")
+        return out
+
+    @property
+    def min_b_rear(self) -> float:
+        return self._rear.value
+
+    @property
+    def min_boundary_margin_m(self) -> float:
+        return self._margin.value
+
+    @property
+    def b_merge_at_mp(self) -> float:
+        """`merge_at_mp_since_inside` of the samples added."""
+        return self._merge_at_mp if self._merge_inside else math.nan
+
+
+def _crosses(m: _MinSinceInside, v: float) -> bool:
+    """Add ``v`` to ``m``; True if its minimum since inside falls below -BREACH_TOL now."""
+    before = m.value
+    m.add(v)
+    return m.value < -BREACH_TOL and not before < -BREACH_TOL
+
+
 class VehicleSteps:
     """What the metrics of one vehicle need of its steps, gathered one step (row) at a time
     in time order: sums, counts, minima and the MP crossing, no row kept. The only part that
@@ -307,13 +368,8 @@ class VehicleSteps:
     for the run's exact solve-time median and 95th percentile."""
 
     __slots__ = (
-        "_crossed",
         "_leading",
-        "_margin",
-        "_merge_at_mp",
-        "_merge_inside",
-        "_prev",
-        "_rear",
+        "breaches",
         "collisions",
         "dt",
         "fuel_ml",
@@ -340,12 +396,7 @@ class VehicleSteps:
         self.infeasible_at_entry = 0
         self._leading = True  # still in the run of infeasible steps from the first one
         self.unsafe_at_entry = dict.fromkeys(ENTRY_BARRIERS, 0)
-        self._rear = _MinSinceInside()
-        self._margin = _MinSinceInside()
-        self._merge_inside = False  # inside the merge safe set at a sample before MP
-        self._crossed = False
-        self._merge_at_mp = math.nan
-        self._prev: tuple[float, float] | None = None  # (d_mp_m, b_merge) of the last row
+        self.breaches = Breaches()
         self.solve_ms = array("d")
 
     def add(self, r: Any) -> None:
@@ -367,30 +418,22 @@ class VehicleSteps:
                 self.infeasible_at_entry += 1
         else:
             self._leading = False
-        self._rear.add(r.b_rear)
-        self._margin.add(min(r.b_left, r.b_right))
-        d, b = r.d_mp_m, r.b_merge
-        if d > 0 and not math.isnan(b) and b >= -BREACH_TOL:
-            self._merge_inside = True
-        if self._prev is not None and not self._crossed and self._prev[0] > 0 >= d:
-            self._crossed = True
-            self._merge_at_mp = value_at_mp(*self._prev, d, b)
-        self._prev = (d, b)
+        self.breaches.add(r.d_mp_m, r.b_rear, r.b_merge, r.b_left, r.b_right)
         if not math.isnan(r.solve_ms):
             self.solve_ms.append(r.solve_ms)
 
     @property
     def min_b_rear(self) -> float:
-        return self._rear.value
+        return self.breaches.min_b_rear
 
     @property
     def min_boundary_margin_m(self) -> float:
-        return self._margin.value
+        return self.breaches.min_boundary_margin_m
 
     @property
     def b_merge_at_mp(self) -> float:
         """`merge_at_mp_since_inside` of the rows added."""
-        return self._merge_at_mp if self._merge_inside else math.nan
+        return self.breaches.b_merge_at_mp
 
 
 class StepTally:

@@ -438,3 +438,34 @@ def test_min_ignores_nans_and_is_nan_when_nothing_is_left():
     assert metrics._min([2.0]) == 2.0
     assert math.isnan(metrics._min([math.nan, math.nan]))
     assert math.isnan(metrics._min([]))
+
+
+sample = st.fixed_dictionaries(
+    {
+        "b_rear": st.one_of(st.just(NAN), st.floats(-3.0, 3.0)),
+        "b_merge": st.one_of(st.just(NAN), st.floats(-3.0, 3.0)),
+        "b_left": st.floats(-1.0, 2.0),
+        "b_right": st.floats(-1.0, 2.0),
+    }
+)
+
+
+@given(samples=st.lists(sample, min_size=1, max_size=25), mp_at=st.integers(0, 25))
+def test_the_breach_detector_is_the_metrics_breach_count(samples, mp_at):
+    # the envs' detector (`Breaches`, fed one state at a time) names each constraint once, at
+    # the sample its metric turns into a breach; their number is the vehicle's `breaches`
+    rows = [row(t=k * DT, d_mp_m=(mp_at - k) * 1.5 + 0.25, **s) for k, s in enumerate(samples)]
+    det = metrics.Breaches()
+    named = [
+        (k, n)
+        for k, r in enumerate(rows)
+        for n in det.add(r.d_mp_m, r.b_rear, r.b_merge, r.b_left, r.b_right)
+    ]
+    m = one(rows)
+    assert len(named) == m["breaches"]
+    names = [n for _, n in named]
+    assert len(set(names)) == len(names) and set(names) <= set(metrics.Breaches.NAMES)
+    for k, n in named:  # the metric of the rows up to k is a breach, that of the rows before k not
+        key = {"rear": "min_b_rear", "merge": "b_merge_at_mp", "boundary": "min_boundary_margin_m"}[n]
+        assert one(rows[: k + 1])[key] < -metrics.BREACH_TOL
+        assert k == 0 or not one(rows[:k])[key] < -metrics.BREACH_TOL

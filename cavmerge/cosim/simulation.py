@@ -48,7 +48,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -159,9 +159,11 @@ class CavStep:
     result: MPCResult  # its MPC solve
     u: np.ndarray  # the input the plant integrated (after ``perturb_input``, clipped)
     x_next: np.ndarray  # the plant state at the end of the step (also if it left the CZ then)
+    theta: Theta  # the θ its MPC was given
 
 
 InputPerturbation = Callable[[str, np.ndarray], np.ndarray]
+ThetaOf = Callable[[VehicleView], Theta]  # an agent's θ from its view (`MergeSimulation.step`)
 RowRecorder = Callable[[list[StepRow]], None]  # gets the rows of every step, once
 
 
@@ -219,10 +221,11 @@ class MergeSimulation:
         self.limits = scenario.limits()
         self.barrier = scenario.barrier_params()
         self.mpc = mpc or MPC(self.geom, self.limits, self.barrier, scenario.mpc_settings())
-        self.dt = scenario.mpc.dt_s
+        # the step and the horizon are the MPC's (an injected one's, not the scenario's)
+        self.dt = self.mpc.settings.dt_s
+        self.N = self.mpc.settings.horizon
         # the rear-end barrier's leader point: its rear bumper plus a standstill clearance
         self.length_m = scenario.vehicle.length_m + scenario.barriers.rear_clearance_m
-        self.N = scenario.mpc.horizon
         self.rng = np.random.default_rng(self.seed)
         self._tmp = temporary_dir("cavmerge_run_") if work_dir is None else None
         self.work_dir = Path(work_dir) if work_dir is not None else Path(self._tmp.name)
@@ -701,6 +704,10 @@ class MergeSimulation:
         d = np.array([L - self.geom.arc_length(ic.road, p[0], p[1]) for p in plan])
         return MergeNeighbour(d, plan[:, 3].copy())
 
+    def neighbours(self) -> dict[str, tuple[Vehicle | None, Vehicle | None]]:
+        """(i_p, i_c) of every vehicle in the CZ now, by id (None: none)."""
+        return self._neighbours()
+
     def _neighbours(self) -> dict[str, tuple[Vehicle | None, Vehicle | None]]:
         """(i_p, i_c) of every vehicle in the CZ (`traffic.neighbours`)."""
         return neighbours(self.vehicles.values(), self.sc.sequencing, self.geom)
@@ -751,12 +758,13 @@ class MergeSimulation:
         ip, ic = self._neighbours()[vid]
         return self._safety(self.vehicles[vid], ip, ic)
 
-    def step(self) -> None:
+    def step(self, agents: Mapping[str, ThetaOf] | None = None) -> None:
         """One co-simulation step of ``dt``, in its named phases: admission; the CAVs' θ, MPC
         solves and safety filter (`_solve_cavs`); the inputs applied (`_applied`); the step rows
         (`_rows`); the FEZ; the plant and the poses to SUMO (`_plant`); SUMO's step; collisions
         (`_count_collisions`); every vehicle moved to the next sample (`_advance_all`); the
-        recorders."""
+        recorders. ``agents``: the θ of some CAVs by id, from their view (an env's ego: its
+        action), instead of the controller's; the controller gets the other CAVs' views."""
         if not self._started:
             raise RuntimeError("MergeSimulation.step() before start()")
         self._memo.clear()  # bounded: one step's states (a hit is exact at any time)
@@ -764,7 +772,7 @@ class MergeSimulation:
         t = self.time_s
         nb = self._neighbours()
         cavs = [v for v in self.vehicles.values() if v.is_cav]
-        results, theta_of = self._solve_cavs(cavs, nb)
+        results, theta_of = self._solve_cavs(cavs, nb, agents or {})
         applied = self._applied(results)
         rows = self._rows(t, nb, results, applied, theta_of)
         if self.sc.entry.mode == "fez":
@@ -776,21 +784,27 @@ class MergeSimulation:
         self._count_collisions(rows)
         done = self._advance_all(t, rows, plant_next)
         self._last = {
-            vid: CavStep(rows[vid], res, applied[vid], plant_next[vid]) for vid, res in results.items()
+            vid: CavStep(rows[vid], res, applied[vid], plant_next[vid], theta_of[vid])
+            for vid, res in results.items()
         }
         self.last_rows = done
         for record in self.recorders:
             record(done)
 
     def _solve_cavs(
-        self, cavs: list[Vehicle], nb: dict[str, tuple[Vehicle | None, Vehicle | None]]
+        self,
+        cavs: list[Vehicle],
+        nb: dict[str, tuple[Vehicle | None, Vehicle | None]],
+        agents: Mapping[str, ThetaOf],
     ) -> tuple[dict[str, MPCResult], dict[str, Theta]]:
-        """The controller's θ for every CAV, then their MPC-CBFs in the order through MP, leaders
-        first (a neighbour solved before is predicted by its fresh plan), each through the safety
-        filter when it is on: (results by id, θ by id)."""
+        """θ for every CAV (its agent's, else the controller's), then their MPC-CBFs in the order
+        through MP, leaders first (a neighbour solved before is predicted by its fresh plan), each
+        through the safety filter when it is on: (results by id, θ by id)."""
         views = [self._view(v, *nb[v.vid]) for v in cavs]
-        thetas = self.controller.thetas(views) if views else []
-        theta_of = dict(zip((v.vid for v in cavs), thetas, strict=True))
+        ctrl_views = [v for v in views if v.vid not in agents]
+        thetas = self.controller.thetas(ctrl_views) if ctrl_views else []
+        theta_of = dict(zip((v.vid for v in ctrl_views), thetas, strict=True))
+        theta_of.update({v.vid: agents[v.vid](v) for v in views if v.vid in agents})
         results: dict[str, MPCResult] = {}
         for veh in sorted(cavs, key=lambda v: self._order_key(v)):  # leaders first
             ip, ic = nb[veh.vid]

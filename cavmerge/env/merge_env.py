@@ -70,10 +70,12 @@ with (a, φ) the input applied this step, (v, ψ) the ego's state at the end of 
 `metrics.fuel_rate_ml_s` at the speed at the start of the step, and scales a_s =
 max(|a_min|, a_max), φ_s = φ_max, v_s = max(v_des - v_min, v_max - v_des), ψ_s =
 ``mpc.heading_error_max_rad`` (the MPC's bound on the heading error), f_s = f_v(v_max,
-a_max). ``infeasible`` is the ego's `MPCResult.infeasible` this step. A **breach** is a
-real constraint value below -1e-6 on the REAL trajectory, as in `metrics`: b_rear to the
-real i_p or a boundary margin at the new state, b_merge to the real i_c interpolated to
-the ego's MP crossing (when it crosses in this step), or a SUMO collision of the ego.
+a_max). ``infeasible`` is the ego's `MPCResult.infeasible` this step. A **breach** is one
+on the REAL trajectory as the metrics count it (`metrics.Breaches`, also the study env's):
+b_rear to the real i_p or the boundary margin at the new state below -1e-6 once the ego has
+been inside that safe set, b_merge to the real i_c interpolated to the ego's MP crossing
+(when it crosses in this step, after a state inside before MP), or a SUMO collision of the
+ego; ``info["breached"]`` names them (``rear``, ``merge``, ``boundary``, ``collision``).
 ``P_term`` (``termination_penalty``, default 100) is added when the episode terminates by
 a failure: every other reward is <= 0, so without it ending an episode early by a breach
 could pay; 100 is well above the cost of a whole successful episode (returns of the
@@ -118,10 +120,10 @@ from cavmerge.control.geometry import ROADS, RoadName, lane_points
 from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import PRESETS, Theta, ThetaBounds
 from cavmerge.cosim.demand import Arrival
-from cavmerge.cosim.simulation import MergeSimulation, Vehicle, VehicleView, scenario_vehicle_types
+from cavmerge.cosim.simulation import CavStep, MergeSimulation, Vehicle, VehicleView, scenario_vehicle_types
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
-from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, value_at_mp
+from cavmerge.metrics import Breaches, fuel_rate_ml_s
 
 log = logging.getLogger(__name__)
 
@@ -451,20 +453,27 @@ class EpisodePlan:
         return f"arr{index:05d}"  # `cosim.demand.write_arrival_routes` naming
 
 
+def _checked_action(action: np.ndarray) -> np.ndarray:
+    """``action`` as |θ| finite floats; ValueError otherwise."""
+    a = np.asarray(action, dtype=float).reshape(-1)
+    if a.shape != (Theta.size(),) or not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be {Theta.size()} finite values in [-1, 1], got {action!r}")
+    return a
+
+
 class _EnvController:
-    """θ for the simulation's CAVs: the agent's for the ego, a fixed one per MPC neighbour."""
+    """θ for the simulation's other CAVs: a fixed one per MPC neighbour (the ego's comes with
+    each step: `MergeSimulation.step`'s ``agents``)."""
 
     name = "rl-env"
 
-    def __init__(self, ego_id: str, fixed: dict[str, Theta]) -> None:
-        self.ego_id = ego_id
+    def __init__(self, fixed: dict[str, Theta]) -> None:
         self.fixed = fixed
-        self.ego_theta: Theta | None = None
 
     def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
         out = []
         for v in views:
-            theta = self.ego_theta if v.vid == self.ego_id else self.fixed.get(v.vid)
+            theta = self.fixed.get(v.vid)
             if theta is None:
                 raise RuntimeError(f"no θ for CAV {v.vid!r} in the training env")
             out.append(theta)
@@ -563,7 +572,6 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         self.geom = scenario.geometry_params()
         self.limits = scenario.limits()
         self.theta_bounds: ThetaBounds = scenario.theta_bounds_params()
-        self.dt = scenario.mpc.dt_s
         self.reward_scales = RewardScales.from_scenario(scenario)
         self.encoder = ObservationEncoder.from_scenario(
             scenario, cfg.obs_margin_m, cfg.obs_heading_margin_rad
@@ -572,6 +580,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = spaces.Box(-1.0, 1.0, shape=(len(OBS_NAMES),), dtype=np.float32)
         # one MPC per env; its NLP and compiled solvers are built once per process
         self.mpc = MPC(self.geom, self.limits, scenario.barrier_params(), scenario.mpc_settings())
+        self.dt = self.mpc.settings.dt_s  # the step: the MPC's
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._sim: MergeSimulation | None = None
         self._plan: EpisodePlan | None = None
@@ -583,6 +592,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         self._steps = 0
         self._over = True
         self._safety: dict[str, float] = {}
+        self._breaches = Breaches()
         self._view: VehicleView | None = None
 
     # ------------------------------------------------------------ episodes
@@ -675,7 +685,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         self._noise = {
             ids[n.role]: (n.noise_accel_mps2, n.noise_steer_rad) for n in plan.neighbours if n.kind == "mpc"
         }
-        self._ctrl = _EnvController(self._ego_id, fixed)
+        self._ctrl = _EnvController(fixed)
         vtypes = replace(
             scenario_vehicle_types(self.scenario),
             human_max_speed_mps=plan.human_speed_mps,
@@ -713,6 +723,8 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         self._over = False
         self._view = sim.view(self._ego_id)
         self._safety = sim.safety(self._ego_id)
+        self._breaches = Breaches()  # the ego's, from its first state in the CZ on
+        self._breaches.add(self._d_mp_m(), **self._safety)
         info = {
             "scenario": asdict(plan),
             "time_s": round(float(sim.time_s), 6),
@@ -724,57 +736,67 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # ------------------------------------------------------------------ step
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One co-simulation step with the ego's θ from ``action``, in named parts: the
+        simulation's step (the action passed to it for the ego), the breaches (`_breached`),
+        the reward (`_reward`), the episode's end and the info (`_info`)."""
         if self._sim is None or self._over or self._ego is None or self._view is None:
             raise RuntimeError(
                 "ThreeVehicleMergeEnv.step() needs reset() first (and after every episode end)"
             )
-        a = np.asarray(action, dtype=float).reshape(-1)
-        if a.shape != (Theta.size(),) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be {Theta.size()} finite values in [-1, 1], got {action!r}")
-        theta = Theta.from_action(a, self.theta_bounds)
-        assert self._ctrl is not None
-        self._ctrl.ego_theta = theta
-        sim, ego, cfg, sc = self._sim, self._ego, self.config, self.reward_scales
+        theta = Theta.from_action(_checked_action(action), self.theta_bounds)
+        sim, ego, cfg = self._sim, self._ego, self.config
         x_old = ego.x.copy()
         collisions_before = ego.collisions
-        sim.step()
+        sim.step(agents={self._ego_id: lambda _view: theta})
         sim.admit()
         self._steps += 1
         last = sim.last_step(self._ego_id)
         assert last is not None  # the ego is a CAV in the CZ until this step
-        res, u, x_new = last.result, last.u, last.x_next
         reached_exit = ego.exit_s is not None
-
-        # breaches on the real trajectory (as metrics: b < -1e-6)
-        breached: list[str] = []
-        if ego.collisions > collisions_before:
-            breached.append("collision")
-        if not reached_exit:
-            prev = self._safety
-            self._safety = sim.safety(self._ego_id)
-            now = self._safety
-            if now["b_rear"] < -BREACH_TOL:
-                breached.append("rear")
-            if now["b_left"] < -BREACH_TOL:
-                breached.append("left")
-            if now["b_right"] < -BREACH_TOL:
-                breached.append("right")
-            L = self.geom.road(ego.road).arc_length_m
-            d_old, d_new = L - self.geom.arc_length(ego.road, x_old[0], x_old[1]), L - ego.s_m
-            if value_at_mp(d_old, prev["b_merge"], d_new, now["b_merge"]) < -BREACH_TOL:
-                breached.append("merge")
-            self._view = sim.view(self._ego_id)
-        else:
+        breached = self._breached(ego.collisions > collisions_before, reached_exit)
+        if reached_exit:
             self._view = VehicleView(
-                vid=self._ego_id, road=ego.road, x=x_new.copy(), u_prev=u.copy(), ip=None, ic=None,
-                ic_road=None, time_s=round(float(sim.time_s), 6),
+                vid=self._ego_id, road=ego.road, x=last.x_next.copy(), u_prev=last.u.copy(), ip=None,
+                ic=None, ic_road=None, time_s=round(float(sim.time_s), 6),
             )  # fmt: skip
-        breach = bool(breached)
-        infeasible = bool(res.infeasible)
+        else:
+            self._view = sim.view(self._ego_id)
+        breach, infeasible = bool(breached), bool(last.result.infeasible)
+        failed = breach or (infeasible and cfg.terminate_on_infeasible)
+        terms, raw = self._reward(x_old, last.u, last.x_next, infeasible or breach, failed)
+        terminated = bool(reached_exit or failed)
+        truncated = bool(not terminated and self._steps >= cfg.max_episode_steps)
+        self._over = terminated or truncated
+        info = self._info(last, terms, raw, breached, reached_exit)
+        obs = self.encoder.encode(self._view)
+        if self._over:
+            self._close_sim()
+        return obs, float(sum(terms[k] for k in REWARD_TERMS)), terminated, truncated, info
 
-        # reward (module doc): normalised terms, weighted
-        s_new = self.geom.arc_length(ego.road, x_new[0], x_new[1])
-        psi_des = self.geom.heading(ego.road, s_new)
+    def _breached(self, collided: bool, reached_exit: bool) -> list[str]:
+        """This step's breaches on the real trajectory: a SUMO collision, and those of
+        `metrics.Breaches` at the ego's new state (none once it has left the CZ)."""
+        breached = ["collision"] if collided else []
+        if not reached_exit:
+            assert self._sim is not None and self._ego is not None
+            self._safety = self._sim.safety(self._ego_id)
+            breached += self._breaches.add(self._d_mp_m(), **self._safety)
+        return breached
+
+    def _d_mp_m(self) -> float:
+        """The ego's distance to MP now [m] (negative past it)."""
+        assert self._ego is not None
+        return self.geom.road(self._ego.road).arc_length_m - self._ego.s_m
+
+    def _reward(
+        self, x_old: np.ndarray, u: np.ndarray, x_new: np.ndarray, penalised: bool, failed: bool
+    ) -> tuple[dict[str, float], dict[str, float]]:
+        """(weighted terms, raw terms) of the reward (module doc) for the step from ``x_old``
+        with input ``u`` to ``x_new``; ``penalised``: infeasible or breached, ``failed``: the
+        episode ends by failure."""
+        assert self._ego is not None
+        cfg, sc, road = self.config, self.reward_scales, self._ego.road
+        psi_des = self.geom.heading(road, self.geom.arc_length(road, x_new[0], x_new[1]))
         raw = {
             "accel": (u[0] / sc.accel_mps2) ** 2,
             "steer": (u[1] / sc.steer_rad) ** 2,
@@ -789,23 +811,29 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "heading": cfg.beta_heading,
             "fuel": cfg.beta_fuel,
         }
-        failed = breach or (infeasible and cfg.terminate_on_infeasible)
         terms = {k: -betas[k] * float(raw[k]) for k in betas}
-        terms["infeasibility"] = -cfg.infeasible_penalty if (infeasible or breach) else 0.0
+        terms["infeasibility"] = -cfg.infeasible_penalty if penalised else 0.0
         terms["termination"] = -cfg.termination_penalty if failed else 0.0
         raw_out = {k: float(v) for k, v in raw.items()}
-        raw_out["infeasibility"] = float(infeasible or breach)
+        raw_out["infeasibility"] = float(penalised)
         raw_out["termination"] = float(failed)
-        reward = float(sum(terms[k] for k in REWARD_TERMS))
+        return terms, raw_out
 
-        terminated = bool(reached_exit or failed)
-        truncated = bool(not terminated and self._steps >= cfg.max_episode_steps)
-        self._over = terminated or truncated
-        info = {
+    def _info(
+        self,
+        last: CavStep,
+        terms: dict[str, float],
+        raw: dict[str, float],
+        breached: list[str],
+        reached_exit: bool,
+    ) -> dict[str, Any]:
+        res, u = last.result, last.u
+        assert self._sim is not None and self._view is not None
+        return {
             "reward_terms": terms,
-            "reward_raw": raw_out,
-            "infeasible": infeasible,
-            "breach": breach,
+            "reward_raw": raw,
+            "infeasible": bool(res.infeasible),
+            "breach": bool(breached),
             "breached": tuple(breached),
             "is_success": bool(reached_exit),
             "mpc_status": res.status,
@@ -813,18 +841,14 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "mpc_reason": res.reason,
             "mpc_violated": tuple(res.violated),
             "fallback": res.fallback,
-            "theta": theta.as_dict(),
+            "theta": last.theta.as_dict(),
             "u": (float(u[0]), float(u[1])),
-            "time_s": round(float(sim.time_s), 6),
+            "time_s": round(float(self._sim.time_s), 6),
             "step": self._steps,
             "ip_id": self._view.ip_id,
             "ic_id": self._view.ic_id,
             "safety": {k: _none_if_nan(v) for k, v in self._safety.items()},
         }
-        obs = self.encoder.encode(self._view)
-        if self._over:
-            self._close_sim()
-        return obs, reward, terminated, truncated, info
 
     # --------------------------------------------------------------- helpers
     @property

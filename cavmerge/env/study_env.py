@@ -20,8 +20,10 @@ episode:
 * the agent's action gives the ego's θ each step (`controllers.ActionMap`: the affine
   `Theta.from_action` onto the scenario's bounds, or with ``action_map = "residual"`` a
   multiplicative residual on the ``residual_base`` controller's θ for the same view),
-  until it leaves the CZ (terminated), breaches (terminated, with ``termination_penalty``)
-  or has been in for ``max_episode_steps`` (truncated).
+  passed to the run's step for the ego (`MergeSimulation.step`'s ``agents``), until it
+  leaves the CZ (terminated), breaches (terminated, with ``termination_penalty``; a breach
+  as the metrics count it, `metrics.Breaches`, as in `ThreeVehicleMergeEnv`) or has been in
+  for ``max_episode_steps`` (truncated).
 
 Observation: the 14 values of `ObservationEncoder` (as `ThreeVehicleMergeEnv`; the ego's
 i_p and i_c are the core's). Reward in the study's units (`metrics`), per step of dt::
@@ -70,6 +72,7 @@ from cavmerge.env.merge_env import (
     MergeEnvConfig,
     ObservationEncoder,
     _check_free,
+    _checked_action,
     _claim,
     _none_if_nan,
     _release,
@@ -77,7 +80,7 @@ from cavmerge.env.merge_env import (
 )
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
-from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
+from cavmerge.metrics import Breaches, fuel_rate_ml_s
 
 STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
 STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "others_time", "infeasibility", "termination", "deviation")
@@ -102,29 +105,16 @@ class PolicyBehaviour:
 
 
 class _StudyController:
-    """The agent's θ for the ego, the episode's behaviour controller for every other CAV."""
+    """The episode's behaviour controller for every CAV but the ego (whose θ comes with each
+    step from its action: `MergeSimulation.step`'s ``agents``)."""
 
     name = "rl-study-env"
 
-    def __init__(self, behaviour: Controller, action_map: ActionMap) -> None:
-        self.behaviour, self.action_map = behaviour, action_map
-        self.ego_id: str | None = None
-        self.ego_action: np.ndarray | None = None
-        self.ego_theta: Theta | None = None  # the θ the ego's action gave at the last step
+    def __init__(self, behaviour: Controller) -> None:
+        self.behaviour = behaviour
 
     def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
-        others = [v for v in views if v.vid != self.ego_id]  # all of them between episodes
-        it = iter(self.behaviour.thetas(others))
-        out = []
-        for v in views:
-            if v.vid == self.ego_id:
-                if self.ego_action is None:
-                    raise RuntimeError("StudyMergeEnv: the ego has no action (step() sets it)")
-                self.ego_theta = self.action_map.thetas([v], self.ego_action[None, :])[0]
-                out.append(self.ego_theta)
-            else:
-                out.append(next(it))
-        return out
+        return self.behaviour.thetas(views)
 
 
 class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -153,7 +143,6 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
                 )
         self.theta_bounds = scenario.theta_bounds_params()
         self.time_price = float(cfg.w_time)  # the time term's weight (`set_time_price`)
-        self.dt = scenario.mpc.dt_s
         self.encoder = ObservationEncoder.from_scenario(
             scenario, cfg.obs_margin_m, cfg.obs_heading_margin_rad
         )
@@ -162,6 +151,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         self.mpc = MPC(
             scenario.geometry_params(), scenario.limits(), scenario.barrier_params(), scenario.mpc_settings()
         )
+        self.dt = self.mpc.settings.dt_s  # the step: the MPC's
         self._behaviours = {n: controllers.make(n, scenario) for n in cfg.study_behaviours}
         self.action_map = ActionMap(
             scenario,
@@ -203,7 +193,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         use_self = bool(rng.random() < cfg.p_self) and self._self is not None
         name = "self" if use_self else cfg.study_behaviours[int(rng.integers(len(cfg.study_behaviours)))]
         behaviour: Controller = self._self if use_self else self._behaviours[name]  # type: ignore[assignment]
-        self._ctrl = _StudyController(behaviour, self.action_map)
+        self._ctrl = _StudyController(behaviour)
         if self._tmp is None:
             self._tmp = temporary_dir("cavmerge_env_")  # a killed process's is removed by the next
         self.mpc.reset()
@@ -223,7 +213,6 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         if seed is not None or self._sim is None:
             self._new_run()
         assert self._ctrl is not None
-        self._ctrl.ego_id = None
         t_start = self._sim.time_s if self._sim is not None else 0.0
         while True:
             sim = self._sim
@@ -240,14 +229,12 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
                 raise RuntimeError(f"StudyMergeEnv: no CAV entered within {WAIT_LIMIT_S} s")
             sim.step()
         self._ego_id = new[0]
-        self._ctrl.ego_id = self._ego_id
-        self._ctrl.ego_action = None
-        self._ctrl.ego_theta = None
         self.run["episodes"] += 1
         self._steps = 0
         self._over = False
         self._safety = sim.safety(self._ego_id)
-        self._prev_row = None
+        self._breaches = Breaches()  # the ego's, from its first state in the CZ on
+        self._breaches.add(self._d_mp_m(), **self._safety)
         view = sim.view(self._ego_id)
         self.episode = {
             **self.run,
@@ -265,66 +252,36 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # ------------------------------------------------------------------ step
     def step(self, action: np.ndarray):
+        """One step of the run with the ego's θ from ``action``, in named parts: the run's step
+        (the action passed to it for the ego), the breaches (`_breached`), the reward
+        (`_reward`), the episode's end and the info."""
         if self._sim is None or self._over or self._ctrl is None:
             raise RuntimeError("StudyMergeEnv.step() needs reset() first (and after every episode end)")
-        a = np.asarray(action, dtype=float).reshape(-1)
-        if a.shape != (Theta.size(),) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be {Theta.size()} finite values in [-1, 1], got {action!r}")
-        self._ctrl.ego_action = a
+        a = _checked_action(action)
         sim, cfg = self._sim, self.config
         ego = sim.vehicles[self._ego_id]
         collisions_before = ego.collisions
         t_before, s_before = sim.time_s, ego.s_m
         behind, waits = self._behind() if cfg.w_others_time > 0 else ({}, 0)
-        sim.step()
-        theta = self._ctrl.ego_theta
-        assert theta is not None
+        sim.step(agents={self._ego_id: lambda view: self.action_map.thetas([view], a[None, :])[0]})
         sim.admit()
         self._seen.update(sim.vehicles)  # an ego is a fresh entrant, not one that entered meanwhile
         self._steps += 1
         last = sim.last_step(self._ego_id)
         assert last is not None  # the ego is a CAV in the CZ until this step
-        row, res = last.row, last.result
         reached_exit = ego.exit_s is not None
-        breached: list[str] = []
-        if ego.collisions > collisions_before:
-            breached.append("collision")
-        # a breach on the real trajectory, as the metrics count it (after having been inside)
-        if not reached_exit:
-            prev, self._safety = self._safety, sim.safety(self._ego_id)
-            now = self._safety
-            for b, key in (("rear", "b_rear"), ("left", "b_left"), ("right", "b_right")):
-                if now[key] < -BREACH_TOL and not (prev[key] < -BREACH_TOL):
-                    breached.append(b)
-            if self._prev_row is not None:
-                crossing = merge_value_at_crossing([self._prev_row, row])
-                if crossing < -BREACH_TOL and self._prev_row.b_merge >= -BREACH_TOL:
-                    breached.append("merge")
-        self._prev_row = row
-        breach = bool(breached)
-        infeasible = bool(res.infeasible)
-        dt = self.dt
-        a_applied, v_now = row.a_mps2, row.v_mps
+        breached = self._breached(ego.collisions > collisions_before, reached_exit)
+        breach, infeasible = bool(breached), bool(last.result.infeasible)
         raw = {
-            "half_u2": 0.5 * a_applied**2 * dt,
-            "fuel": fuel_rate_ml_s(v_now, a_applied) * dt,
-            "time": dt if cfg.time_cost == "per_step" else self._time_lost(ego, t_before, s_before),
+            "half_u2": 0.5 * last.row.a_mps2**2 * self.dt,
+            "fuel": fuel_rate_ml_s(last.row.v_mps, last.row.a_mps2) * self.dt,
+            "time": self.dt if cfg.time_cost == "per_step" else self._time_lost(ego, t_before, s_before),
             "others_time": self._others_lost(behind, waits),
             "infeasibility": float(infeasible),
             "termination": float(breach),
             "deviation": self.action_map.deviation(a),
         }
-        weights = {
-            "half_u2": cfg.w_half_u2,
-            "fuel": cfg.w_fuel,
-            "time": self.time_price,
-            "others_time": self.time_price * cfg.w_others_time,
-            "infeasibility": cfg.infeasible_penalty,
-            "termination": cfg.termination_penalty,
-            "deviation": cfg.w_deviation,
-        }
-        terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
-        reward = float(sum(terms.values()))
+        terms = self._reward(raw)
         terminated = bool(reached_exit or breach)
         truncated = bool(not terminated and self._steps >= cfg.max_episode_steps)
         self._over = terminated or truncated
@@ -342,8 +299,8 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "breach": breach,
             "breached": tuple(breached),
             "is_success": bool(reached_exit),
-            "mpc_status": res.status,
-            "theta": theta.as_dict(),
+            "mpc_status": last.result.status,
+            "theta": last.theta.as_dict(),
             "time_s": round(float(sim.time_s), 6),
             "step": self._steps,
             "ip_id": view.ip_id,
@@ -351,11 +308,39 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "safety": {k: _none_if_nan(v) for k, v in self._safety.items()},
         }
         obs = self.encoder.encode(view)
-        if self._over:
-            self._ctrl.ego_id = None  # the run goes on; the next reset picks the next entrant
-            if not reached_exit:  # a breached or truncated ego stays in this run: start afresh
-                self._close_sim()
-        return obs, reward, terminated, truncated, info
+        if self._over and not reached_exit:  # a breached or truncated ego stays in this run: start
+            self._close_sim()  # afresh (an ego that left: the next reset picks the next entrant)
+        return obs, float(sum(terms.values())), terminated, truncated, info
+
+    def _breached(self, collided: bool, reached_exit: bool) -> list[str]:
+        """This step's breaches on the real trajectory: a SUMO collision, and those of
+        `metrics.Breaches` at the ego's new state (none once it has left the CZ)."""
+        breached = ["collision"] if collided else []
+        if not reached_exit:
+            assert self._sim is not None
+            self._safety = self._sim.safety(self._ego_id)
+            breached += self._breaches.add(self._d_mp_m(), **self._safety)
+        return breached
+
+    def _d_mp_m(self) -> float:
+        """The ego's distance to MP now [m] (negative past it)."""
+        assert self._sim is not None
+        ego = self._sim.vehicles[self._ego_id]
+        return self._sim.geom.road(ego.road).arc_length_m - ego.s_m
+
+    def _reward(self, raw: dict[str, float]) -> dict[str, float]:
+        """The weighted, signed terms of the raw ones (module doc): they sum to the reward."""
+        cfg = self.config
+        weights = {
+            "half_u2": cfg.w_half_u2,
+            "fuel": cfg.w_fuel,
+            "time": self.time_price,
+            "others_time": self.time_price * cfg.w_others_time,
+            "infeasibility": cfg.infeasible_penalty,
+            "termination": cfg.termination_penalty,
+            "deviation": cfg.w_deviation,
+        }
+        return {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
 
     def _behind(self) -> tuple[dict[str, float], int]:
         """Before a step: the arc positions of the CAVs in the CZ whose i_p or i_c is the
@@ -364,7 +349,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         sim, ego = self._sim, self._ego_id
         assert sim is not None
         behind = {}
-        for vid, (ip, ic) in sim._neighbours().items():
+        for vid, (ip, ic) in sim.neighbours().items():
             ids = (getattr(ip, "vid", None), getattr(ic, "vid", None))
             if vid != ego and sim.vehicles[vid].is_cav and ego in ids:
                 behind[vid] = sim.vehicles[vid].s_m
