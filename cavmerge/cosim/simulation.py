@@ -164,6 +164,7 @@ class CavStep:
 
 InputPerturbation = Callable[[str, np.ndarray], np.ndarray]
 ThetaOf = Callable[[VehicleView], Theta]  # an agent's θ from its view (`MergeSimulation.step`)
+Neighbours = tuple[Vehicle | None, Vehicle | None]  # (i_p, i_c) of a vehicle
 RowRecorder = Callable[[list[StepRow]], None]  # gets the rows of every step, once
 
 
@@ -704,7 +705,7 @@ class MergeSimulation:
         d = np.array([L - self.geom.arc_length(ic.road, p[0], p[1]) for p in plan])
         return MergeNeighbour(d, plan[:, 3].copy())
 
-    def neighbours(self) -> dict[str, tuple[Vehicle | None, Vehicle | None]]:
+    def neighbours(self) -> dict[str, Neighbours]:
         """(i_p, i_c) of every vehicle in the CZ now, by id (None: none)."""
         return self._neighbours()
 
@@ -732,9 +733,10 @@ class MergeSimulation:
             ic_d_mp_m=None if ic is None else self.geom.road(ic.road).arc_length_m - ic.s_m,
         )
 
-    def view(self, vid: str) -> VehicleView:
-        """What the controller sees of vehicle ``vid`` (in the CZ) at the current state."""
-        ip, ic = self._neighbours()[vid]
+    def view(self, vid: str, neighbours: Mapping[str, Neighbours] | None = None) -> VehicleView:
+        """What the controller sees of vehicle ``vid`` (in the CZ) at the current state
+        (``neighbours``: `neighbours()` of the current state, if already at hand)."""
+        ip, ic = (neighbours if neighbours is not None else self._neighbours())[vid]
         return self._view(self.vehicles[vid], ip, ic)
 
     def _safety(self, veh: Vehicle, ip: Vehicle | None, ic: Vehicle | None) -> dict[str, float]:
@@ -752,10 +754,11 @@ class MergeSimulation:
         )
         return {"b_rear": b_rear, "b_merge": b_merge, "b_left": left, "b_right": right}
 
-    def safety(self, vid: str) -> dict[str, float]:
+    def safety(self, vid: str, neighbours: Mapping[str, Neighbours] | None = None) -> dict[str, float]:
         """``b_rear`` [m^2/s^2] to the real i_p, ``b_merge`` [m] to the real i_c, ``b_left``,
-        ``b_right`` [m] of vehicle ``vid`` (in the CZ) now, as the step rows hold them."""
-        ip, ic = self._neighbours()[vid]
+        ``b_right`` [m] of vehicle ``vid`` (in the CZ) now, as the step rows hold them
+        (``neighbours``: `neighbours()` of the current state, if already at hand)."""
+        ip, ic = (neighbours if neighbours is not None else self._neighbours())[vid]
         return self._safety(self.vehicles[vid], ip, ic)
 
     def step(self, agents: Mapping[str, ThetaOf] | None = None) -> None:

@@ -72,7 +72,7 @@ from cavmerge.env.merge_env import (
 from cavmerge.env.study_env import STUDY_REWARD_TERMS
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
-from cavmerge.metrics import BREACH_TOL, fuel_rate_ml_s, merge_value_at_crossing
+from cavmerge.metrics import Breaches, fuel_rate_ml_s
 from cavmerge.rl.sac import DualRateSAC
 
 # seeds that a choice (validation) or a result (test, held-out) is measured on: never trained on
@@ -159,8 +159,7 @@ class _Agent:
     obs: np.ndarray | None = None
     action: np.ndarray | None = None
     theta: Theta | None = None
-    safety: dict[str, float] | None = None
-    prev_row: StepRow | None = None
+    breaches: Breaches | None = None  # its breach detector, from its first step's row on
     ret: float = 0.0
     steps: int = 0
     done: bool = False  # breached: no more transitions
@@ -241,7 +240,6 @@ class FleetCollector:
         sc, point = self.envelope.draw(self.base, self.rng)
         seed = int(self.rng.integers(cfg.study_seeds[0], cfg.study_seeds[1] + 1))
         self.scenario = sc
-        self.dt = sc.mpc.dt_s
         self.v_des = sc.limits().v_des_mps
         self.encoder = ObservationEncoder.from_scenario(sc, cfg.obs_margin_m, cfg.obs_heading_margin_rad)
         self.action_map = ActionMap(
@@ -251,6 +249,7 @@ class FleetCollector:
         if self._tmp is None:
             self._tmp = temporary_dir("cavmerge_fleet_")
         mpc = MPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
+        self.dt = mpc.settings.dt_s  # the step: the MPC's
         self.sim = MergeSimulation(
             sc,
             _FleetController(self),
@@ -277,24 +276,113 @@ class FleetCollector:
     # ----------------------------------------------------------------- steps
     def step(self) -> list[Transition]:
         """One co-simulation step of the current run (a new run first if there is none or
-        it has ended); the transitions of every CAV the step controlled."""
+        it has ended); the transitions of every CAV the step controlled (`_transition`)."""
         if self.sim is None or self.sim.done:
             self._new_run()
         sim = self.sim
         assert sim is not None
-        cfg = self.config
         sim.admit()
-        w_others = cfg.w_others_time > 0
-        before = self._behind(sim) if w_others else {}
+        before = self._behind(sim) if self.config.w_others_time > 0 else {}
         pos = {vid: (sim.time_s, v.s_m, v.collisions) for vid, v in sim.vehicles.items() if v.is_cav}
         for ag in self.agents.values():
             ag.action = None
         sim.step()
         sim.admit()
         self.sim_steps += 1
-        nb = sim._neighbours()
+        nb = sim.neighbours()
         out: list[Transition] = []
-        weights = {
+        for vid, (t_before, s_before, coll_before) in pos.items():
+            tr = self._transition(sim, nb, vid, t_before, s_before, coll_before, before.get(vid))
+            if tr is not None:
+                out.append(tr)
+        for vid in [v for v in self.agents if v not in sim.vehicles]:
+            del self.agents[vid]
+        return out
+
+    def _transition(
+        self,
+        sim: MergeSimulation,
+        nb: dict[str, Any],
+        vid: str,
+        t_before: float,
+        s_before: float,
+        coll_before: int,
+        behind: tuple[dict[str, float], int] | None,
+    ) -> Transition | None:
+        """CAV ``vid``'s transition of the step just done (None once it has breached)."""
+        last = sim.last_step(vid)
+        ag = self.agents.get(vid)
+        if last is None or ag is None or ag.action is None:
+            raise RuntimeError(f"FleetCollector: CAV {vid} was not controlled in its step")
+        self.vehicle_steps += 1
+        if ag.done:
+            return None
+        veh = sim.vehicles.get(vid)
+        exited = veh is None
+        if veh is None:
+            veh = next(v for v in reversed(sim.finished) if v.vid == vid)
+        row, res = last.row, last.result
+        breached = ["collision"] if veh.collisions > coll_before else []
+        if ag.breaches is None:  # its first step: the row holds its first state in the CZ
+            ag.breaches = Breaches()
+            ag.breaches.add(row.d_mp_m, row.b_rear, row.b_merge, row.b_left, row.b_right)
+        if not exited:  # `metrics.Breaches` at its new state, as the study env's ego
+            d_mp = sim.geom.road(veh.road).arc_length_m - veh.s_m
+            breached += ag.breaches.add(d_mp, **sim.safety(vid, nb))
+        breach = bool(breached)
+        dt, a = self.dt, ag.action
+        if self.config.time_cost == "per_step":
+            time_term = dt
+        elif exited:
+            total = sim.geom.total_length(veh.road)
+            time_term = (veh.exit_s - t_before) - (total - s_before) / self.v_des
+        else:
+            time_term = dt - (veh.s_m - s_before) / self.v_des
+        raw = {
+            "half_u2": 0.5 * row.a_mps2**2 * dt,
+            "fuel": fuel_rate_ml_s(row.v_mps, row.a_mps2) * dt,
+            "time": time_term,
+            "others_time": self._others_lost(sim, behind),
+            "infeasibility": float(res.infeasible),
+            "termination": float(breach),
+            "deviation": self.action_map.deviation(a),
+        }
+        weights = self._weights()
+        terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
+        reward = float(sum(terms.values()))
+        if exited:
+            view = VehicleView(
+                vid=vid, road=veh.road, x=last.x_next.copy(), u_prev=last.u.copy(),
+                ip=None, ic=None, ic_road=None, time_s=round(float(sim.time_s), 6),
+            )  # fmt: skip
+        else:
+            view = sim.view(vid, nb)
+        terminated = bool(exited or breach)
+        ag.ret += reward
+        ag.steps += 1
+        info = {
+            "reward_terms": terms,
+            "reward_raw": raw,
+            "infeasible": bool(res.infeasible),
+            "breach": breach,
+            "breached": tuple(breached),
+            "is_success": bool(exited),
+            "theta": ag.theta.as_dict() if ag.theta is not None else {},
+            "time_s": round(float(row.time_s), 6),
+            "run": self.runs,
+        }
+        self.transitions += 1
+        next_obs = self.encoder.encode(view).astype(np.float32)
+        if terminated:  # as SB3's Monitor gives an episode's end
+            ag.done = True
+            self.n_episodes += 1
+            info["episode"] = {"r": ag.ret, "l": ag.steps, "t": round(time.perf_counter() - self._t0, 6)}
+        return Transition(vid, ag.obs, a, reward, next_obs, terminated, info)
+
+    def _weights(self) -> dict[str, float]:
+        """The reward terms' weights (the study env's: `StudyMergeEnv._reward`)."""
+        cfg = self.config
+        return {
             "half_u2": cfg.w_half_u2,
             "fuel": cfg.w_fuel,
             "time": self.time_price,
@@ -303,87 +391,6 @@ class FleetCollector:
             "termination": cfg.termination_penalty,
             "deviation": cfg.w_deviation,
         }
-        for vid, (t_before, s_before, coll_before) in pos.items():
-            last = sim.last_step(vid)
-            ag = self.agents.get(vid)
-            if last is None or ag is None or ag.action is None:
-                raise RuntimeError(f"FleetCollector: CAV {vid} was not controlled in its step")
-            self.vehicle_steps += 1
-            if ag.done:
-                continue
-            veh = sim.vehicles.get(vid)
-            exited = veh is None
-            if exited:
-                veh = next(v for v in reversed(sim.finished) if v.vid == vid)
-            row, res = last.row, last.result
-            breached: list[str] = []
-            if veh.collisions > coll_before:
-                breached.append("collision")
-            if not exited:
-                prev, now = ag.safety, sim._safety(veh, *nb[vid])
-                ag.safety = now
-                if prev is None:
-                    prev = {k: getattr(row, k) for k in ("b_rear", "b_merge", "b_left", "b_right")}
-                for b, key in (("rear", "b_rear"), ("left", "b_left"), ("right", "b_right")):
-                    if now[key] < -BREACH_TOL and not (prev[key] < -BREACH_TOL):
-                        breached.append(b)
-                if ag.prev_row is not None:
-                    crossing = merge_value_at_crossing([ag.prev_row, row])
-                    if crossing < -BREACH_TOL and ag.prev_row.b_merge >= -BREACH_TOL:
-                        breached.append("merge")
-            ag.prev_row = row
-            breach = bool(breached)
-            a = ag.action
-            dt = self.dt
-            if cfg.time_cost == "per_step":
-                time_term = dt
-            elif exited:
-                total = sim.geom.total_length(veh.road)
-                time_term = (veh.exit_s - t_before) - (total - s_before) / self.v_des
-            else:
-                time_term = dt - (veh.s_m - s_before) / self.v_des
-            raw = {
-                "half_u2": 0.5 * row.a_mps2**2 * dt,
-                "fuel": fuel_rate_ml_s(row.v_mps, row.a_mps2) * dt,
-                "time": time_term,
-                "others_time": self._others_lost(sim, before.get(vid)) if w_others else 0.0,
-                "infeasibility": float(res.infeasible),
-                "termination": float(breach),
-                "deviation": self.action_map.deviation(a),
-            }
-            terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
-            reward = float(sum(terms.values()))
-            if exited:
-                view = VehicleView(
-                    vid=vid, road=veh.road, x=last.x_next.copy(), u_prev=last.u.copy(),
-                    ip=None, ic=None, ic_road=None, time_s=round(float(sim.time_s), 6),
-                )  # fmt: skip
-            else:
-                view = sim._view(veh, *nb[vid])
-            terminated = bool(exited or breach)
-            ag.ret += reward
-            ag.steps += 1
-            info = {
-                "reward_terms": terms,
-                "reward_raw": raw,
-                "infeasible": bool(res.infeasible),
-                "breach": breach,
-                "breached": tuple(breached),
-                "is_success": bool(exited),
-                "theta": ag.theta.as_dict() if ag.theta is not None else {},
-                "time_s": round(float(row.time_s), 6),
-                "run": self.runs,
-            }
-            self.transitions += 1
-            next_obs = self.encoder.encode(view).astype(np.float32)
-            out.append(Transition(vid, ag.obs, a, reward, next_obs, terminated, info))
-            if terminated:  # as SB3's Monitor gives an episode's end
-                ag.done = True
-                self.n_episodes += 1
-                info["episode"] = {"r": ag.ret, "l": ag.steps, "t": round(time.perf_counter() - self._t0, 6)}
-        for vid in [v for v in self.agents if v not in sim.vehicles]:
-            del self.agents[vid]
-        return out
 
     # -------------------------------------------------------------- others' time
     @staticmethod
@@ -394,7 +401,7 @@ class FleetCollector:
         out: dict[str, tuple[dict[str, float], int]] = {
             vid: ({}, 0) for vid, v in sim.vehicles.items() if v.is_cav
         }
-        for vid, (ip, ic) in sim._neighbours().items():
+        for vid, (ip, ic) in sim.neighbours().items():
             for n in {getattr(ip, "vid", None), getattr(ic, "vid", None)} - {None, vid}:
                 if n in out:
                     out[n][0][vid] = sim.vehicles[vid].s_m
