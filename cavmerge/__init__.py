@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-__version__ = "0.1.0"
+from cavmerge.version import __version__ as __version__
 
 __all__ = ["Run", "load_run", "load_sweep", "run_scenario"]
 

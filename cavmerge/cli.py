@@ -123,8 +123,8 @@ def _plot(args: argparse.Namespace) -> int:
 
 def _version() -> str:
     """``cavmerge 0.1.0`` and, where the package runs from a git checkout, `` (commit SHA[+dirty])``."""
-    from cavmerge import __version__
     from cavmerge.io import git_commit
+    from cavmerge.version import __version__
 
     commit = git_commit()
     return f"cavmerge {__version__}" + (f" (commit {commit})" if commit else "")

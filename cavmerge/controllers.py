@@ -16,9 +16,11 @@ through ``PYTHONPATH``): they are imported the first time the registry is used, 
 editing the package.
 
 Registered here: the four fixed baseline presets of the paper (`BaselineController`),
-``scheduled`` (`ScheduledController`, a state-dependent gain schedule without learning)
-``random`` (`RandomController`, θ uniform within the bounds: what exploration does) and ``rl``
-(θ from a trained SAC policy; torch is imported only when it is built).
+``scheduled`` (`ScheduledController`, a state-dependent gain schedule without learning) and
+``random`` (`RandomController`, θ uniform within the bounds: what exploration does). ``rl``
+(θ from a trained SAC policy) is registered by `cavmerge.rl` when that package is imported
+(torch only when the controller is built); the run (`cavmerge.experiment`), the sweep and
+the CLI import it, so every command knows it.
 """
 
 from __future__ import annotations
@@ -199,9 +201,9 @@ class ActionMap:
         self.bounds = scenario.theta_bounds_params()
         self.base: Controller | None = None
         if mode == "residual":
-            check_name(base, "residual base controller")
             if base == "rl":
                 raise ConfigError("the residual base controller cannot be 'rl' itself")
+            check_name(base, "residual base controller")
             self.base = make(base, scenario)
             if on == "base" and not isinstance(self.base, ScheduledController):
                 raise ConfigError(f"residual_on = 'base' needs residual_base = 'scheduled', got {base!r}")
@@ -331,10 +333,5 @@ register(
     lambda scenario, policy: RandomController(scenario),
     "θ uniform within the bounds, per CAV per step (safety must not depend on θ)",
 )
-# torch only for this controller (cavmerge.rl.controller.make_rl_controller)
-register(
-    "rl",
-    "cavmerge.rl.controller:make_rl_controller",
-    "θ per CAV per step from a trained SAC policy",
-    takes_policy=True,
-)
+# ``rl`` is registered by `cavmerge.rl` (its package __init__, which imports no torch): the
+# registry sits below the envs and the rl package, and names neither

@@ -38,6 +38,7 @@ from typing import Any
 
 import pandas as pd
 
+import cavmerge.rl  # noqa: F401  (registers controller rl; no torch until one is built)
 from cavmerge import controllers
 from cavmerge import scenarios as packaged_scenarios
 from cavmerge.config import SEED_MAX, Scenario, load_scenario

@@ -39,8 +39,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from cavmerge import __version__
 from cavmerge.errors import ConfigError
+from cavmerge.version import __version__
 
 if TYPE_CHECKING:
     import pandas as pd

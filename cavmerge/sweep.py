@@ -89,6 +89,7 @@ from typing import Any, Literal
 import pandas as pd
 from pydantic import Field, ValidationError
 
+import cavmerge.rl  # noqa: F401  (registers controller rl; no torch until one is built)
 from cavmerge import controllers
 from cavmerge.config import (
     Scenario,

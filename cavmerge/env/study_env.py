@@ -136,11 +136,11 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         self.config: MergeEnvConfig = config or MergeEnvConfig(episodes="study")
         cfg = self.config
         for name in cfg.study_behaviours:
-            controllers.check_name(name, "env.study_behaviours")
             if name == "rl":
                 raise ConfigError(
                     "env.study_behaviours: 'rl' (a shipped policy) is not a behaviour; use p_self"
                 )
+            controllers.check_name(name, "env.study_behaviours")
         self.theta_bounds = scenario.theta_bounds_params()
         self.time_price = float(cfg.w_time)  # the time term's weight (`set_time_price`)
         self.encoder = ObservationEncoder.from_scenario(

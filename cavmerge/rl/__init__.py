@@ -1,9 +1,11 @@
 """Reinforcement learning of θ (SPEC §8): SAC training and the RL controller.
 
-The only package of cavmerge that imports torch / stable-baselines3; nothing here is
-imported by the rest of the package at import time (the CLI and `experiment` import
-`cavmerge.rl.train` / `cavmerge.rl.controller` only when they are asked to train or to
-run the ``rl`` controller), so ``cavmerge run`` with a baseline never pays for torch.
+The only package of cavmerge that imports torch / stable-baselines3. Importing the package
+registers controller ``rl`` in `cavmerge.controllers` (its factory imports
+`cavmerge.rl.controller`, and torch, only when an ``rl`` controller is built); the run
+(`cavmerge.experiment`), the sweep and the CLI import it for that, and import
+`cavmerge.rl.train` only when asked to train, so ``cavmerge run`` with a baseline never
+pays for torch.
 
 * `cavmerge.rl.train`      -- the training config (TOML), `train`;
 * `cavmerge.rl.sac`        -- `DualRateSAC` (SB3's SAC with an actor and a critic learning rate);
@@ -12,3 +14,12 @@ run the ``rl`` controller), so ``cavmerge run`` with a baseline never pays for t
 * `cavmerge.rl.cli`        -- the ``train`` and ``policy`` subcommands (`add_train_parser`,
   `add_policy_parser`).
 """
+
+from cavmerge import controllers
+
+controllers.register(
+    "rl",
+    "cavmerge.rl.controller:make_rl_controller",
+    "θ per CAV per step from a trained SAC policy",
+    takes_policy=True,
+)
