@@ -15,7 +15,6 @@ ALLOWED = {
 # long ones being split by whoever works on that file now (issue 29): each leaves this list
 # as it is split (the test fails while a split one is still listed)
 PENDING = {
-    "cavmerge/cli.py:build_parser": "issue 29 item 4 (cli.py: the evaluation runner, the policy tools)",
     "cavmerge/control/mpc.py:stage_function": "issue 28 (mpc.py)",
     "cavmerge/env/merge_env.py:MergeEnvConfig.__post_init__": "issue 29 item 3 (the env config models)",
     "cavmerge/experiment.py:run_scenario": "issue 29 item 4 (experiment.py)",

@@ -34,8 +34,11 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("package root", ("cavmerge",)),  # the API's names, loaded on first use (`__getattr__`)
     ("command line", ("cavmerge.cli", "cavmerge.rl.cli")),
     ("Python API", ("cavmerge.api",)),
-    ("training", ("cavmerge.rl.train", "cavmerge.rl.fleet")),
-    ("study tools", ("cavmerge.sweep", "cavmerge.table", "cavmerge.plot", "cavmerge.animate")),
+    ("training and policy release", ("cavmerge.rl.train", "cavmerge.rl.fleet", "cavmerge.rl.release")),
+    (
+        "study tools",
+        ("cavmerge.evaluation", "cavmerge.sweep", "cavmerge.table", "cavmerge.plot", "cavmerge.animate"),
+    ),
     ("one run", ("cavmerge.experiment", "cavmerge.steplog", "cavmerge.visual")),
     ("learned controller", ("cavmerge.rl", "cavmerge.rl.controller", "cavmerge.rl.sac")),
     ("Gymnasium envs", ("cavmerge.env", "cavmerge.env.*")),
