@@ -309,7 +309,8 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
             else:  # timed from the first batch on (the workers' start and imports left out)
                 pf = ParallelFleet(scenario, env_cfg, workers, cfg.fleet.envelope(), seed=args.seed + r)
                 try:
-                    pf.transitions(fake)
+                    for _ in range(workers):  # every worker started and reported once
+                        pf.transitions(fake)
                     k0, c0 = pf.total("sim_steps"), pf.total_cpu_s() + time.process_time()
                     t0 = time.perf_counter()
                     while pf.total("sim_steps") - k0 < args.fleet_sim_steps * workers:
