@@ -65,7 +65,7 @@ from cavmerge.control import barriers as bf
 from cavmerge.control import solver_cache
 from cavmerge.control.dynamics import NU, NX, VehicleLimits, drift_and_input_matrix, rk4_step
 from cavmerge.control.geometry import MergeGeometry, RoadName, Segment
-from cavmerge.control.params import STAGE, Layout, pack, problem_layout
+from cavmerge.control.params import STAGE, Layout, problem_layout
 from cavmerge.control.prediction import MergeNeighbour
 from cavmerge.control.theta import Theta
 from cavmerge.errors import ConfigError
@@ -87,6 +87,8 @@ NPS = STAGE.size  # per-stage parameters (named in `params.STAGE`)
 _IP, _REAR_ON, _D_C, _V_C, _MERGE_ON, _LEFT, _RIGHT, _SEG_LINE, _SEG_R = (
     STAGE[n] for n in ("ip", "rear_on", "d_c", "v_c", "merge_on", "left", "right", "seg_line", "seg_r")
 )
+_SEG_FIELDS = slice(_LEFT.start, _SEG_R + 1)  # left, right, seg_line, seg_r: consecutive in STAGE
+assert (_RIGHT.start, _SEG_LINE, _SEG_R) == (_LEFT.stop, _RIGHT.stop, _SEG_LINE + 1)
 Fallback = Literal["least_violation", "shifted_previous", "brake"]  # configurable; "creep" is automatic
 FALLBACKS: tuple[str, ...] = get_args(Fallback)
 SolverName = Literal["fatrop", "ipopt", "sqp"]
@@ -426,6 +428,12 @@ class _Problem:
                 if kind in nxt:
                     self.shift_rows[rows] = nxt[kind]
         self.shift_stage = np.minimum(np.arange(1, N + 1), N - 1)
+        # the primal shifted by one stage: v[shift_primal] has x_h <- x_{h+1} (x_N held) and
+        # w_h <- w_{h+1} (w_{N-1} held); every index of v is one of these
+        self.shift_primal = np.arange(self.nv)
+        self.shift_primal[self.ix_all[:-1]] = self.ix_all[1:]
+        self.shift_primal[self.iw_all] = self.iw_all[self.shift_stage]
+        self.islack_all = self.iw_all[:, NU + NE :].ravel()  # the slacks' places in v
 
     def prepare(self, primary: SolverName) -> None:
         """Build (JIT-compile) what a solve with primary solver ``primary`` uses first."""
@@ -633,6 +641,10 @@ class _CondensedSQP:
             self.Js_T = np.asarray(Js(np.zeros(pb.nv), np.ones(P.numel()))).T.copy()
             self.rho_w = np.tile(pb.slack_weights, N)
         self.max_iter, self.step_tol = settings.sqp_max_iter, settings.sqp_step_tol
+        # where the shifted multipliers of this SQP's bounds and rows come from (`MPC._solve_sqp`):
+        # shift_multipliers(lam_g, lam_x) has lam_x[lam_src_w] at iw and lam_g[lam_src_g] at rows
+        self.lam_src_w = pb.shift_primal[self.iw]
+        self.lam_src_g = pb.shift_rows[self.rows]
 
     def run(self, w: np.ndarray, lam: np.ndarray, p: np.ndarray) -> tuple[str, np.ndarray, np.ndarray, int]:
         """SQP from ``w`` and the multipliers ``lam`` (daqp's order: ``[bounds of w; rows]``).
@@ -706,6 +718,7 @@ class MPC:
         self.problem = _problem(self.limits, self.barrier, self.settings)
         self._warm: dict[Hashable, _Warm] = {}
         self._segments: dict[tuple[RoadName, bool], Segment] = {}
+        self._segment_rows: dict[tuple[RoadName, bool], np.ndarray] = {}
 
     # ------------------------------------------------------------ warm start
     def reset(self, key: Hashable | None = None) -> None:
@@ -731,16 +744,14 @@ class MPC:
 
     def _initial_guess(self, key: Hashable, road: RoadName, x0: np.ndarray) -> np.ndarray:
         pb = self.problem
-        v = np.zeros(pb.nv)
         warm = self._warm.get(key)
         if warm is not None:
-            prev = warm.v
-            shift = np.minimum(np.arange(1, pb.N + 1), pb.N - 1)
-            v[pb.ix_all[:-1]] = prev[pb.ix_all[1:]]
-            v[pb.iw_all] = prev[pb.iw_all[shift]]
-            v[pb.ix[pb.N]] = prev[pb.ix[pb.N]]  # last state held (the solver fixes it in 1 iteration)
+            # states and stage blocks shifted by one stage, the last of each held (the solver
+            # fixes the last state in 1 iteration): one gather (`_Problem.shift_primal`)
+            v = warm.v[pb.shift_primal]
             v[pb.ix[0]] = x0
             return v
+        v = np.zeros(pb.nv)
         x = np.array(x0, dtype=float)
         v[pb.ix[0]] = x
         for h in range(pb.N):
@@ -759,6 +770,19 @@ class MPC:
             seg = self._segments[key] = self.geometry.segment(road, s_m, self.settings.boundary_backoff_m)
         return seg
 
+    def _segment_fields(self, road: RoadName, s_m: float) -> np.ndarray:
+        """`_segment`'s stage fields ``left, right, seg_line, seg_r`` (consecutive in `STAGE`) as
+        one row, cached: the doubles the four field assignments wrote."""
+        key = (road, s_m < self.geometry.road(road).arc_length_m)
+        row = self._segment_rows.get(key)
+        if row is None:
+            seg = self._segment(road, s_m)
+            row = np.zeros(NPS)
+            row[_LEFT], row[_RIGHT] = seg.left, seg.right
+            row[_SEG_LINE], row[_SEG_R] = seg.is_line, seg.radius_m
+            row = self._segment_rows[key] = row[_SEG_FIELDS].copy()
+        return row
+
     def parameters(
         self,
         x0: np.ndarray,
@@ -768,12 +792,18 @@ class MPC:
         ic: MergeNeighbour | None,
         v_guess: np.ndarray,
     ) -> np.ndarray:
-        """The numeric parameter vector of one solve."""
+        """The numeric parameter vector of one solve (`params.problem_layout`, written in place:
+        the values `params.pack` would concatenate)."""
         pb = self.problem
         N = pb.N
         geom = self.geometry
         arc = geom.road(road)
-        stages = np.zeros((N, STAGE.size))
+        lay = pb.layout
+        p = np.zeros(lay.size)
+        p[lay["theta"]] = theta.to_array()
+        p[lay["x0"]] = x0
+        p[lay["road"]] = (arc.radius_m, arc.arc_length_m)
+        stages = p[lay["stages"]].reshape(N, NPS)  # a view: the rows are written into p
         if ip is not None:
             stages[:, _IP] = ip[:N]
             stages[:, _REAR_ON] = 1.0
@@ -793,15 +823,9 @@ class MPC:
             # lies inside a constrained interval): the previous stage is still before MP
             if ic_d is not None and s_prev < arc.arc_length_m:
                 row[_D_C], row[_V_C], row[_MERGE_ON] = ic_d[h], ic_v[h], 1.0
-            seg = self._segment(road, s_h)
-            row[_LEFT] = seg.left
-            row[_RIGHT] = seg.right
-            row[_SEG_LINE] = seg.is_line
-            row[_SEG_R] = seg.radius_m
+            row[_SEG_FIELDS] = self._segment_fields(road, s_h)
             s_prev = s_h
-        return pack(
-            pb.layout, theta=theta.to_array(), x0=x0, road=[arc.radius_m, arc.arc_length_m], stages=stages
-        )
+        return p
 
     # ----------------------------------------------------------------- solve
     def solve(
@@ -833,7 +857,7 @@ class MPC:
         iterations = 0
         status = ""
         accepted: _Accepted | None = None
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(guess))):
+        if not (np.isfinite(p).all() and np.isfinite(guess).all()):
             order, status = [], "invalid_input:non-finite state or parameters"
         for i, name in enumerate(order):
             if name == "sqp":
@@ -872,15 +896,18 @@ class MPC:
         pb = self.problem
         s = self.settings
         warm = self._warm.get(key)
-        if warm is not None and warm.lam is not None:
-            lam_g, lam_x = pb.shift_multipliers(*warm.lam)
-        else:
-            lam_g, lam_x = np.zeros(pb.ng), np.zeros(pb.nv)
-        slack_on = warm is not None and bool(np.any(guess[pb.iw_all[:, NU + NE :]] > 0.0))
+        warm_lam = warm.lam if warm is not None else None  # (lam_g, lam_x) of the last solution
+        slack_on = warm is not None and bool((guess[pb.islack_all] > 0.0).any())
         iterations, status = 0, ""
         for hard in (False,) if slack_on else (True, False):
             sqp = pb.sqp(hard)
-            lam0 = np.concatenate((lam_x[sqp.iw], lam_g[sqp.rows]))
+            # the previous multipliers shifted by one stage (`_Problem.shift_multipliers`), only
+            # the entries this SQP has: one gather each
+            lam0 = (
+                np.concatenate((warm_lam[1][sqp.lam_src_w], warm_lam[0][sqp.lam_src_g]))
+                if warm_lam is not None
+                else np.zeros(sqp.nw + sqp.rows.size)
+            )
             st, w, lam, k = sqp.run(guess[sqp.iw], lam0, p)
             iterations += k
             status = f"sqp:{st}" if not hard else f"sqp:hard:{st}"
