@@ -4,7 +4,7 @@ What it measures, in this process:
 
 * the run: ``cavmerge run scenarios/paper.toml --steps`` (`cavmerge.api.run_scenario`)
   into a temporary folder, once (or ``--run DIR``: an existing run folder with steps.csv);
-* the animation: `cavmerge.animate.animate_run` on that folder (read steps.csv, draw
+* the animation: `cavmerge.study.animate.animate_run` on that folder (read steps.csv, draw
   every frame, write run.gif, and run.mp4 where ffmpeg is on PATH), ``--repeat`` times;
   the median, and the frames, vehicle-steps and file sizes.
 
@@ -26,9 +26,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from cavmerge.animate import animate_run
 from cavmerge.api import run_scenario
 from cavmerge.scenarios import PAPER
+from cavmerge.study.animate import animate_run
 
 TARGET_S = 60.0
 

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from cavmerge import experiment
 from cavmerge.config import load_scenario
 from cavmerge.control.mpc import MPC
+from cavmerge.run import experiment
 from cavmerge.scenarios import PAPER
 
 

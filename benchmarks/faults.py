@@ -92,7 +92,7 @@ from typing import Any
 from cavmerge import cli
 from cavmerge.config import Scenario, set_dotted
 from cavmerge.io import toml_text
-from cavmerge.sweep import TIMING_COLUMNS
+from cavmerge.study.sweep import TIMING_COLUMNS
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "scenarios" / "tiny.toml"
@@ -653,7 +653,7 @@ class Job:
 # so on stderr: a rerun's write phase, held open for a signal (it takes milliseconds)
 SLOW_WRITE = """\
 import sys, time
-import cavmerge.experiment as ex
+import cavmerge.run.experiment as ex
 real = ex.atomic_write
 def slow(path, text):
     if str(path).endswith("run.json"):
@@ -911,7 +911,7 @@ def targets(
 # ----------------------------------------------------------------- broken pipes
 def _cells_csv() -> str:
     """A small cells.csv of three finished cells (every summary column), for ``table``."""
-    from cavmerge.metrics import SUMMARY_COLUMNS
+    from cavmerge.run.metrics import SUMMARY_COLUMNS
 
     cols = ["cell_id", "demand.rate_main_vps", "controller", "seed", "status", "error"]
     cols += [c for c in SUMMARY_COLUMNS if c not in cols]

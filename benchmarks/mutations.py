@@ -49,7 +49,7 @@ MODULES = {
         "cavmerge/control/params.py",
         "cavmerge/control/reference.py",
         "cavmerge/control/solver_cache.py",
-        "cavmerge/metrics.py",
+        "cavmerge/run/metrics.py",
         "cavmerge/cosim/traffic.py",  # the order through MP, the neighbours, the advance
         "cavmerge/io.py",  # all but git_commit: see EXCLUDE_FUNCTIONS
     ],

@@ -73,9 +73,9 @@ def main() -> None:
     args = ap.parse_args()
     tot = _instrument()
     import cavmerge
-    from cavmerge import experiment
     from cavmerge.config import load_scenario
     from cavmerge.control.mpc import MPC
+    from cavmerge.run import experiment
 
     sc = load_scenario(Path(args.scenario), {"mpc.solver": args.solver} if args.solver else {})
     mpc = MPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())

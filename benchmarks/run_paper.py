@@ -7,7 +7,7 @@ What it measures:
   the run, with the scenario's settings. `cavmerge.control.mpc._problem`
   is cached per process, so the run's `MPC` (equal settings) reuses this solver and the
   run itself compiles nothing;
-* the run: `cavmerge.experiment.run_scenario(..., steps=False, quiet=True)` into a
+* the run: `cavmerge.run.experiment.run_scenario(..., steps=False, quiet=True)` into a
   temporary folder (SUMO network + routes + start, the co-simulation to the end,
   metrics and CSV writing), timed around the call; with ``--repeat`` the median over
   the repeats (all in this process, all reusing the compiled solver);
@@ -62,9 +62,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from cavmerge import experiment
 from cavmerge.config import load_scenario
 from cavmerge.control.mpc import MPC, SOLVERS
+from cavmerge.run import experiment
 from cavmerge.scenarios import PAPER
 
 ROOT = Path(__file__).resolve().parent.parent

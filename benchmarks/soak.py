@@ -7,7 +7,7 @@ each as a fresh ``cavmerge run`` child process (this checkout's package), one af
 other. The peak resident memory is the child's own (``ru_maxrss`` of `os.wait4`); the wall
 time is the child's from start to exit (interpreter start, imports and solver load
 included: a few seconds, the same for every N). ``--steps`` also writes steps.csv (the
-streamed writer of `cavmerge.steplog`).
+streamed writer of `cavmerge.run.steplog`).
 
 Acceptance: the peak RSS of the longest run within 10 % of the shortest's
 (``rss_within_10pct``), and wall time linear in vehicles: the seconds per vehicle of the

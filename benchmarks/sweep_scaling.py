@@ -2,7 +2,7 @@
 
 The sweep: `scenarios/tiny.toml` with ``demand.n_vehicles`` = ``--vehicles`` (default
 12) over 2 controllers x ``--cells``/2 seeds (default 8 cells), run by
-`cavmerge.sweep.run_sweep` into a fresh temporary folder for each worker count (nothing
+`cavmerge.study.sweep.run_sweep` into a fresh temporary folder for each worker count (nothing
 is resumed). Each worker count is timed around the whole `run_sweep` call, so the
 worker processes' start-up (spawn, imports, loading the compiled MPC) counts.
 
@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from cavmerge.sweep import TIMING_COLUMNS, run_sweep
+from cavmerge.study.sweep import TIMING_COLUMNS, run_sweep
 
 TINY = Path(__file__).resolve().parent.parent / "scenarios" / "tiny.toml"
 TARGET_SPEEDUP = 1.8  # wall(1 worker) / wall(2 workers) on a 2-core machine

@@ -88,7 +88,7 @@ def run_scenario(
     scenario's ``[sumo] outputs``), as ``sumo_<kind>.xml``.
     Bad input raises `cavmerge.errors.ConfigError` before anything is run or written.
     """
-    from cavmerge.experiment import run_scenario as _run
+    from cavmerge.run.experiment import run_scenario as _run
 
     res = _run(
         scenario,
@@ -125,7 +125,7 @@ def load_run(folder: str | Path) -> Run:
 
 def load_sweep(folder: str | Path, level: SweepLevel = "cells") -> pd.DataFrame:
     """A sweep folder (the ``--out`` of ``cavmerge sweep``) as one table, ready for
-    ``groupby`` over its grid keys. (`cavmerge.sweep.load_sweep` is another thing: it
+    ``groupby`` over its grid keys. (`cavmerge.study.sweep.load_sweep` is another thing: it
     reads and validates a sweep *file*.)
 
     ``level="cells"``: ``cells.csv`` (one row per cell: id, grid keys, status, error,
@@ -136,7 +136,7 @@ def load_sweep(folder: str | Path, level: SweepLevel = "cells") -> pd.DataFrame:
     (``steps`` needs a sweep run with ``--steps``). The sweep's ``sweep.json`` is in
     ``.attrs["sweep"]``.
     """
-    from cavmerge.table import read_cells
+    from cavmerge.study.table import read_cells
 
     d = Path(folder)
     if level not in ("cells", "vehicles", "steps"):

@@ -57,7 +57,7 @@ def _scenarios(_: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from cavmerge.api import summary_line
-    from cavmerge.experiment import run_scenario  # not the API's: no tables read back into memory
+    from cavmerge.run.experiment import run_scenario  # not the API's: no tables read back into memory
 
     res = run_scenario(
         args.scenario,
@@ -78,7 +78,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     from cavmerge import scenarios as packaged
-    from cavmerge.sweep import one_line, run_sweep
+    from cavmerge.study.sweep import one_line, run_sweep
 
     try:
         res = run_sweep(
@@ -103,7 +103,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _table(args: argparse.Namespace) -> int:
-    from cavmerge.table import write_table
+    from cavmerge.study.table import write_table
 
     for path in write_table(args.dir, by=args.by):
         print(path)
@@ -111,7 +111,7 @@ def _table(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from cavmerge.plot import plot_folder
+    from cavmerge.study.plot import plot_folder
 
     for path in plot_folder(
         args.dir, x=args.x, time_s=args.time, vehicles=args.vehicles, out_dir=args.out,

@@ -19,7 +19,7 @@ Registered here: the four fixed baseline presets of the paper (`BaselineControll
 ``scheduled`` (`ScheduledController`, a state-dependent gain schedule without learning) and
 ``random`` (`RandomController`, θ uniform within the bounds: what exploration does). ``rl``
 (θ from a trained SAC policy) is registered by `cavmerge.rl` when that package is imported
-(torch only when the controller is built); the run (`cavmerge.experiment`), the sweep and
+(torch only when the controller is built); the run (`cavmerge.run.experiment`), the sweep and
 the CLI import it, so every command knows it.
 """
 

@@ -11,7 +11,7 @@ v_des with a linearly falling acceleration, gentle far from v_des and firm near 
 clipped to the θ bounds; ``shape:K@V`` the same towards the speed V < v_des (c_v at its
 lower bound above V); ``alpha:F`` multiplies the schedule's base rear-end and merge gains
 (its floors, conservative's 0.5) by F. Prints one JSON row per (variant, seed) as its run ends
-(`cavmerge.evaluation.evaluate` on ``scenarios/paper.toml`` or ``--scenario``) and then ONE
+(`cavmerge.study.evaluation.evaluate` on ``scenarios/paper.toml`` or ``--scenario``) and then ONE
 line with the means per variant.
 
     .venv/bin/python studies/cv_shape.py --variants global:1 global:0.7 shape:0.35 alpha:0.6+global:1.1 \\
@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from cavmerge.evaluation import evaluate
 from cavmerge.scenarios import PAPER
+from cavmerge.study.evaluation import evaluate
 
 KEYS = ("infeasible_total", "breaches", "collisions", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")
 A_CAP = 4.0  # [m/s²] the vehicle's acceleration bound

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from cavmerge.plot import heatmap_values, plot_heatmaps
-from cavmerge.table import read_cells, with_throughput, write_table
+from cavmerge.study.plot import heatmap_values, plot_heatmaps
+from cavmerge.study.table import read_cells, with_throughput, write_table
 
 RATE, SHARE = "demand.rate_main_vps", "demand.cav_share"
 

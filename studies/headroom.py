@@ -44,8 +44,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from cavmerge.evaluation import Case, Setup, evaluate_cases
 from cavmerge.scenarios import PAPER
+from cavmerge.study.evaluation import Case, Setup, evaluate_cases
 
 SCHEDULE_G, SCHEDULE_CV = 0.5, 1.0  # the shipped schedule's base (conservative)
 METRICS = ("infeasible_total", "breaches", "collisions", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")

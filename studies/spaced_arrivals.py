@@ -23,7 +23,7 @@ CZ can come close together again even when the schedule keeps them apart.
 Table arrivals get their v0 capped at the safe arrival speed behind the vehicle ahead, as
 Poisson arrivals do (`MergeSimulation(cap_table_v0=True)`), so a run is a `MergeSimulation`
 of its own (not `evaluate`'s `run_scenario`), in the evaluation's worker pool
-(`cavmerge.evaluation.pool_map`), ``--workers`` at a time. Prints a row per variant and
+(`cavmerge.study.evaluation.pool_map`), ``--workers`` at a time. Prints a row per variant and
 controller and ONE JSON line.
 
     .venv/bin/python studies/spaced_arrivals.py [--seeds 0 1 ...] [--gaps 0 1 2] [--workers 2] [--scenario S]
@@ -35,8 +35,8 @@ import argparse
 import json
 import statistics
 
-from cavmerge.evaluation import pool_map
 from cavmerge.scenarios import PAPER
+from cavmerge.study.evaluation import pool_map
 
 BASELINES = ("conservative", "moderately-conservative", "moderately-aggressive", "aggressive")
 
@@ -71,8 +71,8 @@ def one_run(job: tuple[int, str, float, float, str]) -> dict:
     from cavmerge.controllers import BaselineController
     from cavmerge.cosim.demand import Arrival
     from cavmerge.cosim.simulation import MergeSimulation
-    from cavmerge.experiment import summarise
-    from cavmerge.metrics import StepTally
+    from cavmerge.run.experiment import summarise
+    from cavmerge.run.metrics import StepTally
 
     sc = load_scenario(scenario, {"sequencing": "fifo_entry"})
     table = draw_table(seed, rate, sc.demand.n_vehicles + 10, gap_s)

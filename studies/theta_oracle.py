@@ -24,7 +24,7 @@ can do about infeasibility with this MPC. ``--scenario`` (default ``scenarios/pa
 the default protocol) and, overriding its keys, ``--entry`` (``entry.mode``),
 ``--state-barriers`` (``mpc.state_barriers``) and ``--sequencing``.
 
-The runs go through `cavmerge.evaluation.evaluate`, ``--workers`` at a time. Prints a
+The runs go through `cavmerge.study.evaluation.evaluate`, ``--workers`` at a time. Prints a
 row per seed, totals, and ONE line of JSON: the totals, the ratio oracle / base of the
 infeasible steps, and the issue's target ratio (0.5).
 
@@ -41,8 +41,8 @@ import json
 from functools import partial
 from pathlib import Path
 
-from cavmerge.evaluation import Setup, evaluate
 from cavmerge.scenarios import PAPER
+from cavmerge.study.evaluation import Setup, evaluate
 
 TARGET_RATIO = 0.5  # issue 4: RL's total infeasibility <= 50 % of the best baseline's
 

@@ -1,7 +1,7 @@
 """Choose the `scheduled` controller's settings on the validation seeds (100-109) only.
 
 Runs `scenarios/paper.toml` (the default protocol; ``--scenario``) for every (base preset,
-factor) of the grid below on the validation seeds (`cavmerge.evaluation.evaluate`, ``--workers``
+factor) of the grid below on the validation seeds (`cavmerge.study.evaluation.evaluate`, ``--workers``
 at a time), and prints one row per
 candidate and ONE line of JSON with every candidate's totals and the chosen one. Rule
 (fixed before looking at any number): among the candidates with 0 breaches and 0 collisions,
@@ -19,8 +19,8 @@ from functools import partial
 from pathlib import Path
 
 from cavmerge.controllers import ScheduledController
-from cavmerge.evaluation import evaluate
 from cavmerge.scenarios import PAPER
+from cavmerge.study.evaluation import evaluate
 
 BASES = ("conservative", "moderately-conservative")
 FACTORS = (1.0, 1.5, 2.0, 3.0)

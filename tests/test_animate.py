@@ -12,10 +12,10 @@ import pytest
 from PIL import Image
 
 from cavmerge import cli
-from cavmerge.animate import HEADER_PX, render_frames
 from cavmerge.config import load_scenario
-from cavmerge.experiment import run_scenario
-from cavmerge.visual import STATE_RGB
+from cavmerge.run.experiment import run_scenario
+from cavmerge.run.visual import STATE_RGB
+from cavmerge.study.animate import HEADER_PX, render_frames
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"

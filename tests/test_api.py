@@ -21,11 +21,11 @@ from cavmerge.control.theta import Theta
 from cavmerge.controllers import make as make_controller
 from cavmerge.cosim.simulation import MergeSimulation
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import STEP_COLUMNS, steps_frame, summarise
 from cavmerge.io import csv_text, frame
-from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, StepTally
-from cavmerge.sweep import run_sweep
-from cavmerge.table import build_table, read_cells
+from cavmerge.run.experiment import STEP_COLUMNS, steps_frame, summarise
+from cavmerge.run.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, StepTally
+from cavmerge.study.sweep import run_sweep
+from cavmerge.study.table import build_table, read_cells
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"

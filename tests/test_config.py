@@ -111,7 +111,7 @@ def test_bad_cli_arguments_exit_2(tmp_path):
 def test_every_shipped_scenario_and_sweep_file_is_valid():
     import tomllib
 
-    from cavmerge.sweep import load_sweep
+    from cavmerge.study.sweep import load_sweep
 
     files = sorted((ROOT / "scenarios").rglob("*.toml"))
     assert len(files) >= 10

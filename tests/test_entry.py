@@ -269,7 +269,7 @@ def test_a_controller_registered_outside_the_package_runs_through_the_cli(tmp_pa
 
 def test_run_scenario_takes_a_controller_object(tmp_path):
     from cavmerge.controllers import ScheduledController
-    from cavmerge.experiment import run_scenario
+    from cavmerge.run.experiment import run_scenario
 
     sc = load_scenario(ROOT / "scenarios" / "tiny.toml")
     res = run_scenario(sc, ScheduledController(sc, "conservative", 2.0), 1, tmp_path / "r", steps=True)

@@ -1,4 +1,4 @@
-"""`cavmerge.evaluation.evaluate`: the runs of a scenario for controllers x seeds in the worker
+"""`cavmerge.study.evaluation.evaluate`: the runs of a scenario for controllers x seeds in the worker
 pool give the very rows `run_scenario` gives in this process (timing columns aside), for a
 registry name, a factory and a factory's `Setup`; bad controllers and a failed run are said.
 Real SUMO and CasADi on the tiny scenario."""
@@ -14,10 +14,10 @@ import pytest
 from cavmerge.config import load_scenario
 from cavmerge.controllers import ScheduledController
 from cavmerge.errors import ConfigError
-from cavmerge.evaluation import Case, EvaluationError, Setup, evaluate, evaluate_cases, pool_map
-from cavmerge.experiment import run_scenario
-from cavmerge.metrics import SUMMARY_COLUMNS
-from cavmerge.sweep import TIMING_COLUMNS
+from cavmerge.run.experiment import run_scenario
+from cavmerge.run.metrics import SUMMARY_COLUMNS
+from cavmerge.study.evaluation import Case, EvaluationError, Setup, evaluate, evaluate_cases, pool_map
+from cavmerge.study.sweep import TIMING_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"

@@ -17,7 +17,7 @@ ALLOWED = {
 PENDING = {
     "cavmerge/control/mpc.py:stage_function": "issue 28 (mpc.py)",
     "cavmerge/env/merge_env.py:MergeEnvConfig.__post_init__": "issue 29 item 3 (the env config models)",
-    "cavmerge/experiment.py:run_scenario": "issue 29 item 4 (experiment.py)",
+    "cavmerge/run/experiment.py:run_scenario": "issue 29 item 4 (experiment.py)",
     "cavmerge/rl/train.py:_train": "issue 29 item 5 (after issue 27's fleet training lands in it)",
 }
 

@@ -132,7 +132,7 @@ def test_every_packaged_file_resolves_by_name_and_path(tmp_path, monkeypatch):
 
 def test_files_that_name_other_files_still_find_them():
     from cavmerge.config import load_scenario
-    from cavmerge.sweep import load_sweep
+    from cavmerge.study.sweep import load_sweep
 
     poc = load_scenario(packaged.resolve("proof_of_concept"))
     assert poc.demand.arrivals_csv == packaged.HERE / "proof_of_concept_arrivals.csv"

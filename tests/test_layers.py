@@ -9,7 +9,7 @@ attributes: the root's ``__getattr__`` loads `cavmerge.api`), ``importlib.import
 (the controller registry's). `test_the_checks_find_a_planted_loop` plants loops in a copy
 of the package and sees them found.
 
-`cavmerge.table` and `cavmerge.plot` read CSVs; `cavmerge.control` is numerics; the I/O
+`cavmerge.study.table` and `cavmerge.study.plot` read CSVs; `cavmerge.control` is numerics; the I/O
 module is the bottom layer. Each is imported in a fresh interpreter in which ``libsumo``
 and ``traci`` cannot be imported.
 """
@@ -35,11 +35,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("command line", ("cavmerge.cli", "cavmerge.rl.cli")),
     ("Python API", ("cavmerge.api",)),
     ("training and policy release", ("cavmerge.rl.train", "cavmerge.rl.fleet", "cavmerge.rl.release")),
-    (
-        "study tools",
-        ("cavmerge.evaluation", "cavmerge.sweep", "cavmerge.table", "cavmerge.plot", "cavmerge.animate"),
-    ),
-    ("one run", ("cavmerge.experiment", "cavmerge.steplog", "cavmerge.visual")),
+    ("study tools", ("cavmerge.study", "cavmerge.study.*")),
+    ("one run", ("cavmerge.run", "cavmerge.run.experiment", "cavmerge.run.steplog", "cavmerge.run.visual")),
     ("learned controller", ("cavmerge.rl", "cavmerge.rl.controller", "cavmerge.rl.sac")),
     ("Gymnasium envs", ("cavmerge.env", "cavmerge.env.*")),
     (
@@ -55,7 +52,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("controllers", ("cavmerge.controllers",)),
     ("settings", ("cavmerge.config", "cavmerge.scenarios")),
     ("SUMO inputs", ("cavmerge.cosim.demand", "cavmerge.cosim.network")),
-    ("metrics", ("cavmerge.metrics",)),
+    ("metrics", ("cavmerge.run.metrics",)),
     ("control core", ("cavmerge.control", "cavmerge.control.*")),
     ("base", ("cavmerge.io", "cavmerge.errors", "cavmerge.lazy", "cavmerge.interrupts", "cavmerge.version")),
 )
@@ -85,8 +82,8 @@ def fresh(code: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(
     "module",
     [
-        "cavmerge.table",
-        "cavmerge.plot",
+        "cavmerge.study.table",
+        "cavmerge.study.plot",
         "cavmerge.control.mpc",
         "cavmerge.io",
         "cavmerge.config",
@@ -98,7 +95,7 @@ def test_pure_modules_import_without_sumo(module):
         f"""
         import {module}
         bad = sorted(m for m in sys.modules if m.split(".")[0] in ("libsumo", "traci", "torch")
-                     or m in ("cavmerge.cosim.bridge", "cavmerge.cosim.simulation", "cavmerge.experiment"))
+                     or m in ("cavmerge.cosim.bridge", "cavmerge.cosim.simulation", "cavmerge.run.experiment"))
         print(bad)
         """
     )
@@ -269,7 +266,7 @@ PLANTS = {
         "control/theta.py",
         "\n\ndef _planted():\n    import importlib\n\n    return importlib.import_module('cavmerge.cosim.simulation')\n",
     ),
-    "entry point": ("config.py", "\n\n_PLANTED = 'cavmerge.experiment:run_scenario'\n"),
+    "entry point": ("config.py", "\n\n_PLANTED = 'cavmerge.run.experiment:run_scenario'\n"),
     "relative": ("controllers.py", "\n\ndef _planted():\n    from .cosim import simulation\n"),
 }
 

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from cavmerge import metrics
 from cavmerge.control.mpc import SAFETY
+from cavmerge.run import metrics
 
 DT = 0.2
 NAN = math.nan

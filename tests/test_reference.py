@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from cavmerge import metrics, steplog, sweep
 from cavmerge.cli import build_parser
 from cavmerge.config import Scenario
+from cavmerge.run import metrics, steplog
+from cavmerge.study import sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 GEN = ROOT / "tools" / "gen_reference.py"

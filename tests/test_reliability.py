@@ -21,7 +21,7 @@ import pytest
 
 from cavmerge.config import parse_scenario
 from cavmerge.errors import ConfigError
-from cavmerge.sweep import load_sweep
+from cavmerge.study.sweep import load_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"

@@ -38,7 +38,7 @@ _RUNNING: list[subprocess.Popen] = []
 # a window in the write phase for the signal (the rest of the write takes milliseconds)
 _SLOW_WRITE = """\
 import sys, time
-import cavmerge.experiment as ex
+import cavmerge.run.experiment as ex
 real = ex.atomic_write
 def slow(path, text):
     if str(path).endswith("run.json"):
@@ -333,7 +333,7 @@ def _closed_pipe(args: list[str], cwd: Path, tmpdir: Path) -> tuple[int, str]:
 
 
 def _cells_csv(folder: Path) -> None:
-    from cavmerge.metrics import SUMMARY_COLUMNS
+    from cavmerge.run.metrics import SUMMARY_COLUMNS
 
     cols = ["cell_id", "demand.rate_main_vps", "controller", "seed", "status", "error"]
     cols += [c for c in SUMMARY_COLUMNS if c not in cols]

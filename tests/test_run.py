@@ -222,7 +222,7 @@ def test_arrival_table_and_mixed_traffic(tmp_path):
 def test_infeasible_at_entry_counts_only_the_run_from_the_first_step():
     from types import SimpleNamespace
 
-    from cavmerge.metrics import infeasible_at_entry
+    from cavmerge.run.metrics import infeasible_at_entry
 
     def rows(*flags):
         return [SimpleNamespace(infeasible=f) for f in flags]

@@ -28,12 +28,12 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from cavmerge import metrics
 from cavmerge.config import load_scenario
 from cavmerge.controllers import make as make_controller
 from cavmerge.cosim.simulation import MergeSimulation, StepRow
 from cavmerge.io import csv_text
-from cavmerge.steplog import STEP_COLUMNS, step_log, steps_frame
+from cavmerge.run import metrics
+from cavmerge.run.steplog import STEP_COLUMNS, step_log, steps_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"

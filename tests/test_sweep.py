@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 
 from cavmerge import cli
-from cavmerge import sweep as sweep_mod
 from cavmerge.config import parse_scenario
-from cavmerge.sweep import TIMING_COLUMNS, CellTask, load_sweep, run_cell
+from cavmerge.study import sweep as sweep_mod
+from cavmerge.study.sweep import TIMING_COLUMNS, CellTask, load_sweep, run_cell
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "scenarios" / "tiny.toml"
@@ -300,15 +300,15 @@ def test_table_by_two_keys_and_the_throughput_row(local_sweep):
 
 
 def test_throughput_counts_the_crossings_over_first_arrival_to_last_crossing():
-    from cavmerge.table import throughput_vph
+    from cavmerge.study.table import throughput_vph
 
     assert throughput_vph([0.0, 2.0, 4.0], [10.0, 12.0, float("nan")]) == pytest.approx(3600.0 * 2 / 12.0)
     assert np.isnan(throughput_vph([0.0], [5.0]))  # one crossing: no rate
 
 
 def test_plot_heatmaps_one_png_per_metric_with_the_points_values(local_sweep, tmp_path):
-    from cavmerge.plot import HEATMAP_METRICS, heatmap_values
-    from cavmerge.table import read_cells, with_throughput
+    from cavmerge.study.plot import HEATMAP_METRICS, heatmap_values
+    from cavmerge.study.table import read_cells, with_throughput
 
     _, out, _ = local_sweep
     assert cli.main(["plot", str(out), "--y", "seed", "--out", str(tmp_path)]) == 0
@@ -362,7 +362,7 @@ def _plotted_lines(monkeypatch):
 def test_plot_sweep_and_run_folders(local_sweep, failed_sweep, tmp_path, monkeypatch):
     from matplotlib.image import imread
 
-    from cavmerge.plot import SWEEP_METRICS
+    from cavmerge.study.plot import SWEEP_METRICS
 
     _, out, _ = local_sweep
     saved = _plotted_lines(monkeypatch)
@@ -395,7 +395,7 @@ def test_plot_sweep_and_run_folders(local_sweep, failed_sweep, tmp_path, monkeyp
     for name in ("snapshot.png", "inputs.png", "cbf.png", "theta.png"):
         assert (tmp_path / "r" / name).stat().st_size > 20_000, name
     # the barrier panels plot steps.csv's values of the chosen CAVs against time
-    from cavmerge.plot import CBF_COLUMNS
+    from cavmerge.study.plot import CBF_COLUMNS
 
     steps = read(cell / "steps.csv")
     for col, label in CBF_COLUMNS:

@@ -50,6 +50,7 @@ class Braking(Protocol):
     decel_mps2: float
     hold_mps2: float | None
 
+
 log = logging.getLogger(__name__)
 
 FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math", "-shared", "-fPIC")

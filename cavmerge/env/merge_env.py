@@ -123,7 +123,7 @@ from cavmerge.cosim.demand import Arrival
 from cavmerge.cosim.simulation import CavStep, MergeSimulation, Vehicle, VehicleView, scenario_vehicle_types
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
-from cavmerge.metrics import Breaches, fuel_rate_ml_s
+from cavmerge.run.metrics import Breaches, fuel_rate_ml_s
 
 log = logging.getLogger(__name__)
 

@@ -80,7 +80,7 @@ from cavmerge.env.merge_env import (
 )
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
-from cavmerge.metrics import Breaches, fuel_rate_ml_s
+from cavmerge.run.metrics import Breaches, fuel_rate_ml_s
 
 STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
 STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "others_time", "infeasibility", "termination", "deviation")

@@ -3,7 +3,7 @@
 The only package of cavmerge that imports torch / stable-baselines3. Importing the package
 registers controller ``rl`` in `cavmerge.controllers` (its factory imports
 `cavmerge.rl.controller`, and torch, only when an ``rl`` controller is built); the run
-(`cavmerge.experiment`), the sweep and the CLI import it for that, and import
+(`cavmerge.run.experiment`), the sweep and the CLI import it for that, and import
 `cavmerge.rl.train` only when asked to train, so ``cavmerge run`` with a baseline never
 pays for torch.
 

@@ -72,8 +72,8 @@ from cavmerge.env.merge_env import (
 from cavmerge.env.study_env import STUDY_REWARD_TERMS
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
-from cavmerge.metrics import Breaches, fuel_rate_ml_s
 from cavmerge.rl.sac import DualRateSAC
+from cavmerge.run.metrics import Breaches, fuel_rate_ml_s
 
 # seeds that a choice (validation) or a result (test, held-out) is measured on: never trained on
 VALIDATION_SEEDS = tuple(range(100, 110))

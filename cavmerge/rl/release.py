@@ -9,7 +9,7 @@ reach|select|ship``, `cavmerge.rl.cli`).
   (so that ship finds the training run it came from).
 * **select** (`measure`, `choose`): every candidate (``sac_<N>_steps.zip`` of training
   folders, extra policy files, ``scheduled``) runs `scenarios/paper.toml` (the default
-  protocol) as controller ``rl`` on the validation seeds `SEEDS` (`cavmerge.evaluation.evaluate`);
+  protocol) as controller ``rl`` on the validation seeds `SEEDS` (`cavmerge.study.evaluation.evaluate`);
   one row per candidate (means over the seeds of the runs' means; infeasible steps per run;
   breaches and collisions summed; the MPC solver they ran with, ``mpc_solver``: rows of
   different solvers are never chosen among together). Rule 1, fixed before looking at any
@@ -33,7 +33,7 @@ reach|select|ship``, `cavmerge.rl.cli`).
   training run's record into the shipped folder, with ``chosen.json`` (every candidate, the
   rule, the choice). The chosen checkpoint must be ``<run>/checkpoints/sac_<N>_steps.zip``
   (or a reach copy of one) of a training folder that still holds its `RUN_FILES`;
-  ``training.png`` is drawn from that folder (`cavmerge.plot`). Files are written atomically.
+  ``training.png`` is drawn from that folder (`cavmerge.study.plot`). Files are written atomically.
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def measure(
     """One candidate row per policy file (or ``scheduled``): runs of ``scenario`` on ``seeds``."""
     from cavmerge import controllers
     from cavmerge.config import load_scenario
-    from cavmerge.evaluation import evaluate
+    from cavmerge.study.evaluation import evaluate
 
     if any(0 <= s <= 9 for s in seeds):
         raise ConfigError(f"--seeds {list(seeds)}: the test seeds 0-9 are not for choosing")
@@ -263,7 +263,7 @@ def shipping_record(
 def ship(ckpt: Path, run: Path, doc: dict[str, Any], into: Path = SHIPPED) -> None:
     """Copy the checkpoint, its run's `RUN_FILES` and training curves into ``into``, then ``chosen.json``."""
     from cavmerge.io import atomic_write
-    from cavmerge.plot import plot_training
+    from cavmerge.study.plot import plot_training
 
     into.mkdir(parents=True, exist_ok=True)
     for name in RUN_FILES:

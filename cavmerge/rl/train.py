@@ -640,12 +640,12 @@ def study_means(job: tuple[str, str, str | None, tuple[int, ...]]) -> dict[str, 
     """Means over ``seeds`` of full co-simulation runs of the scenario file as controller
     ``name`` (``policy``: an SB3 zip for ``rl``): `STUDY_KEYS` (breaches and collisions
     summed). Runs in a child process (libsumo: one SUMO per process), the runs one after
-    another in it (`cavmerge.evaluation.evaluate` with ``workers=0``)."""
+    another in it (`cavmerge.study.evaluation.evaluate` with ``workers=0``)."""
     scenario_file, name, policy, seeds = job
     from functools import partial
 
     from cavmerge import controllers
-    from cavmerge.evaluation import evaluate
+    from cavmerge.study.evaluation import evaluate
 
     torch.set_num_threads(1)
     spec = partial(controllers.make, name, policy=policy) if policy is not None else name

@@ -16,8 +16,8 @@ from cavmerge.controllers import make
 from cavmerge.cosim import simulation as sim_module
 from cavmerge.cosim.demand import Arrival
 from cavmerge.cosim.simulation import MergeSimulation
-from cavmerge.experiment import summarise
-from cavmerge.metrics import StepTally
+from cavmerge.run.experiment import summarise
+from cavmerge.run.metrics import StepTally
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -164,7 +164,7 @@ def test_an_mpc_given_to_several_runs_carries_no_warm_start_over(tmp_path):
     # run's warm start, three infeasible steps followed and their least-violation steer took it
     # 0.16 m over the left edge.
     from cavmerge.control.mpc import MPC
-    from cavmerge.experiment import run_scenario
+    from cavmerge.run.experiment import run_scenario
 
     pure = load_scenario(PAPER, {"sequencing": "sdf"})
     mixed = load_scenario(PAPER, {"sequencing": "sdf", "demand.cav_share": 0.5})

@@ -13,7 +13,7 @@ import pytest
 
 from cavmerge.cosim.bridge import SumoBridge, sumo_binary
 from cavmerge.errors import ConfigError
-from cavmerge.experiment import run_scenario
+from cavmerge.run.experiment import run_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "scenarios" / "tiny.toml"

@@ -22,7 +22,7 @@ from cavmerge.control.theta import PRESETS, Theta
 from cavmerge.cosim import bridge as bridge_mod
 from cavmerge.env import ENV_ID, OBS_NAMES, REWARD_TERMS, MergeEnvConfig, RewardScales, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
-from cavmerge.metrics import fuel_rate_ml_s
+from cavmerge.run.metrics import fuel_rate_ml_s
 
 ALONE = {"p_ip": 0.0, "p_ic": 0.0}  # the ego alone: both neighbours absent
 ALL_MPC_QUIET = {

@@ -14,7 +14,7 @@ from cavmerge.control.theta import PRESETS
 from cavmerge.cosim import bridge as bridge_mod
 from cavmerge.env import STUDY_REWARD_TERMS, MergeEnvConfig, StudyMergeEnv
 from cavmerge.errors import ConfigError
-from cavmerge.metrics import fuel_rate_ml_s
+from cavmerge.run.metrics import fuel_rate_ml_s
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
 

@@ -33,7 +33,6 @@ from cavmerge.config import Scenario, load_scenario, read_toml
 from cavmerge.control.theta import Theta
 from cavmerge.env import MergeEnvConfig
 from cavmerge.errors import ConfigError
-from cavmerge.metrics import StepTally
 from cavmerge.rl.fleet import (
     RESERVED_SEEDS,
     Envelope,
@@ -44,6 +43,7 @@ from cavmerge.rl.fleet import (
     check_training_seeds,
 )
 from cavmerge.rl.train import build_model, latest_checkpoint, load_train_config, parse_train_config
+from cavmerge.run.metrics import StepTally
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "scenarios" / "tiny.toml"

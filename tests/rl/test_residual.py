@@ -287,9 +287,9 @@ def test_study_time_budget_prices_the_policys_own_co_simulation(tmp_path: Path) 
     state is in the saved model; nothing is left in the run folder or the temp dir."""
     import tempfile
 
-    from cavmerge.experiment import run_scenario
     from cavmerge.rl.sac import DualRateSAC
     from cavmerge.rl.train import train
+    from cavmerge.run.experiment import run_scenario
 
     before = set(Path(tempfile.gettempdir()).glob("cavmerge-study-*"))
     env_over = {

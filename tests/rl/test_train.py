@@ -381,7 +381,7 @@ def test_run_with_the_trained_policy_through_the_cli(trained: Path, tmp_path: Pa
 
 @pytest.mark.slow
 def test_plot_draws_the_training_curves_of_a_training_folder(trained: Path, tmp_path: Path) -> None:
-    from cavmerge.plot import plot_folder
+    from cavmerge.study.plot import plot_folder
 
     (png,) = plot_folder(trained, out_dir=tmp_path)
     assert png.name == "training.png" and png.stat().st_size > 10_000

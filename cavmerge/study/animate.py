@@ -30,7 +30,7 @@ import pandas as pd
 
 from cavmerge.errors import ConfigError
 from cavmerge.io import read_table
-from cavmerge.visual import STATE_RGB, VEHICLE_WIDTH_M, vehicle_state
+from cavmerge.run.visual import STATE_RGB, VEHICLE_WIDTH_M, vehicle_state
 
 log = logging.getLogger(__name__)
 

@@ -48,7 +48,7 @@ once the lock is held, so of two sweeps started at once the second is told that 
 sweep is writing.
 
 Parallelism: libsumo runs one simulation per process, so every cell runs in a worker
-*process*, never a thread. Backend ``local``: the worker pool of `cavmerge.evaluation`
+*process*, never a thread. Backend ``local``: the worker pool of `cavmerge.study.evaluation`
 (which `evaluation.evaluate` runs its runs in too): a `concurrent.futures.ProcessPoolExecutor`
 with the ``spawn`` start method, at most ``workers`` cells in flight; a worker runs its
 cells one after another (the MPC is built once per process). Backend ``ray``: one Ray
@@ -100,8 +100,6 @@ from cavmerge.config import (
     parse_scenario,
 )
 from cavmerge.errors import ConfigError
-from cavmerge.evaluation import THREAD_ENV, CellOutcome, CellTask, run_cell, run_cells, thread_env
-from cavmerge.evaluation import one_line as _one_line
 from cavmerge.io import (
     atomic_write,
     check_output_dir,
@@ -111,7 +109,9 @@ from cavmerge.io import (
     versions,
 )
 from cavmerge.io import toml_text as scenario_toml
-from cavmerge.metrics import SUMMARY_COLUMNS
+from cavmerge.run.metrics import SUMMARY_COLUMNS
+from cavmerge.study.evaluation import THREAD_ENV, CellOutcome, CellTask, run_cell, run_cells, thread_env
+from cavmerge.study.evaluation import one_line as _one_line
 
 log = logging.getLogger(__name__)
 

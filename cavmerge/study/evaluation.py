@@ -1,6 +1,6 @@
 """One evaluation runner: runs of a scenario for controllers x seeds in worker processes, one table.
 
-    from cavmerge.evaluation import evaluate
+    from cavmerge.study.evaluation import evaluate
 
     df = evaluate("paper", ["conservative", "scheduled"], seeds=range(100, 103), workers=2)
     df.groupby("controller")[["travel_time_s_mean", "infeasible_total"]].mean()
@@ -20,7 +20,7 @@ within each: ``controller`` (the label), ``seed``, the run's `metrics.SUMMARY_CO
 a `Setup`'s extra columns. Every run is `experiment.run_scenario` in a temporary folder,
 removed after it (nothing is written elsewhere).
 
-The worker pool is also the sweep's (`cavmerge.sweep`, backend ``local``): libsumo runs one
+The worker pool is also the sweep's (`cavmerge.study.sweep`, backend ``local``): libsumo runs one
 simulation per process, so every run goes to a worker *process* of a ``spawn``
 `ProcessPoolExecutor` (at most ``workers`` in flight; a worker runs its runs one after
 another, the MPC built once per process and its warm starts reset at every start), with
@@ -149,7 +149,7 @@ def run_cell(task: CellTask) -> CellOutcome:
     and sent back as a one-line error plus the traceback (``error.txt``).
     """
     from cavmerge.config import load_scenario
-    from cavmerge.experiment import run_scenario
+    from cavmerge.run.experiment import run_scenario
 
     limit_threads()
     t0 = time.perf_counter()

@@ -62,9 +62,9 @@ from cavmerge.io import (
     stage_path,
     versions,
 )
-from cavmerge.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, StepTally, run_summary
-from cavmerge.steplog import STEP_COLUMNS, StepLog, step_log, steps_frame
-from cavmerge.visual import STATE_RGB, vehicle_state
+from cavmerge.run.metrics import SUMMARY_COLUMNS, VEHICLE_COLUMNS, StepTally, run_summary
+from cavmerge.run.steplog import STEP_COLUMNS, StepLog, step_log, steps_frame
+from cavmerge.run.visual import STATE_RGB, vehicle_state
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ order of ``cells.csv``. Only cells with status ``ok`` count; every such cell is 
   ``infeasible_total`` (infeasible (vehicle, step) solves of the run). The paper gives
   one number per controller; ``table.csv`` also has the sum over the runs.
 * … of it from arrival: the part of it in each vehicle's unbroken run of infeasible steps
-  from its first step in the CZ (``infeasible_at_entry``, see `cavmerge.metrics`): an
+  from its first step in the CZ (``infeasible_at_entry``, see `cavmerge.run.metrics`): an
   arrival that starts outside (or just inside and closing on) a safe set, which no θ
   makes feasible at once.
 * Ave. admission wait [s]: mean ± std over the runs of each run's mean wait at the origin

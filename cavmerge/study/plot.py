@@ -43,8 +43,8 @@ import pandas as pd
 
 from cavmerge.errors import ConfigError
 from cavmerge.io import atomic_save, check_output_dir
-from cavmerge.table import ITEMS, controller_order, numeric, read_cells, with_throughput
-from cavmerge.visual import VEHICLE_WIDTH_M
+from cavmerge.run.visual import VEHICLE_WIDTH_M
+from cavmerge.study.table import ITEMS, controller_order, numeric, read_cells, with_throughput
 
 TRAIL_S = 3.0  # track drawn behind each vehicle in the snapshot [s]
 DPI = 120
@@ -85,7 +85,7 @@ def plot_folder(
 
     A sweep with ``y``: heat maps over ``x`` x ``y`` (`plot_heatmaps`) instead of the lines.
 
-    ``animate``: instead, the animation of a run folder (`cavmerge.animate`, ``stride``:
+    ``animate``: instead, the animation of a run folder (`cavmerge.study.animate`, ``stride``:
     one frame every N recorded steps)."""
     d = Path(folder)
     out = Path(out_dir) if out_dir is not None else d
@@ -94,7 +94,7 @@ def plot_folder(
     if animate:
         if (d / "cells.csv").is_file() or (d / "progress.csv").is_file():
             raise ConfigError(f"--animate: {d} is not a run folder; give a run folder with steps.csv")
-        from cavmerge.animate import animate_run
+        from cavmerge.study.animate import animate_run
 
         return animate_run(d, out, stride=stride)
     if (d / "cells.csv").is_file():
