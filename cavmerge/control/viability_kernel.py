@@ -22,23 +22,18 @@ comparisons do not).
 
 from __future__ import annotations
 
-import ctypes
-import hashlib
 import logging
 import math
 import os
-import platform
-import shutil
-import subprocess
 from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from cavmerge.io import temporary_dir
+if TYPE_CHECKING:  # the build's and the loader's modules are imported at the first check
+    import ctypes
 
-if TYPE_CHECKING:
     from cavmerge.control.barriers import BarrierParams
 
 
@@ -194,6 +189,13 @@ def _cache_dir() -> Path:
 
 def _build() -> ctypes.CDLL | None:
     """The compiled kernel, from the cache or built now; None where it cannot be had."""
+    import hashlib
+    import platform
+    import shutil
+    import subprocess
+
+    from cavmerge.io import temporary_dir
+
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         return None
@@ -221,6 +223,8 @@ def _build() -> ctypes.CDLL | None:
 
 
 def _load(path: Path) -> ctypes.CDLL | None:
+    import ctypes
+
     try:
         lib = ctypes.CDLL(str(path))
     except OSError as exc:
@@ -309,6 +313,8 @@ def bisect(
     packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
     if packed is None:
         return None
+    import ctypes
+
     res = ctypes.c_double()
     if lib.cavmerge_bisect(lo, hi, bisections, *packed[0], ctypes.byref(res)) != 0:
         return None
