@@ -15,10 +15,8 @@ ALLOWED = {
 # long ones being split by whoever works on that file now (issue 29): each leaves this list
 # as it is split (the test fails while a split one is still listed)
 PENDING = {
-    "cavmerge/control/mpc.py:stage_function": "issue 28 (mpc.py)",
     "cavmerge/env/merge_env.py:MergeEnvConfig.__post_init__": "issue 29 item 3 (the env config models)",
-    "cavmerge/run/experiment.py:run_scenario": "issue 29 item 4 (experiment.py)",
-    "cavmerge/rl/train.py:_train": "issue 29 item 5 (after issue 27's fleet training lands in it)",
+    "cavmerge/rl/train.py:_train": "issue 29 item 5 (split after item 3 has rewritten rl/train.py)",
 }
 
 

@@ -262,21 +262,8 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
     tangent = seg_line * np.pi + (1 - seg_line) * (np.pi + ca.atan2(xh[0], seg_r - xh[1]))
     heading_error = xh[2] - tangent
 
-    def when(on: ca.SX, value: ca.SX) -> ca.SX:  # NaN for a switched-off barrier
-        return ca.if_else(on > 0.5, value, np.nan)
-
-    cbf = ca.vertcat(
-        when(rear_on, b_rear),
-        when(merge_on, b_merge),
-        b_left,
-        b_right,
-        when(rear_on, z_rear),
-        when(merge_on, z_merge),
-        z_left,
-        z_right,
-        z_vmin,
-        z_vmax,
-    )
+    barriers = (b_rear, b_merge, b_left, b_right)
+    cbf = _cbf_values(rear_on, merge_on, barriers, (z_rear, z_merge, z_left, z_right, z_vmin, z_vmax))
     return ca.Function(
         "stage",
         [xh, uh, eh, p, th, road],
@@ -284,6 +271,22 @@ def stage_function(limits: VehicleLimits, barrier: bf.BarrierParams, settings: M
         ["x", "u", "e", "p", "theta", "road"],
         ["safety", "barrier", "heading_error", "clf", "cost", "cbf"],
     )
+
+
+def _cbf_values(rear_on: ca.SX, merge_on: ca.SX, b: tuple, z: tuple) -> ca.SX:
+    """The stage's `CBF_NAMES` values: the barriers ``b`` (rear, merge, left, right), then the
+    conditions ``z`` (rear, merge, left, right, v_min, v_max); NaN for a neighbour's barrier
+    (rear, merge) that is switched off."""
+
+    def when(on: ca.SX, value: ca.SX) -> ca.SX:
+        return ca.if_else(on > 0.5, value, np.nan)
+
+    b_rear, b_merge, b_left, b_right = b
+    z_rear, z_merge, *z_own = z
+    return ca.vertcat(
+        when(rear_on, b_rear), when(merge_on, b_merge), b_left, b_right, when(rear_on, z_rear),
+        when(merge_on, z_merge), *z_own,
+    )  # fmt: skip
 
 
 def barrier_holds(b_now, backoff: float):

@@ -158,31 +158,13 @@ def run_scenario(
     that file stays as ``steps.csv`` only with ``steps``). Memory does not grow with the
     run: its step rows go to disk and to the metrics tally as it goes. ``sumo_outputs``: SUMO's
     own XML outputs to write into the run folder (any of ``fcd``, ``tripinfo``, ``emission``;
-    replaces the scenario's ``[sumo] outputs``), as ``sumo_<kind>.xml``."""
-    backend = sumo_backend or ("traci" if gui else "libsumo")
-    if backend not in BACKENDS:
-        raise ConfigError(f"--sumo-backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if gui and backend != "traci":
-        raise ConfigError("--gui runs sumo-gui over TraCI: drop --sumo-backend libsumo")
-    if gui and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-        raise ConfigError(
-            "--gui needs a display and DISPLAY is not set; without one, record the run with --steps "
-            "and animate it (cavmerge plot RUN --animate), or use a virtual display (xvfb-run)"
-        )
-    source_text, source_path = "", ""
-    if isinstance(scenario, Scenario):
-        sc = scenario
-    else:
-        scenario = packaged_scenarios.resolve(scenario)  # a path, or a packaged name ("paper", "tiny")
-        sc = load_scenario(scenario)
-        source_text, source_path = Path(scenario).read_text(), str(scenario)
-    if controller is None or isinstance(controller, str):
-        if controller is None:
-            controllers.check_name(sc.controller, f"{source_path or sc.name}: controller")
-        ctrl_name = controller or sc.controller
-        ctrl: Controller = controllers.make(ctrl_name, sc, policy)
-    else:
-        ctrl, ctrl_name = controller, controller.name
+    replaces the scenario's ``[sumo] outputs``), as ``sumo_<kind>.xml``.
+
+    In phases: the inputs checked (`_backend`, `_scenario_of`, `_controller_of`), the run
+    (`_simulate`), its metrics (`summarise`), the run folder's files (`_meta`, `_files`)."""
+    backend = _backend(gui, sumo_backend)
+    sc, source_text, source_path = _scenario_of(scenario)
+    ctrl, ctrl_name = _controller_of(controller, sc, policy, source_path)
     if sumo_outputs is not None:
         sc = _with_sumo_outputs(sc, sumo_outputs)
     seed = sc.seed if seed is None else int(seed)
@@ -207,54 +189,118 @@ def run_scenario(
             sc, ctrl, seed, mpc=mpc, bridge=SumoBridge(backend=backend, gui=gui), recorders=recorders,
             work_dir=None if scratch is None else Path(scratch.name),
         )  # fmt: skip
-        # the one-off solver build (JIT compile, or load from the cache) is a phase of its own,
-        # so that the vehicles bar's rate and ETA measure the run alone
-        with _progress(1, quiet, "MPC build", "solver") as bar:
-            sim.mpc.problem.prepare(sim.mpc.settings.solver)
-            if bar is not None:
-                bar.update(1)
-        with sim, _progress(sim.n_target, quiet, "vehicles", "veh") as bar:
-            try:
-                sim.run_to_end(progress=bar, on_step=_Colours(sim) if gui else None)
-            except sim.bridge.lost_errors as exc:
-                raise SumoError(
-                    f"SUMO ended at t = {sim.time_s:.1f} s ({exc}): was sumo-gui closed? Nothing was written"
-                ) from None
+        _simulate(sim, quiet, gui)
         wall = time.perf_counter() - t0
         raise_if_interrupted()
 
         vehicles, summary = summarise(sim, tally, ctrl_name, seed, wall)
-        meta = {
-            "command": list(command) if command is not None else None,
-            "scenario": sc.resolved(),
-            "controller": ctrl_name,
-            "policy": str(getattr(ctrl, "policy_path", "") or "") or None,
-            "seed": seed,
-            "steps_csv": steps,
-            "sumo_backend": backend,
-            # the emission class of every vType: SUMO's fuel (fuel_sumo_mg, the SUMO outputs) is its model's
-            "sumo_emission_class": scenario_vehicle_types(sc).emission_class,
-            "sumo_outputs": {kind: SUMO_OUTPUT_FILES[kind] for kind in sc.sumo.outputs},
-            "versions": versions(),
-            "git_commit": git_commit(),
-            "wall_s": wall,
-            "simulated_s": sim.time_s,
-            "vehicles_finished": len(vehicles),
-            "time_cap_reached": len(vehicles) < sim.n_target,
-        }
+        meta = _meta(sim, ctrl, ctrl_name, seed, command, steps, backend, wall, len(vehicles))
         frames = {"vehicles": frame(VEHICLE_COLUMNS, vehicles), "summary": frame(SUMMARY_COLUMNS, [summary])}
-        files = {"vehicles.csv": csv_text(frames["vehicles"]), "summary.csv": csv_text(frames["summary"])}
-        if source_text:
-            files["scenario.toml"] = source_text
-        if scratch is not None:  # the extra files handed to the writer: SUMO's XML, complete at its close
-            files.update(_sumo_files(Path(scratch.name), sc.sumo.outputs))
-            scratch.cleanup()
-        files["run.json"] = json.dumps(meta, indent=2) + "\n"  # last: it marks a finished run
+        files = _files(frames, source_text, scratch, sc.sumo.outputs, meta)
         _write_run_folder(out, stage, files, log if steps else None)
         if return_steps:
             assert log is not None
             frames["steps"] = read_table(out / "steps.csv") if steps else log.table()
     return RunResult(out, summary, vehicles, frames)
+
+
+def _backend(gui: bool, sumo_backend: Backend | None) -> Backend:
+    """The SUMO backend of a run (``traci`` for ``gui``, else ``libsumo``), checked."""
+    backend = sumo_backend or ("traci" if gui else "libsumo")
+    if backend not in BACKENDS:
+        raise ConfigError(f"--sumo-backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if gui and backend != "traci":
+        raise ConfigError("--gui runs sumo-gui over TraCI: drop --sumo-backend libsumo")
+    if gui and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        raise ConfigError(
+            "--gui needs a display and DISPLAY is not set; without one, record the run with --steps "
+            "and animate it (cavmerge plot RUN --animate), or use a virtual display (xvfb-run)"
+        )
+    return backend
+
+
+def _scenario_of(scenario: str | Path | Scenario) -> tuple[Scenario, str, str]:
+    """(the scenario, its file's text, its path): a `Scenario` as it is (no file), a path or a
+    packaged name ("paper", "tiny") loaded."""
+    if isinstance(scenario, Scenario):
+        return scenario, "", ""
+    path = packaged_scenarios.resolve(scenario)
+    return load_scenario(path), Path(path).read_text(), str(path)
+
+
+def _controller_of(
+    controller: str | Controller | None, sc: Scenario, policy: str | Path | None, source_path: str
+) -> tuple[Controller, str]:
+    """(the controller, its name): a registered name built (default: the scenario's), or an object."""
+    if controller is not None and not isinstance(controller, str):
+        return controller, controller.name
+    if controller is None:
+        controllers.check_name(sc.controller, f"{source_path or sc.name}: controller")
+    name = controller or sc.controller
+    return controllers.make(name, sc, policy), name
+
+
+def _simulate(sim: MergeSimulation, quiet: bool, gui: bool) -> None:
+    """The solver's one-off build (JIT compile, or load from the cache: a phase of its own, so
+    that the vehicles bar's rate and ETA measure the run alone), then the run to its end."""
+    with _progress(1, quiet, "MPC build", "solver") as bar:
+        sim.mpc.problem.prepare(sim.mpc.settings.solver)
+        if bar is not None:
+            bar.update(1)
+    with sim, _progress(sim.n_target, quiet, "vehicles", "veh") as bar:
+        try:
+            sim.run_to_end(progress=bar, on_step=_Colours(sim) if gui else None)
+        except sim.bridge.lost_errors as exc:
+            raise SumoError(
+                f"SUMO ended at t = {sim.time_s:.1f} s ({exc}): was sumo-gui closed? Nothing was written"
+            ) from None
+
+
+def _meta(
+    sim: MergeSimulation,
+    ctrl: Controller,
+    ctrl_name: str,
+    seed: int,
+    command: Sequence[str] | None,
+    steps: bool,
+    backend: Backend,
+    wall: float,
+    finished: int,
+) -> dict[str, Any]:
+    """run.json's content."""
+    sc = sim.sc
+    return {
+        "command": list(command) if command is not None else None,
+        "scenario": sc.resolved(),
+        "controller": ctrl_name,
+        "policy": str(getattr(ctrl, "policy_path", "") or "") or None,
+        "seed": seed,
+        "steps_csv": steps,
+        "sumo_backend": backend,
+        # the emission class of every vType: SUMO's fuel (fuel_sumo_mg, the SUMO outputs) is its model's
+        "sumo_emission_class": scenario_vehicle_types(sc).emission_class,
+        "sumo_outputs": {kind: SUMO_OUTPUT_FILES[kind] for kind in sc.sumo.outputs},
+        "versions": versions(),
+        "git_commit": git_commit(),
+        "wall_s": wall,
+        "simulated_s": sim.time_s,
+        "vehicles_finished": finished,
+        "time_cap_reached": finished < sim.n_target,
+    }
+
+
+def _files(
+    frames: dict[str, Any], source_text: str, scratch: Any, kinds: Sequence[str], meta: dict[str, Any]
+) -> dict[str, str]:
+    """The run folder's files by name (steps.csv aside: streamed), run.json last."""
+    files = {"vehicles.csv": csv_text(frames["vehicles"]), "summary.csv": csv_text(frames["summary"])}
+    if source_text:
+        files["scenario.toml"] = source_text
+    if scratch is not None:  # the extra files handed to the writer: SUMO's XML, complete at its close
+        files.update(_sumo_files(Path(scratch.name), kinds))
+        scratch.cleanup()
+    files["run.json"] = json.dumps(meta, indent=2) + "\n"  # last: it marks a finished run
+    return files
 
 
 def _with_sumo_outputs(sc: Scenario, kinds: Sequence[str]) -> Scenario:
