@@ -120,6 +120,7 @@ batch_size = 16
 buffer_size = 1000
 learning_starts = 100
 [env]
+episodes = "hand"
 max_episode_steps = 40
 """
 
@@ -248,7 +249,7 @@ TRAIN_BAD = {
     "batch size text": '[sac]\nbatch_size = "x"\n',
     "unknown env key": "[env]\nbogus = 1\n",
     "scenario missing": 'scenario = "nowhere.toml"\n',
-    "bad init theta": '[sac]\ninit_theta = "bogus"\n',
+    "env key of the other env": '[env]\nepisodes = "hand"\nw_fuel = 1.0\n',
     "bad ent coef": '[sac]\nent_coef = "often"\n',
     "negative seed": "seed = -1\n",
     "bad net arch": "[sac]\nnet_arch = [0, 16]\n",

@@ -52,6 +52,12 @@ class StrictModel(BaseModel):
 _SETTINGS_ERROR = "settings"  # pydantic error type of a control dataclass's own check
 
 
+def settings_error(message: str) -> PydanticCustomError:
+    """A model validator's error whose ``message`` names its keys itself (``env.headway_s
+    ...``): `one_line_error` shows it as it is, not under the model's location."""
+    return PydanticCustomError(_SETTINGS_ERROR, "{message}", {"message": message})
+
+
 class SettingsModel(StrictModel):
     """A table made from a control dataclass (`settings_model`); `params()` builds it."""
 
@@ -63,7 +69,7 @@ class SettingsModel(StrictModel):
         try:
             self.params()
         except ConfigError as exc:  # the dataclass's message names the key and its range
-            raise PydanticCustomError(_SETTINGS_ERROR, "{message}", {"message": str(exc)}) from None
+            raise settings_error(str(exc)) from None
         return self
 
     def params(self) -> Any:

@@ -32,7 +32,7 @@ import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 
@@ -164,66 +164,85 @@ class RandomController:
         return out
 
 
-class ActionMap:
-    """How a policy's actions become θ for a batch of CAVs (`MergeEnvConfig.action_map`):
+ActionMode = Literal["absolute", "residual"]
+ResidualOn = Literal["theta", "base"]
 
-    * ``"absolute"``: `Theta.from_action` onto the scenario's θ bounds;
-    * ``"residual"``: the ``base`` controller's θ for the same views, moved field by field by
-      `Theta.from_residual` (``scale ** a_i``; the fields in ``floor`` only upwards;
-      only the ``fields`` given, if any): a
-      residual policy, whose zero action is that controller (the gain schedule by default),
-      so that training starts from it and learns only what improves on it. With ``on =
-      "base"`` the residual moves the schedule's own base θ instead, which then goes
-      through the schedule's state rule (`ScheduledController.theta_for`): a lowered
-      rear-end or merge gain is still raised to what the state needs.
 
-    The training env and the ``rl`` controller use the same map (the policy file records it).
+@dataclass(frozen=True)
+class ActionSettings:
+    """How a policy's actions become θ: the one place of these settings' defaults (those of
+    the shipped policy, `cavmerge/policies/sac/`) and checks. The study env's ``[env]`` keys
+    of the same names take their defaults from here, a policy file records them
+    (``action_settings``) and `ActionMap` applies them, in training and in ``--controller
+    rl`` alike.
+
+    * ``action_map = "absolute"``: `Theta.from_action` onto the scenario's θ bounds;
+    * ``"residual"``: the ``residual_base`` controller's θ for the same views, moved field by
+      field by `Theta.from_residual` (``residual_scale ** a_i``; only the
+      ``residual_fields``, all 13 if empty): a residual policy, whose zero action is that
+      controller, so that training starts from it and learns only what improves on it. With
+      ``residual_on = "base"`` the residual moves the gain schedule's own base θ instead,
+      which then goes through the schedule's state rule (`ScheduledController.theta_for`): a
+      lowered rear-end or merge gain is still raised to what the state needs.
     """
 
-    def __init__(
-        self,
-        scenario: Scenario,
-        mode: str = "absolute",
-        base: str = "scheduled",
-        scale: float = 4.0,
-        floor: tuple[str, ...] = (),
-        fields: tuple[str, ...] = (),
-        on: str = "theta",
-    ) -> None:
-        if mode not in ("absolute", "residual"):
-            raise ConfigError(f"action map must be 'absolute' or 'residual', got {mode!r}")
-        if on not in ("theta", "base"):
-            raise ConfigError(f"residual_on must be 'theta' or 'base', got {on!r}")
-        self.mode, self.scale, self.floor, self.fields = mode, float(scale), tuple(floor), tuple(fields)
-        self.on = on
-        Theta.field_mask(self.floor)  # unknown names fail here, before any work
-        self._moved = Theta.field_mask(self.fields) if self.fields else np.ones(Theta.size(), dtype=bool)
-        self.bounds = scenario.theta_bounds_params()
-        self.base: Controller | None = None
-        if mode == "residual":
-            if base == "rl":
-                raise ConfigError("the residual base controller cannot be 'rl' itself")
-            check_name(base, "residual base controller")
-            self.base = make(base, scenario)
-            if on == "base" and not isinstance(self.base, ScheduledController):
-                raise ConfigError(f"residual_on = 'base' needs residual_base = 'scheduled', got {base!r}")
+    action_map: ActionMode = "residual"
+    residual_base: str = "scheduled"  # a controller name (not "rl")
+    residual_scale: float = 2.0  # θ_i = base_i * residual_scale ** a_i, > 1
+    residual_fields: tuple[str, ...] = ("alpha_rear", "alpha_merge", "c_v")  # () moves all
+    residual_on: ResidualOn = "base"
 
-    def settings(self) -> dict[str, object]:
-        base = self.base.name if self.base is not None else None
+    def __post_init__(self) -> None:
+        if self.action_map not in ("absolute", "residual"):
+            raise ConfigError(f"env.action_map must be 'absolute' or 'residual', got {self.action_map!r}")
+        if self.residual_on not in ("theta", "base"):
+            raise ConfigError(f"env.residual_on must be 'theta' or 'base', got {self.residual_on!r}")
+        if not (math.isfinite(self.residual_scale) and self.residual_scale > 1):
+            raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
+        try:
+            Theta.field_mask(self.residual_fields)  # unknown names fail here, before any work
+        except ConfigError as exc:
+            raise ConfigError(f"env.residual_fields: {exc}") from None
+        if self.action_map == "residual":
+            if self.residual_base == "rl":
+                raise ConfigError("env.residual_base: the residual base controller cannot be 'rl' itself")
+            check_name(self.residual_base, "env.residual_base")
+            if self.residual_on == "base" and self.residual_base != "scheduled":
+                raise ConfigError(
+                    f"env.residual_on = 'base' needs residual_base = 'scheduled', got {self.residual_base!r}"
+                )
+
+    def as_dict(self) -> dict[str, object]:
+        """What a policy file records (`cavmerge.rl.train.build_model`)."""
         return {
-            "action_map": self.mode,
-            "residual_base": base,
-            "residual_scale": self.scale,
-            "residual_floor": list(self.floor),
-            "residual_fields": list(self.fields),
-            "residual_on": self.on,
+            "action_map": self.action_map,
+            "residual_base": self.residual_base,
+            "residual_scale": self.residual_scale,
+            "residual_fields": list(self.residual_fields),
+            "residual_on": self.residual_on,
         }
 
-    def deviation(self, action: np.ndarray) -> float:
-        """mean(a_i²) of one action over the fields it moves (all, or ``fields``), a clipped
-        to [-1, 1]: how far a residual policy's θ is from its base."""
-        a = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
-        return float(np.mean(a[self._moved] ** 2))
+
+ABSOLUTE = ActionSettings(action_map="absolute")  # the affine map (the three-vehicle env's)
+
+
+class ActionMap:
+    """How a policy's actions become θ for a batch of CAVs (`ActionSettings`, which says
+    what each setting does). The training env and the ``rl`` controller use the same map
+    (the policy file records its settings)."""
+
+    def __init__(self, scenario: Scenario, settings: ActionSettings = ABSOLUTE) -> None:
+        self.settings = settings
+        self.mode, self.scale, self.on = (
+            settings.action_map,
+            float(settings.residual_scale),
+            settings.residual_on,
+        )
+        self.fields = tuple(settings.residual_fields)
+        self.bounds = scenario.theta_bounds_params()
+        self.base: Controller | None = None
+        if self.mode == "residual":
+            self.base = make(settings.residual_base, scenario)
 
     def thetas(self, views: Sequence[VehicleView], actions: np.ndarray) -> list[Theta]:
         actions = np.asarray(actions, dtype=float).reshape(len(views), Theta.size())
@@ -231,12 +250,12 @@ class ActionMap:
             return [Theta.from_action(a, self.bounds) for a in actions]
         if self.on == "base":
             sched = self.base
-            assert isinstance(sched, ScheduledController)  # checked in __init__
+            assert isinstance(sched, ScheduledController)  # checked by ActionSettings
             b0 = np.broadcast_to(sched.base.to_array(), actions.shape)
-            moved = Theta.from_residual_many(actions, b0, self.scale, self.bounds, self.floor, self.fields)
+            moved = Theta.from_residual_many(actions, b0, self.scale, self.bounds, self.fields)
             return [sched.theta_for(v, b) for v, b in zip(views, moved, strict=True)]
         bases = np.array([b.to_array() for b in self.base.thetas(views)]).reshape(actions.shape)
-        return Theta.from_residual_many(actions, bases, self.scale, self.bounds, self.floor, self.fields)
+        return Theta.from_residual_many(actions, bases, self.scale, self.bounds, self.fields)
 
 
 ControllerFactory = Callable[["Scenario", "Path | None"], Controller]

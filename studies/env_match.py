@@ -2,7 +2,7 @@
 
 For the study (full `cavmerge run`s of ``scenarios/paper.toml`` on training seeds), for the
 study env (``env.episodes = "study"``) and for the hand-made three-vehicle env (the
-``MergeEnvConfig`` defaults), every ego's state at its entry into the CZ and its
+``HandEnvConfig`` defaults), every ego's state at its entry into the CZ and its
 infeasible steps are collected with the same controller (``--controller``, a registry
 name: its θ drives the study's CAVs and each env's ego), and compared:
 
@@ -70,11 +70,12 @@ def study(seeds: list[int], controller: str) -> tuple[dict[str, list[float]], in
 def env_episodes(kind: str, episodes: int, controller: str) -> tuple[dict[str, list[float]], int, int]:
     from cavmerge import controllers
     from cavmerge.config import load_scenario
-    from cavmerge.env import MergeEnvConfig, StudyMergeEnv, ThreeVehicleMergeEnv
+    from cavmerge.env import StudyEnvConfig, StudyMergeEnv, ThreeVehicleMergeEnv
 
     sc = load_scenario(PAPER)
     if kind == "study_env":
-        env = StudyMergeEnv(sc, MergeEnvConfig(episodes="study", p_self=0.0, study_behaviours=(controller,)))
+        cfg = StudyEnvConfig(action_map="absolute", p_self=0.0, study_behaviours=(controller,))
+        env = StudyMergeEnv(sc, cfg)
     else:
         env = ThreeVehicleMergeEnv(sc)
     ctrl = controllers.make(controller, sc)

@@ -46,6 +46,7 @@ BROKEN = {
     "unknown top-level table": ("[demandd]\nx = 1\n", "demandd: unknown key"),
     "negative rate": ("[demand]\nrate_main_vps = -1.0\n", "demand.rate_main_vps"),
     "both rates zero": ("[demand]\nrate_main_vps = 0.0\nrate_merge_vps = 0.0\n", "must be > 0"),
+    "CAV share above 1": ("[demand]\ncav_share = 1.5\n", "demand.cav_share: must be <= 1 (got 1.5)"),
     "wrong type": ('[demand]\nn_vehicles = "fifty"\n', "demand.n_vehicles"),
     "N = 0": ("[demand]\nn_vehicles = 0\n", "demand.n_vehicles"),
     "missing file": ('[demand]\narrivals_csv = "nowhere.csv"\n', "file not found"),

@@ -15,7 +15,6 @@ ALLOWED = {
 # long ones being split by whoever works on that file now (issue 29): each leaves this list
 # as it is split (the test fails while a split one is still listed)
 PENDING = {
-    "cavmerge/env/merge_env.py:MergeEnvConfig.__post_init__": "issue 29 item 3 (the env config models)",
     "cavmerge/rl/train.py:_train": "issue 29 item 5 (split after item 3 has rewritten rl/train.py)",
 }
 

@@ -138,6 +138,7 @@ batch_size = 16
 buffer_size = 2000
 learning_starts = 250
 [env]
+episodes = "hand"
 max_episode_steps = 40
 """
 

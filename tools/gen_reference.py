@@ -54,6 +54,8 @@ def _value(v: Any) -> str:
     """A default as it would be written in TOML."""
     if v is None:
         return "none"
+    if isinstance(v, BaseModel):
+        return "(a table, below)"
     if isinstance(v, bool):
         return "`true`" if v else "`false`"
     if isinstance(v, str):
@@ -219,6 +221,7 @@ def page() -> str:
     """The text of docs/reference.md as the code describes it now."""
     from cavmerge.cli import build_parser
     from cavmerge.config import Scenario
+    from cavmerge.env.settings import HandEnvConfig, StudyEnvConfig
     from cavmerge.rl.train import TrainConfig
     from cavmerge.run import metrics, steplog
     from cavmerge.study import sweep
@@ -256,12 +259,16 @@ def page() -> str:
     out += _model_tables(SweepFile, "A sweep file")
     out += ["## Training config keys", ""]
     out += [
-        "A training config (`cavmerge train CONFIG`, `configs/train_sac*.toml`). Its `[env]` table",
-        "holds the settings of the training env (`MergeEnvConfig`, `cavmerge/env/merge_env.py`;",
-        'docs/usage.md, "RL").',
+        "A training config (`cavmerge train CONFIG`, `configs/train_sac*.toml`; `cavmerge train",
+        "CONFIG --check` prints it resolved). Every default is the shipped policy's design",
+        "(`cavmerge/policies/sac/`). Its `[env]` table holds the training env's settings",
+        '(`cavmerge/env/settings.py`; docs/usage.md, "RL"): `episodes` picks the env, and with it',
+        "the keys of one of the two tables below (a key of the other env is refused).",
         "",
     ]
     out += _model_tables(TrainConfig, "A training config", instance=TrainConfig())
+    out += _model_tables(StudyEnvConfig, '`[env]` with `episodes = "study"` (the default)', "env.")
+    out += _model_tables(HandEnvConfig, '`[env]` with `episodes = "hand"`', "env.")
     out += ["## CSV columns", ""]
     out += [
         "In the CSVs booleans are `0`/`1`, floats are written in their shortest round-trip form,",

@@ -103,19 +103,17 @@ class Theta:
         base: Theta,
         scale: float,
         bounds: ThetaBounds | None = None,
-        floor: tuple[str, ...] = (),
         fields: tuple[str, ...] = (),
     ) -> Theta:
         """The residual map a ∈ [-1, 1]^n -> θ around ``base``: field by field
         ``θ_i = clip(base_i * scale ** a_i, lower_i, upper_i)`` (a clipped to [-1, 1] first),
         so a = 0 gives ``base`` (clipped to the bounds) and a = ±1 multiplies or divides a
-        field by ``scale`` (> 1). A field named in ``floor`` never goes below its base value:
-        its exponent is ``max(a_i, 0)``. If ``fields`` is given, only those fields move; every
-        other one is its base value whatever its action."""
+        field by ``scale`` (> 1). If ``fields`` is given, only those fields move; every other
+        one is its base value whatever its action."""
         a = np.asarray(action, dtype=float).ravel()
         if a.size != cls.size():
             raise ValueError(f"θ needs {cls.size()} values, got {a.size}")
-        return cls.from_residual_many(a[None, :], base.to_array()[None, :], scale, bounds, floor, fields)[0]
+        return cls.from_residual_many(a[None, :], base.to_array()[None, :], scale, bounds, fields)[0]
 
     @classmethod
     def from_residual_many(
@@ -124,14 +122,13 @@ class Theta:
         bases: np.ndarray,
         scale: float,
         bounds: ThetaBounds | None = None,
-        floor: tuple[str, ...] = (),
         fields: tuple[str, ...] = (),
     ) -> list[Theta]:
         """`from_residual` for a batch: ``actions`` and ``bases`` (the base θ as arrays) of
         shape (n, |θ|), one θ per row, the same doubles as n single calls."""
         if not (math.isfinite(scale) and scale > 1):
             raise ValueError(f"residual scale must be a finite number > 1, got {scale}")
-        floor_mask, fields_mask = cls.field_mask(floor), cls.field_mask(fields)
+        fields_mask = cls.field_mask(fields)
         b = bounds or ThetaBounds()
         a = np.clip(np.asarray(actions, dtype=float), -1.0, 1.0)
         base = np.asarray(bases, dtype=float)
@@ -139,8 +136,6 @@ class Theta:
             raise ValueError(
                 f"θ batch needs actions and bases of shape (n, {cls.size()}), got {a.shape}, {base.shape}"
             )
-        if floor:
-            a = np.where(floor_mask, np.maximum(a, 0.0), a)
         if fields:
             a = np.where(fields_mask, a, 0.0)
         return [cls(*row) for row in np.clip(base * scale**a, b.lower, b.upper).tolist()]

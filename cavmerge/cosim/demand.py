@@ -48,6 +48,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 from xml.sax.saxutils import quoteattr
 
 from cavmerge.control.geometry import ROADS, RoadName
@@ -141,9 +142,25 @@ class VehicleTypes:
         return "\n".join(lines)
 
 
+class DemandRates(Protocol):
+    """What `PoissonDemand` reads of a scenario's ``[demand]`` table: the scenario's
+    `cavmerge.config.DemandConfig`, where these keys are declared, with their defaults and
+    ranges, and checked (once)."""
+
+    @property
+    def rate_main_vps(self) -> float: ...  # [veh/s]
+
+    @property
+    def rate_merge_vps(self) -> float: ...  # [veh/s]
+
+    @property
+    def cav_share(self) -> float: ...
+
+
 @dataclass(frozen=True)
 class PoissonDemand:
-    """Poisson arrivals per road (SPEC §3). Rates [veh/s], times [s], speeds [m/s].
+    """Poisson arrivals per road (SPEC §3) at the rates and CAV share of ``rates`` (a
+    scenario's ``[demand]``). Times [s], speeds [m/s].
 
     A flow runs from ``begin_s`` until ``end_s``; with ``max_vehicles_per_road`` it
     instead stops after that many vehicles of its road (SUMO ``number``; SUMO accepts
@@ -151,23 +168,17 @@ class PoissonDemand:
     written, and the run's time cap is the caller's).
     """
 
-    rate_main_vps: float = 0.3
-    rate_merge_vps: float = 0.3
-    cav_share: float = 1.0
+    rates: DemandRates
     max_vehicles_per_road: int | None = None
     begin_s: float = 0.0
     end_s: float = 3600.0
     depart_speed_mps: float = 15.0
 
+    @property
+    def cav_share(self) -> float:
+        return self.rates.cav_share
+
     def __post_init__(self) -> None:
-        for name in ("rate_main_vps", "rate_merge_vps"):
-            rate = getattr(self, name)
-            if not (math.isfinite(rate) and rate >= 0):
-                raise ConfigError(f"demand.{name} must be >= 0 veh/s, got {rate}")
-        if self.rate_main_vps == 0 and self.rate_merge_vps == 0:
-            raise ConfigError("demand: at least one of rate_main_vps, rate_merge_vps must be > 0 veh/s")
-        if not 0.0 <= self.cav_share <= 1.0:
-            raise ConfigError(f"demand.cav_share must be in [0, 1], got {self.cav_share}")
         if self.max_vehicles_per_road is not None and self.max_vehicles_per_road < 1:
             raise ConfigError(
                 f"demand.max_vehicles_per_road must be >= 1 or None, got {self.max_vehicles_per_road}"
@@ -181,7 +192,7 @@ class PoissonDemand:
 
     def rate(self, road: RoadName) -> float:
         """Arrival rate of ``road`` [veh/s]."""
-        return self.rate_main_vps if road == "main" else self.rate_merge_vps
+        return self.rates.rate_main_vps if road == "main" else self.rates.rate_merge_vps
 
 
 @dataclass(frozen=True)

@@ -278,9 +278,7 @@ class MergeSimulation:
             write_poisson_routes(
                 routes,
                 PoissonDemand(
-                    rate_main_vps=d.rate_main_vps,
-                    rate_merge_vps=d.rate_merge_vps,
-                    cav_share=d.cav_share,
+                    d,
                     max_vehicles_per_road=d.n_vehicles,
                     # SUMO checks the insertion gap at this speed; the real v0 is set just after
                     depart_speed_mps=d.v0_min_mps,

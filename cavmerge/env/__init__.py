@@ -1,8 +1,10 @@
 """Gymnasium environments of cavmerge (SPEC §7); importing this package registers them.
 
 ``gymnasium.make("cavmerge/ThreeVehicleMerge-v0", scenario=..., config=..., **overrides)``
-builds `ThreeVehicleMergeEnv` (the env handles its time limit itself:
-``MergeEnvConfig.max_episode_steps``, so no `TimeLimit` wrapper is registered).
+builds `ThreeVehicleMergeEnv` and ``"cavmerge/StudyMerge-v0"`` `StudyMergeEnv` (each env
+handles its time limit itself: ``max_episode_steps``, so no `TimeLimit` wrapper is
+registered). Their settings are `HandEnvConfig` and `StudyEnvConfig` (`cavmerge.env.settings`,
+a training config's ``[env]`` table; `env_config` builds either from a mapping).
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ from cavmerge.env.merge_env import (
     OBS_NAMES,
     REWARD_TERMS,
     EpisodePlan,
-    MergeEnvConfig,
     NeighbourPlan,
     ObservationEncoder,
     RewardScales,
@@ -26,16 +27,23 @@ __all__ = [
     "OBS_NAMES",
     "REWARD_TERMS",
     "EpisodePlan",
-    "MergeEnvConfig",
     "NeighbourPlan",
     "ObservationEncoder",
     "RewardScales",
     "ThreeVehicleMergeEnv",
 ]
 
+from cavmerge.env.settings import HandEnvConfig, StudyEnvConfig, env_config
 from cavmerge.env.study_env import STUDY_ENV_ID, STUDY_REWARD_TERMS, StudyMergeEnv
 
-__all__ += ["STUDY_ENV_ID", "STUDY_REWARD_TERMS", "StudyMergeEnv"]
+__all__ += [
+    "STUDY_ENV_ID",
+    "STUDY_REWARD_TERMS",
+    "HandEnvConfig",
+    "StudyEnvConfig",
+    "StudyMergeEnv",
+    "env_config",
+]
 
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="cavmerge.env.merge_env:ThreeVehicleMergeEnv")

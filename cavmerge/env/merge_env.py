@@ -22,9 +22,7 @@ origin (the CZ entry):
   it is ahead in the FIFO order) and after i_p (so it is the vehicle *immediately* ahead
   in the order, which makes it the ego's i_c), uniformly on the grid and at least
   ``merge_headway_min_s`` before the ego (1 s: at v0 >= 5 m/s it is then past δ = 3.74 m
-  into its road, and the ego enters inside the merge safe set) -- or, with probability
-  ``p_close_ic`` (default 0), only 1..``close_ic_s``/0.2 steps before it, so that the ego
-  enters outside the merge safe set, the full study's hard case; without i_p the ego
+  into its road, and the ego enters inside the merge safe set); without i_p the ego
   arrives U[``headway_s``] after i_c; the ego alone arrives at t = 0;
 * `reset` runs the simulation (neighbours only) until the ego has entered; the first
   observation is the ego's entry state. i_p / i_c are the core's: the slots follow the
@@ -60,7 +58,8 @@ The same encoder serves an RL controller in `cavmerge run`
 
 Reward (paper eq. SAC_reward), each term normalised to [0, 1] over the admissible range
 by a stated scale (`RewardScales`; the heading term exceeds 1 only where the real heading
-error exceeds the MPC's bound) and weighted by a β of `MergeEnvConfig`::
+error exceeds the MPC's bound) and weighted by a β of `HandEnvConfig`
+(`cavmerge.env.settings`, the ``[env]`` keys of ``episodes = "hand"``)::
 
     R = -( β1 (a/a_s)^2 + β2 (φ/φ_s)^2 + β3 ((v - v_des)/v_s)^2 + β4 ((ψ - ψ_des)/ψ_s)^2
            + β5 f_v(v_0, a)/f_s )  -  I_inf [infeasible or breach]  -  P_term [ends by failure]
@@ -87,10 +86,9 @@ Every term is in ``info["reward_terms"]`` (weighted, signed: they sum to the rew
 unweighted and normalised, in ``info["reward_raw"]``.
 
 terminated: the ego has left the CZ (reached the end of the exit; ``info["is_success"]``),
-or a breach (always), or an infeasible step if ``terminate_on_infeasible`` (default
-False: the least-violation fallback keeps the ego driving, and the paper counts the
-infeasible steps of whole runs). truncated: ``max_episode_steps`` steps (default 150 =
-30 s) without termination; never both.
+or a breach (an infeasible step does not end it: the least-violation fallback keeps the
+ego driving, and the paper counts the infeasible steps of whole runs). truncated:
+``max_episode_steps`` steps (default 150 = 30 s) without termination; never both.
 
 libsumo runs one simulation per process: `reset` starts a new one (closing this env's
 previous one), the step that ends an episode closes it, and `close` closes SUMO. A
@@ -107,7 +105,7 @@ import math
 import tempfile
 import weakref
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -121,6 +119,7 @@ from cavmerge.control.mpc import MPC
 from cavmerge.control.theta import PRESETS, Theta, ThetaBounds
 from cavmerge.cosim.demand import Arrival
 from cavmerge.cosim.simulation import CavStep, MergeSimulation, Vehicle, VehicleView, scenario_vehicle_types
+from cavmerge.env.settings import HandEnvConfig, env_config
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
 from cavmerge.run.metrics import Breaches, fuel_rate_ml_s
@@ -138,207 +137,6 @@ REWARD_TERMS = ("accel", "steer", "speed", "heading", "fuel", "infeasibility", "
 NeighbourKind = Literal["human", "mpc"]
 Role = Literal["ip", "ic"]
 WARMUP_LIMIT_S = 60.0  # [s] the ego must have entered this long after its scheduled arrival
-
-
-def _interval(name: str, value: tuple[float, float], lo: float = 0.0, hi: float = math.inf) -> None:
-    a, b = value
-    if not (math.isfinite(a) and math.isfinite(b) and lo <= a <= b <= hi):
-        raise ConfigError(f"env.{name} must be [low, high] with {lo} <= low <= high <= {hi}, got {value}")
-
-
-@dataclass(frozen=True)
-class MergeEnvConfig:
-    """Settings of `ThreeVehicleMergeEnv`. Units in the names; ranges are (low, high)."""
-
-    max_episode_steps: int = 150  # truncation after this many steps (150 x 0.2 s = 30 s)
-    # reward (paper eq. SAC_reward): weights of the normalised terms, beta_q in [0, 1] (paper)
-    beta_accel: float = 1.0  # β1, on (a / a_s)^2
-    beta_steer: float = 1.0  # β2, on (φ / φ_s)^2
-    beta_speed: float = 1.0  # β3, on ((v - v_des) / v_s)^2
-    beta_heading: float = 1.0  # β4, on ((ψ - ψ_des) / ψ_s)^2
-    beta_fuel: float = 1.0  # β5, on f_v / f_s
-    infeasible_penalty: float = 10.0  # I_inf per infeasible (or breaching) step (>> Σβ = 5)
-    termination_penalty: float = 100.0  # extra penalty when a failure ends the episode
-    terminate_on_infeasible: bool = False  # an infeasible step also ends the episode
-    # episode randomisation
-    p_ip: float = 0.75  # probability that i_p exists
-    p_ic: float = 0.75  # probability that i_c exists
-    p_human: float = 0.5  # probability that a neighbour is human-driven (else an MPC-CBF CAV)
-    v0_mps: tuple[float, float] = (5.0, 15.0)  # initial speeds ~ U (paper)
-    headway_s: tuple[float, float] = (1.2, 4.0)  # arrival of i_p -> ego
-    # i_c arrives at least this long before the ego: at v0 >= 5 m/s it is then >= 5 m into its road,
-    # past delta = 3.74 m, so the ego enters inside the merge safe set (b_merge >= 0 at s = 0)
-    merge_headway_min_s: float = 1.0
-    # probability that an existing i_c arrives instead only 1..round(close_ic_s / dt) steps before
-    # the ego, which then enters outside (or at the edge of) the merge safe set, as close arrivals
-    # on the two roads do in the full study; 0 (default) draws nothing, so earlier configs'
-    # episodes stay exactly as they were
-    p_close_ic: float = 0.0
-    close_ic_s: float = 0.6
-    ego_lateral_offset_m: float = 0.3  # ego's lateral offset at entry ~ U[-x, x]
-    ego_heading_offset_rad: float = 0.03  # ego's heading offset at entry ~ U[-x, x]
-    human_speed_mps: tuple[float, float] = (9.0, 15.0)  # human desired speed (<= v_des)
-    human_sigma: tuple[float, float] = (0.0, 0.8)  # Krauss imperfection
-    human_tau_s: tuple[float, float] = (0.8, 1.5)  # Krauss time headway
-    neighbour_theta_spread: float = 0.5  # MPC neighbour: preset action ± this, per field
-    noise_accel_mps2: tuple[float, float] = (0.0, 0.3)  # std of the MPC neighbour's a noise ~ U
-    noise_steer_rad: tuple[float, float] = (0.0, 0.005)  # std of its steering noise ~ U
-    # observation scaling
-    obs_margin_m: float = 5.0  # the CZ's bounding box widened by this on every side
-    obs_heading_margin_rad: float = 0.5  # heading range widened by this on both sides
-    # where the episodes come from: "hand" (this env's drawn arrival tables, above) or "study"
-    # (`cavmerge.env.study_env.StudyMergeEnv`: the ego is one CAV of a full co-simulation run of
-    # the scenario on a training seed; the settings below, and the reward in the study's units)
-    # or "fleet" (`cavmerge.rl.fleet`: every CAV of such runs over the operating envelope an
-    # agent, one transition per CAV and step, the study's reward; `cavmerge train` only)
-    episodes: Literal["hand", "study", "fleet"] = "hand"
-    study_seeds: tuple[int, int] = (1000, 100_999)  # SUMO seeds of the training runs (inclusive)
-    study_behaviours: tuple[str, ...] = (  # the other CAVs' controller (registry names) ...
-        "conservative", "moderately-conservative", "moderately-aggressive", "aggressive", "scheduled",
-    )  # fmt: skip
-    p_self: float = 0.5  # ... or, with this probability, the policy being trained
-    w_half_u2: float = 1.0  # study reward: weight per m^2/s^3 of ½ a^2 dt
-    w_fuel: float = 0.5  # per mL of polynomial fuel
-    w_time: float = 0.5  # per s in the CZ
-    # how an action becomes θ (`cavmerge.controllers.ActionMap`): "absolute" (the affine map
-    # `Theta.from_action` onto the θ bounds) or "residual" (`Theta.from_residual`: the
-    # ``residual_base`` controller's θ for the same view, each field multiplied by
-    # ``residual_scale ** a_i``; a = 0 is that controller). Study episodes only.
-    action_map: Literal["absolute", "residual"] = "absolute"
-    residual_base: str = "scheduled"
-    residual_scale: float = 4.0
-    residual_floor: tuple[str, ...] = ()  # θ fields a residual never lowers below the base's
-    residual_fields: tuple[str, ...] = ()  # the θ fields a residual moves (empty: all)
-    # what the residual moves: "theta" (the base controller's θ for the view) or "base" (the
-    # gain schedule's own base θ, which then goes through the schedule's state rule)
-    residual_on: Literal["theta", "base"] = "theta"
-    # the study reward's time term per step: "per_step" (dt: the episode's sum is its time in
-    # the CZ) or "progress" (dt - Δs / v_des: the time lost against driving at v_des, whose sum
-    # is the time in the CZ minus the constant path length / v_des -- the same episode total
-    # up to a constant, but paid at the step that loses the time, not at the episode's end)
-    time_cost: Literal["per_step", "progress"] = "per_step"
-    w_deviation: float = 0.0  # study reward: per unit of mean(a_i²) per step (pull to the base)
-    # study reward: the time the ego costs the CAVs behind it and the next entrants, priced at
-    # this share of the time price (`cavmerge.env.study_env`; 0: not counted)
-    w_others_time: float = 0.0
-    # the time term's weight: "fixed" (w_time throughout) or "budget" (a Lagrange multiplier
-    # that `cavmerge train` adapts, from w_time, at every evaluation: the evaluation episodes,
-    # the same situations each time (the eval env re-seeded), measure the ego's time lost per
-    # episode; the first evaluation -- the starting policy, for a residual policy its base
-    # controller -- sets the budget (x 1 + time_budget_margin), and each later one moves the
-    # price by exp(time_price_rate * relative excess), clipped to [0, time_price_max])
-    time_price: Literal["fixed", "budget"] = "fixed"
-    # what measures the time against the budget: "episodes" (the three-vehicle evaluation
-    # episodes, above) or "study" (full co-simulation runs of the training scenario on the
-    # training seeds ``time_budget_seeds``, in a child process, every ``eval_freq_steps``: the
-    # policy's mean travel time against the ``residual_base`` controller's on the same seeds,
-    # x 1 + time_budget_margin; the price moves by exp(time_price_rate * relative excess), so
-    # there a 1 % excess at rate 50 is a factor e^0.5)
-    time_budget_source: Literal["episodes", "study"] = "episodes"
-    time_budget_seeds: tuple[int, ...] = (1000, 1001, 1002, 1003)
-    time_budget_margin: float = 0.0
-    time_price_rate: float = 1.0
-    time_price_max: float = 500.0
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1):
-            raise ConfigError(f"env.max_episode_steps must be an integer >= 1, got {self.max_episode_steps}")
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name.startswith("beta_") and not 0.0 <= value <= 1.0:
-                raise ConfigError(f"env.{f.name} must be in [0, 1] (paper), got {value}")
-            if f.name.startswith("p_") and not 0.0 <= value <= 1.0:
-                raise ConfigError(f"env.{f.name} must be a probability in [0, 1], got {value}")
-        for name in (
-            "infeasible_penalty",
-            "termination_penalty",
-            "merge_headway_min_s",
-            "close_ic_s",
-            "ego_lateral_offset_m",
-            "ego_heading_offset_rad",
-            "neighbour_theta_spread",
-            "obs_margin_m",
-            "obs_heading_margin_rad",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
-        if self.episodes not in ("hand", "study", "fleet"):
-            raise ConfigError(f"env.episodes must be 'hand', 'study' or 'fleet', got {self.episodes!r}")
-        _interval("study_seeds", self.study_seeds)
-        if not (self.study_behaviours and all(isinstance(b, str) for b in self.study_behaviours)):
-            raise ConfigError(
-                f"env.study_behaviours must be a non-empty list of names, got {self.study_behaviours}"
-            )
-        for name in ("w_half_u2", "w_fuel", "w_time", "w_deviation", "w_others_time"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
-        if self.action_map not in ("absolute", "residual"):
-            raise ConfigError(f"env.action_map must be 'absolute' or 'residual', got {self.action_map!r}")
-        if not (isinstance(self.residual_base, str) and self.residual_base):
-            raise ConfigError(f"env.residual_base must be a controller name, got {self.residual_base!r}")
-        if not (math.isfinite(self.residual_scale) and self.residual_scale > 1):
-            raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
-        if self.residual_on not in ("theta", "base"):
-            raise ConfigError(f"env.residual_on must be 'theta' or 'base', got {self.residual_on!r}")
-        if self.time_price not in ("fixed", "budget"):
-            raise ConfigError(f"env.time_price must be 'fixed' or 'budget', got {self.time_price!r}")
-        for name in ("time_price_rate", "time_price_max"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ConfigError(f"env.{name} must be a finite number >= 0, got {value}")
-        if not (math.isfinite(self.time_budget_margin) and self.time_budget_margin > -1):
-            raise ConfigError(
-                f"env.time_budget_margin must be a finite number > -1, got {self.time_budget_margin}"
-            )
-        if self.time_budget_source not in ("episodes", "study"):
-            raise ConfigError(
-                f"env.time_budget_source must be 'episodes' or 'study', got {self.time_budget_source!r}"
-            )
-        seeds = self.time_budget_seeds
-        if not (
-            seeds
-            and all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)
-            and min(seeds) >= self.study_seeds[0]
-            and max(seeds) <= self.study_seeds[1]
-        ):
-            raise ConfigError(
-                "env.time_budget_seeds must be a non-empty list of training seeds inside env.study_seeds "
-                f"{list(self.study_seeds)} (never a validation or test seed), got {list(seeds)}"
-            )
-        if self.time_price == "budget" and not (0 < self.w_time <= self.time_price_max):
-            raise ConfigError(
-                f"env.time_price = 'budget' starts from env.w_time, which must be in (0, time_price_max = "
-                f"{self.time_price_max}], got {self.w_time}"
-            )
-        if self.time_price == "budget" and self.episodes not in ("study", "fleet"):
-            raise ConfigError("env.time_price = 'budget' needs env.episodes = 'study' or 'fleet'")
-        if self.time_budget_source == "study" and self.time_price != "budget":
-            raise ConfigError("env.time_budget_source = 'study' needs env.time_price = 'budget'")
-        if self.time_cost not in ("per_step", "progress"):
-            raise ConfigError(f"env.time_cost must be 'per_step' or 'progress', got {self.time_cost!r}")
-        if not all(isinstance(f, str) for f in (*self.residual_floor, *self.residual_fields)):
-            raise ConfigError(
-                "env.residual_floor and env.residual_fields must be lists of θ field names, got "
-                f"{self.residual_floor} and {self.residual_fields}"
-            )
-        if self.action_map == "residual" and self.episodes not in ("study", "fleet"):
-            raise ConfigError("env.action_map = 'residual' needs env.episodes = 'study' or 'fleet'")
-        _interval("v0_mps", self.v0_mps)
-        _interval("headway_s", self.headway_s)
-        _interval("human_speed_mps", self.human_speed_mps)
-        _interval("human_sigma", self.human_sigma, hi=1.0)
-        _interval("human_tau_s", self.human_tau_s)
-        _interval("noise_accel_mps2", self.noise_accel_mps2)
-        _interval("noise_steer_rad", self.noise_steer_rad)
-        if self.human_speed_mps[0] <= 0 or self.human_tau_s[0] <= 0:
-            raise ConfigError("env.human_speed_mps and env.human_tau_s must be > 0")
-        if self.headway_s[0] < self.merge_headway_min_s + 0.2:
-            raise ConfigError(
-                f"env.headway_s low end ({self.headway_s[0]} s) must leave room for i_c between i_p and "
-                f"the ego: >= merge_headway_min_s + 0.2 s = {self.merge_headway_min_s + 0.2} s"
-            )
 
 
 @dataclass(frozen=True)
@@ -372,9 +170,8 @@ class ObservationEncoder:
     virtual: np.ndarray  # (4,) state of the virtual vehicle that stands in for an absent one
 
     @classmethod
-    def from_scenario(
-        cls, sc: Scenario, margin_m: float = 5.0, heading_margin_rad: float = 0.5
-    ) -> ObservationEncoder:
+    def from_scenario(cls, sc: Scenario, margin_m: float, heading_margin_rad: float) -> ObservationEncoder:
+        """The encoder of ``sc`` with the env's ``obs_margin_m`` and ``obs_heading_margin_rad``."""
         geom = sc.geometry_params()
         half = geom.lane_width_m / 2.0
         pts = np.concatenate([lane_points(geom, road) for road in ROADS])
@@ -534,7 +331,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ``scenario``: a `Scenario`, a scenario file (TOML) or None for the paper's defaults
     (geometry, vehicle, barriers, MPC and θ bounds are used; its demand is not).
-    ``config``: `MergeEnvConfig`, or keyword overrides of its fields in ``**overrides``.
+    ``config``: `HandEnvConfig`, or keyword overrides of its keys in ``**overrides``.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
@@ -542,7 +339,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
     def __init__(
         self,
         scenario: Scenario | str | Path | None = None,
-        config: MergeEnvConfig | None = None,
+        config: HandEnvConfig | None = None,
         render_mode: str | None = None,
         **overrides: Any,
     ) -> None:
@@ -552,13 +349,12 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         self.render_mode = render_mode
         scenario = scenario_of(scenario)
         self.scenario: Scenario = scenario
-        cfg = config or MergeEnvConfig()
-        if overrides:
-            unknown = sorted(set(overrides) - {f.name for f in fields(MergeEnvConfig)})
-            if unknown:
-                raise ConfigError(f"unknown env setting(s): {', '.join(unknown)}")
-            cfg = replace(cfg, **overrides)
-        self.config: MergeEnvConfig = cfg
+        cfg = config or HandEnvConfig()
+        if overrides:  # validated as a file's [env] table is
+            cfg = env_config({**cfg.model_dump(), **overrides})
+        if not isinstance(cfg, HandEnvConfig):
+            raise ConfigError(f"ThreeVehicleMergeEnv takes env.episodes = 'hand', got {cfg.episodes!r}")
+        self.config: HandEnvConfig = cfg
         if cfg.v0_mps[1] > scenario.vehicle.v_max_mps:
             raise ConfigError(
                 f"env.v0_mps ({cfg.v0_mps}) must not exceed vehicle.v_max_mps "
@@ -618,9 +414,6 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         n_merge = max(1, math.ceil(cfg.merge_headway_min_s / dt - 1e-9))
         n_ego = int(rng.integers(n_min, n_max + 1)) if (has_ip or has_ic) else 0
         n_ic = int(rng.integers(1 if has_ip else 0, max(n_ego - n_merge, 1 if has_ip else 0) + 1))
-        if has_ic and cfg.p_close_ic > 0 and rng.random() < cfg.p_close_ic:
-            n_close = max(1, round(cfg.close_ic_s / dt))
-            n_ic = max(n_ego - int(rng.integers(1, n_close + 1)), 1 if has_ip else 0)
         neighbours = []
         for role, present, road, n_arr, kind, speed in (
             ("ip", has_ip, ego_road, 0, kinds[0], v0[1]),
@@ -696,7 +489,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             self._tmp = temporary_dir("cavmerge_env_")  # a killed process's is removed by the next
         self.mpc.reset()  # no warm start carries over from the previous episode
         # the episode's arrival table places the ego's entry itself (e.g. outside the merge safe
-        # set with p_close_ic): the core's entry admission would hold such an ego back
+        # set): the core's entry admission would hold such an ego back
         sim = MergeSimulation(
             self.scenario.model_copy(update={"entry": EntryConfig(mode="open")}),
             self._ctrl,
@@ -762,7 +555,7 @@ class ThreeVehicleMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             self._view = sim.view(self._ego_id)
         breach, infeasible = bool(breached), bool(last.result.infeasible)
-        failed = breach or (infeasible and cfg.terminate_on_infeasible)
+        failed = breach
         terms, raw = self._reward(x_old, last.u, last.x_next, infeasible or breach, failed)
         terminated = bool(reached_exit or failed)
         truncated = bool(not terminated and self._steps >= cfg.max_episode_steps)

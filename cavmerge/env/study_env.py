@@ -17,9 +17,9 @@ episode:
   ``study_behaviours`` (registry names: the presets, ``scheduled``); it ends when its
   ``demand.n_vehicles`` have left (or after a breach or a truncation), and the next
   reset starts the next run;
-* the agent's action gives the ego's θ each step (`controllers.ActionMap`: the affine
-  `Theta.from_action` onto the scenario's bounds, or with ``action_map = "residual"`` a
-  multiplicative residual on the ``residual_base`` controller's θ for the same view),
+* the agent's action gives the ego's θ each step (`controllers.ActionMap`: by default a
+  multiplicative residual on the gain schedule's base θ, the shipped design; or the affine
+  `Theta.from_action` onto the scenario's bounds with ``action_map = "absolute"``),
   passed to the run's step for the ego (`MergeSimulation.step`'s ``agents``), until it
   leaves the CZ (terminated), breaches (terminated, with ``termination_penalty``; a breach
   as the metrics count it, `metrics.Breaches`, as in `ThreeVehicleMergeEnv`) or has been in
@@ -31,11 +31,9 @@ i_p and i_c are the core's). Reward in the study's units (`metrics`), per step o
     r = -(w_half_u2 * ½ a² dt + w_fuel * f_v(v, a) dt + w_time * τ)
         - infeasible_penalty * [step infeasible] - termination_penalty * [breach]
 
-and ``- w_deviation * mean(a_i²)`` over the fields the action moves (a pull towards the
-base controller of a residual policy, 0 by default), with τ = dt (``time_cost =
-"per_step"``) or τ = dt - Δs / v_des (``"progress"``: the time lost this step against
-driving at v_des; its episode sum is the time in the CZ minus the constant path length /
-v_des),
+with τ = dt (``time_cost = "per_step"``) or τ = dt - Δs / v_des (``"progress"``, the
+default: the time lost this step against driving at v_des; its episode sum is the time in
+the CZ minus the constant path length / v_des),
 
 and ``- w_time * w_others_time * τ_others`` (0 by default): the time that the ego's
 behaviour costs the others this step -- τ_others sums dt - Δs / v_des over the CAVs in the
@@ -48,6 +46,8 @@ for the waits and the slowing down it causes behind it;
 with ½u² in m²/s³, the polynomial fuel in mL and time in s, so that the episode return
 is minus a weighted sum of the ego's table metrics (½u², fuel, travel time in the CZ),
 its infeasible steps and its breaches. Every term is in ``info["reward_terms"]``.
+The settings are `StudyEnvConfig` (`cavmerge.env.settings`: the ``[env]`` keys of
+``episodes = "study"``); its defaults are the shipped policy's.
 """
 
 from __future__ import annotations
@@ -69,7 +69,6 @@ from cavmerge.controllers import ActionMap, Controller, VehicleView
 from cavmerge.cosim.simulation import MergeSimulation
 from cavmerge.env.merge_env import (
     OBS_NAMES,
-    MergeEnvConfig,
     ObservationEncoder,
     _check_free,
     _checked_action,
@@ -78,12 +77,13 @@ from cavmerge.env.merge_env import (
     _release,
     scenario_of,
 )
+from cavmerge.env.settings import StudyEnvConfig
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
 from cavmerge.run.metrics import Breaches, fuel_rate_ml_s
 
 STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
-STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "others_time", "infeasibility", "termination", "deviation")
+STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "others_time", "infeasibility", "termination")
 WAIT_LIMIT_S = 600.0  # [s] simulated time a reset may wait for the next CAV to enter
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (n, 14) -> actions (n, |θ|)
@@ -125,7 +125,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
     def __init__(
         self,
         scenario: Scenario | str | Path | None = None,
-        config: MergeEnvConfig | None = None,
+        config: StudyEnvConfig | None = None,
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
@@ -133,14 +133,10 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ConfigError(f"StudyMergeEnv has no render modes, got render_mode={render_mode!r}")
         scenario = scenario_of(scenario)
         self.scenario: Scenario = scenario
-        self.config: MergeEnvConfig = config or MergeEnvConfig(episodes="study")
-        cfg = self.config
-        for name in cfg.study_behaviours:
-            if name == "rl":
-                raise ConfigError(
-                    "env.study_behaviours: 'rl' (a shipped policy) is not a behaviour; use p_self"
-                )
-            controllers.check_name(name, "env.study_behaviours")
+        cfg = config or StudyEnvConfig()
+        if not isinstance(cfg, StudyEnvConfig):
+            raise ConfigError(f"StudyMergeEnv takes env.episodes = 'study', got {cfg.episodes!r}")
+        self.config: StudyEnvConfig = cfg
         self.theta_bounds = scenario.theta_bounds_params()
         self.time_price = float(cfg.w_time)  # the time term's weight (`set_time_price`)
         self.encoder = ObservationEncoder.from_scenario(
@@ -153,15 +149,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
         )
         self.dt = self.mpc.settings.dt_s  # the step: the MPC's
         self._behaviours = {n: controllers.make(n, scenario) for n in cfg.study_behaviours}
-        self.action_map = ActionMap(
-            scenario,
-            cfg.action_map,
-            cfg.residual_base,
-            cfg.residual_scale,
-            cfg.residual_floor,
-            cfg.residual_fields,
-            cfg.residual_on,
-        )
+        self.action_map = ActionMap(scenario, cfg.action_settings())
         self.v_des = scenario.limits().v_des_mps
         self._self: PolicyBehaviour | None = None
         self._tmp: tempfile.TemporaryDirectory | None = None
@@ -279,7 +267,6 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "others_time": self._others_lost(behind, waits),
             "infeasibility": float(infeasible),
             "termination": float(breach),
-            "deviation": self.action_map.deviation(a),
         }
         terms = self._reward(raw)
         terminated = bool(reached_exit or breach)
@@ -338,7 +325,6 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "others_time": self.time_price * cfg.w_others_time,
             "infeasibility": cfg.infeasible_penalty,
             "termination": cfg.termination_penalty,
-            "deviation": cfg.w_deviation,
         }
         return {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
 

@@ -16,9 +16,22 @@ import sys
 from typing import Any
 
 
+def _check(args: argparse.Namespace) -> int:
+    """``--check``: the config validated (its scenario too) and printed resolved, as the
+    training folder's config.toml would hold it; nothing is trained or written."""
+    from cavmerge.io import toml_text
+    from cavmerge.rl.train import load_train_config, with_overrides
+
+    cfg = with_overrides(load_train_config(args.config), steps=args.steps, seed=args.seed, device=args.device)
+    print(toml_text(cfg.resolved(str(cfg.scenario) if cfg.scenario is not None else "")), end="")
+    return 0
+
+
 def _train(args: argparse.Namespace) -> int:
     from cavmerge.rl.train import TrainingInterrupted, one_line, train
 
+    if args.check:
+        return _check(args)
     try:
         res = train(
             args.config,
@@ -66,6 +79,12 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--device", help="torch device: cpu, cuda, cuda:N or auto (default: the config's, cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="validate CONFIG (and its scenario), print it resolved (TOML, as config.toml would hold it), "
+        "train nothing",
+    )
     p.set_defaults(func=_train)
     return p
 

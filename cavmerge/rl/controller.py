@@ -20,7 +20,7 @@ import logging
 import pickle
 import zipfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +29,8 @@ from stable_baselines3.common.policies import BasePolicy
 
 from cavmerge.config import Scenario
 from cavmerge.control.theta import Theta
-from cavmerge.controllers import ActionMap, VehicleView
-from cavmerge.env import OBS_NAMES, MergeEnvConfig, ObservationEncoder
+from cavmerge.controllers import ActionMap, ActionSettings, VehicleView
+from cavmerge.env import OBS_NAMES, ObservationEncoder, StudyEnvConfig
 from cavmerge.errors import ConfigError
 from cavmerge.io import scratch_env_dir
 from cavmerge.rl.sac import DualRateSAC
@@ -39,6 +39,11 @@ log = logging.getLogger(__name__)
 
 # where the package's shipped policy lives (with its training config and curves beside it)
 DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policies" / "sac" / "policy.zip"
+# what a policy file that records no setting of its map meant when it was written: the
+# affine map (a file from before residual maps), every field moved, the residual on θ (from
+# before ``residual_on``); a file records every setting since
+_UNRECORDED = {"action_map": "absolute", "residual_fields": (), "residual_on": "theta"}
+_OBS = StudyEnvConfig.model_fields  # the observation margins' defaults (both envs share them)
 _LOAD_ERRORS = (
     ValueError,
     KeyError,
@@ -60,25 +65,42 @@ class TrainedPolicy:
 
     path: Path
     policy: BasePolicy  # SB3 SAC policy (actor + critics), on the CPU, eval mode
-    obs_margin_m: float  # `MergeEnvConfig.obs_margin_m` of its training env [m]
-    obs_heading_margin_rad: float  # `MergeEnvConfig.obs_heading_margin_rad` [rad]
-    # `MergeEnvConfig.action_map` / ``residual_base`` / ``residual_scale`` of its training env
-    # (policies written before residual maps existed are "absolute")
-    action_map: str
-    residual_base: str
-    residual_scale: float
-    residual_floor: tuple[str, ...]
-    residual_fields: tuple[str, ...]
-    residual_on: str
+    obs_margin_m: float  # ``[env] obs_margin_m`` of its training env [m]
+    obs_heading_margin_rad: float  # ``[env] obs_heading_margin_rad`` [rad]
+    actions: ActionSettings  # its training env's action map (`controllers.ActionSettings`)
     # κ in (0, 1]: the share of its trained reach a residual policy is run with -- its
     # actions a become κ·a, i.e. ``residual_scale ** κ`` per unit action (1 = as trained;
     # `write_reach` sets it, chosen on validation seeds like a checkpoint)
     residual_reach: float = 1.0
 
     @property
+    def action_map(self) -> str:
+        return self.actions.action_map
+
+    @property
+    def residual_base(self) -> str:
+        return self.actions.residual_base
+
+    @property
+    def residual_scale(self) -> float:
+        return self.actions.residual_scale
+
+    @property
+    def residual_fields(self) -> tuple[str, ...]:
+        return self.actions.residual_fields
+
+    @property
+    def residual_on(self) -> str:
+        return self.actions.residual_on
+
+    @property
     def effective_scale(self) -> float:
         """The residual map's factor per unit action as run: ``residual_scale ** residual_reach``."""
         return float(self.residual_scale**self.residual_reach)
+
+    def run_settings(self) -> ActionSettings:
+        """The map as run: `actions` with the reach applied to its scale."""
+        return replace(self.actions, residual_scale=self.effective_scale)
 
 
 def _is_reach(value: object) -> bool:
@@ -111,25 +133,30 @@ def load_policy(path: str | Path) -> TrainedPolicy:
             f"policy file {p} was trained for observations {obs_shape} and actions {act_shape}; "
             f"this cavmerge needs ({len(OBS_NAMES)},) and ({Theta.size()},)"
         )
-    defaults = MergeEnvConfig()
-    settings = getattr(model, "observation_settings", None) or {}
-    acts = getattr(model, "action_settings", None) or {}
-    reach = acts.get("residual_reach", 1.0)
+    obs = getattr(model, "observation_settings", None) or {}
+    acts = dict(getattr(model, "action_settings", None) or {})
+    reach = acts.pop("residual_reach", 1.0)
     if not _is_reach(reach):
         raise ConfigError(f"policy file {p}: residual_reach must be a number in (0, 1], got {reach!r}")
+    if acts.pop("residual_floor", None):  # a knob of earlier designs, no longer applied
+        raise ConfigError(
+            f"policy file {p}: trained with residual_floor, which this cavmerge no longer applies"
+        )
+    known = {**_UNRECORDED, **{k: v for k, v in acts.items() if v is not None}}
+    try:
+        actions = ActionSettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in known.items()})
+    except (ConfigError, TypeError) as exc:
+        raise ConfigError(f"policy file {p}: its action settings are not valid: {exc}") from None
     policy = model.policy
     policy.set_training_mode(False)
     return TrainedPolicy(
         path=p,
         policy=policy,
-        obs_margin_m=float(settings.get("obs_margin_m", defaults.obs_margin_m)),
-        obs_heading_margin_rad=float(settings.get("obs_heading_margin_rad", defaults.obs_heading_margin_rad)),
-        action_map=str(acts.get("action_map", defaults.action_map)),
-        residual_base=str(acts.get("residual_base") or defaults.residual_base),
-        residual_scale=float(acts.get("residual_scale", defaults.residual_scale)),
-        residual_floor=tuple(acts.get("residual_floor", defaults.residual_floor)),
-        residual_fields=tuple(acts.get("residual_fields", defaults.residual_fields)),
-        residual_on=str(acts.get("residual_on", defaults.residual_on)),
+        obs_margin_m=float(obs.get("obs_margin_m", _OBS["obs_margin_m"].default)),
+        obs_heading_margin_rad=float(
+            obs.get("obs_heading_margin_rad", _OBS["obs_heading_margin_rad"].default)
+        ),
+        actions=actions,
         residual_reach=float(reach),
     )
 
@@ -178,7 +205,7 @@ class RLController:
         if policy_path is None and not path.is_file():
             raise ConfigError(
                 f"no trained policy ships with this cavmerge yet ({path}); train one with "
-                "`cavmerge train configs/train_sac.toml` and pass its policy.zip"
+                "`cavmerge train configs/train_sac_residual_r2.toml` and pass its policy.zip"
             )
         # one small forward pass per step: extra threads only contend (one SUMO/MPC per process,
         # several processes per machine in a sweep; 2 threads on a busy 2-core machine were
@@ -190,16 +217,7 @@ class RLController:
             scenario, self.trained.obs_margin_m, self.trained.obs_heading_margin_rad
         )
         self.bounds = scenario.theta_bounds_params()
-        t = self.trained
-        self.action_map = ActionMap(
-            scenario,
-            t.action_map,
-            t.residual_base,
-            t.effective_scale,
-            t.residual_floor,
-            t.residual_fields,
-            t.residual_on,
-        )
+        self.action_map = ActionMap(scenario, self.trained.run_settings())
 
     def actions(self, views: Sequence[VehicleView]) -> np.ndarray:
         """The policy's deterministic actions, shape (len(views), |θ|), in [-1, 1]."""

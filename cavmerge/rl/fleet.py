@@ -12,7 +12,7 @@ step into a transition ``(obs, action, reward, next_obs, terminated)`` of its ow
   into the θ the CAV's MPC solves with (the one the step rows record);
 * reward: `StudyMergeEnv`'s per-step reward in the study's units, for that CAV -- ½ a² dt
   [m²/s³], the polynomial fuel [mL], the time term (dt or dt - Δs / v_des [s]), infeasible
-  steps and breaches, the deviation pull -- and the time the CAV costs the others this
+  steps and breaches -- and the time the CAV costs the others this
   step (``w_others_time``): dt - Δs / v_des of every vehicle in the CZ (CAV or human) whose
   i_p or i_c it is, plus dt for each road whose next entrant waits at its origin while it
   is the latest vehicle to have entered on that road or on either road, so that waits and
@@ -63,12 +63,12 @@ from cavmerge.controllers import ActionMap, VehicleView
 from cavmerge.cosim.simulation import MergeSimulation, StepRow
 from cavmerge.env.merge_env import (
     OBS_NAMES,
-    MergeEnvConfig,
     ObservationEncoder,
     _check_free,
     _claim,
     _release,
 )
+from cavmerge.env.settings import StudyEnvConfig
 from cavmerge.env.study_env import STUDY_REWARD_TERMS
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
@@ -197,7 +197,7 @@ class FleetCollector:
     def __init__(
         self,
         base: Scenario,
-        config: MergeEnvConfig,
+        config: StudyEnvConfig,
         act: ActFn | None = None,
         envelope: Envelope | None = None,
         seed: int = 0,
@@ -242,10 +242,7 @@ class FleetCollector:
         self.scenario = sc
         self.v_des = sc.limits().v_des_mps
         self.encoder = ObservationEncoder.from_scenario(sc, cfg.obs_margin_m, cfg.obs_heading_margin_rad)
-        self.action_map = ActionMap(
-            sc, cfg.action_map, cfg.residual_base, cfg.residual_scale, cfg.residual_floor,
-            cfg.residual_fields, cfg.residual_on,
-        )  # fmt: skip
+        self.action_map = ActionMap(sc, cfg.action_settings())
         if self._tmp is None:
             self._tmp = temporary_dir("cavmerge_fleet_")
         mpc = MPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
@@ -345,7 +342,6 @@ class FleetCollector:
             "others_time": self._others_lost(sim, behind),
             "infeasibility": float(res.infeasible),
             "termination": float(breach),
-            "deviation": self.action_map.deviation(a),
         }
         weights = self._weights()
         terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
@@ -389,7 +385,6 @@ class FleetCollector:
             "others_time": self.time_price * cfg.w_others_time,
             "infeasibility": cfg.infeasible_penalty,
             "termination": cfg.termination_penalty,
-            "deviation": cfg.w_deviation,
         }
 
     # -------------------------------------------------------------- others' time
@@ -577,7 +572,7 @@ class FleetSAC(DualRateSAC):
 
 
 # ------------------------------------------------------------- worker processes
-def _worker_main(conn: Any, base: Scenario, config: MergeEnvConfig, envelope: Envelope, seed: int,
+def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: Envelope, seed: int,
                  policy_kwargs: dict[str, Any], worker: int) -> None:  # fmt: skip
     """A collection worker: its own `FleetCollector` (its own SUMO) and a copy of the actor.
 
@@ -644,7 +639,7 @@ class ParallelFleet:
     def __init__(
         self,
         base: Scenario,
-        config: MergeEnvConfig,
+        config: StudyEnvConfig,
         workers: int,
         envelope: Envelope | None = None,
         seed: int = 0,

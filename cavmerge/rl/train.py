@@ -1,7 +1,11 @@
-"""SAC training of the θ policy on the three-vehicle env (SPEC §8): ``cavmerge train``.
+"""SAC training of the θ policy (SPEC §8): ``cavmerge train``.
 
-A training config (TOML, `load_train_config`; e.g. ``configs/train_sac.toml``) holds
-every setting; unknown keys are refused, paths resolve relative to the config file::
+A training config (TOML, `load_train_config`; e.g. ``configs/train_sac_residual_r2.toml``,
+the shipped policy's) holds every setting; unknown keys are refused, paths resolve relative
+to the config file. Every default is the shipped policy's design (`cavmerge/policies/sac/`:
+study episodes, a residual on the gain schedule's base, its SAC hyperparameters), so an
+empty config trains that design; ``configs/train_sac.toml`` is the paper's three-vehicle
+setting. The keys::
 
     name = "sac"                       # run name (default folder results/train-<name>-seed<S>)
     scenario = "../scenarios/paper.toml"  # optional: geometry, vehicle, MPC, θ bounds (default: paper)
@@ -13,9 +17,10 @@ every setting; unknown keys are refused, paths resolve relative to the config fi
                keep_checkpoints, log_interval_episodes, progress_bar
     [sac]      net_arch, actor_lr, critic_lr, ent_coef_lr, batch_size, buffer_size,
                learning_starts, train_freq_steps, gradient_steps, gamma, tau, ent_coef,
-               target_entropy, target_update_interval, init_theta, init_log_std,
-               actor_delay_updates
-    [env]      any `MergeEnvConfig` field (passed to the env), e.g. max_episode_steps = 150
+               target_entropy, target_update_interval, init_log_std, actor_delay_updates
+    [env]      the env's settings: episodes = "study" (default) takes the keys of
+               `StudyEnvConfig`, episodes = "hand" those of `HandEnvConfig`
+               (`cavmerge.env.settings`; docs/reference.md lists both)
 
 The algorithm is stable-baselines3's SAC with actor and critics of ``net_arch`` (paper:
 2 x 512) and two learning rates (paper: 1e-5 actor, 1e-4 critic): SB3 drives every
@@ -25,11 +30,11 @@ at their own constant rates (saved in the model, so a loaded checkpoint keeps th
 SB3's ``learning_rate`` schedule (``ent_coef_lr``) then only drives the entropy
 coefficient's optimiser (with ``ent_coef = "auto"``).
 
-A residual policy (``[env] action_map = "residual"``, study episodes): the action moves
-the ``residual_base`` controller's θ (the gain schedule by default) field by field by
-``residual_scale ** a_i`` (`controllers.ActionMap`); the actor starts with mean action 0
-(the base controller exactly), ``init_log_std`` sets its first exploration noise, and
-``actor_delay_updates`` holds the actor while the critics first learn its value.
+A residual policy (``[env] action_map = "residual"``, the default): the action moves the
+``residual_base`` controller's θ (the gain schedule) field by field by ``residual_scale **
+a_i`` (`controllers.ActionMap`); the actor starts with mean action 0 (the base controller
+exactly), ``init_log_std`` sets its first exploration noise, and ``actor_delay_updates``
+holds the actor while the critics first learn its value.
 
 Terminal states are never bootstrapped: the env keeps ``terminated`` (exit, breach) and
 ``truncated`` (time limit) apart, SB3's VecEnv writes ``truncated and not terminated`` to
@@ -54,9 +59,8 @@ The training folder (``--out DIR``):
   ``eval/``, ``mpc/infeasible_rate`` (share of env steps whose MPC was infeasible since the
   previous row), ``mpc/infeasible_steps`` and ``safety/breaches`` (totals since step 0),
   ``safety/breach_rate`` and ``reward/<term>`` (mean weighted reward terms per step),
-  ``study/<metric>`` and ``train/time_price`` (``time_budget_source = "study"``: the
-  policy's own co-simulation runs on training seeds, `StudyTimeBudgetCallback`);
-  appended to on ``--resume``;
+  ``train/time_price`` (``time_price = "budget"``, `TimeBudgetCallback`); appended to on
+  ``--resume``;
 * ``tb/`` -- the same in TensorBoard event files;
 * ``checkpoints/sac_<N>_steps.zip`` + ``sac_replay_buffer_<N>_steps.pkl`` -- every
   ``checkpoint_freq_steps`` env steps (at multiples of it, counted from step 0), at the
@@ -91,7 +95,7 @@ import sys
 import time
 import warnings
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -105,8 +109,8 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from cavmerge.config import Scenario, StrictModel, flatten_dotted, load_scenario, one_line_error
-from cavmerge.control.theta import PRESETS, preset
-from cavmerge.env import MergeEnvConfig, StudyMergeEnv, ThreeVehicleMergeEnv
+from cavmerge.env import StudyEnvConfig, StudyMergeEnv, ThreeVehicleMergeEnv
+from cavmerge.env.settings import EnvConfig, HandEnvConfig
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import deferred_sigint, exit_code, raise_if_interrupted
 from cavmerge.io import (
@@ -137,19 +141,19 @@ THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 class TrainSettings(StrictModel):
     """``[train]``: length, evaluation, checkpoints and logging (counts in env steps)."""
 
-    total_steps: int = Field(300_000, ge=1, description="env steps of the whole run (paper: 300 000)")
-    eval_freq_steps: int = Field(10_000, ge=0, description="evaluate every this many env steps (0: never)")
-    eval_episodes: int = Field(10, ge=1, description="episodes per evaluation")
+    total_steps: int = Field(25_000, ge=1, description="env steps of the whole run (paper: 300 000)")
+    eval_freq_steps: int = Field(2_500, ge=0, description="evaluate every this many env steps (0: never)")
+    eval_episodes: int = Field(20, ge=1, description="episodes per evaluation")
     eval_seed: int | None = Field(None, ge=0, description="eval env seed (default: derived from seed)")
-    checkpoint_freq_steps: int = Field(10_000, ge=1, description="checkpoint every this many env steps")
-    keep_checkpoints: int = Field(3, ge=1, description="checkpoints kept (the newest)")
+    checkpoint_freq_steps: int = Field(2_500, ge=1, description="checkpoint every this many env steps")
+    keep_checkpoints: int = Field(20, ge=1, description="checkpoints kept (the newest)")
     keep_policies_every_steps: int = Field(
         0,
         ge=0,
         description="also keep the model zip (not its replay buffer) of every checkpoint at a multiple of "
         "this many env steps: the candidates of a selection (0: none; a multiple of checkpoint_freq_steps)",
     )
-    log_interval_episodes: int = Field(4, ge=1, description="a progress.csv row every this many episodes")
+    log_interval_episodes: int = Field(10, ge=1, description="a progress.csv row every this many episodes")
     progress_bar: bool = Field(True, description="show a progress bar (--quiet turns it off)")
 
     @model_validator(mode="after")
@@ -163,44 +167,36 @@ class TrainSettings(StrictModel):
 
 
 class SACSettings(StrictModel):
-    """``[sac]``: the algorithm's hyperparameters (SB3 names; rates in 1/update)."""
+    """``[sac]``: the algorithm's hyperparameters (SB3 names; rates in 1/update); the
+    defaults are the shipped policy's (the paper's: configs/train_sac.toml)."""
 
     net_arch: tuple[int, ...] = Field(
-        (512, 512), strict=False, min_length=1, description="hidden units, actor and critics"
+        (256, 256),
+        strict=False,
+        min_length=1,
+        description="hidden units, actor and critics (paper: 512, 512)",
     )
-    actor_lr: float = Field(1e-5, gt=0, le=1, description="actor learning rate (paper)")
-    critic_lr: float = Field(1e-4, gt=0, le=1, description="critic learning rate (paper)")
-    ent_coef_lr: float = Field(1e-4, gt=0, le=1, description="entropy-coefficient learning rate")
+    actor_lr: float = Field(1.5e-5, gt=0, le=1, description="actor learning rate (paper: 1e-5)")
+    critic_lr: float = Field(3e-4, gt=0, le=1, description="critic learning rate (paper: 1e-4)")
+    ent_coef_lr: float = Field(3e-4, gt=0, le=1, description="entropy-coefficient learning rate")
     batch_size: int = Field(256, ge=1, description="transitions per gradient update")
-    buffer_size: int = Field(300_000, ge=1, description="replay buffer capacity [transitions]")
-    learning_starts: int = Field(5_000, ge=0, description="uniformly random actions for this many steps")
-    train_freq_steps: int = Field(1, ge=1, description="a training call every this many env steps")
+    buffer_size: int = Field(30_000, ge=1, description="replay buffer capacity [transitions]")
+    learning_starts: int = Field(1_000, ge=0, description="uniformly random actions for this many steps")
+    train_freq_steps: int = Field(2, ge=1, description="a training call every this many env steps")
     gradient_steps: int = Field(1, ge=1, description="gradient updates per training call")
-    gamma: float = Field(0.99, gt=0, le=1, description="discount per step (0.2 s)")
+    gamma: float = Field(0.97, gt=0, le=1, description="discount per step (0.2 s)")
     tau: float = Field(0.005, gt=0, le=1, description="target-network Polyak coefficient")
-    ent_coef: str | float = Field("auto", description='"auto", "auto_<initial>" or a fixed value > 0')
-    target_entropy: str | float = Field("auto", description='"auto" (-|A|) or a number')
+    ent_coef: str | float = Field("auto_0.001", description='"auto", "auto_<initial>" or a fixed value > 0')
+    target_entropy: str | float = Field(-5.0, description='"auto" (-|A|) or a number')
     target_update_interval: int = Field(1, ge=1, description="gradient updates per target update")
-    init_theta: str | None = Field(
-        None, description="start the actor's mean action at this baseline preset's θ (None: SB3's init)"
-    )
-
-    init_log_std: float | None = Field(
-        None,
-        ge=-20,
-        le=2,
-        description="start the actor's log std (pre-tanh) at this value for every observation",
+    init_log_std: float = Field(
+        -1.5, ge=-20, le=2, description="the actor's first log std (pre-tanh), for every observation"
     )
     actor_delay_updates: int = Field(
-        0, ge=0, description="gradient updates with the actor held (rate 0) while the critics learn its value"
+        2_600,
+        ge=0,
+        description="gradient updates with the actor held (rate 0) while the critics learn its value",
     )
-
-    @field_validator("init_theta")
-    @classmethod
-    def _preset(cls, v: str | None) -> str | None:
-        if v is not None and v not in PRESETS:
-            raise ValueError(f"unknown baseline {v!r}; choose one of: {', '.join(PRESETS)}")
-        return v
 
     @field_validator("net_arch")
     @classmethod
@@ -286,11 +282,14 @@ class TrainConfig(StrictModel):
     train: TrainSettings = TrainSettings()
     sac: SACSettings = SACSettings()
     fleet: FleetSettings = FleetSettings()
-    env: dict[str, Any] = Field(default_factory=dict, description="MergeEnvConfig overrides")
+    env: EnvConfig = Field(
+        default_factory=StudyEnvConfig,
+        description='the training env: a table of the keys of episodes = "study", "fleet" or "hand" (below)',
+    )
 
-    def env_config(self) -> MergeEnvConfig:
-        """The env settings: `MergeEnvConfig` defaults with ``[env]`` applied."""
-        return _env_config(self.env)
+    def env_config(self) -> HandEnvConfig | StudyEnvConfig:
+        """The env settings (``[env]``, validated)."""
+        return self.env
 
     def load_scenario(self) -> Scenario:
         return Scenario() if self.scenario is None else load_scenario(self.scenario)
@@ -309,22 +308,7 @@ class TrainConfig(StrictModel):
         d["train"]["eval_seed"] = self.eval_seed()
         d["sac"]["net_arch"] = list(self.sac.net_arch)
         d["fleet"] = {k: list(v) if isinstance(v, (list, tuple)) else v for k, v in d["fleet"].items()}
-        d["env"] = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.env_config()).items()}
         return d
-
-
-def _env_config(overrides: dict[str, Any]) -> MergeEnvConfig:
-    known = {f.name for f in fields(MergeEnvConfig)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ConfigError(f"env: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
-    try:
-        return replace(MergeEnvConfig(), **values)
-    except (TypeError, ValueError) as exc:
-        if isinstance(exc, ConfigError):
-            raise
-        raise ConfigError(f"env: {' '.join(str(exc).split())}") from None
 
 
 def parse_train_config(
@@ -335,20 +319,15 @@ def parse_train_config(
         cfg = TrainConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(f"{source}: {one_line_error(exc)}") from None
-    try:
-        env = cfg.env_config()
-    except ConfigError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
-    if env.episodes in ("study", "fleet"):  # training seeds never meet validation / test seeds
+    env = cfg.env_config()
+    if isinstance(env, StudyEnvConfig):  # training seeds never meet validation / test seeds
         from cavmerge.rl.fleet import check_training_seeds
 
         try:
             check_training_seeds(env.study_seeds, "env.study_seeds")
-            for s in env.time_budget_seeds:
-                check_training_seeds((s, s), "env.time_budget_seeds")
         except ConfigError as exc:
             raise ConfigError(f"{source}: {exc}") from None
-    if env.time_price == "budget" and cfg.train.eval_freq_steps == 0:
+    if isinstance(env, StudyEnvConfig) and env.time_price == "budget" and cfg.train.eval_freq_steps == 0:
         raise ConfigError(
             f"{source}: env.time_price = 'budget' is measured at the evaluations: train.eval_freq_steps "
             "must be > 0, got 0"
@@ -416,17 +395,16 @@ class EnvFactory:
     training process, which closes the child and with it the child's temporary folder)."""
 
     scenario: Scenario
-    config: MergeEnvConfig
+    config: HandEnvConfig | StudyEnvConfig
     ignore_sigint: bool = False
 
     def __call__(self) -> Monitor:
         if self.ignore_sigint:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if self.config.episodes == "study":
-            return Monitor(StudyMergeEnv(self.scenario, config=self.config))
-        if self.config.episodes == "fleet":  # evaluated on study episodes of the base scenario
-            return Monitor(StudyMergeEnv(self.scenario, config=replace(self.config, episodes="study")))
+        if isinstance(self.config, StudyEnvConfig):  # fleet: evaluated on study episodes of the base
+            study = self.config.model_copy(update={"episodes": "study"})
+            return Monitor(StudyMergeEnv(self.scenario, config=study))
         return Monitor(ThreeVehicleMergeEnv(self.scenario, config=self.config))
 
 
@@ -439,7 +417,7 @@ def model_class(cfg: TrainConfig) -> type[DualRateSAC]:
     return DualRateSAC
 
 
-def train_env_of(cfg: TrainConfig, scenario: Scenario, env_cfg: MergeEnvConfig) -> VecEnv:
+def train_env_of(cfg: TrainConfig, scenario: Scenario, env_cfg: HandEnvConfig | StudyEnvConfig) -> VecEnv:
     """The training env: the study or three-vehicle env in this process (`DummyVecEnv`), or
     for ``episodes = "fleet"`` the `FleetCollector` of the envelope (`FleetVecEnv`)."""
     if env_cfg.episodes == "fleet":
@@ -478,25 +456,12 @@ def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu
         verbose=0,
     )
     ec = cfg.env_config()
-    if s.init_theta is not None:
-        if ec.action_map == "residual":
-            raise ConfigError(
-                "sac.init_theta is for env.action_map = 'absolute' (a residual policy starts at its base)"
-            )
-        start_at_theta(model, preset(s.init_theta).to_action(cfg.load_scenario().theta_bounds_params()))
-    if ec.action_map == "residual":  # the zero action is the base controller
+    actions = ec.action_settings()
+    if actions.action_map == "residual":  # the zero action is the base controller
         start_at_theta(model, np.zeros(model.action_space.shape))
-    if s.init_log_std is not None:
-        start_log_std(model, s.init_log_std)
+    start_log_std(model, s.init_log_std)
     model.actor_delay_updates = s.actor_delay_updates
-    model.action_settings = {
-        "action_map": ec.action_map,
-        "residual_base": ec.residual_base,
-        "residual_scale": ec.residual_scale,
-        "residual_floor": list(ec.residual_floor),
-        "residual_fields": list(ec.residual_fields),
-        "residual_on": ec.residual_on,
-    }
+    model.action_settings = actions.as_dict()
     model.observation_settings = {
         "obs_margin_m": ec.obs_margin_m,
         "obs_heading_margin_rad": ec.obs_heading_margin_rad,
@@ -505,10 +470,10 @@ def build_model(cfg: TrainConfig, env: VecEnv, device: torch.device | str = "cpu
 
 
 def start_at_theta(model: SAC, action: np.ndarray) -> None:
-    """Make the actor's mean action ``action`` (in [-1, 1]) for every observation, to start
-    from a baseline's θ: the output layer's bias is atanh(action) (SB3 squashes the mean
-    with tanh) and its weights are scaled by 1e-2, so the mean hardly depends on the
-    observation at first but every layer still gets gradients."""
+    """Make the actor's mean action ``action`` (in [-1, 1]) for every observation (a
+    residual policy: 0, its base controller's θ): the output layer's bias is atanh(action)
+    (SB3 squashes the mean with tanh) and its weights are scaled by 1e-2, so the mean hardly
+    depends on the observation at first but every layer still gets gradients."""
     mu = model.actor.mu
     target = torch.as_tensor(np.clip(action, -0.995, 0.995), dtype=mu.bias.dtype, device=mu.bias.device)
     with torch.no_grad():
@@ -561,13 +526,15 @@ class EnvStatsCallback(BaseCallback):
         return True
 
 
-def time_budget_eval_config(cfg: MergeEnvConfig) -> MergeEnvConfig:
+def time_budget_eval_config(cfg: StudyEnvConfig) -> StudyEnvConfig:
     """The eval env's settings under ``time_price = "budget"``: its reward is minus the
     ego's time term alone, so that an evaluation's mean reward is minus the time lost per
     episode (what the budget holds)."""
-    return replace(
-        cfg, w_half_u2=0.0, w_fuel=0.0, w_time=1.0, infeasible_penalty=0.0, termination_penalty=0.0,
-        w_deviation=0.0, time_price="fixed",
+    return cfg.model_copy(
+        update={
+            "w_half_u2": 0.0, "w_fuel": 0.0, "w_time": 1.0, "infeasible_penalty": 0.0,
+            "termination_penalty": 0.0, "time_price": "fixed",
+        }
     )  # fmt: skip
 
 
@@ -579,7 +546,7 @@ class TimeBudgetCallback(BaseCallback):
     is re-seeded before every evaluation, so evaluations compare the policy in the same
     situations. The first evaluation -- for a residual policy whose actor is still held
     (``actor_delay_updates``), its base controller -- sets the budget ``B`` (the time lost
-    per episode, x ``1 + time_budget_margin``); each later one with time lost ``m`` sets
+    per episode); each later one with time lost ``m`` sets
     ``w <- clip(w * exp(rate * (m - B) / B), 0, time_price_max)`` and gives it to the
     training env (`StudyMergeEnv.set_time_price`): a policy that loses more time than the
     budget pays more for it until it does not. The state (price, budget, every
@@ -587,7 +554,7 @@ class TimeBudgetCallback(BaseCallback):
     on; logged as ``train/time_price``, ``train/time_budget``, ``train/time_lost_eval``.
     """
 
-    def __init__(self, cfg: MergeEnvConfig) -> None:
+    def __init__(self, cfg: StudyEnvConfig) -> None:
         super().__init__()
         self.cfg = cfg
 
@@ -610,7 +577,7 @@ class TimeBudgetCallback(BaseCallback):
         assert isinstance(parent, EvalCallback)
         lost = -float(parent.last_mean_reward)
         if st["budget"] is None:
-            st["budget"] = lost * (1.0 + cfg.time_budget_margin)
+            st["budget"] = lost
         else:
             rel = (lost - st["budget"]) / max(abs(st["budget"]), 1e-6)
             st["price"] = float(
@@ -621,140 +588,6 @@ class TimeBudgetCallback(BaseCallback):
         self.logger.record("train/time_price", st["price"])
         self.logger.record("train/time_budget", st["budget"])
         self.logger.record("train/time_lost_eval", lost)
-        return True
-
-
-STUDY_KEYS = (
-    "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean", "infeasible_total", "breaches", "collisions",
-)  # fmt: skip
-
-
-_STUDY_CHILD = (
-    "import json, sys\n"
-    "from cavmerge.rl.train import study_means\n"
-    "print(json.dumps(study_means(tuple(json.loads(sys.argv[1])))))\n"
-)
-
-
-def study_means(job: tuple[str, str, str | None, tuple[int, ...]]) -> dict[str, float]:
-    """Means over ``seeds`` of full co-simulation runs of the scenario file as controller
-    ``name`` (``policy``: an SB3 zip for ``rl``): `STUDY_KEYS` (breaches and collisions
-    summed). Runs in a child process (libsumo: one SUMO per process), the runs one after
-    another in it (`cavmerge.study.evaluation.evaluate` with ``workers=0``)."""
-    scenario_file, name, policy, seeds = job
-    from functools import partial
-
-    from cavmerge import controllers
-    from cavmerge.study.evaluation import evaluate
-
-    torch.set_num_threads(1)
-    spec = partial(controllers.make, name, policy=policy) if policy is not None else name
-    df = evaluate(scenario_file, {name: spec}, seeds, workers=0)
-    tot = {k: sum(float(v) for v in df[k]) for k in STUDY_KEYS}
-    return {k: v if k in ("breaches", "collisions") else v / len(seeds) for k, v in tot.items()}
-
-
-class StudyTimeBudgetCallback(BaseCallback):
-    """The time price as a Lagrange multiplier measured in the study itself
-    (``[env] time_price = "budget"``, ``time_budget_source = "study"``).
-
-    Every ``freq`` env steps the current policy (deterministic) drives full co-simulation
-    runs of the training scenario on the training seeds ``time_budget_seeds`` (a child
-    process, `study_means`); its mean travel time ``m`` against the budget ``B`` -- the
-    ``residual_base`` controller's on the same seeds, x ``1 + time_budget_margin``, measured
-    once at the start -- moves the price, ``w <- clip(w * exp(rate * (m - B) / B), 0,
-    time_price_max)``, which the training env then pays (`StudyMergeEnv.set_time_price`).
-    The state (price, budget, the base's and every evaluation's study metrics) is saved with
-    the model (``model.time_budget``), so a resumed run carries on; logged as
-    ``train/time_price``, ``train/time_budget``, ``study/<metric>``. A Ctrl-C during an
-    evaluation stops it within half a second."""
-
-    def __init__(self, cfg: MergeEnvConfig, scenario_file: Path, freq: int) -> None:
-        super().__init__()
-        self.cfg, self.scenario_file, self.freq = cfg, scenario_file, freq
-
-    def state(self) -> dict[str, Any]:
-        model = self.model
-        if not isinstance(getattr(model, "time_budget", None), dict):
-            model.time_budget = {
-                "source": "study", "price": float(self.cfg.w_time), "budget": None, "base": None,
-                "evaluations": [],
-            }  # fmt: skip
-        return model.time_budget
-
-    def apply(self) -> None:
-        self.training_env.env_method("set_time_price", self.state()["price"])
-
-    def measure(self, name: str, policy: str | None) -> dict[str, float]:
-        """`study_means` in a child process that starts with Ctrl-C blocked and whose
-        output is captured; a Ctrl-C here stops the child (SIGTERM: its runs unwind and
-        take their temporary folders) within half a second and is raised."""
-        import subprocess
-
-        job = json.dumps([str(self.scenario_file), name, policy, list(self.cfg.time_budget_seeds)])
-        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # the child: Ctrl-C blocked
-        try:
-            proc = subprocess.Popen(
-                [sys.executable, "-c", _STUDY_CHILD, job],
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-            )
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        try:
-            while True:
-                try:
-                    out, err = proc.communicate(timeout=0.5)
-                    break
-                except subprocess.TimeoutExpired:
-                    raise_if_interrupted()
-        finally:
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.communicate(timeout=60)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.communicate()
-        raise_if_interrupted()
-        if proc.returncode != 0:
-            last = (err.strip().splitlines() or ["(no output)"])[-1]
-            raise RuntimeError(f"the study evaluation ({name}) failed with exit {proc.returncode}: {last}")
-        return json.loads(out.strip().splitlines()[-1])
-
-    def _init_callback(self) -> None:
-        st = self.state()
-        if st["budget"] is None:
-            st["base"] = self.measure(self.cfg.residual_base, None)
-            st["budget"] = st["base"]["travel_time_s_mean"] * (1.0 + self.cfg.time_budget_margin)
-            log.info("study time budget: %.4f s (%s on seeds %s)", st["budget"], self.cfg.residual_base,
-                     list(self.cfg.time_budget_seeds))  # fmt: skip
-        self.apply()
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps % self.freq != 0:
-            return True
-        st, cfg = self.state(), self.cfg
-        import tempfile
-
-        with tempfile.TemporaryDirectory(prefix="cavmerge-study-policy-") as tmp:
-            policy = Path(tmp) / "policy.zip"
-            self.model.save(policy, exclude=["time_budget"])
-            m = self.measure("rl", str(policy))
-        rel = (m["travel_time_s_mean"] - st["budget"]) / st["budget"]
-        st["price"] = float(np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max))
-        self.apply()
-        st["evaluations"].append({"steps": int(self.num_timesteps), "price": st["price"], **m})
-        self.logger.record("train/time_price", st["price"])
-        self.logger.record("train/time_budget", st["budget"])
-        for k, v in m.items():
-            self.logger.record(f"study/{k}", v)
-        log.info(
-            "study eval at %d: travel %.4f s (budget %.4f), ½u² %.3f, fuel %.3f, infeasible %.2f, price %.2f",
-            self.num_timesteps, m["travel_time_s_mean"], st["budget"], m["half_u2_mean"], m["fuel_ml_mean"],
-            m["infeasible_total"], st["price"],
-        )  # fmt: skip
         return True
 
 
@@ -1094,19 +927,12 @@ def _train(
             cfg.train.keep_policies_every_steps,
         )
         callbacks: list[BaseCallback] = [StopOnInterrupt(), EnvStatsCallback(), checkpoints]
-        budget = (
-            TimeBudgetCallback(env_cfg)
-            if env_cfg.time_price == "budget" and env_cfg.time_budget_source == "episodes"
-            else None
-        )
-        if env_cfg.time_price == "budget" and env_cfg.time_budget_source == "study":
-            callbacks.append(
-                StudyTimeBudgetCallback(env_cfg, out / "scenario.toml", cfg.train.eval_freq_steps)
-            )
+        budgeted = isinstance(env_cfg, StudyEnvConfig) and env_cfg.time_price == "budget"
+        budget = TimeBudgetCallback(env_cfg) if budgeted else None
         if cfg.train.eval_freq_steps > 0:
             for var in THREAD_ENV:  # the eval env's process inherits them
                 os.environ.setdefault(var, str(cfg.torch_threads))
-            eval_cfg = env_cfg if budget is None else time_budget_eval_config(env_cfg)
+            eval_cfg = env_cfg if budget is None else time_budget_eval_config(budget.cfg)
             eval_factory = EnvFactory(scenario, eval_cfg, ignore_sigint=True)
             # the child starts with Ctrl-C blocked (the mask survives exec; its env then ignores
             # it), so a Ctrl-C to the terminal's process group while it imports prints nothing

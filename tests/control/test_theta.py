@@ -74,28 +74,17 @@ def test_from_residual_multiplies_each_field_and_clips_to_the_bounds() -> None:
         Theta.from_residual(np.zeros(13), base, 1.0, bounds)
 
 
-def test_a_floored_field_only_goes_up() -> None:
-    base = preset("conservative")
-    floor = ("alpha_rear", "alpha_merge")
-    down = Theta.from_residual(-np.ones(13), base, 4.0, ThetaBounds(), floor)
-    assert down.alpha_rear == base.alpha_rear and down.alpha_merge == base.alpha_merge
-    assert down.alpha_speed == pytest.approx(0.25)  # not floored
-    up = Theta.from_residual(np.ones(13), base, 4.0, ThetaBounds(), floor)
-    assert up.alpha_rear == pytest.approx(2.0)
-    with pytest.raises(ConfigError, match="alpha_nope"):
-        Theta.from_residual(np.zeros(13), base, 4.0, ThetaBounds(), ("alpha_nope",))
-
-
 def test_residual_fields_move_only_the_fields_named() -> None:
     base = preset("conservative")
     moved = Theta.from_residual(np.ones(13), base, 4.0, ThetaBounds(), fields=("c_v", "w_accel"))
     assert moved.c_v == pytest.approx(4.0) and moved.w_accel == pytest.approx(0.4)
     others = {k: v for k, v in moved.as_dict().items() if k not in ("c_v", "w_accel")}
     assert others == {k: v for k, v in base.as_dict().items() if k not in ("c_v", "w_accel")}
-    # a floored field that is not among the moved ones stays at its base as well
-    both = Theta.from_residual(-np.ones(13), base, 4.0, ThetaBounds(), ("alpha_rear",), ("alpha_rear", "c_v"))
-    assert both.alpha_rear == base.alpha_rear and both.c_v == pytest.approx(0.25)
-    assert both.alpha_merge == base.alpha_merge
+    down = Theta.from_residual(-np.ones(13), base, 4.0, ThetaBounds(), fields=("alpha_rear", "c_v"))
+    assert down.alpha_rear == pytest.approx(base.alpha_rear / 4) and down.c_v == pytest.approx(0.25)
+    assert down.alpha_merge == base.alpha_merge
+    with pytest.raises(ConfigError, match="alpha_nope"):
+        Theta.from_residual(np.zeros(13), base, 4.0, ThetaBounds(), fields=("alpha_nope",))
     with pytest.raises(ValueError, match="13 values, got 12"):
         Theta.from_residual(np.zeros(12), base, 4.0)
 
@@ -126,16 +115,15 @@ def test_from_residual_scales_near_one_other_bounds_and_both_clips() -> None:
 
 def test_the_batched_residual_map_gives_each_row_the_single_maps_doubles() -> None:
     """`from_residual_many` (the fleet's and the rl controller's path) == one `from_residual`
-    per row, exactly, for floors, field subsets, clipped actions and several bases."""
+    per row, exactly, for field subsets, clipped actions and several bases."""
     rng = np.random.default_rng(4)
     bases = [preset(n) for n in ("conservative", "aggressive", "moderately-aggressive")]
     actions = rng.uniform(-1.6, 1.6, (9, Theta.size()))
     rows = np.array([bases[i % 3].to_array() for i in range(9)])
-    for floor, fields in (((), ()), (("alpha_rear",), ()), ((), ("alpha_rear", "alpha_merge", "c_v"))):
-        many = Theta.from_residual_many(actions, rows, 2.0, ThetaBounds(), floor, fields)
+    for fields in ((), ("alpha_rear",), ("alpha_rear", "alpha_merge", "c_v")):
+        many = Theta.from_residual_many(actions, rows, 2.0, ThetaBounds(), fields)
         one = [
-            Theta.from_residual(a, bases[i % 3], 2.0, ThetaBounds(), floor, fields)
-            for i, a in enumerate(actions)
+            Theta.from_residual(a, bases[i % 3], 2.0, ThetaBounds(), fields) for i, a in enumerate(actions)
         ]
         assert many == one
         assert any(t != bases[i % 3] for i, t in enumerate(many))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from cavmerge.config import DemandConfig
 from cavmerge.control.geometry import ROADS, MergeGeometry
 from cavmerge.cosim.bridge import Departure, SumoBridge
 from cavmerge.cosim.demand import (
@@ -61,7 +62,7 @@ def test_poisson_arrivals_are_exponential(
     bridge: SumoBridge, tmp_path: Path, rate_main: float, rate_merge: float, share: float, seed: int
 ) -> None:
     demand = PoissonDemand(
-        rate_main_vps=rate_main, rate_merge_vps=rate_merge, cav_share=share, end_s=HORIZON_S
+        DemandConfig(rate_main_vps=rate_main, rate_merge_vps=rate_merge, cav_share=share), end_s=HORIZON_S
     )
     route = write_poisson_routes(tmp_path / "d.rou.xml", demand)
     deps = run_departures(bridge, route, seed, HORIZON_S + DRAIN_S, remove=True)
@@ -90,7 +91,7 @@ def test_poisson_arrivals_are_exponential(
 
 
 def test_same_seed_same_arrivals(bridge: SumoBridge, tmp_path: Path) -> None:
-    demand = PoissonDemand(rate_main_vps=0.3, rate_merge_vps=0.2, cav_share=0.5, end_s=300.0)
+    demand = PoissonDemand(DemandConfig(rate_main_vps=0.3, rate_merge_vps=0.2, cav_share=0.5), end_s=300.0)
     route = write_poisson_routes(tmp_path / "d.rou.xml", demand)
 
     def arrivals(seed: int) -> list[tuple[str, float, str]]:
@@ -105,7 +106,7 @@ def test_same_seed_same_arrivals(bridge: SumoBridge, tmp_path: Path) -> None:
 
 
 def test_number_cap_and_depart_position(bridge: SumoBridge, tmp_path: Path) -> None:
-    demand = PoissonDemand(rate_main_vps=1.0, rate_merge_vps=1.0, max_vehicles_per_road=4)
+    demand = PoissonDemand(DemandConfig(rate_main_vps=1.0, rate_merge_vps=1.0), max_vehicles_per_road=4)
     geom = MergeGeometry()
     bridge.start(build_network(geom), write_poisson_routes(tmp_path / "d.rou.xml", demand), seed=3)
     deps: list[Departure] = []
@@ -125,7 +126,7 @@ def test_number_cap_and_depart_position(bridge: SumoBridge, tmp_path: Path) -> N
 
 
 def test_zero_rate_road_has_no_flow() -> None:
-    xml = poisson_routes_xml(PoissonDemand(rate_main_vps=0.0, rate_merge_vps=0.2))
+    xml = poisson_routes_xml(PoissonDemand(DemandConfig(rate_main_vps=0.0, rate_merge_vps=0.2)))
     assert '<flow id="merge"' in xml and '<flow id="main"' not in xml
     assert 'period="exp(0.2)"' in xml
 
@@ -133,16 +134,15 @@ def test_zero_rate_road_has_no_flow() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "key"),
     [
-        ({"rate_main_vps": -0.1}, "rate_main_vps"),
-        ({"rate_main_vps": 0.0, "rate_merge_vps": 0.0}, "at least one"),
-        ({"cav_share": 1.5}, "cav_share"),
         ({"max_vehicles_per_road": 0}, "max_vehicles_per_road"),
         ({"begin_s": 10.0, "end_s": 5.0}, "begin_s < end_s"),
     ],
 )
 def test_bad_demand_is_refused(kwargs: dict, key: str) -> None:
+    # the rates and the CAV share are [demand] keys, checked where they are declared
+    # (config.DemandConfig; tests/test_config.py): only the flows' own settings here
     with pytest.raises(ConfigError, match=key):
-        PoissonDemand(**kwargs)
+        PoissonDemand(DemandConfig(), **kwargs)
 
 
 def test_arrival_table_replayed_exactly(bridge: SumoBridge, tmp_path: Path) -> None:

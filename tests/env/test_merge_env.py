@@ -7,6 +7,7 @@ tests run one after the other in the same pytest process.
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 import warnings
@@ -20,7 +21,7 @@ from gymnasium.utils.env_checker import check_env
 from cavmerge.config import Scenario
 from cavmerge.control.theta import PRESETS, Theta
 from cavmerge.cosim import bridge as bridge_mod
-from cavmerge.env import ENV_ID, OBS_NAMES, REWARD_TERMS, MergeEnvConfig, RewardScales, ThreeVehicleMergeEnv
+from cavmerge.env import ENV_ID, OBS_NAMES, REWARD_TERMS, HandEnvConfig, RewardScales, ThreeVehicleMergeEnv
 from cavmerge.errors import ConfigError
 from cavmerge.run.metrics import fuel_rate_ml_s
 
@@ -75,13 +76,15 @@ def test_registered_spaces_and_config_errors(make_env) -> None:
         assert isinstance(env.unwrapped, ThreeVehicleMergeEnv)
         assert env.action_space == gym.spaces.Box(-1.0, 1.0, (Theta.size(),), np.float32)
         assert env.observation_space == gym.spaces.Box(-1.0, 1.0, (14,), np.float32)
-        assert len(OBS_NAMES) == 14 and env.unwrapped.config == MergeEnvConfig()
+        assert len(OBS_NAMES) == 14 and env.unwrapped.config == HandEnvConfig()
     finally:
         env.close()
-    with pytest.raises(ConfigError, match="p_ip"):
+    with pytest.raises(ConfigError, match=r"env\.p_ip: must be <= 1 \(got 1\.5\)"):
         make_env(p_ip=1.5)
-    with pytest.raises(ConfigError, match="unknown env setting"):
+    with pytest.raises(ConfigError, match=re.escape("env.no_such_key: unknown key")):
         make_env(no_such_key=1)
+    with pytest.raises(ConfigError, match=re.escape("env.w_fuel: a key of episodes = 'study'")):
+        make_env(w_fuel=1.0)
 
 
 def test_gymnasium_check_env(make_env) -> None:
@@ -301,19 +304,6 @@ def test_episodes_are_randomised_and_neighbours_are_who_they_should_be(make_env)
     assert {("road", "main"), ("road", "merge")} <= seen
     assert {("set", ()), ("set", ("ip",)), ("set", ("ic",)), ("set", ("ic", "ip"))} <= seen
     assert {("ip", "human"), ("ip", "mpc"), ("ic", "human"), ("ic", "mpc")} <= seen
-
-
-def test_close_ic_arrivals_put_the_ego_outside_the_merge_safe_set(make_env) -> None:
-    """``p_close_ic = 1``: i_c arrives 1..3 steps before the ego, so the ego often enters with
-    b_merge < 0 (never with the default p_close_ic = 0, test above), the full study's hard case."""
-    env = make_env(p_ip=0.0, p_ic=1.0, p_close_ic=1.0, close_ic_s=0.6)
-    outside = 0
-    for seed in range(12):
-        _, info = env.reset(seed=seed)
-        (ic,) = env.episode_plan.neighbours
-        assert 0.2 - 1e-9 <= env.episode_plan.ego_arrival_s - ic.arrival_s <= 0.6 + 1e-9
-        outside += info["safety"]["b_merge"] is not None and info["safety"]["b_merge"] < 0.0
-    assert outside >= 4
 
 
 def test_behaviour_policies_take_effect_in_sumo(make_env) -> None:

@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from cavmerge.config import load_scenario
 from cavmerge.control.theta import PRESETS
 from cavmerge.cosim import bridge as bridge_mod
-from cavmerge.env import STUDY_REWARD_TERMS, MergeEnvConfig, StudyMergeEnv
+from cavmerge.env import STUDY_REWARD_TERMS, StudyEnvConfig, StudyMergeEnv, env_config
 from cavmerge.errors import ConfigError
 from cavmerge.run.metrics import fuel_rate_ml_s
 
@@ -24,7 +24,9 @@ def make_env():
     made: list[StudyMergeEnv] = []
 
     def make(**overrides: object) -> StudyMergeEnv:
-        cfg = MergeEnvConfig(episodes="study", **overrides)  # type: ignore[arg-type]
+        # the affine map and the time per step: these tests drive the ego with a preset's θ
+        # (the defaults are the shipped design's residual map and progress time)
+        cfg = StudyEnvConfig(**{"action_map": "absolute", "time_cost": "per_step", **overrides})
         env = StudyMergeEnv(load_scenario(PAPER), cfg)
         made.append(env)
         return env
@@ -112,12 +114,18 @@ def test_the_policy_being_trained_can_drive_the_other_cavs(make_env) -> None:
 
 
 def test_bad_study_settings_are_refused() -> None:
-    with pytest.raises(ConfigError, match="study_behaviours"):
-        StudyMergeEnv(None, MergeEnvConfig(episodes="study", study_behaviours=("nope",)))
-    with pytest.raises(ConfigError, match="study_seeds"):
-        MergeEnvConfig(episodes="study", study_seeds=(5, 1))
-    with pytest.raises(ConfigError, match="p_self"):
-        MergeEnvConfig(episodes="study", p_self=1.5)
+    for values, match in (
+        ({"study_behaviours": ["nope"]}, "env.study_behaviours: unknown controller 'nope'"),
+        ({"study_behaviours": ["rl"]}, "env.study_behaviours: 'rl' (a shipped policy) is not a behaviour"),
+        ({"study_seeds": [5, 1]}, "env.study_seeds: must be [low, high] with 0 <= low <= high (got [5, 1])"),
+        ({"p_self": 1.5}, "env.p_self: must be <= 1 (got 1.5)"),
+        ({"beta_accel": 0.5}, "env.beta_accel: a key of episodes = 'hand', not of episodes = 'study'"),
+    ):
+        with pytest.raises(ConfigError) as e:
+            env_config(values)
+        assert match in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match="episodes = 'study'"):
+        StudyMergeEnv(None, env_config(episodes="hand"))  # type: ignore[arg-type]
 
 
 def test_others_time_is_what_the_ego_costs_the_cavs_behind_it_and_the_next_entrants(make_env) -> None:

@@ -31,7 +31,7 @@ from stable_baselines3.common.save_util import load_from_pkl
 
 from cavmerge.config import Scenario, load_scenario, read_toml
 from cavmerge.control.theta import Theta
-from cavmerge.env import MergeEnvConfig
+from cavmerge.env import env_config
 from cavmerge.errors import ConfigError
 from cavmerge.rl.fleet import (
     RESERVED_SEEDS,
@@ -56,7 +56,10 @@ CONFIG = {
             "train_freq_steps": 4, "gradient_steps": 1},
     "fleet": {"rate_vps": [0.3, 0.5], "cav_share": [0.5, 1.0]},
     "env": {"episodes": "fleet", "time_cost": "progress", "w_time": 2.0, "w_fuel": 3.0,
-            "w_others_time": 0.5, "infeasible_penalty": 50.0},
+            "w_others_time": 0.5, "infeasible_penalty": 50.0,
+            # the affine map and a fixed time price (the defaults are the shipped design's
+            # residual map and a budget, which needs evaluations)
+            "action_map": "absolute", "time_price": "fixed"},
 }  # fmt: skip
 
 
@@ -244,7 +247,7 @@ def test_training_seeds_never_meet_validation_or_test_seeds(tmp_path: Path) -> N
         with pytest.raises(ConfigError, match=r"env\.study_seeds"):
             check_training_seeds(bad)
     with pytest.raises(ConfigError, match=r"env\.study_seeds"):
-        env = MergeEnvConfig(episodes="fleet", study_seeds=(50, 150))
+        env = env_config(episodes="fleet", study_seeds=[50, 150])
         FleetCollector(Scenario(), env)
     # a config file with them: one line naming the file and the key, exit 2
     bad = tmp_path / "bad.toml"
@@ -332,6 +335,7 @@ workers = 2
 [env]
 episodes = "fleet"
 time_cost = "progress"
+time_price = "fixed"       # the default, a budget, needs evaluations
 """
 
 

@@ -5,6 +5,7 @@ reach outside (0, 1] is refused with one line. On the shipped (residual) policy.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -47,15 +48,7 @@ def test_a_reach_copy_runs_the_same_network_with_the_residual_scaled(tmp_path: P
     a = full.actions(views)
     np.testing.assert_array_equal(half.actions(views), a)  # the same network
     assert np.abs(a).max() > 0.05  # the policy moves θ here, so a change of reach shows
-    want = ActionMap(
-        sc,
-        t.action_map,
-        t.residual_base,
-        t.residual_scale**0.5,
-        t.residual_floor,
-        t.residual_fields,
-        t.residual_on,
-    ).thetas(views, a)
+    want = ActionMap(sc, replace(t.actions, residual_scale=t.residual_scale**0.5)).thetas(views, a)
     assert half.thetas(views) == want
     assert half.thetas(views) != full.thetas(views)
     # the same θ as the full-reach map given κ·a (a clipped to [-1, 1] first, as the map does)

@@ -5,6 +5,7 @@ records the map and the ``rl`` controller applies it. Real SB3 updates on the st
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -20,8 +21,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from cavmerge.config import Scenario, load_scenario
 from cavmerge.control.theta import Theta, preset
-from cavmerge.controllers import ActionMap, ScheduledController, VehicleView
-from cavmerge.env import MergeEnvConfig
+from cavmerge.controllers import ActionMap, ActionSettings, ScheduledController, VehicleView
+from cavmerge.env import StudyEnvConfig, env_config
 from cavmerge.errors import ConfigError
 from cavmerge.rl.controller import RLController
 from cavmerge.rl.train import EnvFactory, build_model, parse_train_config
@@ -40,12 +41,28 @@ def _closing_view() -> VehicleView:
     )  # fmt: skip
 
 
+def residual(
+    base: str = "scheduled", scale: float = 4.0, fields: tuple = (), on: str = "theta"
+) -> ActionSettings:
+    return ActionSettings("residual", base, scale, fields, on)  # type: ignore[arg-type]
+
+
+def test_the_map_defaults_are_the_shipped_policys() -> None:
+    """One place for the residual map's defaults: `ActionSettings`, which the study env's keys
+    and an RL policy file take; they are the shipped policy's map."""
+    from cavmerge.rl.controller import DEFAULT_POLICY, load_policy
+
+    assert StudyEnvConfig().action_settings() == ActionSettings()
+    shipped = load_policy(DEFAULT_POLICY)
+    assert shipped.actions == ActionSettings() and shipped.residual_reach == pytest.approx(0.2)
+
+
 def test_residual_map_is_the_schedule_at_zero_and_moves_it_otherwise() -> None:
     sc = Scenario()
     view = _closing_view()
     sched = ScheduledController(sc).thetas([view])[0]
     assert sched.alpha_rear > preset("conservative").alpha_rear  # the view exercises the schedule
-    amap = ActionMap(sc, "residual", "scheduled", 4.0)
+    amap = ActionMap(sc, residual())
     assert amap.thetas([view], np.zeros((1, 13)))[0] == sched
     a = np.zeros((1, 13))
     a[0, 0], a[0, 9] = -1.0, 1.0  # alpha_rear / 4, w_accel * 4
@@ -56,8 +73,8 @@ def test_residual_map_is_the_schedule_at_zero_and_moves_it_otherwise() -> None:
     assert absolute.thetas([view], np.zeros((1, 13)))[0] == Theta.from_action(
         np.zeros(13), sc.theta_bounds_params()
     )
-    with pytest.raises(ConfigError, match="residual base"):
-        ActionMap(sc, "residual", "nonesuch")
+    with pytest.raises(ConfigError, match=re.escape("env.residual_base: unknown controller 'nonesuch'")):
+        residual("nonesuch")
 
 
 def test_a_residual_on_the_base_moves_the_schedules_floor_not_its_raise() -> None:
@@ -67,8 +84,8 @@ def test_a_residual_on_the_base_moves_the_schedules_floor_not_its_raise() -> Non
     free = replace(closing, ip=None, ip_rear=None)  # no neighbour: the schedule is its base
     raised = sched.thetas([closing])[0].alpha_rear
     assert sched.thetas([free])[0] == sched.base and raised > 2 * sched.base.alpha_rear
-    amap = ActionMap(sc, "residual", "scheduled", 2.0, fields=("alpha_rear", "c_v"), on="base")
-    assert amap.settings()["residual_on"] == "base"
+    amap = ActionMap(sc, residual(scale=2.0, fields=("alpha_rear", "c_v"), on="base"))
+    assert amap.settings.residual_on == "base"
     assert amap.thetas([closing, free], np.zeros((2, 13))) == sched.thetas([closing, free])
     a = np.zeros((2, 13))
     a[:, 0], a[:, 7], a[:, 1] = -1.0, 1.0, -1.0  # alpha_rear / 2, c_v * 2; alpha_merge not moved
@@ -79,23 +96,27 @@ def test_a_residual_on_the_base_moves_the_schedules_floor_not_its_raise() -> Non
     assert th_closing.alpha_rear == pytest.approx(raised)  # what the state needs still wins
     assert th_closing.c_v == pytest.approx(sched.base.c_v * 2)
     # on the schedule's output the same action would halve the raised gain as well
-    on_theta = ActionMap(sc, "residual", "scheduled", 2.0, fields=("alpha_rear", "c_v"))
+    on_theta = ActionMap(sc, residual(scale=2.0, fields=("alpha_rear", "c_v")))
     assert on_theta.thetas([closing], a[:1])[0].alpha_rear == pytest.approx(raised / 2)
     with pytest.raises(ConfigError, match="residual_on = 'base' needs residual_base = 'scheduled'"):
-        ActionMap(sc, "residual", "conservative", 2.0, on="base")
+        residual("conservative", 2.0, on="base")
     with pytest.raises(ConfigError, match="residual_on must be 'theta' or 'base', got 'output'"):
-        ActionMap(sc, "residual", "scheduled", 2.0, on="output")
-    with pytest.raises(ConfigError, match=r"env\.residual_on must be 'theta' or 'base'"):
-        MergeEnvConfig(episodes="study", action_map="residual", residual_on="both")  # type: ignore[arg-type]
+        residual(on="output")
+    with pytest.raises(ConfigError, match=r"env\.residual_on: must be one of 'theta', 'base' \(got 'both'\)"):
+        env_config(residual_on="both")
 
 
 def test_residual_needs_study_episodes_and_a_scale_above_one() -> None:
-    with pytest.raises(ConfigError, match=r"needs env\.episodes"):
-        MergeEnvConfig(action_map="residual")
-    with pytest.raises(ConfigError, match="residual_scale"):
-        MergeEnvConfig(episodes="study", action_map="residual", residual_scale=1.0)
-    with pytest.raises(ConfigError, match="action_map"):
-        MergeEnvConfig(episodes="study", action_map="relative")  # type: ignore[arg-type]
+    with pytest.raises(
+        ConfigError, match=re.escape("env.action_map: a key of episodes = 'study', not of episodes = 'hand'")
+    ):
+        env_config(episodes="hand", action_map="residual")
+    with pytest.raises(
+        ConfigError, match=re.escape("env.residual_scale must be a finite number > 1, got 1.0")
+    ):
+        env_config(residual_scale=1.0)
+    with pytest.raises(ConfigError, match=re.escape("env.action_map: must be one of 'absolute', 'residual'")):
+        env_config(action_map="relative")
 
 
 def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(tmp_path: Path) -> None:
@@ -103,8 +124,9 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
         {
             "scenario": TINY_SCENARIO.as_posix(),
             "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 0, "net_arch": [32, 32],
-                    "init_log_std": -2.0, "actor_delay_updates": 12},
+                    "init_log_std": -2.0, "actor_delay_updates": 12, "train_freq_steps": 1},
             "env": {"episodes": "study", "action_map": "residual", "residual_scale": 3.0,
+                    "residual_fields": [], "residual_on": "theta",
                     "study_behaviours": ["conservative"], "p_self": 0.0},
         },
         source="t.toml", base_dir=tmp_path,
@@ -122,7 +144,6 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
             "action_map": "residual",
             "residual_base": "scheduled",
             "residual_scale": 3.0,
-            "residual_floor": [],
             "residual_fields": [],
             "residual_on": "theta",
         }
@@ -141,11 +162,10 @@ def test_a_residual_policy_starts_at_its_base_holds_its_actor_and_ships_its_map(
         env.close()
     sc = load_scenario(TINY_SCENARIO)
     ctrl = RLController(path, sc)
-    assert ctrl.action_map.settings() == {
+    assert ctrl.action_map.settings.as_dict() == {
         "action_map": "residual",
         "residual_base": "scheduled",
         "residual_scale": 3.0,
-        "residual_floor": [],
         "residual_fields": [],
         "residual_on": "theta",
     }
@@ -161,7 +181,7 @@ def test_progress_time_cost_sums_to_the_time_in_the_cz_minus_path_over_v_des() -
     from cavmerge.env.study_env import StudyMergeEnv
 
     sc = load_scenario(TINY_SCENARIO)
-    cfg = MergeEnvConfig(episodes="study", action_map="residual", time_cost="progress", p_self=0.0)
+    cfg = StudyEnvConfig(action_map="residual", time_cost="progress", p_self=0.0)
     env = StudyMergeEnv(sc, cfg)
     try:
         _, info = env.reset(seed=4)
@@ -183,16 +203,10 @@ def test_progress_time_cost_sums_to_the_time_in_the_cz_minus_path_over_v_des() -
 
 
 def test_residual_fields_are_checked_by_the_action_map() -> None:
-    with pytest.raises(ConfigError, match="w_nope"):
-        ActionMap(Scenario(), "residual", fields=("w_nope",))
-
-
-def test_deviation_term_is_the_mean_square_action_over_the_moved_fields() -> None:
-    amap = ActionMap(Scenario(), "residual", fields=("c_v", "w_accel"))
-    a = np.zeros(13)
-    a[7], a[9], a[0] = 0.5, -2.0, 1.0  # c_v, w_accel (clipped to -1), alpha_rear (not moved)
-    assert amap.deviation(a) == pytest.approx((0.25 + 1.0) / 2)
-    assert ActionMap(Scenario(), "residual").deviation(a) == pytest.approx((0.25 + 1.0 + 1.0) / 13)
+    with pytest.raises(ConfigError, match=r"env\.residual_fields: .*w_nope"):
+        residual(fields=("w_nope",))
+    with pytest.raises(ConfigError, match=r"env\.residual_fields: .*w_nope"):
+        env_config(residual_fields=["w_nope"])
 
 
 def _tiny_budget_config(env_over: dict, total_steps: int, tmp_path: Path):
@@ -275,67 +289,7 @@ def test_time_budget_needs_evaluations(tmp_path: Path) -> None:
 )
 def test_time_budget_settings_are_checked(over: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
-        MergeEnvConfig(**{"episodes": "study", **over})
-
-
-@pytest.mark.slow
-def test_study_time_budget_prices_the_policys_own_co_simulation(tmp_path: Path) -> None:
-    """``time_budget_source = "study"`` through `cavmerge train` (real SB3, real co-simulation
-    runs in a child process): the budget is the base controller's mean travel time on the
-    training seeds, measured here again independently; every evaluation's travel time moves
-    the price by exp(rate * relative excess) from w_time, the training env pays it, and the
-    state is in the saved model; nothing is left in the run folder or the temp dir."""
-    import tempfile
-
-    from cavmerge.rl.sac import DualRateSAC
-    from cavmerge.rl.train import train
-    from cavmerge.run.experiment import run_scenario
-
-    before = set(Path(tempfile.gettempdir()).glob("cavmerge-study-*"))
-    env_over = {
-        "episodes": "study", "action_map": "residual", "study_behaviours": ["conservative"],
-        "p_self": 0.0, "time_cost": "progress", "w_time": 10.0, "time_price": "budget",
-        "time_price_rate": 40.0, "residual_fields": ["c_v"], "time_budget_source": "study",
-        "time_budget_seeds": [1000, 1001], "time_budget_margin": -0.01,
-    }  # fmt: skip
-    cfg = _tiny_budget_config(env_over, 60, tmp_path)
-    res = train(cfg, tmp_path / "run", quiet=True)
-    st = DualRateSAC.load(res.policy, device="cpu").time_budget
-    sc = load_scenario(TINY_SCENARIO)
-    travel = [
-        run_scenario(sc, "scheduled", s, tmp_path / f"s{s}").summary["travel_time_s_mean"]
-        for s in (1000, 1001)
-    ]
-    assert st["base"]["travel_time_s_mean"] == pytest.approx(np.mean(travel), rel=1e-9)
-    assert st["budget"] == pytest.approx(0.99 * np.mean(travel), rel=1e-9)
-    assert [e["steps"] for e in st["evaluations"]] == [30, 60]
-    price = 10.0
-    for e in st["evaluations"]:
-        price = float(
-            np.clip(price * np.exp(40.0 * (e["travel_time_s_mean"] - st["budget"]) / st["budget"]), 0, 500)
-        )
-        assert e["price"] == pytest.approx(price)
-        assert e["breaches"] == 0 and e["travel_time_s_mean"] > 0
-    assert st["price"] == pytest.approx(price)
-    log = np.genfromtxt(tmp_path / "run" / "progress.csv", delimiter=",", names=True, deletechars="")
-    assert np.nanmax(log["study/travel_time_s_mean"]) > 0
-    assert set(Path(tempfile.gettempdir()).glob("cavmerge-study-*")) == before
-    assert not list((tmp_path / "run").glob("**/*.zip.tmp*"))
-
-
-@pytest.mark.parametrize(
-    ("over", "match"),
-    [
-        ({"time_budget_source": "cosim"}, "time_budget_source"),
-        ({"time_budget_source": "study"}, "time_price"),
-        ({"time_price": "budget", "w_time": 5.0, "time_budget_seeds": [105]}, "time_budget_seeds"),
-        ({"time_price": "budget", "w_time": 5.0, "time_budget_seeds": []}, "time_budget_seeds"),
-        ({"time_budget_margin": -1.0}, "time_budget_margin"),
-    ],
-)
-def test_study_time_budget_settings_are_checked(over: dict, match: str) -> None:
-    with pytest.raises(ConfigError, match=match):
-        MergeEnvConfig(**{"episodes": "study", **over})
+        env_config(over)
 
 
 def test_a_schedule_around_a_given_theta_is_the_schedule_of_that_base() -> None:

@@ -18,7 +18,7 @@ pytest.importorskip("stable_baselines3")
 from cavmerge.config import load_scenario
 from cavmerge.control.theta import Theta
 from cavmerge.rl.controller import DEFAULT_POLICY, load_policy
-from cavmerge.rl.train import load_train_config
+from cavmerge.rl.train import load_train_config, parse_train_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = DEFAULT_POLICY.parent
@@ -38,6 +38,10 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     assert stored.seed == (repo.seed if chosen["seed"] is None else chosen["seed"])
     assert chosen["config"] in (SHIPPED / "command.txt").read_text()
     assert stored.train.total_steps == repo.train.total_steps
+    # the shipped design is the default: a config that names only the scenario is its run's
+    empty = parse_train_config({"scenario": str(ROOT / "scenarios" / "paper.toml")})
+    assert empty.sac == repo.sac and empty.env == repo.env
+    assert empty.train.model_copy(update={"progress_bar": False}) == repo.train
     # trained on the study's own situations under the default protocol, as a residual on the
     # gain schedule, and the policy file carries that map for `--controller rl`
     assert stored.env_config().episodes == "study"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -32,7 +33,7 @@ from cavmerge.config import Scenario, load_scenario
 from cavmerge.control.theta import Theta
 from cavmerge.cosim import bridge as bridge_mod
 from cavmerge.cosim.simulation import MergeSimulation, VehicleView
-from cavmerge.env import MergeEnvConfig
+from cavmerge.env import HandEnvConfig, StudyEnvConfig
 from cavmerge.errors import ConfigError
 from cavmerge.rl import controller as controller_mod
 from cavmerge.rl.controller import DEFAULT_POLICY, RLController, load_policy
@@ -62,11 +63,17 @@ checkpoint_freq_steps = 200
 keep_checkpoints = 2
 log_interval_episodes = 1
 progress_bar = false
-[sac]
+[sac]                    # the paper's rates, every update of the actor from the first
+actor_lr = 1e-5
+critic_lr = 1e-4
+ent_coef_lr = 1e-4
+train_freq_steps = 1
+actor_delay_updates = 0
 batch_size = 64
 buffer_size = 2000
 learning_starts = 100
 [env]
+episodes = "hand"        # the three-vehicle env (the default is the study env)
 max_episode_steps = 55   # with random actions episodes last ~45-60 steps: exits and time limits
 """
 
@@ -179,12 +186,18 @@ def test_resume_continues_from_the_latest_checkpoint(trained: Path, tmp_path: Pa
     assert p.returncode == 2 and "sac.batch_size" in p.stderr and len(p.stderr.strip().splitlines()) == 1
 
 
+# the paper's rates, an update every step, the actor never held (the defaults are the shipped design's)
+PAPER_RATES = {
+    "actor_lr": 1e-5, "critic_lr": 1e-4, "ent_coef_lr": 1e-4, "train_freq_steps": 1, "actor_delay_updates": 0,
+}  # fmt: skip
+
+
 def _small_config(**sac: object) -> tuple:
     cfg = parse_train_config(
         {
             "seed": 7,
-            "sac": {"batch_size": 4, "learning_starts": 2, "buffer_size": 100, **sac},
-            "env": {"max_episode_steps": 3},
+            "sac": {"batch_size": 4, "learning_starts": 2, "buffer_size": 100, **PAPER_RATES, **sac},
+            "env": {"episodes": "hand", "max_episode_steps": 3},
         }
     )
     return cfg, DummyVecEnv([EnvFactory(Scenario(), cfg.env_config())])
@@ -326,12 +339,17 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         ({"sac": {"actor_lr": -1}}, "sac.actor_lr"),
         ({"sac": {"ent_coef": "sometimes"}}, "sac.ent_coef"),
         ({"train": {"total_steps": 0}}, "train.total_steps"),
-        ({"env": {"p_ipp": 0.5}}, "env: unknown key"),
-        ({"env": {"p_ip": 1.5}}, "env.p_ip"),
+        ({"env": {"episodes": "hand", "p_ipp": 0.5}}, "env.p_ipp: unknown key"),
+        ({"env": {"episodes": "hand", "p_ip": 1.5}}, "env.p_ip: must be <= 1 (got 1.5)"),
+        ({"env": {"p_ip": 0.5}}, "env.p_ip: a key of episodes = 'hand', not of episodes = 'study'"),
+        (
+            {"env": {"episodes": "three"}},
+            "env.episodes must be one of 'hand', 'study', 'fleet' (got 'three')",
+        ),
+        ({"env": {"w_fuel": -1.0}}, "env.w_fuel: must be >= 0 (got -1.0)"),
         ({"scenario": "missing.toml"}, "scenario: file not found"),
-        ({"sac": {"init_theta": "bold"}}, "sac.init_theta"),
     ):
-        with pytest.raises(ConfigError, match=match) as e:
+        with pytest.raises(ConfigError, match=re.escape(match)) as e:
             parse_train_config(data, source="t.toml", base_dir=tmp_path)
         assert "\n" not in str(e.value)
     with pytest.raises(ConfigError, match="--steps must be >= 1"):
@@ -355,10 +373,12 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
     assert (
         p.returncode == 2 and "no complete checkpoint" in p.stderr and len(p.stderr.strip().splitlines()) == 1
     )
-    assert MergeEnvConfig().max_episode_steps == 150  # the env's defaults are the config's defaults
+    assert HandEnvConfig().max_episode_steps == 150  # the env's defaults are the config's defaults
+    assert load_train_config(ROOT / "configs" / "train_sac.toml").env_config() == HandEnvConfig()
     for f in sorted((ROOT / "configs").glob("*.toml")):  # every shipped training config is valid
         c = load_train_config(f)
-        assert isinstance(c.env_config(), MergeEnvConfig) and isinstance(c.load_scenario(), Scenario), f.name
+        assert isinstance(c.env_config(), (HandEnvConfig, StudyEnvConfig)), f.name
+        assert isinstance(c.load_scenario(), Scenario), f.name
 
 
 @pytest.mark.slow
@@ -389,33 +409,29 @@ def test_plot_draws_the_training_curves_of_a_training_folder(trained: Path, tmp_
         assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
-def test_init_theta_starts_the_actor_at_a_baseline_and_sac_updates_it(tmp_path: Path) -> None:
-    """``[sac] init_theta``: the fresh actor's deterministic θ is the preset's for any
-    observation (to the affine map's 1e-2), and the initialisation does not freeze it: SAC's
-    gradient updates run (one per step) and change the actor's parameters."""
-    from cavmerge.control.theta import preset
+def test_check_prints_the_resolved_config_and_trains_nothing(tmp_path: Path) -> None:
+    """``cavmerge train CONFIG --check``: every config of configs/ parses, and the output is
+    the resolved config (as the training folder's config.toml holds it, with --seed applied);
+    a bad one is one line, exit 2; nothing is written."""
+    from cavmerge.io import toml_text
 
-    cfg = parse_train_config(
-        {"scenario": TINY_SCENARIO.as_posix(), "sac": {"init_theta": "conservative", "buffer_size": 500,
-                                                       "batch_size": 8, "learning_starts": 0}},
-        source="t.toml", base_dir=tmp_path,
+    for f in sorted((ROOT / "configs").glob("*.toml")):
+        p = subprocess.run(
+            [sys.executable, "-m", "cavmerge.cli", "train", str(f), "--check", "--seed", "4"],
+            capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        )  # fmt: skip
+        assert p.returncode == 0, (f.name, p.stderr)
+        cfg = with_overrides(load_train_config(f), seed=4)
+        assert p.stdout == toml_text(cfg.resolved(str(cfg.scenario))), f.name
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[env]\nepisodes = "hand"\nw_fuel = 1.0\n')
+    p = subprocess.run(
+        [sys.executable, "-m", "cavmerge.cli", "train", str(bad), "--check"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
     )  # fmt: skip
-    env = DummyVecEnv([EnvFactory(cfg.load_scenario(), cfg.env_config())])
-    try:
-        model = build_model(cfg, env)
-        obs = np.random.default_rng(0).uniform(-1.0, 1.0, (16, 14)).astype(np.float32)
-        bounds = cfg.load_scenario().theta_bounds_params()
-        want = preset("conservative").to_array()
-        for a in model.predict(obs, deterministic=True)[0]:
-            assert np.allclose(Theta.from_action(a, bounds).to_array(), want, rtol=2e-2, atol=1e-3)
-        before = [p.detach().clone() for p in model.actor.parameters()]
-        model.set_logger(Logger(folder=None, output_formats=[]))  # not SB3's default folder in the temp dir
-        model.learn(total_timesteps=16)
-        assert model._n_updates == 16  # learning_starts = 0, one gradient step per env step
-        moved = any(not torch.equal(b, p) for b, p in zip(before, model.actor.parameters(), strict=True))
-        assert moved
-    finally:
-        env.close()
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    assert "env.w_fuel: a key of episodes = 'study', not of episodes = 'hand'" in p.stderr
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["bad.toml"]
 
 
 def test_checkpoints_off_the_schedule_go_once_a_newer_one_exists(tmp_path: Path) -> None:
