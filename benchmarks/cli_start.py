@@ -11,7 +11,7 @@ Times, each ``--repeat`` times (default 5) in a fresh ``python -m cavmerge.cli``
 
 The three commands are alternated (help, check, run, help, ...), so a change of the
 machine's load hits them alike. Also reports which heavy modules ``--help`` and ``check``
-imported (scipy, torch, casadi, pandas, libsumo: none is needed by them), from a
+imported (numpy, scipy, torch, casadi, pandas, libsumo: only numpy is needed, by ``check``), from a
 ``-X importtime`` run of each. Prints one line per command, then ONE line of JSON with the
 medians [s], all times, the targets (``--help`` <= 0.3 s, ``check`` <= 0.5 s, ``run`` tiny
 <= 2 s), the heavy imports and the load average (``os.getloadavg``) at the start and end:
@@ -35,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "scenarios" / "tiny.toml"
 TARGETS_S = {"help": 0.3, "check": 0.5, "run_tiny": 2.0}
-HEAVY = ("scipy", "torch", "casadi", "pandas", "libsumo", "stable_baselines3", "gymnasium")
+HEAVY = ("numpy", "scipy", "torch", "casadi", "pandas", "libsumo", "stable_baselines3", "gymnasium")
 
 
 def _commands(out: Path) -> dict[str, list[str]]:

@@ -34,15 +34,17 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal, Protocol
 
-import numpy as np
-
-from cavmerge.control.entry import check_entry
-from cavmerge.control.geometry import RoadName
 from cavmerge.control.theta import PRESETS, Theta, preset
 from cavmerge.errors import ConfigError
+from cavmerge.lazy import lazy_module
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from cavmerge.config import Scenario
+    from cavmerge.control.geometry import RoadName
+else:  # the registry loads without NumPy: `cavmerge --help` reaches it (cavmerge.rl registers rl)
+    np = lazy_module("numpy")
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,8 @@ class ScheduledController:
         ic = None if v.ic is None or v.ic_d_mp_m is None else (v.ic_d_mp_m, float(v.ic[3]))
         if v.ip_rear is None and ic is None:
             return base
+        from cavmerge.control.entry import check_entry  # NumPy: not at the registry's import
+
         arc = self.geom.road(v.road)
         # gain 0: the checks' "zeta" values are the barriers' derivatives at full braking
         c = check_entry(v.x, arc.radius_m, arc.arc_length_m, self.limits, self.barrier, 0.0, v.ip_rear, ic)
@@ -200,7 +204,7 @@ class ActionSettings:
         if not (math.isfinite(self.residual_scale) and self.residual_scale > 1):
             raise ConfigError(f"env.residual_scale must be a finite number > 1, got {self.residual_scale}")
         try:
-            Theta.field_mask(self.residual_fields)  # unknown names fail here, before any work
+            Theta.check_fields(self.residual_fields)  # unknown names fail here, before any work
         except ConfigError as exc:
             raise ConfigError(f"env.residual_fields: {exc}") from None
         if self.action_map == "residual":

@@ -1,10 +1,16 @@
 """`cavmerge --help` and `cavmerge check` start without the heavy numerics (issue 28).
 
 Each command runs in a fresh interpreter; the modules it imported are listed at exit.
-Neither may load scipy, torch or CasADi (CasADi is bound lazily by `cavmerge.lazy`: the
-control dataclasses that `config` is made from live in modules that build CasADi
-expressions). A run does load CasADi (the test can fail: it checks a module that is
-loaded)."""
+
+* ``--help`` loads none of NumPy, pydantic, pandas, SciPy, torch, CasADi, SB3, Gymnasium,
+  libsumo: it builds the parser only (its ``train``/``policy`` parsers come from
+  `cavmerge.rl`, whose import registers controller ``rl`` in `cavmerge.controllers`; the
+  registry and the θ presets bind NumPy lazily, `cavmerge.lazy`).
+* ``check`` may load NumPy and pydantic (the scenario config is pydantic models made of the
+  control dataclasses, whose modules import NumPy), none of the others: CasADi is bound
+  lazily by `cavmerge.lazy` (the control modules build CasADi expressions only in a run).
+
+A run does load CasADi (the test can fail: it checks a module that is loaded)."""
 
 import subprocess
 import sys
@@ -14,7 +20,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-HEAVY = ("scipy", "torch", "casadi", "stable_baselines3", "gymnasium", "libsumo")
+HEAVY = ("scipy", "torch", "casadi", "stable_baselines3", "gymnasium", "libsumo", "pandas")
+CHECK_MAY_LOAD = ("numpy", "pydantic")  # and `--help` neither
+WATCHED = HEAVY + CHECK_MAY_LOAD
 
 
 def _loaded_by(args: list[str]) -> tuple[int, set[str]]:
@@ -23,7 +31,7 @@ def _loaded_by(args: list[str]) -> tuple[int, set[str]]:
         import atexit, sys, types
         def report():  # a lazy module not yet used is no ModuleType (its class is LazyLoader's)
             loaded = sorted(m for m in sys.modules
-                            if m.split(".")[0] in {HEAVY!r} and type(sys.modules[m]) is types.ModuleType)
+                            if m.split(".")[0] in {WATCHED!r} and type(sys.modules[m]) is types.ModuleType)
             sys.__stderr__.write("LOADED " + " ".join(loaded) + "\\n")
         atexit.register(report)
         sys.argv = ["cavmerge", *{args!r}]
@@ -36,11 +44,17 @@ def _loaded_by(args: list[str]) -> tuple[int, set[str]]:
     return proc.returncode, {m.split(".")[0] for m in line.split()[1:]}
 
 
-@pytest.mark.parametrize("args", [["--help"], ["check", "scenarios/tiny.toml"], ["check", "paper"]])
-def test_help_and_check_load_no_heavy_numerics(args):
+def test_help_loads_no_numerics_at_all():
+    rc, loaded = _loaded_by(["--help"])
+    assert rc == 0
+    assert loaded == set(), f"cavmerge --help loaded {sorted(loaded)}"
+
+
+@pytest.mark.parametrize("args", [["check", "scenarios/tiny.toml"], ["check", "paper"]])
+def test_check_loads_no_heavy_numerics(args):
     rc, loaded = _loaded_by(args)
     assert rc == 0
-    assert loaded == set(), f"cavmerge {' '.join(args)} loaded {sorted(loaded)}"
+    assert loaded <= set(CHECK_MAY_LOAD), f"cavmerge {' '.join(args)} loaded {sorted(loaded - set(CHECK_MAY_LOAD))}"
 
 
 def test_the_lazy_casadi_is_the_module_and_loads_on_use():

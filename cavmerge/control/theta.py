@@ -17,11 +17,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Literal
-
-import numpy as np
+from typing import TYPE_CHECKING, Literal
 
 from cavmerge.errors import ConfigError
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import numpy as np
+else:  # the presets load without NumPy (`cavmerge --help` reaches them through the registry)
+    np = lazy_module("numpy")
 
 Group = Literal["c", "o", "e"]
 
@@ -91,10 +95,16 @@ class Theta:
     def field_mask(cls, names: tuple[str, ...]) -> np.ndarray:
         """Boolean mask over the fields (action order) of ``names``; `ConfigError` naming any
         unknown one."""
+        cls.check_fields(names)
+        return np.isin(np.array(_NAMES), names)
+
+    @classmethod
+    def check_fields(cls, names: tuple[str, ...]) -> None:
+        """`ConfigError` naming any of ``names`` that is no θ field (no NumPy: module-level
+        settings such as `controllers.ABSOLUTE` are checked at import)."""
         unknown = sorted(set(names) - set(_NAMES))
         if unknown:
             raise ConfigError(f"residual map: unknown θ field(s) {', '.join(unknown)}; fields: {_NAMES}")
-        return np.isin(np.array(_NAMES), names)
 
     @classmethod
     def from_residual(
