@@ -29,7 +29,7 @@ def main() -> None:
     torch.set_num_threads(1)
     import cavmerge
     from cavmerge.env import StudyMergeEnv
-    from cavmerge.rl.train import load_train_config
+    from cavmerge.rl.train_config import load_train_config
 
     cfg = load_train_config(args.config)
     env = StudyMergeEnv(cfg.load_scenario(), config=cfg.env_config())

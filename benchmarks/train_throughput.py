@@ -65,7 +65,8 @@ import torch
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from cavmerge.rl.train import EnvFactory, build_model, load_train_config, torch_cache_scratch
+from cavmerge.rl.train import EnvFactory, build_model, torch_cache_scratch
+from cavmerge.rl.train_config import load_train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

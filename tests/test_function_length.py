@@ -12,11 +12,6 @@ ALLOWED = {
     "cavmerge/control/mpc.py:_Problem.__init__",  # the NLP assembly (variables, constraints, solvers)
     "cavmerge/control/reference.py:stage_terms",  # the independent reference's stage terms
 }
-# long ones being split by whoever works on that file now (issue 29): each leaves this list
-# as it is split (the test fails while a split one is still listed)
-PENDING = {
-    "cavmerge/rl/train.py:_train": "issue 29 item 5 (split after item 3 has rewritten rl/train.py)",
-}
 
 
 def long_functions(package: Path, limit: int = MAX_LINES) -> dict[str, int]:
@@ -42,11 +37,8 @@ def long_functions(package: Path, limit: int = MAX_LINES) -> dict[str, int]:
 
 def test_no_function_over_80_lines_but_the_nlp_assembly_and_the_reference():
     found = long_functions(ROOT / "cavmerge")
-    assert set(found) - ALLOWED - set(PENDING) == set(), {
-        k: v for k, v in found.items() if k not in ALLOWED and k not in PENDING
-    }
-    # each listed one is still long (else it leaves its list)
-    assert ALLOWED <= set(found) and set(PENDING) <= set(found), (ALLOWED | set(PENDING)) - set(found)
+    assert set(found) - ALLOWED == set(), {k: v for k, v in found.items() if k not in ALLOWED}
+    assert ALLOWED <= set(found), ALLOWED - set(found)  # an allowed one made short leaves the list
 
 
 def test_the_length_check_finds_a_long_function(tmp_path):

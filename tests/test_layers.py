@@ -34,7 +34,17 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("package root", ("cavmerge",)),  # the API's names, loaded on first use (`__getattr__`)
     ("command line", ("cavmerge.cli", "cavmerge.rl.cli")),
     ("Python API", ("cavmerge.api",)),
-    ("training and policy release", ("cavmerge.rl.train", "cavmerge.rl.fleet", "cavmerge.rl.release")),
+    (
+        "training and policy release",
+        (
+            "cavmerge.rl.train",
+            "cavmerge.rl.train_config",
+            "cavmerge.rl.checkpoints",
+            "cavmerge.rl.callbacks",
+            "cavmerge.rl.fleet",
+            "cavmerge.rl.release",
+        ),
+    ),
     ("study tools", ("cavmerge.study", "cavmerge.study.*")),
     ("one run", ("cavmerge.run", "cavmerge.run.experiment", "cavmerge.run.steplog", "cavmerge.run.visual")),
     ("learned controller", ("cavmerge.rl", "cavmerge.rl.controller", "cavmerge.rl.sac")),

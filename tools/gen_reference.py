@@ -222,7 +222,7 @@ def page() -> str:
     from cavmerge.cli import build_parser
     from cavmerge.config import Scenario
     from cavmerge.env.settings import HandEnvConfig, StudyEnvConfig
-    from cavmerge.rl.train import TrainConfig
+    from cavmerge.rl.train_config import TrainConfig
     from cavmerge.run import metrics, steplog
     from cavmerge.study import sweep
     from cavmerge.study.sweep import SweepFile

@@ -7,7 +7,10 @@ registers controller ``rl`` in `cavmerge.controllers` (its factory imports
 `cavmerge.rl.train` only when asked to train, so ``cavmerge run`` with a baseline never
 pays for torch.
 
-* `cavmerge.rl.train`      -- the training config (TOML), `train`;
+* `cavmerge.rl.train`      -- `train` in its phases (the module doc: the config's keys, the folder);
+* `cavmerge.rl.train_config` -- the training config (TOML): `TrainConfig`, `load_train_config`;
+* `cavmerge.rl.checkpoints` -- checkpoints and ``--resume``;
+* `cavmerge.rl.callbacks` -- the SB3 callbacks of a training;
 * `cavmerge.rl.sac`        -- `DualRateSAC` (SB3's SAC with an actor and a critic learning rate);
 * `cavmerge.rl.controller` -- `RLController` (a `simulation.Controller`), `load_policy`;
 * `cavmerge.rl.release`    -- policy release: reach copies, the validation rule, shipping;

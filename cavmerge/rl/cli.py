@@ -20,7 +20,7 @@ def _check(args: argparse.Namespace) -> int:
     """``--check``: the config validated (its scenario too) and printed resolved, as the
     training folder's config.toml would hold it; nothing is trained or written."""
     from cavmerge.io import toml_text
-    from cavmerge.rl.train import load_train_config, with_overrides
+    from cavmerge.rl.train_config import load_train_config, with_overrides
 
     cfg = with_overrides(load_train_config(args.config), steps=args.steps, seed=args.seed, device=args.device)
     print(toml_text(cfg.resolved(str(cfg.scenario) if cfg.scenario is not None else "")), end="")

@@ -33,6 +33,7 @@ from cavmerge.config import Scenario, load_scenario, read_toml
 from cavmerge.control.theta import Theta
 from cavmerge.env import env_config
 from cavmerge.errors import ConfigError
+from cavmerge.rl.checkpoints import latest_checkpoint
 from cavmerge.rl.fleet import (
     RESERVED_SEEDS,
     Envelope,
@@ -42,7 +43,8 @@ from cavmerge.rl.fleet import (
     ParallelFleet,
     check_training_seeds,
 )
-from cavmerge.rl.train import build_model, latest_checkpoint, load_train_config, parse_train_config
+from cavmerge.rl.train import build_model
+from cavmerge.rl.train_config import load_train_config, parse_train_config
 from cavmerge.run.metrics import StepTally
 
 ROOT = Path(__file__).resolve().parents[2]

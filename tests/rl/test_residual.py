@@ -25,7 +25,8 @@ from cavmerge.controllers import ActionMap, ActionSettings, ScheduledController,
 from cavmerge.env import StudyEnvConfig, env_config
 from cavmerge.errors import ConfigError
 from cavmerge.rl.controller import RLController
-from cavmerge.rl.train import EnvFactory, build_model, parse_train_config
+from cavmerge.rl.train import EnvFactory, build_model
+from cavmerge.rl.train_config import parse_train_config
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_SCENARIO = ROOT / "scenarios" / "tiny.toml"
@@ -229,8 +230,9 @@ def test_time_budget_price_follows_the_evaluations(tmp_path: Path) -> None:
     the budget, each later one moves the price by exp(rate * relative excess), the training
     env pays it, and the state is in the saved model. Replayed here from evaluations.npz
     (SB3's own record of the evaluations), not from the callback's state."""
+    from cavmerge.rl.callbacks import time_budget_eval_config
     from cavmerge.rl.sac import DualRateSAC
-    from cavmerge.rl.train import time_budget_eval_config, train
+    from cavmerge.rl.train import train
 
     env_over = {
         "episodes": "study",

@@ -18,7 +18,7 @@ pytest.importorskip("stable_baselines3")
 from cavmerge.config import load_scenario
 from cavmerge.control.theta import Theta
 from cavmerge.rl.controller import DEFAULT_POLICY, load_policy
-from cavmerge.rl.train import load_train_config, parse_train_config
+from cavmerge.rl.train_config import load_train_config, parse_train_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = DEFAULT_POLICY.parent

@@ -36,17 +36,10 @@ from cavmerge.cosim.simulation import MergeSimulation, VehicleView
 from cavmerge.env import HandEnvConfig, StudyEnvConfig
 from cavmerge.errors import ConfigError
 from cavmerge.rl import controller as controller_mod
+from cavmerge.rl.checkpoints import latest_checkpoint
 from cavmerge.rl.controller import DEFAULT_POLICY, RLController, load_policy
-from cavmerge.rl.train import (
-    DualRateSAC,
-    EnvFactory,
-    build_model,
-    latest_checkpoint,
-    load_train_config,
-    parse_train_config,
-    resolve_device,
-    with_overrides,
-)
+from cavmerge.rl.train import DualRateSAC, EnvFactory, build_model, resolve_device
+from cavmerge.rl.train_config import load_train_config, parse_train_config, with_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_SCENARIO = ROOT / "scenarios" / "tiny.toml"
@@ -439,7 +432,8 @@ def test_checkpoints_off_the_schedule_go_once_a_newer_one_exists(tmp_path: Path)
     schedule) stays while it is the newest and goes at the next one, so a resumed run's
     folder holds what an uninterrupted run's does; an orphan replay buffer (killed between
     the two renames) goes too."""
-    from cavmerge.rl.train import StepCheckpoints, list_checkpoints
+    from cavmerge.rl.callbacks import StepCheckpoints
+    from cavmerge.rl.checkpoints import list_checkpoints
 
     class Model:
         num_timesteps = 0
@@ -473,7 +467,9 @@ def test_checkpoints_keep_the_policies_at_the_selection_interval(tmp_path: Path)
     """``keep_policies_every_steps``: beyond the newest ``keep``, the model zips at multiples
     of it stay (their replay buffers go: not resumable, but selectable); others go whole.
     A value off the checkpoint schedule is refused with the key named."""
-    from cavmerge.rl.train import StepCheckpoints, TrainSettings, list_checkpoints
+    from cavmerge.rl.callbacks import StepCheckpoints
+    from cavmerge.rl.checkpoints import list_checkpoints
+    from cavmerge.rl.train_config import TrainSettings
 
     class Model:
         num_timesteps = 0

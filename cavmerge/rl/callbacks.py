@@ -1,0 +1,240 @@
+"""The training's SB3 callbacks: env statistics to the logger (`EnvStatsCallback`), the
+time budget (`TimeBudgetCallback`), Ctrl-C between steps (`StopOnInterrupt`), the
+checkpoints (`StepCheckpoints`), seeded evaluations (`SeededEvalCallback`), the progress
+bar; the appending CSV logger format."""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.logger import CSVOutputFormat
+from stable_baselines3.common.vec_env import VecEnv
+
+from cavmerge.env import StudyEnvConfig
+from cavmerge.interrupts import raise_if_interrupted
+from cavmerge.io import (
+    atomic_save,
+)
+from cavmerge.rl.checkpoints import CKPT_PREFIX, list_checkpoints
+from cavmerge.rl.sac import DualRateSAC
+
+log = logging.getLogger(__name__)
+
+
+# -------------------------------------------------------------------- callbacks
+class AppendingCSVOutputFormat(CSVOutputFormat):
+    """SB3's CSV writer that continues an existing file (its header) instead of truncating it."""
+
+    def __init__(self, filename: str | Path) -> None:
+        path = Path(filename)
+        if not (path.is_file() and path.stat().st_size > 0):
+            super().__init__(str(path))
+            return
+        self.file = path.open("r+")
+        header = self.file.readline().rstrip("\n")
+        self.keys = header.split(",") if header else []
+        self.separator = ","
+        self.quotechar = '"'
+        self.file.seek(0, os.SEEK_END)
+
+
+class EnvStatsCallback(BaseCallback):
+    """``mpc/``, ``safety/`` and ``reward/`` keys from the training env's ``info``."""
+
+    def _on_step(self) -> bool:
+        model = self.model
+        assert isinstance(model, DualRateSAC)
+        for info in self.locals["infos"]:
+            infeasible, breach = bool(info.get("infeasible", False)), bool(info.get("breach", False))
+            model.mpc_infeasible_steps += int(infeasible)
+            model.safety_breaches += int(breach)
+            self.logger.record_mean("mpc/infeasible_rate", float(infeasible))
+            self.logger.record_mean("safety/breach_rate", float(breach))
+            for k, v in info.get("reward_terms", {}).items():
+                self.logger.record_mean(f"reward/{k}", float(v))
+        self.logger.record("mpc/infeasible_steps", model.mpc_infeasible_steps)
+        self.logger.record("safety/breaches", model.safety_breaches)
+        return True
+
+
+def time_budget_eval_config(cfg: StudyEnvConfig) -> StudyEnvConfig:
+    """The eval env's settings under ``time_price = "budget"``: its reward is minus the
+    ego's time term alone, so that an evaluation's mean reward is minus the time lost per
+    episode (what the budget holds)."""
+    return cfg.model_copy(
+        update={
+            "w_half_u2": 0.0, "w_fuel": 0.0, "w_time": 1.0, "infeasible_penalty": 0.0,
+            "termination_penalty": 0.0, "time_price": "fixed",
+        }
+    )  # fmt: skip
+
+
+class TimeBudgetCallback(BaseCallback):
+    """The time price as a Lagrange multiplier (``[env] time_price = "budget"``), moved after
+    every evaluation (SB3's ``callback_after_eval``).
+
+    The eval env's reward is minus the ego's time lost (`time_budget_eval_config`) and it
+    is re-seeded before every evaluation, so evaluations compare the policy in the same
+    situations. The first evaluation -- for a residual policy whose actor is still held
+    (``actor_delay_updates``), its base controller -- sets the budget ``B`` (the time lost
+    per episode); each later one with time lost ``m`` sets
+    ``w <- clip(w * exp(rate * (m - B) / B), 0, time_price_max)`` and gives it to the
+    training env (`StudyMergeEnv.set_time_price`): a policy that loses more time than the
+    budget pays more for it until it does not. The state (price, budget, every
+    evaluation) is saved with the model (``model.time_budget``), so a resumed run carries
+    on; logged as ``train/time_price``, ``train/time_budget``, ``train/time_lost_eval``.
+    """
+
+    def __init__(self, cfg: StudyEnvConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+
+    def state(self) -> dict[str, Any]:
+        model = self.model
+        if not isinstance(getattr(model, "time_budget", None), dict):
+            model.time_budget = {"price": float(self.cfg.w_time), "budget": None, "evaluations": []}
+        return model.time_budget
+
+    def apply(self) -> None:
+        """Give the training env the current price (at the start, and after a resume)."""
+        self.training_env.env_method("set_time_price", self.state()["price"])
+
+    def _init_callback(self) -> None:
+        self.apply()
+
+    def _on_step(self) -> bool:  # called by the eval callback after each evaluation
+        st, cfg = self.state(), self.cfg
+        parent = self.parent
+        assert isinstance(parent, EvalCallback)
+        lost = -float(parent.last_mean_reward)
+        if st["budget"] is None:
+            st["budget"] = lost
+        else:
+            rel = (lost - st["budget"]) / max(abs(st["budget"]), 1e-6)
+            st["price"] = float(
+                np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max)
+            )
+            self.apply()
+        st["evaluations"].append([int(self.num_timesteps), lost, st["price"]])
+        self.logger.record("train/time_price", st["price"])
+        self.logger.record("train/time_budget", st["budget"])
+        self.logger.record("train/time_lost_eval", lost)
+        return True
+
+
+class StopOnInterrupt(BaseCallback):
+    """Raise the Ctrl-C that `deferred_sigint` held back, after the env step it arrived in
+    (CasADi would otherwise consume it inside an MPC solve and training would go on)."""
+
+    def _on_step(self) -> bool:
+        raise_if_interrupted()
+        return True
+
+
+class StepCheckpoints(CheckpointCallback):
+    """Model + replay buffer at every multiple of ``save_freq`` env steps (counted from
+    step 0, also across ``--resume``), atomically; keeps the newest ``keep``.
+
+    A checkpoint off that schedule (of a Ctrl-C, or at a total not a multiple of it) is
+    kept only while it is the newest: once a run resumed from it writes the next one, the
+    folder holds what an uninterrupted run's does. A replay buffer whose model zip never
+    came (killed between the two renames) goes too."""
+
+    def __init__(self, save_freq: int, save_path: Path, keep: int, keep_policies_every: int = 0) -> None:
+        super().__init__(save_freq, str(save_path), name_prefix=CKPT_PREFIX, save_replay_buffer=True)
+        self.keep = keep
+        self.keep_policies_every = keep_policies_every
+        self.last_saved_step = -1
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.save_freq == 0:
+            self.save(self.model)
+        return True
+
+    def save(self, model: Any) -> Path:
+        """Save ``model``'s checkpoint at its current step (once per step); the model's path."""
+        self.num_timesteps = int(model.num_timesteps)
+        model_path = Path(self._checkpoint_path(extension="zip"))
+        if self.last_saved_step == self.num_timesteps:
+            return model_path
+        buffer_path = Path(self._checkpoint_path("replay_buffer_", extension="pkl"))
+        atomic_save(model.save_replay_buffer, buffer_path)
+        atomic_save(model.save, model_path)  # the model's zip marks a complete checkpoint
+        self.last_saved_step = self.num_timesteps
+        log.info("checkpoint at step %d: %s", self.num_timesteps, model_path)
+        found = list_checkpoints(Path(self.save_path))
+        off_schedule = [c for c in found[:-1] if c.steps % self.save_freq != 0]
+        every = self.keep_policies_every
+        for old in off_schedule + [c for c in found if c not in off_schedule][: -self.keep]:
+            if not (every and old.steps % every == 0):  # a selection candidate keeps its policy
+                old.model.unlink(missing_ok=True)
+            old.replay_buffer.unlink(missing_ok=True)
+        for buf in Path(self.save_path).glob(f"{CKPT_PREFIX}_replay_buffer_*_steps.pkl"):
+            m = re.fullmatch(rf"{CKPT_PREFIX}_replay_buffer_(\d+)_steps\.pkl", buf.name)
+            if m and not (Path(self.save_path) / f"{CKPT_PREFIX}_{m.group(1)}_steps.zip").exists():
+                buf.unlink(missing_ok=True)
+        return model_path
+
+
+class SeededEvalCallback(EvalCallback):
+    """SB3's `EvalCallback` at multiples of ``eval_freq`` env steps, the eval env re-seeded
+    with ``seed`` before every evaluation; continues an existing ``evaluations.npz``."""
+
+    def __init__(self, eval_env: VecEnv, seed: int, **kwargs: Any) -> None:
+        super().__init__(eval_env, **kwargs)
+        self.seed = seed
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        path = None if self.log_path is None else Path(self.log_path + ".npz")
+        if path is not None and path.is_file():
+            with np.load(path) as old:
+                keep = old["timesteps"] <= self.model.num_timesteps
+                self.evaluations_timesteps = [int(t) for t in old["timesteps"][keep]]
+                self.evaluations_results = [list(r) for r in old["results"][keep]]
+                self.evaluations_length = [list(r) for r in old["ep_lengths"][keep]]
+                if "successes" in old and len(old["successes"]) == len(keep):
+                    self.evaluations_successes = [list(r) for r in old["successes"][keep]]
+            if self.evaluations_results:
+                self.best_mean_reward = float(max(np.mean(r) for r in self.evaluations_results))
+
+    def _on_step(self) -> bool:
+        self.n_calls = self.num_timesteps  # one env: evaluations at multiples of eval_freq steps
+        if self.eval_freq > 0 and self.num_timesteps % self.eval_freq == 0:
+            self.eval_env.seed(self.seed)
+        return super()._on_step()
+
+
+class ProgressBarCallback(BaseCallback):
+    """A tqdm bar over env steps on stderr (SB3's own bar needs ``rich``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bar: Any = None
+
+    def _on_training_start(self) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(
+            total=int(self.locals["total_timesteps"]),
+            initial=int(self.model.num_timesteps),
+            desc="train",
+            unit="step",
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
