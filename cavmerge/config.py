@@ -489,6 +489,18 @@ class Scenario(StrictModel):
     entry: EntryConfig = EntryConfig()
     sumo: SumoConfig = SumoConfig()
 
+    @model_validator(mode="after")
+    def _an_order_human_drivers_keep(self) -> Scenario:
+        # SUMO's human drivers keep their own right of way at MP (a zipper), which a FIFO order
+        # does not predict: with them, the CAVs' order must be by distance to MP
+        if self.sequencing != "sdf" and self.demand.cav_share < 1.0:
+            raise settings_error(
+                f"sequencing = {self.sequencing!r} with demand.cav_share = {self.demand.cav_share:g} < 1: "
+                "human drivers take MP in their own order, not in a FIFO one (breaches and collisions "
+                "at high demand); use sequencing = 'sdf' with human drivers (docs/method.md §3.1)"
+            )
+        return self
+
     def geometry_params(self) -> MergeGeometry:
         return self.geometry.params()
 

@@ -105,7 +105,7 @@ class Envelope:
     cav_share: tuple[float, float] = (0.3, 1.0)
     lane_width_m: tuple[float, float] = (4.0, 5.0)  # scenarios/generalisation/lane4 .. paper
     merge_radius_m: tuple[float, float] = (70.0, 100.0)  # scenarios/generalisation/radius70 .. paper
-    sequencing: tuple[str, ...] = ("fifo_entry", "sdf")  # the paper's protocol, the envelope grid's
+    sequencing: tuple[str, ...] = ("sdf",)  # with human drivers only sdf (config.Scenario's check)
 
     def draw(self, base: Scenario, rng: np.random.Generator) -> tuple[Scenario, dict[str, Any]]:
         """A scenario at a random point of the envelope and the point drawn."""

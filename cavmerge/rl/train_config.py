@@ -14,7 +14,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from cavmerge.config import Scenario, StrictModel, load_scenario, one_line_error
+from cavmerge.config import Scenario, StrictModel, load_scenario, one_line_error, settings_error
 from cavmerge.env import StudyEnvConfig
 from cavmerge.env.settings import EnvConfig, HandEnvConfig
 from cavmerge.errors import ConfigError
@@ -139,7 +139,10 @@ class FleetSettings(StrictModel):
         (70.0, 100.0), strict=False, description="merging road's radius [m]"
     )
     sequencing: tuple[Literal["fifo", "fifo_entry", "sdf"], ...] = Field(
-        ("fifo_entry", "sdf"), strict=False, min_length=1, description="orders through MP, one drawn per run"
+        ("sdf",),
+        strict=False,
+        min_length=1,
+        description="orders through MP, one drawn per run (a FIFO order only for runs of CAVs alone)",
     )
     workers: int = Field(
         0, ge=0, le=64, description="collection worker processes (0: the collector runs in this process)"
@@ -151,6 +154,16 @@ class FleetSettings(StrictModel):
         if not (math.isfinite(v[0]) and math.isfinite(v[1]) and 0 <= v[0] <= v[1]):
             raise ValueError(f"must be [low, high] with 0 <= low <= high, got {list(v)}")
         return v
+
+    @model_validator(mode="after")
+    def _fifo_only_without_human_drivers(self) -> FleetSettings:
+        fifo = [q for q in self.sequencing if q != "sdf"]
+        if fifo and self.cav_share[0] < 1.0:
+            raise settings_error(
+                f"fleet.sequencing: {fifo[0]!r} with fleet.cav_share down to {self.cav_share[0]:g}: a FIFO "
+                "order is refused with human drivers (they keep their own order at MP); use ['sdf']"
+            )
+        return self
 
     def envelope(self) -> Any:
         from cavmerge.rl.fleet import Envelope
