@@ -9,7 +9,7 @@ from typing import Literal
 import pytest
 from pydantic import ValidationError
 
-from cavmerge.config import Scenario, load_scenario
+from cavmerge.config import Scenario, load_scenario, parse_scenario
 from cavmerge.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -211,3 +211,13 @@ def test_a_new_dataclass_field_is_a_validated_key_by_itself():
         with pytest.raises(ValidationError) as exc:
             model.model_validate(data)
         assert one_line_error(exc.value) == message
+
+
+def test_a_fifo_order_with_human_drivers_is_refused_naming_both_keys() -> None:
+    """SUMO's human drivers keep their own order at MP: with them only ``sdf`` (the FIFO
+    orders gave breaches and a collision at 0.57 veh/s per road, 64 % CAVs)."""
+    for seq in ("fifo", "fifo_entry"):
+        with pytest.raises(ConfigError, match=rf"sequencing = '{seq}' with demand.cav_share = 0.7 < 1"):
+            parse_scenario({"sequencing": seq, "demand": {"cav_share": 0.7}}, "s.toml")
+    assert parse_scenario({"sequencing": "sdf", "demand": {"cav_share": 0.7}}, "s.toml").sequencing == "sdf"
+    assert parse_scenario({"sequencing": "fifo_entry"}, "s.toml").demand.cav_share == 1.0

@@ -17,7 +17,7 @@ TINY = Path(__file__).resolve().parents[2] / "scenarios" / "tiny.toml"
 
 
 def test_last_step_is_what_the_step_did_to_each_cav():
-    sc = load_scenario(TINY, {"demand.cav_share": 0.5, "demand.n_vehicles": 4})
+    sc = load_scenario(TINY, {"demand.cav_share": 0.5, "demand.n_vehicles": 4, "sequencing": "sdf"})
     sim = MergeSimulation(sc, make("conservative", sc), seed=2)
     seen = {"cav": 0, "human": 0, "left": 0}
     with sim:

@@ -221,6 +221,13 @@ def test_episodes_end_at_the_exit_and_follow_each_vehicle(fleet_run) -> None:
     assert {r for r, _, _ in finished} >= {1, 2}  # vehicles of more than one run left the CZ
 
 
+def test_a_fifo_order_is_drawn_only_for_runs_of_cavs_alone() -> None:
+    base = load_scenario(TINY)
+    pts = [Envelope(cav_share=(1.0, 1.0), sequencing=("fifo_entry", "sdf")).draw(base, np.random.default_rng(s))
+           for s in range(20)]  # fmt: skip
+    assert {p["sequencing"] for _, p in pts} == {"fifo_entry", "sdf"}
+
+
 def test_runs_are_drawn_over_the_envelope_on_training_seeds() -> None:
     base = load_scenario(TINY)
     env = Envelope()
@@ -236,7 +243,7 @@ def test_runs_are_drawn_over_the_envelope_on_training_seeds() -> None:
     for key, lo, hi in (("rate_vps", 0.1, 0.6), ("cav_share", 0.3, 1.0), ("merge_radius_m", 70, 100)):
         vals = [p[key] for _, p in pts]
         assert min(vals) < lo + 0.05 * (hi - lo) and max(vals) > hi - 0.05 * (hi - lo)  # the whole range
-    assert {p["sequencing"] for _, p in pts} == {"fifo_entry", "sdf"}
+    assert {p["sequencing"] for _, p in pts} == {"sdf"}  # the order human drivers keep
 
 
 def test_training_seeds_never_meet_validation_or_test_seeds(tmp_path: Path) -> None:
@@ -259,7 +266,12 @@ def test_training_seeds_never_meet_validation_or_test_seeds(tmp_path: Path) -> N
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
     assert str(bad) in p.stderr and "env.study_seeds" in p.stderr and "205" in p.stderr
     assert not (tmp_path / "o").exists()
-    for fleet in ({"rate_vps": [0.6, 0.1]}, {"cav_share": [-0.1, 1.0]}, {"sequencing": ["zip"]}):
+    for fleet in (
+        {"rate_vps": [0.6, 0.1]},
+        {"cav_share": [-0.1, 1.0]},
+        {"sequencing": ["zip"]},
+        {"sequencing": ["fifo_entry", "sdf"]},  # a FIFO order with human drivers: refused
+    ):
         bad.write_text(
             '[env]\nepisodes = "fleet"\n[fleet]\n'
             + "".join(f"{k} = {json.dumps(v)}\n" for k, v in fleet.items())
