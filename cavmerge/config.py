@@ -477,7 +477,8 @@ class Scenario(StrictModel):
         "fifo_entry",
         description=(
             "order through MP: first in first out by the real entry into the CZ (fifo_entry), by "
-            "scheduled arrival (fifo, the old default), or shortest distance to MP first (sdf)"
+            "scheduled arrival (fifo, the old default), or shortest distance to MP first (sdf; the "
+            "only one allowed with human drivers, demand.cav_share < 1)"
         ),
     )
     geometry: GeometryConfig = GeometryConfig()
