@@ -28,12 +28,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-import pandas as pd
-
 from cavmerge.errors import ConfigError
 from cavmerge.io import read_table
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # pandas loads with the first table (`read_table`, `load_sweep`): not for `summary_line`
+    import pandas as pd
+
     from cavmerge.config import Scenario
     from cavmerge.controllers import Controller
 
@@ -136,6 +136,8 @@ def load_sweep(folder: str | Path, level: SweepLevel = "cells") -> pd.DataFrame:
     (``steps`` needs a sweep run with ``--steps``). The sweep's ``sweep.json`` is in
     ``.attrs["sweep"]``.
     """
+    import pandas as pd
+
     from cavmerge.study.table import read_cells
 
     d = Path(folder)

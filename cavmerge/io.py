@@ -18,9 +18,11 @@ layer may use it.
 
 from __future__ import annotations
 
+import csv
 import ctypes
 import errno
 import fnmatch
+import io as io_module
 import json
 import math
 import os
@@ -229,6 +231,52 @@ def csv_text(df: pd.DataFrame, header: bool = True) -> str:
     """The CSV text of a table: a header line (unless ``header=False``), ``\\n`` line ends,
     floats as their shortest round-trip text (Python's ``repr``), ``nan`` for NaN, no index."""
     return df.to_csv(index=False, header=header, lineterminator="\n", na_rep="nan")
+
+
+def rows_csv_text(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> str:
+    """``csv_text(frame(columns, rows))`` without pandas, the same bytes: each column typed as
+    pandas types it -- booleans only: ``1``/``0``; integers only: ints; integers and floats
+    (NaN or None among them): floats, shortest round-trip text (``1`` -> ``1.0``), ``nan``;
+    strings (None among them): as they are, ``nan`` for None. A column of any other mix
+    (booleans with None, strings with numbers) goes through pandas, as before. tests/
+    test_io_values.py compares the two on such tables."""
+    names = list(columns)
+    cols = [[row.get(c) for row in rows] for c in names]
+    cells = [_column_cells(col) for col in cols]
+    if any(c is None for c in cells):
+        return csv_text(frame(columns, rows))
+    out = io_module.StringIO()
+    writer = csv.writer(out, lineterminator="\n")  # QUOTE_MINIMAL, as pandas' writer
+    writer.writerow(names)
+    writer.writerows(zip(*cells, strict=True))
+    return out.getvalue()
+
+
+def _column_cells(values: list[Any]) -> list[str] | None:
+    """The CSV fields of one column as pandas writes it, or None for a mix `rows_csv_text`
+    leaves to pandas."""
+    kinds = {_kind(v) for v in values}
+    if kinds == {"b"}:
+        return ["1" if v else "0" for v in values]
+    if kinds == {"i"}:
+        return [str(int(v)) for v in values]
+    if kinds <= {"i", "f", "null"}:
+        return ["nan" if v is None or math.isnan(v) else repr(float(v)) for v in values]
+    if kinds <= {"s", "null"}:
+        return ["nan" if v is None else v for v in values]
+    return None
+
+
+def _kind(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool) or type(v).__name__ in ("bool", "bool_"):  # numpy.bool too (no NumPy import)
+        return "b"
+    if isinstance(v, int) or (type(v).__module__ == "numpy" and type(v).__name__.startswith(("int", "uint"))):
+        return "i"
+    if isinstance(v, float):  # numpy.float64 is a float
+        return "f"
+    return "s" if isinstance(v, str) else "other"
 
 
 def read_table(path: str | Path) -> pd.DataFrame:

@@ -110,7 +110,8 @@ def test_load_run_refuses_a_folder_that_is_not_a_run(tmp_path):
 def test_import_cavmerge_is_light():
     code = (
         "import sys, cavmerge; heavy = {'pandas', 'casadi', 'libsumo', 'torch', 'matplotlib'} & set(sys.modules);"
-        "assert not heavy, heavy; assert callable(cavmerge.load_run) and 'pandas' in sys.modules"
+        "assert not heavy, heavy; assert callable(cavmerge.load_run) and 'cavmerge.api' in sys.modules;"
+        "assert 'pandas' not in sys.modules"  # pandas with the first table (issue 28: not for `cavmerge run`)
     )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ})
     assert p.returncode == 0, p.stderr

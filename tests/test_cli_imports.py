@@ -54,7 +54,9 @@ def test_help_loads_no_numerics_at_all():
 def test_check_loads_no_heavy_numerics(args):
     rc, loaded = _loaded_by(args)
     assert rc == 0
-    assert loaded <= set(CHECK_MAY_LOAD), f"cavmerge {' '.join(args)} loaded {sorted(loaded - set(CHECK_MAY_LOAD))}"
+    assert loaded <= set(CHECK_MAY_LOAD), (
+        f"cavmerge {' '.join(args)} loaded {sorted(loaded - set(CHECK_MAY_LOAD))}"
+    )
 
 
 def test_the_lazy_casadi_is_the_module_and_loads_on_use():
@@ -75,3 +77,13 @@ def test_the_lazy_casadi_is_the_module_and_loads_on_use():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "SX (4, 1)"
+
+
+def test_a_run_writes_its_tables_without_pandas(tmp_path):
+    """``cavmerge run`` writes vehicles.csv and summary.csv without pandas (`io.rows_csv_text`,
+    `metrics.column_stat`; `experiment.LazyFrames` builds DataFrames only when read). It does
+    load CasADi and libsumo (the watch sees modules that are loaded: the test can fail)."""
+    rc, loaded = _loaded_by(["run", "scenarios/tiny.toml", "--quiet", "--out", str(tmp_path / "run")])
+    assert rc == 0
+    assert "pandas" not in loaded
+    assert {"casadi", "libsumo", "numpy"} <= loaded

@@ -417,3 +417,41 @@ def test_versions_goes_on_past_a_missing_library(monkeypatch):
         "cavmerge", "python", "libsumo", "casadi", "numpy", "scipy", "pandas", "torch", "stable-baselines3"
     ]  # fmt: skip
     assert {v[k] for k in list(v)[2:]} == {"1.0"}
+
+
+def test_rows_csv_text_is_frame_csv_text_byte_for_byte():
+    """The run's writer without pandas (`io.rows_csv_text`) gives the bytes of pandas' (`csv_text`
+    of `frame`) for every column kind: ints, floats over the whole exponent range (NaN, ±0, ±inf,
+    ints among them), ints with None (floats), booleans (NumPy's too), strings that need quoting,
+    strings with None, NumPy scalars, a missing column, a mix left to pandas, no rows."""
+    import numpy as np
+
+    rng = np.random.default_rng(28)
+    n = 400
+    special = [0.0, -0.0, 1e16, 9999999999999998.0, 1e-4, 9.999e-5, math.inf, -math.inf, 0.1 + 0.2, 5e-324]
+    floats = [
+        *special,
+        *(rng.standard_normal(n - len(special)) * 10.0 ** rng.integers(-30, 30, n - len(special))),
+    ]
+    rows = [
+        {
+            "i": k - 200,
+            "f": float(x),
+            "f_nan": math.nan if k % 7 == 0 else float(x),
+            "f_int": k if k % 2 else float(x),  # ints among floats: 3 -> 3.0
+            "i_none": None if k % 5 == 0 else k,
+            "b": bool(k % 2) if k % 3 else np.bool_(k % 2),
+            "s": ("a,b", 'q"uote', "", "line\nbreak", "plain")[k % 5],
+            "s_none": None if k % 4 == 0 else f"v{k}",
+            "np_f": np.float64(x),
+            "np_i": np.int64(k),
+            "mixed": True if k % 2 else None,  # left to pandas
+            "none": None,
+        }
+        for k, x in enumerate(floats)
+    ]
+    columns = [*rows[0], "missing"]
+    assert cio.rows_csv_text(columns, rows) == cio.csv_text(cio.frame(columns, rows))
+    for c in columns:  # each column alone: no other column's fallback hides it
+        assert cio.rows_csv_text([c], rows) == cio.csv_text(cio.frame([c], rows)), c
+    assert cio.rows_csv_text(columns, []) == cio.csv_text(cio.frame(columns, []))

@@ -469,3 +469,26 @@ def test_the_breach_detector_is_the_metrics_breach_count(samples, mp_at):
         key = {"rear": "min_b_rear", "merge": "b_merge_at_mp", "boundary": "min_boundary_margin_m"}[n]
         assert one(rows[: k + 1])[key] < -metrics.BREACH_TOL
         assert k == 0 or not one(rows[:k])[key] < -metrics.BREACH_TOL
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 7, 9, 130, 1000])
+@pytest.mark.parametrize("how", ["mean", "std", "min", "max"])
+def test_column_stat_is_pandas_reduction_to_the_bit(n, how):
+    """`metrics.column_stat` (the summary's statistics without pandas) gives the doubles of
+    pandas' ``DataFrame(rows)[c].astype(float)`` reductions, None and NaN among the values,
+    ints among the floats, for counts around the sum's pairwise blocks."""
+    import pandas as pd
+
+    rng = np.random.default_rng(n)
+    x = rng.standard_normal(n) * 10.0 ** rng.integers(-3, 4, n)
+    values = [
+        None if k % 11 == 3 else NAN if k % 13 == 5 else int(v * 100) if k % 3 == 0 else float(v)
+        for k, v in enumerate(x)
+    ]
+    col = pd.DataFrame([{"c": v} for v in values], columns=["c"])["c"].astype(float)
+    want = float(col.std(ddof=1) if how == "std" else getattr(col, how)())
+    assert repr(metrics.column_stat(values, how)) == repr(want)
+    ints = [int(v * 100) for v in x]  # an int column
+    col = pd.DataFrame([{"c": v} for v in ints], columns=["c"])["c"].astype(float)
+    want = float(col.std(ddof=1) if how == "std" else getattr(col, how)())
+    assert repr(metrics.column_stat(ints, how)) == repr(want)

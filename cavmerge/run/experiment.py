@@ -31,12 +31,11 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import Any
-
-import pandas as pd
+from typing import TYPE_CHECKING, Any
 
 import cavmerge.rl  # noqa: F401  (registers controller rl; no torch until one is built)
 from cavmerge import controllers
@@ -52,13 +51,13 @@ from cavmerge.io import (
     RUN_FILES,
     atomic_write,
     check_run_dir,
-    csv_text,
     frame,
     git_commit,
     read_table,
     recover_stale_stages,
     remove_stale_temporaries,
     replace_folder,
+    rows_csv_text,
     stage_path,
     versions,
 )
@@ -71,13 +70,37 @@ log = logging.getLogger(__name__)
 __all__ = ["STEP_COLUMNS", "RunResult", "run_scenario", "steps_frame", "summarise"]
 
 
+if TYPE_CHECKING:
+    import pandas as pd
+
+
+class LazyFrames(Mapping[str, "pd.DataFrame"]):
+    """A run's tables as DataFrames, each built at its first access (`io.frame`): a run
+    whose caller reads none (``cavmerge run``) never loads pandas (issue 28)."""
+
+    def __init__(self, builders: dict[str, Callable[[], pd.DataFrame]]) -> None:
+        self._builders = builders
+        self._built: dict[str, pd.DataFrame] = {}
+
+    def __getitem__(self, name: str) -> pd.DataFrame:
+        if name not in self._built:
+            self._built[name] = self._builders[name]()
+        return self._built[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._builders)
+
+    def __len__(self) -> int:
+        return len(self._builders)
+
+
 @dataclass(frozen=True)
 class RunResult:
     out_dir: Path
     summary: dict[str, Any]
     vehicles: list[dict[str, Any]]
     # the run's tables as written (``vehicles``, ``summary``; ``steps`` with ``return_steps``)
-    frames: dict[str, pd.DataFrame] = field(default_factory=dict, repr=False)
+    frames: Mapping[str, pd.DataFrame] = field(default_factory=dict, repr=False)
 
 
 def default_out_dir(sc: Scenario, controller: str, seed: int) -> Path:
@@ -195,13 +218,15 @@ def run_scenario(
 
         vehicles, summary = summarise(sim, tally, ctrl_name, seed, wall)
         meta = _meta(sim, ctrl, ctrl_name, seed, command, steps, backend, wall, len(vehicles))
-        frames = {"vehicles": frame(VEHICLE_COLUMNS, vehicles), "summary": frame(SUMMARY_COLUMNS, [summary])}
-        files = _files(frames, source_text, scratch, sc.sumo.outputs, meta)
+        tables = {"vehicles": (VEHICLE_COLUMNS, vehicles), "summary": (SUMMARY_COLUMNS, [summary])}
+        files = _files(tables, source_text, scratch, sc.sumo.outputs, meta)
         _write_run_folder(out, stage, files, log if steps else None)
+        builders = {name: partial(frame, *table) for name, table in tables.items()}
         if return_steps:
             assert log is not None
-            frames["steps"] = read_table(out / "steps.csv") if steps else log.table()
-    return RunResult(out, summary, vehicles, frames)
+            table = read_table(out / "steps.csv") if steps else log.table()
+            builders["steps"] = lambda: table
+    return RunResult(out, summary, vehicles, LazyFrames(builders))
 
 
 def _backend(gui: bool, sumo_backend: Backend | None) -> Backend:
@@ -290,10 +315,11 @@ def _meta(
 
 
 def _files(
-    frames: dict[str, Any], source_text: str, scratch: Any, kinds: Sequence[str], meta: dict[str, Any]
+    tables: dict[str, Any], source_text: str, scratch: Any, kinds: Sequence[str], meta: dict[str, Any]
 ) -> dict[str, str]:
-    """The run folder's files by name (steps.csv aside: streamed), run.json last."""
-    files = {"vehicles.csv": csv_text(frames["vehicles"]), "summary.csv": csv_text(frames["summary"])}
+    """The run folder's files by name (steps.csv aside: streamed), run.json last; ``tables``:
+    name -> (columns, rows)."""
+    files = {f"{name}.csv": rows_csv_text(*tables[name]) for name in ("vehicles", "summary")}
     if source_text:
         files["scenario.toml"] = source_text
     if scratch is not None:  # the extra files handed to the writer: SUMO's XML, complete at its close

@@ -526,6 +526,32 @@ def solve_ms_stats(steps: StepTally, vids: Iterable[str]) -> tuple[float, float]
     return median, float(np.percentile(solve, 95.0, overwrite_input=True))
 
 
+def column_stat(values: Sequence[Any], how: str) -> float:
+    """``mean``, ``std`` (sample, ddof 1), ``min`` or ``max`` of one column's values (None and
+    NaN left out; NaN when nothing, or one value for ``std``, is left): the doubles of pandas'
+    ``Series.astype(float)`` reductions (its nanops without bottleneck: NaN set to 0, one
+    float64 ``sum``, divided by the count; the variance in two passes), without pandas on a
+    run's path (issue 28). tests/test_metrics.py compares the two."""
+    import numpy as np
+
+    x = np.array([math.nan if v is None else float(v) for v in values], dtype=np.float64)
+    mask = np.isnan(x)
+    count = np.float64(x.size - int(mask.sum()))
+    if how in ("min", "max"):  # NaN set to the other end, as pandas does
+        np.putmask(x, mask, math.inf if how == "min" else -math.inf)
+        return float(getattr(x, how)()) if count else math.nan
+    np.putmask(x, mask, 0.0)
+    if how == "mean":
+        return float(x.sum(dtype=np.float64) / count) if count else math.nan
+    if how != "std":
+        raise ValueError(f"unknown statistic {how!r}")
+    if count <= 1:
+        return math.nan
+    sqr = (x.sum(dtype=np.float64) / count - x) ** 2
+    np.putmask(sqr, mask, 0.0)
+    return float(np.sqrt(sqr.sum(dtype=np.float64) / (count - np.float64(1))))
+
+
 def count_collisions(vehicle_rows: Iterable[dict[str, Any]]) -> int:
     """Colliding pairs among ``vehicle_rows``, one event per pair: each vehicle's
     ``collisions`` is the number of distinct vehicles it collided with, so a pair is counted
@@ -542,17 +568,14 @@ def run_summary(
 ) -> dict[str, Any]:
     """One summary row (columns `SUMMARY_COLUMNS`) over the CAVs of a run (``steps``: the
     run's `StepTally`, for the solve times of those CAVs' steps)."""
-    import pandas as pd  # here: the rest of this module is plain Python over the step rows
-
-    cav = pd.DataFrame([m for m in vehicle_rows if m["is_cav"]], columns=list(VEHICLE_COLUMNS))
-    solve_median, solve_p95 = solve_ms_stats(steps, set(cav["vehicle_id"]))
+    cav = [m for m in vehicle_rows if m["is_cav"]]
+    solve_median, solve_p95 = solve_ms_stats(steps, {m["vehicle_id"] for m in cav})
 
     def stat(column: str, how: str) -> float:  # NaNs left out; NaN when nothing is left
-        values = cav[column].astype(float)
-        return float(values.std(ddof=1) if how == "std" else getattr(values, how)())
+        return column_stat([m.get(column) for m in cav], how)
 
     def total(column: str) -> int:
-        return int(cav[column].sum())
+        return int(sum(v for m in cav if (v := m.get(column)) is not None and v == v))
 
     s = {
         "controller": controller,
@@ -574,7 +597,7 @@ def run_summary(
         "admission_wait_s_max": stat("admission_wait_s", "max"),
         "fez_time_s_mean": stat("fez_time_s", "mean"),
         "unsafe_at_entry": int(sum(total(f"unsafe_at_entry_{b}") for b in ENTRY_BARRIERS)),
-        "entry_contract_violations": int((cav["entry_contract_ok"] == 0).sum()),
+        "entry_contract_violations": sum(1 for m in cav if m.get("entry_contract_ok") == 0),
         "breaches": total("breaches"),
         # colliding pairs: each vehicle row counts the pairs it is in (`experiment.summarise`
         # sets SUMO's pairs of the whole run, human drivers' included)
