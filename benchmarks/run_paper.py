@@ -54,13 +54,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import trees  # benchmarks/trees.py, beside this script
 
 from cavmerge.config import load_scenario
 from cavmerge.control.mpc import MPC, SOLVERS
@@ -210,29 +210,11 @@ def main() -> None:
     print(json.dumps(out))
 
 
-def _git(*args: str, cwd: Path = ROOT) -> str:
-    return subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
-
-
 def _child(tree: Path, out: Path, solver: str, controller: str, seed: int) -> dict:
     """One timed run in a fresh process on ``tree`` (`benchmarks/paper_child.py`)."""
-    cmd = [
-        sys.executable,
-        str(CHILD),
-        "--scenario",
-        str(tree / "scenarios" / "paper.toml"),
-        "--out",
-        str(out),
-    ]
-    cmd += ["--solver", solver, "--controller", controller, "--seed", str(seed)]
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"run on {tree} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    rec = json.loads(proc.stdout.strip().splitlines()[-1])
-    if Path(rec["cavmerge"]) != (tree / "cavmerge").resolve():
-        raise SystemExit(f"the run on {tree} imported cavmerge from {rec['cavmerge']}")
-    return rec
+    args = [str(CHILD), "--scenario", str(tree / "scenarios" / "paper.toml"), "--out", str(out)]
+    args += ["--solver", solver, "--controller", controller, "--seed", str(seed)]
+    return trees.child_json(args, tree, "run")
 
 
 def _vehicles_diff(a: Path, b: Path) -> tuple[bool, float]:
@@ -280,34 +262,25 @@ def _summary(recs: list[dict]) -> dict:
 def against(rev: str, solver: str, controller: str, seed: int, repeat: int) -> dict:
     """This tree against git revision ``rev``: runs alternated, one process each (module doc)."""
     load_start = os.getloadavg()[0]
-    commit = _git("rev-parse", "--verify", f"{rev}^{{commit}}")
-    tmp = Path(tempfile.mkdtemp(prefix="cavmerge_against_"))
-    base_tree = tmp / "tree"
     recs: dict[str, list[dict]] = {"this": [], "against": []}
-    try:
-        _git("worktree", "add", "--detach", str(base_tree), commit)
-        trees = {"this": ROOT, "against": base_tree}
+    with trees.worktree(rev) as (base_tree, commit), tempfile.TemporaryDirectory() as tmp_runs:
+        runs = Path(tmp_runs)
+        tree_of = {"this": ROOT, "against": base_tree}
         for k in range(repeat):
             for label in ("this", "against") if k % 2 == 0 else ("against", "this"):
-                out = tmp / "runs" / f"{label}-{k}"
-                recs[label].append(_child(trees[label], out, solver, controller, seed))
+                out = runs / f"{label}-{k}"
+                recs[label].append(_child(tree_of[label], out, solver, controller, seed))
                 print(f"run {k + 1}/{repeat} ({label}): {recs[label][-1]['wall_s']:.2f} s", file=sys.stderr)
         equal, max_diff = _vehicles_diff(
-            tmp / "runs" / "this-0" / "vehicles.csv", tmp / "runs" / "against-0" / "vehicles.csv"
+            runs / "this-0" / "vehicles.csv", runs / "against-0" / "vehicles.csv"
         )
-    finally:
-        if base_tree.exists():
-            subprocess.run(
-                ["git", "worktree", "remove", "--force", str(base_tree)], cwd=ROOT, capture_output=True
-            )
-        shutil.rmtree(tmp, ignore_errors=True)
     this, base = _summary(recs["this"]), _summary(recs["against"])
     counts = ("collisions", "breaches", "infeasible_total")
     return {
         "against": rev,
         "against_commit": commit,
-        "this_commit": _git("rev-parse", "HEAD"),
-        "this_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "this_commit": trees.git("rev-parse", "HEAD"),
+        "this_dirty": bool(trees.git("status", "--porcelain", "--untracked-files=no")),
         "solver": solver,
         "controller": controller,
         "seed": seed,

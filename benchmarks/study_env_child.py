@@ -29,7 +29,10 @@ def main() -> None:
     torch.set_num_threads(1)
     import cavmerge
     from cavmerge.env import StudyMergeEnv
-    from cavmerge.rl.train_config import load_train_config
+    try:  # since the split of rl/train.py (8e15bd4); a revision before it has it in rl.train
+        from cavmerge.rl.train_config import load_train_config
+    except ImportError:
+        from cavmerge.rl.train import load_train_config
 
     cfg = load_train_config(args.config)
     env = StudyMergeEnv(cfg.load_scenario(), config=cfg.env_config())

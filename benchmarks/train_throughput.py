@@ -50,18 +50,17 @@ steps/s) and its per-CPU-second twin: the throughput against the study env as it
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
-import shutil
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+import trees  # benchmarks/trees.py, beside this script
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -234,22 +233,11 @@ def _updates_per_s(cfg, vec, n_updates: int, rng: np.random.Generator) -> float:
     return n_updates / (time.perf_counter() - t0)
 
 
-def _git(*args: str) -> str:
-    return subprocess.run(["git", *args], cwd=ROOT, check=True, capture_output=True, text=True).stdout.strip()
-
-
 def _study_child(tree: Path, steps: int, seed: int) -> dict:
     """One study-env round on ``tree`` in a fresh process (`benchmarks/study_env_child.py`)."""
     cfg = tree / "configs" / "train_sac_residual_r2.toml"
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "study_env_child.py"), "--config", str(cfg)]
-    cmd += ["--steps", str(steps), "--seed", str(seed)]
-    proc = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"study env on {tree} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    rec = json.loads(proc.stdout.strip().splitlines()[-1])
-    if Path(rec["cavmerge"]) != (tree / "cavmerge").resolve():
-        raise SystemExit(f"the study env on {tree} imported cavmerge from {rec['cavmerge']}")
-    return rec
+    args = [str(ROOT / "benchmarks" / "study_env_child.py"), "--config", str(cfg)]
+    return trees.child_json([*args, "--steps", str(steps), "--seed", str(seed)], tree, "study env")
 
 
 def fleet_main(args: argparse.Namespace, cfg) -> None:
@@ -274,12 +262,10 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
     study = StudyMergeEnv(study_cfg.load_scenario(), config=study_cfg.env_config())
     study_sps, fleet_tps, fleet_per_step = [], [], []
     study_cpu, fleet_cpu, against_sps, against_cpu = [], [], [], []
-    tmp_tree, base_tree, against_commit = None, None, None
+    trees_open = contextlib.ExitStack()  # REV's worktree, removed at the end of the rounds
+    base_tree, against_commit = None, None
     if args.against:
-        against_commit = _git("rev-parse", "--verify", f"{args.against}^{{commit}}")
-        tmp_tree = Path(tempfile.mkdtemp(prefix="cavmerge_against_"))
-        base_tree = tmp_tree / "tree"
-        _git("worktree", "add", "--detach", str(base_tree), against_commit)
+        base_tree, against_commit = trees_open.enter_context(trees.worktree(args.against))
     try:
         for r in range(args.rounds):
             # the study env with random actions, resets (and their waits) included
@@ -329,11 +315,7 @@ def fleet_main(args: argparse.Namespace, cfg) -> None:
     finally:
         study.close()
         collector.close()
-        if tmp_tree is not None:
-            subprocess.run(
-                ["git", "worktree", "remove", "--force", str(base_tree)], cwd=ROOT, capture_output=True
-            )
-            shutil.rmtree(tmp_tree, ignore_errors=True)
+        trees_open.close()
     tps, sps = float(np.median(fleet_tps)), float(np.median(study_sps))
     tps_cpu, sps_cpu = float(np.median(fleet_cpu)), float(np.median(study_cpu))
     print(
