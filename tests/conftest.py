@@ -92,11 +92,22 @@ def pytest_unconfigure(config: pytest.Config) -> None:
         shutil.rmtree(own, ignore_errors=True)
 
 
+def _mp_socket_dir(name: str) -> bool:
+    """multiprocessing's own ``pymp-*`` folder holding only the socket its resource sharer
+    listens on while a spawned worker is handed a pipe end (`rl.fleet.ParallelFleet`): this
+    process removes its own at exit, after this check; one of a process a test killed stays.
+    Not a file of cavmerge's; any other content still counts."""
+    folder = Path(tempfile.gettempdir()) / name
+    if not (name.startswith("pymp-") and folder.is_dir()):
+        return False
+    return all(f.name.startswith("listener-") and f.is_socket() for f in folder.iterdir())
+
+
 def new_temp_entries(before: set[str], settle_s: float = 3.0) -> list[str]:
     """Temp dir entries that were not there when the session started and are still there
     ``settle_s`` later (a process a test started may still be removing its own; pytest's
     ``pytest-of-<user>`` excepted: it holds the numbered folders of other sessions)."""
-    left = {e for e in _temp_entries() - before if not e.startswith("pytest-of-")}
+    left = {e for e in _temp_entries() - before if not e.startswith("pytest-of-") and not _mp_socket_dir(e)}
     deadline = time.monotonic() + settle_s
     while left and time.monotonic() < deadline:
         time.sleep(0.2)
