@@ -278,11 +278,23 @@ def run_pool(
             for proc in set(multiprocessing.active_children()) - before:
                 proc.kill()
                 proc.join(timeout=10)
+                _remove_scratch_of(proc.pid)
             # then join the pool's own thread and queues: an abandoned pool leaves its
             # semaphores to the resource tracker, which warns about them at exit
             pool.shutdown(wait=True, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
+
+
+def _remove_scratch_of(pid: int | None) -> None:
+    """A killed worker's scratch folders (`io.temporary_dir`: ``cavmerge_<what>_<pid>-*``)."""
+    import glob
+    import shutil
+    import tempfile
+
+    if pid is not None:
+        for path in glob.glob(os.path.join(tempfile.gettempdir(), f"cavmerge_*_{pid}-*")):
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def died(task: CellTask, exc: BaseException) -> CellOutcome:
