@@ -317,15 +317,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _reward(self, raw: dict[str, float]) -> dict[str, float]:
         """The weighted, signed terms of the raw ones (module doc): they sum to the reward."""
-        cfg = self.config
-        weights = {
-            "half_u2": cfg.w_half_u2,
-            "fuel": cfg.w_fuel,
-            "time": self.time_price,
-            "others_time": self.time_price * cfg.w_others_time,
-            "infeasibility": cfg.infeasible_penalty,
-            "termination": cfg.termination_penalty,
-        }
+        weights = reward_weights(self.config, self.time_price)
         return {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
 
     def _behind(self) -> tuple[dict[str, float], int]:
@@ -392,3 +384,16 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             self.close()
         except Exception:
             pass
+
+
+def reward_weights(cfg: StudyEnvConfig, time_price: float) -> dict[str, float]:
+    """The weight of each reward term (`STUDY_REWARD_TERMS`) at the current time price: the
+    study env's and the fleet collector's one definition."""
+    return {
+        "half_u2": cfg.w_half_u2,
+        "fuel": cfg.w_fuel,
+        "time": time_price,
+        "others_time": time_price * cfg.w_others_time,
+        "infeasibility": cfg.infeasible_penalty,
+        "termination": cfg.termination_penalty,
+    }

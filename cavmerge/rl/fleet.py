@@ -69,7 +69,7 @@ from cavmerge.env.merge_env import (
     _release,
 )
 from cavmerge.env.settings import StudyEnvConfig
-from cavmerge.env.study_env import STUDY_REWARD_TERMS
+from cavmerge.env.study_env import STUDY_REWARD_TERMS, reward_weights
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
 from cavmerge.rl.sac import DualRateSAC
@@ -377,15 +377,7 @@ class FleetCollector:
 
     def _weights(self) -> dict[str, float]:
         """The reward terms' weights (the study env's: `StudyMergeEnv._reward`)."""
-        cfg = self.config
-        return {
-            "half_u2": cfg.w_half_u2,
-            "fuel": cfg.w_fuel,
-            "time": self.time_price,
-            "others_time": self.time_price * cfg.w_others_time,
-            "infeasibility": cfg.infeasible_penalty,
-            "termination": cfg.termination_penalty,
-        }
+        return reward_weights(self.config, self.time_price)
 
     # -------------------------------------------------------------- others' time
     @staticmethod
