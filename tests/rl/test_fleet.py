@@ -388,3 +388,12 @@ def test_an_interrupted_fleet_training_resumes(tmp_path: Path) -> None:
         (0, stopped, True), (stopped, 1600, False),
     ]  # fmt: skip
     assert (out / "policy.zip").is_file() and math.isfinite(runs[-1]["wall_s"])
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _torch_cache_in_scratch():
+    """torch's compile cache (made with the first optimiser) in a scratch folder, as training's."""
+    from cavmerge.rl.train import torch_cache_scratch
+
+    with torch_cache_scratch():
+        yield
