@@ -262,12 +262,12 @@ class StudyEnvConfig(_EnvConfig):
     @classmethod
     def _behaviours(cls, v: tuple[str, ...]) -> tuple[str, ...]:
         for name in v:
+            if name == "rl":  # (first: `rl` is registered only once cavmerge.rl is imported)
+                raise ValueError("'rl' (a shipped policy) is not a behaviour; use p_self")
             if name not in controllers.names():
                 raise ValueError(
                     f"unknown controller {name!r}; choose one of: {', '.join(controllers.names())}"
                 )
-            if name == "rl":
-                raise ValueError("'rl' (a shipped policy) is not a behaviour; use p_self")
         return v
 
     @model_validator(mode="after")

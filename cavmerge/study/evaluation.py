@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import pandas as pd
 
 from cavmerge.errors import ConfigError
+from cavmerge.interrupts import deferred_sigint
 from cavmerge.io import temporary_dir
 
 if TYPE_CHECKING:
@@ -270,20 +271,26 @@ def run_pool(
                     result = died(t, exc)
                 inflight.pop(fut)
                 on_done(t, result)
+            # a Ctrl-C while the idle workers exit is raised once they have: an interrupted
+            # `Thread.join` (CPython 3.11, bpo-45274) marks the pool's manager thread ended
+            # while it runs, and it then outlives the exit holding the pool's semaphores
+            # (the resource tracker warns about them)
+            with deferred_sigint():
+                pool.shutdown(wait=True)
         except BaseException:  # interrupted (Ctrl-C): stop this pool's workers, keep what is done
             # SIGKILL, not SIGTERM: a worker inside a run records SIGTERM and would stop only
             # at its next step boundary (`cavmerge.interrupts`), and may then wait for more
             # work; the tasks in flight are abandoned either way (a killed run's scratch
             # folder goes at the next `io.temporary_dir`)
-            for proc in set(multiprocessing.active_children()) - before:
-                proc.kill()
-                proc.join(timeout=10)
-                _remove_scratch_of(proc.pid)
-            # then join the pool's own thread and queues: an abandoned pool leaves its
-            # semaphores to the resource tracker, which warns about them at exit
-            pool.shutdown(wait=True, cancel_futures=True)
+            with deferred_sigint(raise_pending=False):  # (a second Ctrl-C cannot cut this short)
+                for proc in set(multiprocessing.active_children()) - before:
+                    proc.kill()
+                    proc.join(timeout=10)
+                    _remove_scratch_of(proc.pid)
+                # then join the pool's own thread and queues: an abandoned pool leaves its
+                # semaphores to the resource tracker, which warns about them at exit
+                pool.shutdown(wait=True, cancel_futures=True)
             raise
-        pool.shutdown(wait=True)
 
 
 def _remove_scratch_of(pid: int | None) -> None:
