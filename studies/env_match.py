@@ -27,6 +27,7 @@ import math
 import numpy as np
 from scipy import stats
 
+import cavmerge.rl  # noqa: F401  (registers controller rl: --controller rl)
 from cavmerge.scenarios import PAPER
 
 QUANTITIES = ("b_rear", "b_merge", "v_entry", "gap_ip")

@@ -44,6 +44,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import cavmerge.rl  # noqa: F401  (registers controller rl; no torch until one is built)
 from cavmerge.scenarios import PAPER
 from cavmerge.study.evaluation import Case, Setup, evaluate_cases
 

@@ -48,13 +48,14 @@ def test_a_tiny_study_writes_its_tables_and_refuses_test_seeds(tmp_path: Path) -
         str(ROOT / "scenarios" / "tiny.toml"),
     ]
     cmd += ["--rates", "0.3", "--shares", "1.0", "--seeds", "100", "--gains", "0.35", "--cv", "--random", "1"]
+    cmd += ["--controllers", "rl"]  # the shipped policy: registered in a fresh process too
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     res = json.loads(p.stdout.strip().splitlines()[-1])
     runs = pd.read_csv(out / "runs.csv")
-    # g 0.35 and the shipped 0.5 (c_v 1), the oracle: one run each
-    assert sorted(runs.spec) == ["oracle", "schedule g=0.35 cv=1", "schedule g=0.5 cv=1"]
-    assert res["runs"] == 3 and res["breaches"] == 0 and res["collisions"] == 0
+    # g 0.35 and the shipped 0.5 (c_v 1), the oracle, the shipped policy: one run each
+    assert sorted(runs.spec) == ["oracle", "rl", "schedule g=0.35 cv=1", "schedule g=0.5 cv=1"]
+    assert res["runs"] == 4 and res["breaches"] == 0 and res["collisions"] == 0
     assert {"front.csv", "headroom.csv", "front.png", "runs.csv"} <= {f.name for f in out.iterdir()}
     # the oracle never has more infeasible steps than the schedule it starts from
     assert res["infeasible_oracle"] <= res["infeasible_schedule"]
