@@ -130,3 +130,14 @@ def test_check_stops_the_runs_in_flight_and_leaves_no_worker() -> None:
     with pytest.raises(KeyboardInterrupt):
         evaluate(TINY, ["aggressive"], [1, 2], workers=2, on_row=rows.append, check=check)
     assert rows == [] and set(multiprocessing.active_children()) <= before
+
+
+def test_the_shipped_policy_is_a_controller_name_of_evaluate_in_a_fresh_process() -> None:
+    """``evaluate(..., ["rl"])`` from the Python API alone (no CLI, no sweep imported first):
+    importing the evaluation module registers controller ``rl`` (cavmerge.rl)."""
+    import subprocess
+    import sys
+
+    code = "from cavmerge.study import evaluation\nfrom cavmerge import controllers\nprint('rl' in controllers.names())"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.split() == ["True"], p.stderr[-1000:]

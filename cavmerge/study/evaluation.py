@@ -51,6 +51,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import pandas as pd
 
+import cavmerge.rl  # noqa: F401  (registers controller rl; no torch until one is built)
 from cavmerge.errors import ConfigError
 from cavmerge.interrupts import deferred_sigint
 from cavmerge.io import temporary_dir
