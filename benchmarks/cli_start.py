@@ -70,7 +70,9 @@ def _heavy_imports(args: list[str]) -> list[str]:
         capture_output=True,
         text=True,
     )
-    names = {line.rsplit("|", 1)[-1].strip() for line in proc.stderr.splitlines() if "|" in line}
+    # the top-level package of every module imported (a package's own line can be missing
+    # from -X importtime's output, e.g. numpy's: its submodules' lines name it)
+    names = {line.rsplit("|", 1)[-1].strip().split(".")[0] for line in proc.stderr.splitlines() if "|" in line}
     return sorted(h for h in HEAVY if h in names)
 
 
