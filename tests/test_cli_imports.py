@@ -6,9 +6,9 @@ Each command runs in a fresh interpreter; the modules it imported are listed at 
   libsumo: it builds the parser only (its ``train``/``policy`` parsers come from
   `cavmerge.rl`, whose import registers controller ``rl`` in `cavmerge.controllers`; the
   registry and the θ presets bind NumPy lazily, `cavmerge.lazy`).
-* ``check`` may load NumPy and pydantic (the scenario config is pydantic models made of the
-  control dataclasses, whose modules import NumPy), none of the others: CasADi is bound
-  lazily by `cavmerge.lazy` (the control modules build CasADi expressions only in a run).
+* ``check`` may load pydantic (the scenario config is pydantic models made of the control
+  dataclasses), none of the others, NumPy included: the control modules bind CasADi and
+  NumPy lazily (`cavmerge.lazy`; they build CasADi expressions and arrays only in a run).
 
 A run does load CasADi (the test can fail: it checks a module that is loaded)."""
 
@@ -21,8 +21,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("scipy", "torch", "casadi", "stable_baselines3", "gymnasium", "libsumo", "pandas")
-CHECK_MAY_LOAD = ("numpy", "pydantic")  # and `--help` neither
-WATCHED = HEAVY + CHECK_MAY_LOAD
+CHECK_MAY_LOAD = ("pydantic",)  # and `--help` neither
+WATCHED = (*HEAVY, "numpy", *CHECK_MAY_LOAD)
 
 
 def _loaded_by(args: list[str]) -> tuple[int, set[str]]:

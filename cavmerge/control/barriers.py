@@ -22,15 +22,15 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import TYPE_CHECKING, Any, Literal, get_args
 
-import numpy as np
-
 from cavmerge.errors import ConfigError
 from cavmerge.lazy import lazy_module
 
 if TYPE_CHECKING:
     import casadi as ca
+    import numpy as np
 else:
     ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
+    np = lazy_module("numpy")  # (and numpy: check's config is made of these dataclasses)
 
 ClassK = Callable[[Any, Any], Any]
 ClassKName = Literal["linear", "quadratic", "cubic"]

@@ -17,20 +17,21 @@ own error was ~3e-8 m per step) in 2026-12 (issue 28: 10x less time, no SciPy im
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
-
-import numpy as np
 
 from cavmerge.errors import ConfigError
 from cavmerge.lazy import lazy_module
 
 if TYPE_CHECKING:
     import casadi as ca
+    import numpy as np
 else:
     ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
+    np = lazy_module("numpy")  # (and numpy: check's config is made of these dataclasses)
 
 NX = 4  # state dimension
 NU = 2  # input dimension
@@ -39,7 +40,12 @@ INPUT_NAMES = ("a_mps2", "steer_rad")
 PLANT_NODES = 16  # Gauss-Legendre nodes per panel of the plant's position integrals
 PLANT_PANEL_RAD = 1.0  # [rad] a panel's largest heading change (more panels on a longer turn)
 PLANT_TOL_M = 1e-9  # [m] the plant against solve_ivp of `rhs` (rtol 1e-12), per 0.2-s step
-_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(PLANT_NODES)
+
+
+@functools.cache
+def _gauss_legendre() -> tuple[np.ndarray, np.ndarray]:
+    """The nodes and weights of `PLANT_NODES`-point Gauss-Legendre on [-1, 1] (at first use)."""
+    return np.polynomial.legendre.leggauss(PLANT_NODES)
 
 
 @dataclass(frozen=True)
@@ -150,9 +156,10 @@ def plant_step(x0: np.ndarray, u: np.ndarray, dt: float, limits: VehicleLimits) 
     )
     panels = max(1, math.ceil(turn / PLANT_PANEL_RAD))
     # nodes and weights of `panels` equal panels of [0, T], each with the Gauss-Legendre rule
-    frac = ((np.arange(panels)[:, None] + 0.5 * (_GL_NODES[None, :] + 1.0)) / panels).ravel()
+    gl_nodes, gl_weights = _gauss_legendre()
+    frac = ((np.arange(panels)[:, None] + 0.5 * (gl_nodes[None, :] + 1.0)) / panels).ravel()
     tau = T[:, None] * frac[None, :]
-    w = (0.5 / panels) * T[:, None] * np.tile(_GL_WEIGHTS, panels)[None, :]
+    w = (0.5 / panels) * T[:, None] * np.tile(gl_weights, panels)[None, :]
     speed = v0[:, None] + a[:, None] * tau
     psi = psi0[:, None] + k[:, None] * travelled(tau)
     out = np.empty_like(X)

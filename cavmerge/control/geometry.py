@@ -30,11 +30,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
-
-import numpy as np
+from typing import TYPE_CHECKING, Literal
 
 from cavmerge.errors import ConfigError
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import numpy as np
+else:
+    np = lazy_module("numpy")  # loaded at first use: `cavmerge check` never needs it
 
 RoadName = Literal["main", "merge"]
 ROADS: tuple[RoadName, RoadName] = ("main", "merge")

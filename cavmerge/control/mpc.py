@@ -59,8 +59,6 @@ from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING, Literal, get_args
 
-import numpy as np
-
 from cavmerge.control import barriers as bf
 from cavmerge.control import solver_cache
 from cavmerge.control.dynamics import NU, NX, VehicleLimits, drift_and_input_matrix, rk4_step
@@ -73,8 +71,10 @@ from cavmerge.lazy import lazy_module
 
 if TYPE_CHECKING:
     import casadi as ca
+    import numpy as np
 else:
     ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
+    np = lazy_module("numpy")  # (and numpy: check's config is made of these dataclasses)
 
 log = logging.getLogger(__name__)
 
@@ -689,8 +689,9 @@ def _problem(limits: VehicleLimits, barrier: bf.BarrierParams, settings: MPCSett
     return _Problem(limits, barrier, settings)
 
 
-# an accepted solution: (v, first-stage cbf values, status, solver, its multipliers or None)
-_Accepted = tuple[np.ndarray, np.ndarray, str, str, tuple[np.ndarray, np.ndarray] | None]
+if TYPE_CHECKING:  # (only annotations use it: numpy stays unloaded until a solve)
+    # an accepted solution: (v, first-stage cbf values, status, solver, its multipliers or None)
+    _Accepted = tuple[np.ndarray, np.ndarray, str, str, tuple[np.ndarray, np.ndarray] | None]
 
 
 @dataclass

@@ -14,12 +14,16 @@ name indexes a CasADi vector, a NumPy row or (after ``[:, ...]``) a NumPy block 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from cavmerge.control.dynamics import NX
 from cavmerge.control.theta import Theta
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import numpy as np
+else:
+    np = lazy_module("numpy")  # loaded at first use: `cavmerge check` never needs it
 
 
 @dataclass(frozen=True)

@@ -14,10 +14,15 @@ side for both barriers: a leader that brakes is nearer, an i_c that brakes reach
 from __future__ import annotations
 
 from dataclasses import dataclass
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from cavmerge.control.geometry import MergeGeometry, RoadName
+from cavmerge.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import numpy as np
+else:
+    np = lazy_module("numpy")  # loaded at first use: `cavmerge check` never needs it
 
 
 @dataclass(frozen=True)
