@@ -359,8 +359,11 @@ def test_an_interrupted_fleet_training_resumes(tmp_path: Path) -> None:
     cfg.write_text(RESUME_CONFIG.format(scenario=TINY.as_posix()))
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "cavmerge.cli", "train", str(cfg), "--out", str(out), "--quiet"]
+    # SIGINT at its default, as from a terminal: an ignored one (a background shell's) is
+    # inherited through exec and rightly kept, and the training would then finish (rc 0)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tempfile.gettempdir(), start_new_session=True)  # fmt: skip
+                            cwd=tempfile.gettempdir(), start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     try:
         deadline = time.monotonic() + 240
         while not (out / "checkpoints" / "sac_800_steps.zip").exists():
