@@ -1,0 +1,142 @@
+"""The rule that chooses the policy trained over the envelope, applied to a headroom study.
+
+The rule was fixed in docs/results.md ("The rule that will choose the policy trained over
+the envelope", issue 27 item 5) before any candidate ran. Given the folder of one
+`studies/headroom.py` invocation that ran the candidates (``--policies LABEL=PATH``) and
+the shipped policy (``--controllers rl``) beside the schedule family on validation seeds:
+
+1. eligible: 0 breaches and 0 collisions in the candidate's runs; no more infeasible steps
+   in total than the shipped schedule (g = 0.5, c_v = 1) on the same runs (rate, share,
+   seed); a gap to the front defined at every demand level (``front_gap_pct`` in
+   ``front.csv``: its travel time within that level's front, ±0.2 %);
+2. chosen: the eligible candidate with the lowest gap averaged over the demand levels;
+3. shipped only if that gap is below 0 and below the shipped policy's (same invocation).
+
+Prints one row per candidate (and the shipped policy, for reference) and ONE line of JSON
+with the verdict. Reads only; writes nothing.
+
+    .venv/bin/python studies/select_envelope.py results/headroom_select_4c372b7 \
+        --candidates c250k c500k c750k c1m
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
+KEYS = ["rate_vps", "cav_share", "seed"]
+
+
+def candidate_row(runs, front, label: str) -> dict:
+    """The rule's inputs for one named controller of the study."""
+    own = runs[runs.spec == label]
+    sched = runs[runs.spec == SCHEDULE].merge(own[KEYS], on=KEYS)
+    levels = front[(front.spec == label) & (front.rate_vps != "envelope")]
+    gaps = {str(r.rate_vps): (None if math.isnan(r.front_gap_pct) else float(r.front_gap_pct))
+            for r in levels.itertuples()}  # fmt: skip
+    defined = bool(len(gaps)) and all(g is not None for g in gaps.values())
+    env = front[(front.spec == label) & (front.rate_vps == "envelope")]
+    row = {
+        "label": label,
+        "runs": len(own),
+        "breaches": int(own.breaches.sum()),
+        "collisions": int(own.collisions.sum()),
+        "infeasible": int(own.infeasible_total.sum()),
+        "infeasible_schedule": int(sched.infeasible_total.sum()),
+        "gap_pct_by_level": gaps,
+        "gap_pct_mean_over_levels": round(sum(gaps.values()) / len(gaps), 2) if defined else None,
+        "travel_s": round(float(env.travel_time_s_mean.iloc[0]), 3) if len(env) else None,
+        "half_u2": round(float(env.half_u2_mean.iloc[0]), 3) if len(env) else None,
+        "fuel_ml": round(float(env.fuel_ml_mean.iloc[0]), 3) if len(env) else None,
+    }
+    why = []
+    if not len(own):
+        why.append("no runs")
+    if row["breaches"] or row["collisions"]:
+        why.append(f"{row['breaches']} breaches, {row['collisions']} collisions")
+    if row["infeasible"] > row["infeasible_schedule"]:
+        why.append(f"{row['infeasible']} infeasible steps > the schedule's {row['infeasible_schedule']}")
+    if not defined:
+        missing = [lv for lv, g in gaps.items() if g is None]
+        why.append(f"no gap at {', '.join(missing) or 'any level'} veh/s (outside that level's front)")
+    row["eligible"] = not why
+    row["why_not"] = "; ".join(why)
+    return row
+
+
+def select(runs, front, candidates: list[str], shipped: str = "rl") -> dict:
+    """The rule's verdict: every candidate's row, the chosen one and whether it ships."""
+    rows = [candidate_row(runs, front, c) for c in candidates]
+    ref = candidate_row(runs, front, shipped)
+    eligible = [r for r in rows if r["eligible"]]
+    chosen = min(eligible, key=lambda r: r["gap_pct_mean_over_levels"]) if eligible else None
+    ship, reason = False, "no candidate is eligible"
+    if chosen is not None:
+        gap, ref_gap = chosen["gap_pct_mean_over_levels"], ref["gap_pct_mean_over_levels"]
+        if gap >= 0:
+            reason = f"{chosen['label']}'s gap {gap:+.2f} % is not below 0"
+        elif ref_gap is not None and gap >= ref_gap:
+            reason = (
+                f"{chosen['label']}'s gap {gap:+.2f} % is not below the shipped policy's {ref_gap:+.2f} %"
+            )
+        else:
+            ship, reason = True, f"{chosen['label']}: gap {gap:+.2f} % < 0 and < the shipped policy's"
+    return {
+        "candidates": rows,
+        "shipped_policy": ref,
+        "chosen": None if chosen is None else chosen["label"],
+        "ships": ship,
+        "reason": reason,
+    }
+
+
+def _table(verdict: dict) -> str:
+    head = (
+        "| candidate | runs | breaches / collisions | infeasible (schedule) | gap by level [%] "
+        "| mean gap [%] | eligible |"
+    )
+    lines = [head, "|---|---:|---:|---:|---|---:|---|"]
+    for r in [*verdict["candidates"], verdict["shipped_policy"]]:
+        gaps = ", ".join("—" if g is None else f"{g:+.1f}" for g in r["gap_pct_by_level"].values())
+        mean = "—" if r["gap_pct_mean_over_levels"] is None else f"{r['gap_pct_mean_over_levels']:+.2f}"
+        ok = "yes" if r["eligible"] else f"no: {r['why_not']}"
+        lines.append(
+            f"| {r['label']} | {r['runs']} | {r['breaches']} / {r['collisions']} | "
+            f"{r['infeasible']} ({r['infeasible_schedule']}) | {gaps} | {mean} | {ok} |"
+        )
+    return "\n".join(lines)
+
+
+def _usage_error(msg: str) -> None:
+    print(f"select_envelope.py: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("study", type=Path, help="a studies/headroom.py output folder")
+    ap.add_argument("--candidates", nargs="+", required=True, metavar="LABEL")
+    ap.add_argument("--shipped", default="rl", help="the shipped policy's label in the study")
+    args = ap.parse_args()
+    for name in ("runs.csv", "front.csv"):
+        if not (args.study / name).is_file():
+            _usage_error(f"{args.study / name}: no such file (a headroom.py folder?)")
+    import pandas as pd
+
+    runs = pd.read_csv(args.study / "runs.csv")
+    front = pd.read_csv(args.study / "front.csv", dtype={"rate_vps": str})
+    front["rate_vps"] = [v if v == "envelope" else f"{float(v):g}" for v in front.rate_vps]
+    unknown = [c for c in [*args.candidates, args.shipped] if c not in set(runs.spec)]
+    if unknown:
+        _usage_error(f"{args.study / 'runs.csv'}: no runs of {', '.join(unknown)}")
+    verdict = select(runs, front, args.candidates, args.shipped)
+    print(_table(verdict))
+    print(json.dumps(verdict))
+
+
+if __name__ == "__main__":
+    main()

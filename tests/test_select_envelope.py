@@ -1,0 +1,98 @@
+"""studies/select_envelope.py: the envelope policy rule fixed in docs/results.md (issue 27),
+on small made-up study tables (a fast unit test of the rule's logic; the study's own tables
+come from real runs in tests/test_headroom.py)."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "studies" / "select_envelope.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("select_envelope_study", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+SEL = _module()
+SCHED = "schedule g=0.5 cv=1"
+
+
+def _runs(spec: str, infeasible=(0, 0), breaches=(0, 0)) -> list[dict]:
+    return [
+        {"spec": spec, "rate_vps": r, "cav_share": 1.0, "seed": 100, "infeasible_total": i,
+         "breaches": b, "collisions": 0}
+        for r, i, b in zip((0.1, 0.2), infeasible, breaches, strict=True)
+    ]  # fmt: skip
+
+
+def _front(spec: str, gaps) -> list[dict]:
+    rows = [
+        {"rate_vps": f"{r:g}", "spec": spec, "front_gap_pct": g}
+        for r, g in zip((0.1, 0.2), gaps, strict=True)
+    ]
+    rows.append({"rate_vps": "envelope", "spec": spec, "front_gap_pct": float("nan"),
+                 "travel_time_s_mean": 12.0, "half_u2_mean": 5.0, "fuel_ml_mean": 12.5})  # fmt: skip
+    return rows
+
+
+def _study(**cands):
+    runs = _runs(SCHED, infeasible=(1, 1))
+    front = []
+    for label, (gaps, infeasible, breaches) in cands.items():
+        runs += _runs(label, infeasible, breaches)
+        front += _front(label, gaps)
+    return pd.DataFrame(runs), pd.DataFrame(front)
+
+
+def test_the_lowest_eligible_mean_gap_is_chosen_and_ships_only_below_zero_and_the_shipped():
+    nan = float("nan")
+    runs, front = _study(
+        a=((-9.0, -9.0), (0, 0), (1, 0)),  # the lowest gap, but a breach: not eligible
+        b=((-6.0, -2.0), (2, 1), (0, 0)),  # more infeasible steps (3) than the schedule (2)
+        c=((-20.0, nan), (0, 0), (0, 0)),  # no gap at 0.2: outside that level's front
+        d=((-3.0, -1.0), (1, 1), (0, 0)),  # eligible: mean -2.0
+        e=((-1.0, 0.0), (0, 0), (0, 0)),  # eligible: mean -0.5
+        rl=((1.0, 2.0), (0, 0), (0, 0)),
+    )
+    v = SEL.select(runs, front, ["a", "b", "c", "d", "e"])
+    rows = {r["label"]: r for r in v["candidates"]}
+    assert [lbl for lbl, r in rows.items() if r["eligible"]] == ["d", "e"]
+    assert (
+        "1 breaches" in rows["a"]["why_not"]
+        and "3 infeasible steps > the schedule's 2" in rows["b"]["why_not"]
+    )
+    assert "no gap at 0.2" in rows["c"]["why_not"] and rows["c"]["gap_pct_mean_over_levels"] is None
+    assert v["chosen"] == "d" and rows["d"]["gap_pct_mean_over_levels"] == -2.0 and v["ships"]
+    # not below the shipped policy's gap: stays
+    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), rl=((-5.0, -5.0), (0, 0), (0, 0)))
+    v = SEL.select(runs, front, ["d"])
+    assert v["chosen"] == "d" and not v["ships"] and "not below the shipped policy's -5.00" in v["reason"]
+    # below the shipped one but not below 0: stays
+    runs, front = _study(d=((1.0, 1.0), (0, 0), (0, 0)), rl=((3.0, 3.0), (0, 0), (0, 0)))
+    v = SEL.select(runs, front, ["d"])
+    assert not v["ships"] and "is not below 0" in v["reason"]
+
+
+def test_the_command_prints_the_table_and_refuses_a_folder_without_the_labels(tmp_path: Path):
+    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), rl=((1.0, 1.0), (0, 0), (0, 0)))
+    runs.to_csv(tmp_path / "runs.csv", index=False)
+    front.to_csv(tmp_path / "front.csv", index=False)
+    cmd = [sys.executable, str(SCRIPT), str(tmp_path), "--candidates", "d"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "| d | 2 | 0 / 0 | 0 (2) | -3.0, -1.0 | -2.00 | yes |" in p.stdout
+    assert json.loads(p.stdout.splitlines()[-1])["ships"] is True
+    bad = subprocess.run([*cmd[:-1], "nope"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no runs of nope" in bad.stderr and "Traceback" not in bad.stderr
+    gone = subprocess.run(
+        [*cmd[:2], str(tmp_path / "x"), "--candidates", "d"], capture_output=True, text=True
+    )
+    assert gone.returncode == 2 and "runs.csv: no such file" in gone.stderr
