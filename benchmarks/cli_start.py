@@ -72,7 +72,8 @@ def _heavy_imports(args: list[str]) -> list[str]:
     )
     # the top-level package of every module imported (a package's own line can be missing
     # from -X importtime's output, e.g. numpy's: its submodules' lines name it)
-    names = {line.rsplit("|", 1)[-1].strip().split(".")[0] for line in proc.stderr.splitlines() if "|" in line}
+    lines = [line for line in proc.stderr.splitlines() if "|" in line]
+    names = {line.rsplit("|", 1)[-1].strip().split(".")[0] for line in lines}
     return sorted(h for h in HEAVY if h in names)
 
 

@@ -29,6 +29,7 @@ def main() -> None:
     torch.set_num_threads(1)
     import cavmerge
     from cavmerge.env import StudyMergeEnv
+
     try:  # since the split of rl/train.py (8e15bd4); a revision before it has it in rl.train
         from cavmerge.rl.train_config import load_train_config
     except ImportError:

@@ -80,10 +80,13 @@ def test_the_lazy_casadi_is_the_module_and_loads_on_use():
 
 
 def test_a_run_writes_its_tables_without_pandas(tmp_path):
-    """``cavmerge run`` writes vehicles.csv and summary.csv without pandas (`io.rows_csv_text`,
-    `metrics.column_stat`; `experiment.LazyFrames` builds DataFrames only when read). It does
+    """``cavmerge run --steps`` writes vehicles.csv, summary.csv and steps.csv without pandas
+    (`io.rows_csv_text`, `metrics.column_stat`, `steplog.steps_csv_text`;
+    `experiment.LazyFrames` builds DataFrames only when read). It does
     load CasADi and libsumo (the watch sees modules that are loaded: the test can fail)."""
-    rc, loaded = _loaded_by(["run", "scenarios/tiny.toml", "--quiet", "--out", str(tmp_path / "run")])
+    rc, loaded = _loaded_by(
+        ["run", "scenarios/tiny.toml", "--quiet", "--steps", "--out", str(tmp_path / "run")]
+    )
     assert rc == 0
     assert "pandas" not in loaded
     assert {"casadi", "libsumo", "numpy"} <= loaded

@@ -86,6 +86,25 @@ def test_batches_give_the_bytes_of_the_whole_table(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["steps.csv"]
 
 
+def test_the_log_is_written_without_pandas_in_the_tables_bytes():
+    """`steps_csv_text` (the log's writer: no pandas) gives `csv_text(steps_frame(...))`'s
+    bytes also for cells pandas treats specially: text with a comma or a quote, a None
+    text, NumPy scalars, infinities, -0.0, tiny and huge floats, a θ given in part."""
+    import numpy as np
+
+    from cavmerge.run.steplog import steps_csv_text
+
+    rows = [
+        step_row('a,"b', 0.0, violated="rear,merge", fallback=None, v_mps=np.float64(3.25),
+                 is_cav=np.bool_(True), collisions=np.int64(3), b_rear=math.inf, b_merge=-math.inf,
+                 d_mp_m=-0.0, s_m=1e-300, x_m=1.2345678901234567e21, theta={}),
+        step_row("b", 0.2, a_mps2=-1 / 3, theta={"alpha_rear": 0.1, "w_accel": np.float32(0.5)}),
+    ]  # fmt: skip
+    assert steps_csv_text(rows) == csv_text(steps_frame(rows))
+    assert steps_csv_text(rows, header=False) == csv_text(steps_frame(rows), header=False)
+    assert steps_csv_text([]) == csv_text(steps_frame([]))
+
+
 def test_a_log_without_commit_leaves_nothing(tmp_path):
     path = tmp_path / "run" / "steps.csv"
     with pytest.raises(KeyError), step_log(path, batch_rows=1) as log:

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cavmerge.control.theta import Theta
-from cavmerge.io import AtomicStream, atomic_stream, csv_text, empty_frame, read_table
+from cavmerge.io import AtomicStream, atomic_stream, empty_frame, read_table
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -94,6 +94,37 @@ def steps_frame(rows: Sequence[Any]) -> pd.DataFrame:
     return df.astype({c: "int64" if c in _INTEGER else float for c in STEP_COLUMNS if c not in _TEXT})
 
 
+def steps_csv_text(rows: Sequence[Any], header: bool = True) -> str:
+    """``csv_text(steps_frame(rows))`` without pandas, the same bytes: the flags as 0/1
+    integers, the text columns as they are (``nan`` for None), every other number a float
+    in its shortest round-trip text (``nan`` for NaN, as pandas writes a float column)."""
+    import csv
+    import io
+
+    names = list(STEP_COLUMNS)
+    plain = [c for c in names if not c.startswith("theta_")]
+    theta = Theta.names()
+    kinds = ["i" if c in _INTEGER else "s" if c in _TEXT else "f" for c in plain]
+
+    def cell(kind: str, v: Any) -> str:
+        if kind == "s":
+            return "nan" if v is None else str(v)
+        if kind == "i":
+            return str(int(v))
+        f = float(v)
+        return "nan" if math.isnan(f) else repr(f)
+
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")  # QUOTE_MINIMAL, as pandas' writer
+    if header:
+        writer.writerow(names)
+    for r in rows:
+        fields = [cell(k, getattr(r, c)) for k, c in zip(kinds, plain, strict=True)]
+        fields += [cell("f", r.theta.get(n, math.nan)) for n in theta]
+        writer.writerow(fields)
+    return out.getvalue()
+
+
 class StepLog:
     """Appends step rows (``add``: one step's, as a recorder gets them) to an `AtomicStream`."""
 
@@ -102,7 +133,7 @@ class StepLog:
         self.batch_rows = batch_rows
         self.rows = 0  # rows added so far
         self._batch: list[Any] = []
-        stream.write(csv_text(empty_frame(STEP_COLUMNS)))  # the header
+        stream.write(steps_csv_text([]))  # the header
 
     def add(self, rows: Sequence[Any]) -> None:
         self._batch.extend(rows)
@@ -113,7 +144,7 @@ class StepLog:
     def flush(self) -> None:
         """Append the rows held; afterwards the temporary file holds every row added."""
         if self._batch:
-            self.stream.write(csv_text(steps_frame(self._batch), header=False))
+            self.stream.write(steps_csv_text(self._batch, header=False))
             self._batch = []
         self.stream.flush()
 
