@@ -75,7 +75,13 @@ def main() -> None:
     import cavmerge
     from cavmerge.config import load_scenario
     from cavmerge.control.mpc import MPC
-    from cavmerge.run import experiment
+    # the package layout of the tree measured (cavmerge/run/ since 29c; before it the run was
+    # cavmerge/experiment.py): chosen by its files, since the editable install's finder
+    # would otherwise lend an older tree this checkout's cavmerge.run
+    if (Path(cavmerge.__file__).parent / "run" / "experiment.py").is_file():
+        from cavmerge.run import experiment
+    else:
+        from cavmerge import experiment  # type: ignore[no-redef]
 
     sc = load_scenario(Path(args.scenario), {"mpc.solver": args.solver} if args.solver else {})
     mpc = MPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
