@@ -1,6 +1,5 @@
 """studies/headroom.py: the schedule front, the gap to it, and a real (tiny) study."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -9,15 +8,14 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from tests.scripts import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "studies" / "headroom.py"
 
 
 def _study():
-    spec = importlib.util.spec_from_file_location("headroom_study", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(SCRIPT, "headroom_study")
 
 
 def test_the_front_is_the_points_no_other_beats_in_both() -> None:

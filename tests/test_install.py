@@ -17,7 +17,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -34,18 +33,14 @@ from packaging.utils import canonicalize_name
 import cavmerge
 from cavmerge import scenarios as packaged
 from cavmerge.errors import ConfigError
+from tests.scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 LOCK = ROOT / "constraints.txt"
 
 
 def _refresh_module():
-    spec = importlib.util.spec_from_file_location(
-        "refresh_constraints", ROOT / "tools" / "refresh_constraints.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(ROOT / "tools" / "refresh_constraints.py", "refresh_constraints")
 
 
 def cli(*args: object, cwd: Path | None = None, exe: str | None = None) -> subprocess.CompletedProcess[str]:

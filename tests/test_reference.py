@@ -4,7 +4,6 @@ description in the code, and the column tables name exactly the columns the writ
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +14,7 @@ from cavmerge.cli import build_parser
 from cavmerge.config import Scenario
 from cavmerge.run import metrics, steplog
 from cavmerge.study import sweep
+from tests.scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 GEN = ROOT / "tools" / "gen_reference.py"
@@ -22,10 +22,7 @@ PAGE = ROOT / "docs" / "reference.md"
 
 
 def _generator():
-    spec = importlib.util.spec_from_file_location("gen_reference", GEN)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(GEN, "gen_reference")
 
 
 def test_the_checked_in_reference_is_what_the_code_generates():

@@ -2,7 +2,6 @@
 on small made-up study tables (a fast unit test of the rule's logic; the study's own tables
 come from real runs in tests/test_headroom.py)."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -10,18 +9,13 @@ from pathlib import Path
 
 import pandas as pd
 
+from tests.scripts import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "studies" / "select_envelope.py"
 
 
-def _module():
-    spec = importlib.util.spec_from_file_location("select_envelope_study", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-SEL = _module()
+SEL = load_script(SCRIPT, "select_envelope_study")
 SCHED = "schedule g=0.5 cv=1"
 
 
