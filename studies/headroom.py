@@ -111,6 +111,8 @@ def runs_row(run: dict) -> dict:
         "spec": run["controller"],
         **{k: run[k] for k in ("g", "cv", "rate_vps", "cav_share", "seed")},
         **{k: run[k] for k in METRICS},
+        # every CAV that entered: also those after the first n_vehicles to leave
+        "breaches": run["breaches"] + run["breaches_not_counted"],
         "first_infeasible": run["first_infeasible"],
         "rescued": run["rescued"],
     }
