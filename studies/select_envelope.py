@@ -13,10 +13,18 @@ the shipped policy (``--controllers rl``) beside the schedule family on validati
 3. shipped only if that gap is below 0 and below the shipped policy's (same invocation).
 
 Prints one row per candidate (and the shipped policy, for reference) and ONE line of JSON
-with the verdict. Reads only; writes nothing.
+with the verdict. Reads only; writes nothing -- unless ``--ship`` is given with the
+candidates' checkpoints (``--policies LABEL=PATH``, as the study ran them): then, if the
+verdict ships, the chosen checkpoint and its training run's record go into the package's
+policy folder (`cavmerge.rl.release.ship`, atomic writes) with ``chosen.json`` (the study,
+its seeds, every candidate's row, the rule, the choice). A verdict that does not ship
+writes nothing and exits 1.
 
     .venv/bin/python studies/select_envelope.py results/headroom_select_4c372b7 \
         --candidates c250k c500k c750k c1m
+    .venv/bin/python studies/select_envelope.py results/headroom_select2_b185bd3 \
+        --candidates c750k c850k c900k c950k c1m --ship \
+        --policies c950k=results/train-fleet/checkpoints/sac_950000_steps.zip ...
 """
 
 from __future__ import annotations
@@ -27,6 +35,13 @@ import math
 import sys
 from pathlib import Path
 
+RULE = (
+    "issue 27's envelope rule (docs/results.md), fixed before its candidates ran; validation seeds only: "
+    "eligible = 0 breaches, 0 collisions, no more infeasible steps than the shipped schedule (g = 0.5, "
+    "c_v = 1) on the same runs, a gap to the schedule front defined at every demand level; chosen = the "
+    "lowest gap averaged over the levels; shipped only if that gap is below 0 and below the shipped "
+    "policy's in the same study"
+)
 SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
 KEYS = ["rate_vps", "cav_share", "seed"]
 
@@ -121,7 +136,21 @@ def main() -> None:
     ap.add_argument("study", type=Path, help="a studies/headroom.py output folder")
     ap.add_argument("--candidates", nargs="+", required=True, metavar="LABEL")
     ap.add_argument("--shipped", default="rl", help="the shipped policy's label in the study")
+    ap.add_argument("--policies", nargs="+", default=[], metavar="LABEL=PATH",
+                    help="the candidates' checkpoints (for --ship)")  # fmt: skip
+    ap.add_argument("--ship", action="store_true", help="ship the verdict's choice (if it ships)")
+    ap.add_argument("--into", type=Path, metavar="DIR", help="the folder to ship into (default: the package's)")
     args = ap.parse_args()
+    policies = {}
+    for item in args.policies:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            _usage_error(f"--policies {item!r}: expected LABEL=PATH")
+        if not Path(path).is_file():
+            _usage_error(f"--policies {label}={path}: no such file")
+        policies[label] = Path(path)
+    if args.ship and not policies:
+        _usage_error("--ship needs --policies LABEL=PATH for the candidates")
     for name in ("runs.csv", "front.csv"):
         if not (args.study / name).is_file():
             _usage_error(f"{args.study / name}: no such file (a headroom.py folder?)")
@@ -136,6 +165,26 @@ def main() -> None:
     verdict = select(runs, front, args.candidates, args.shipped)
     print(_table(verdict))
     print(json.dumps(verdict))
+    if args.ship:
+        raise SystemExit(_ship(verdict, policies, args.study, sorted(set(runs.seed)), args.into))
+
+
+def _ship(verdict: dict, policies: dict, study: Path, seeds: list, into: Path | None) -> int:
+    from cavmerge.config import load_scenario
+    from cavmerge.errors import ConfigError
+    from cavmerge.rl.release import SHIPPED, envelope_shipping_record, ship
+
+    if not verdict["ships"]:
+        print(f"select_envelope.py: nothing shipped: {verdict['reason']}", file=sys.stderr)
+        return 1
+    solver = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml").mpc.solver
+    try:
+        ckpt, run, doc = envelope_shipping_record(verdict, policies, study, seeds, RULE, solver)
+    except ConfigError as exc:
+        _usage_error(str(exc))
+    ship(ckpt, run, doc, into or SHIPPED)
+    print(f"shipped {ckpt} -> {into or SHIPPED}")
+    return 0
 
 
 if __name__ == "__main__":

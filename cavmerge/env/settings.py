@@ -5,8 +5,9 @@ episodes drawn by hand, the paper's reward), ``"study"`` (the default) and ``"fl
 `StudyEnvConfig` (`StudyMergeEnv`: episodes from full co-simulation runs, the reward in the
 study's units; ``"fleet"``: every CAV of such runs an agent, `cavmerge.rl.fleet`).
 Five keys are both envs' (`_EnvConfig`); every other key belongs to one env, and a key of
-the other one is refused. The defaults of `StudyEnvConfig` are the shipped policy's design
-(`cavmerge/policies/sac/`: a residual on the gain schedule's base), those of `HandEnvConfig`
+the other one is refused. The defaults of `StudyEnvConfig` are run r2's design
+(``configs/train_sac_residual_r2.toml``: a residual on the gain schedule's base; the shipped
+policy's fleet run sets its own keys), those of `HandEnvConfig`
 the paper's three-vehicle setting. Each range is a field constraint or validator, so a bad
 value is one line naming the key and the value (`config.one_line_error`), in a file and in
 code alike; `env_config` builds either from a mapping.
@@ -163,7 +164,7 @@ class HandEnvConfig(_EnvConfig):
 class StudyEnvConfig(_EnvConfig):
     """``[env]`` with ``episodes = "study"`` (the default): `StudyMergeEnv` (each episode's
     ego is the next CAV to enter the CZ of a continuous co-simulation run on a training
-    seed; the reward in the study's units). The defaults are the shipped policy's."""
+    seed; the reward in the study's units). The defaults are run r2's (configs/train_sac_residual_r2.toml)."""
 
     episodes: Literal["study", "fleet"] = Field(
         "study",

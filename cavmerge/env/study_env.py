@@ -47,7 +47,7 @@ with ½u² in m²/s³, the polynomial fuel in mL and time in s, so that the epis
 is minus a weighted sum of the ego's table metrics (½u², fuel, travel time in the CZ),
 its infeasible steps and its breaches. Every term is in ``info["reward_terms"]``.
 The settings are `StudyEnvConfig` (`cavmerge.env.settings`: the ``[env]`` keys of
-``episodes = "study"``); its defaults are the shipped policy's.
+``episodes = "study"``); its defaults are run r2's (``configs/train_sac_residual_r2.toml``).
 """
 
 from __future__ import annotations

@@ -226,16 +226,7 @@ def shipping_record(
     if chosen is None:
         raise ConfigError("no candidate meets the rule")
     ckpt = Path(chosen["policy"])
-    m = _CANDIDATE.fullmatch(ckpt.name)
-    if m is None or ckpt.parent.name != ("reach" if m.group(2) else "checkpoints"):
-        raise ConfigError(f"the chosen {ckpt} is not a training run's checkpoint (or its reach copy)")
-    run = ckpt.parent.parent
-    missing = [n for n in RUN_FILES if not (run / n).is_file()] + ([] if ckpt.is_file() else [ckpt.name])
-    if missing:
-        raise ConfigError(f"{run}: missing {', '.join(missing)}")
-    command = (run / "command.txt").read_text().splitlines()[0]
-    config = re.search(r"train (\S+\.toml)", command)
-    seed = re.search(r"--seed (\d+)", command)
+    m, run, config, seed = _training_run(ckpt)
     rule = (
         RULE.format(ref=travel_ref)
         if schedule_tol is None
@@ -256,6 +247,63 @@ def shipping_record(
         "note": note,
         # the MPC solver the rows were measured with (rows of before 2026-12-18 do not say)
         "mpc_solver": next((c["mpc_solver"] for c in cands if c.get("mpc_solver")), None),
+    }
+    return ckpt, run, doc
+
+
+def _training_run(ckpt: Path) -> tuple[re.Match, Path, re.Match | None, re.Match | None]:
+    """(the checkpoint name's match, its training folder, the config and --seed in its command)."""
+    m = _CANDIDATE.fullmatch(ckpt.name)
+    if m is None or ckpt.parent.name != ("reach" if m.group(2) else "checkpoints"):
+        raise ConfigError(f"the chosen {ckpt} is not a training run's checkpoint (or its reach copy)")
+    run = ckpt.parent.parent
+    missing = [n for n in RUN_FILES if not (run / n).is_file()] + ([] if ckpt.is_file() else [ckpt.name])
+    if missing:
+        raise ConfigError(f"{run}: missing {', '.join(missing)}")
+    command = (run / "command.txt").read_text().splitlines()[0]
+    return m, run, re.search(r"train (\S+\.toml)", command), re.search(r"--seed (\d+)", command)
+
+
+def envelope_shipping_record(
+    verdict: dict[str, Any],
+    policies: dict[str, Path],
+    study: Path,
+    seeds: Sequence[int],
+    rule: str,
+    mpc_solver: str | None = None,
+) -> tuple[Path, Path, dict[str, Any]]:
+    """Like `shipping_record`, for the envelope rule's verdict (``studies/select_envelope.py``).
+
+    ``verdict``: what that rule printed (every candidate's row, the chosen label, whether it
+    ships); ``policies``: each candidate label's checkpoint. Refuses a verdict that does not
+    ship, seeds outside the validation seeds, and a chosen label without a checkpoint.
+    """
+    if not verdict.get("ships"):
+        raise ConfigError(f"the rule does not ship a candidate: {verdict.get('reason', '?')}")
+    if not seeds or not set(seeds) <= set(SEEDS):
+        raise ConfigError(f"{study}: seeds {sorted(seeds)} are not validation seeds ({SEEDS[0]}-{SEEDS[-1]})")
+    label = verdict["chosen"]
+    if label not in policies:
+        raise ConfigError(f"the chosen {label!r} has no checkpoint (--policies {label}=PATH)")
+    ckpt = Path(policies[label])
+    m, run, config, seed = _training_run(ckpt)
+    cands = [{**r, "policy": str(policies[r["label"]])} for r in verdict["candidates"] if r["label"] in policies]
+    chosen = next(c for c in cands if c["label"] == label)
+    doc = {
+        "seeds": sorted(int(s) for s in seeds),
+        "study": str(study),
+        "candidates": cands,
+        "shipped_before": verdict.get("shipped_policy"),
+        "chosen": chosen,
+        "reason": verdict.get("reason", ""),
+        "rule": rule,
+        "steps": int(m.group(1)),
+        "reach": float(m.group(2)) if m.group(2) else 1.0,
+        "fields": m.group(3).split("+") if m.group(3) else None,
+        "run": f"{run} ({config.group(1) if config else '?'}{f', --seed {seed.group(1)}' if seed else ''})",
+        "config": config.group(1) if config else None,
+        "seed": int(seed.group(1)) if seed else None,
+        "mpc_solver": mpc_solver,
     }
     return ckpt, run, doc
 

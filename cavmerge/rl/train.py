@@ -1,11 +1,12 @@
 """SAC training of the θ policy (SPEC §8): ``cavmerge train``.
 
-A training config (TOML, `load_train_config`; e.g. ``configs/train_sac_residual_r2.toml``,
-the shipped policy's) holds every setting; unknown keys are refused, paths resolve relative
-to the config file. Every default is the shipped policy's design (`cavmerge/policies/sac/`:
-study episodes, a residual on the gain schedule's base, its SAC hyperparameters), so an
-empty config trains that design; ``configs/train_sac.toml`` is the paper's three-vehicle
-setting. The keys::
+A training config (TOML, `load_train_config`; e.g. ``configs/train_sac_fleet.toml``, the
+shipped policy's run) holds every setting; unknown keys are refused, paths resolve relative
+to the config file. Every default is run r2's design (``configs/train_sac_residual_r2.toml``,
+the policy shipped until 2026-12-24: study episodes, a residual on the gain schedule's base,
+its SAC hyperparameters), so an empty config trains that short design; the shipped policy's
+10^6-transition fleet run sets its own keys (``configs/train_sac_fleet.toml``);
+``configs/train_sac.toml`` is the paper's three-vehicle setting. The keys::
 
     name = "sac"                       # run name (default folder results/train-<name>-seed<S>)
     scenario = "../scenarios/paper.toml"  # optional: geometry, vehicle, MPC, θ bounds (default: paper)

@@ -59,7 +59,8 @@ class TrainSettings(StrictModel):
 
 class SACSettings(StrictModel):
     """``[sac]``: the algorithm's hyperparameters (SB3 names; rates in 1/update); the
-    defaults are the shipped policy's (the paper's: configs/train_sac.toml)."""
+    defaults are run r2's (configs/train_sac_residual_r2.toml; the shipped policy's run:
+    configs/train_sac_fleet.toml; the paper's: configs/train_sac.toml)."""
 
     net_arch: tuple[int, ...] = Field(
         (256, 256),

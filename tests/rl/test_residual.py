@@ -55,7 +55,8 @@ def test_the_map_defaults_are_the_shipped_policys() -> None:
 
     assert StudyEnvConfig().action_settings() == ActionSettings()
     shipped = load_policy(DEFAULT_POLICY)
-    assert shipped.actions == ActionSettings() and shipped.residual_reach == pytest.approx(0.2)
+    # the fleet run shipped on 2026-12-24 kept the default map and runs as trained (reach 1)
+    assert shipped.actions == ActionSettings() and shipped.residual_reach == pytest.approx(1.0)
 
 
 def test_residual_map_is_the_schedule_at_zero_and_moves_it_otherwise() -> None:

@@ -38,29 +38,28 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     assert stored.seed == (repo.seed if chosen["seed"] is None else chosen["seed"])
     assert chosen["config"] in (SHIPPED / "command.txt").read_text()
     assert stored.train.total_steps == repo.train.total_steps
-    # the shipped design is the default: a config that names only the scenario is its run's
+    # the training defaults are run r2's design (configs/train_sac_residual_r2.toml, the short
+    # study-env run shipped until 2026-12-24); the shipped policy's run sets its own keys
     empty = parse_train_config({"scenario": str(ROOT / "scenarios" / "paper.toml")})
-    assert empty.sac == repo.sac and empty.env == repo.env
-    assert empty.train.model_copy(update={"progress_bar": False}) == repo.train
-    # trained on the study's own situations under the default protocol, as a residual on the
-    # gain schedule, and the policy file carries that map for `--controller rl`
-    assert stored.env_config().episodes == "study"
-    assert stored.env_config().action_map == "residual" and trained.action_map == "residual"
-    assert trained.residual_base == stored.env_config().residual_base == "scheduled"
-    # trained when fatrop was the MPC's default solver (until 2026-12-18); apart from that
-    # the scenario it was trained under is the default one
-    trained_under, default = stored.load_scenario(), load_scenario(ROOT / "scenarios" / "paper.toml")
-    assert trained_under.mpc.solver == "fatrop" and default.mpc.solver == "sqp"
-    assert (
-        trained_under.model_copy(update={"mpc": trained_under.mpc.model_copy(update={"solver": "sqp"})})
-        == default
-    )
-    # the run went to its end within the 2.5-h budget; the shipped model is the checkpoint
-    # chosen on the validation seeds (its step count in chosen.json), and the curves cover it
+    r2 = load_train_config(ROOT / "configs" / "train_sac_residual_r2.toml")
+    assert empty.sac == r2.sac and empty.env == r2.env
+    assert empty.train.model_copy(update={"progress_bar": False}) == r2.train
+    # trained over the envelope with every CAV an agent (the fleet collector), as a residual on
+    # the gain schedule, and the policy file carries that map for `--controller rl`
+    env = stored.env_config()
+    assert env.episodes == "fleet" and stored.fleet is not None
+    assert stored.fleet.rate_vps == (0.1, 0.6) and stored.fleet.cav_share == (0.3, 1.0)
+    assert env.action_map == "residual" and trained.action_map == "residual"
+    assert trained.residual_base == env.residual_base == "scheduled"
+    # trained under the default scenario (the sqp MPC path), which the fleet draws points around
+    assert stored.load_scenario().mpc == load_scenario(ROOT / "scenarios" / "paper.toml").mpc
+    # the run went to its 10^6 transitions; its last invocation's wall time is recorded (the
+    # earlier ones were stopped by kills, docs/results.md); the shipped model is the checkpoint
+    # the envelope rule chose on validation seeds (its step count in chosen.json)
     info = json.loads((SHIPPED / "train.json").read_text())
-    assert info["steps"] == repo.train.total_steps
-    assert 0 < info["wall_s_total"] <= 2.5 * 3600
-    assert chosen["seeds"] == list(range(100, 110))  # validation seeds only
+    assert info["steps"] == repo.train.total_steps == 1_000_000
+    assert 0 < info["wall_s_total"] <= 2 * 3600
+    assert chosen["seeds"] and set(chosen["seeds"]) <= set(range(100, 110))  # validation seeds only
     assert 0 < chosen["steps"] <= info["steps"]
     steps = [re.search(r"sac_(\d+)_steps", c["policy"]) for c in chosen["candidates"]]
     assert chosen["steps"] in [int(m.group(1)) for m in steps if m]
@@ -70,7 +69,7 @@ def test_the_shipped_policy_loads_and_sits_with_its_config_curves_and_wall_time(
     if chosen.get("fields"):  # a copy that moves only some of its trained fields
         assert list(trained.residual_fields) == chosen["fields"]
     else:
-        assert list(trained.residual_fields) == list(stored.env_config().residual_fields)
+        assert list(trained.residual_fields) == list(env.residual_fields)
     with (SHIPPED / "progress.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert int(rows[-1]["time/total_timesteps"]) >= 0.95 * repo.train.total_steps
