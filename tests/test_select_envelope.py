@@ -90,3 +90,55 @@ def test_the_command_prints_the_table_and_refuses_a_folder_without_the_labels(tm
         [*cmd[:2], str(tmp_path / "x"), "--candidates", "d"], capture_output=True, text=True
     )
     assert gone.returncode == 2 and "runs.csv: no such file" in gone.stderr
+
+
+def _training_run(root: Path) -> Path:
+    """A training folder with the shipped run's record and one checkpoint (the shipped model)."""
+    import shutil
+
+    shipped = ROOT / "cavmerge" / "policies" / "sac"
+    run = root / "train-x"
+    (run / "checkpoints").mkdir(parents=True)
+    for name in ("config.toml", "scenario.toml", "progress.csv", "train.json", "command.txt"):
+        shutil.copyfile(shipped / name, run / name)
+    shutil.copyfile(shipped / "policy.zip", run / "checkpoints" / "sac_950000_steps.zip")
+    return run
+
+
+def test_ship_copies_the_rules_choice_with_its_run_and_refuses_what_does_not_ship(tmp_path: Path):
+    run = _training_run(tmp_path)
+    ckpt = run / "checkpoints" / "sac_950000_steps.zip"
+    study = tmp_path / "study"
+    study.mkdir()
+    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), rl=((1.0, 1.0), (0, 0), (0, 0)))
+    runs.to_csv(study / "runs.csv", index=False)
+    front.to_csv(study / "front.csv", index=False)
+    into = tmp_path / "shipped"
+    cmd = [sys.executable, str(SCRIPT), str(study), "--candidates", "d", "--ship",
+           "--policies", f"d={ckpt}", "--into", str(into)]  # fmt: skip
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert (into / "policy.zip").read_bytes() == ckpt.read_bytes()
+    for name in ("config.toml", "scenario.toml", "progress.csv", "train.json", "command.txt", "training.png"):
+        assert (into / name).is_file(), name
+    doc = json.loads((into / "chosen.json").read_text())
+    assert doc["seeds"] == [100] and doc["study"] == str(study) and doc["steps"] == 950_000
+    assert doc["chosen"]["label"] == "d" and doc["chosen"]["policy"] == str(ckpt)
+    assert doc["reach"] == 1.0 and doc["shipped_before"]["label"] == "rl"
+    assert doc["config"] == "configs/train_sac_fleet.toml" and "fixed before" in doc["rule"]
+    # a verdict that does not ship (the shipped policy's gap is lower) writes nothing, exit 1
+    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), rl=((-5.0, -5.0), (0, 0), (0, 0)))
+    runs.to_csv(study / "runs.csv", index=False)
+    front.to_csv(study / "front.csv", index=False)
+    other = tmp_path / "other"
+    p = subprocess.run([*cmd[:-1], str(other)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1 and "nothing shipped" in p.stderr and not other.exists()
+    # test seeds are refused (exit 2, one line), and so is a chosen label without a checkpoint
+    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), rl=((1.0, 1.0), (0, 0), (0, 0)))
+    runs.assign(seed=3).to_csv(study / "runs.csv", index=False)
+    front.to_csv(study / "front.csv", index=False)
+    p = subprocess.run([*cmd[:-1], str(other)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "are not validation seeds" in p.stderr and "Traceback" not in p.stderr
+    runs.to_csv(study / "runs.csv", index=False)
+    p = subprocess.run([*cmd[:7], f"x={ckpt}", "--into", str(other)], capture_output=True, text=True)
+    assert p.returncode == 2 and "'d' has no checkpoint" in p.stderr and not other.exists()
