@@ -618,6 +618,12 @@ class _CondensedSQP:
         self.sl_grad = slice(nw * nw, nw * nw + nw)
         self.sl_g = slice(nw * nw + nw, nw * nw + nw + ng)
         self.sl_J = slice(nw * nw + nw + ng, nw * nw + nw + ng + ng * nw)
+        # views of the output memory (fixed: `_BufferedCall`) that `run` hands to daqp, and the
+        # QP's bound vectors [w; rows], written in place each iteration
+        out = self.derivs._out
+        self._H, self._grad = out[self.sl_H].reshape(nw, nw), out[self.sl_grad]
+        self._g, self._J = out[self.sl_g], out[self.sl_J].reshape(-1, nw)
+        self._upper, self._lower = np.empty(nw + ng), np.empty(nw + ng)
         # [x; g(x); cbf(x); violation] of the full NLP at w, as `_Problem.solver` gives it
         vs = v_of_w
         gv, cbf = pb.post_fun(vs, P)
@@ -658,28 +664,29 @@ class _CondensedSQP:
         nw = self.nw
         call = self.derivs
         call._args[1][:] = p
+        w_in = call._args[0]
+        H, grad, J, g = self._H, self._grad, self._J, self._g  # views of the call's output memory
+        upper, lower = self._upper, self._lower
+        ubw, lbw, ubg, lbg = self.ubw, self.lbw, self.ubg, self.lbg
+        solve_qp = self._daqp.solve  # looked up per SQP (a benchmark may wrap it)
+        sense, step_tol = self.sense, self.step_tol
         w = w.copy()
         for k in range(1, self.max_iter + 1):
-            call._args[0][:] = w
+            w_in[:] = w
             call._eval()
-            o = call._out
-            g = o[self.sl_g]
-            d, _, flag, info = self._daqp.solve(
-                o[self.sl_H].reshape(nw, nw),
-                o[self.sl_grad],
-                o[self.sl_J].reshape(-1, nw),
-                np.concatenate((self.ubw - w, self.ubg - g)),
-                np.concatenate((self.lbw - w, self.lbg - g)),
-                self.sense,
-                dual_start=lam,
-            )
+            np.subtract(ubw, w, out=upper[:nw])
+            np.subtract(ubg, g, out=upper[nw:])
+            np.subtract(lbw, w, out=lower[:nw])
+            np.subtract(lbg, g, out=lower[nw:])
+            d, _, flag, info = solve_qp(H, grad, J, upper, lower, sense, dual_start=lam)
             if flag != 1:
                 return ("qp_infeasible" if flag == -1 else f"qp_failed({flag})"), w, lam, k
             lam = np.asarray(info["lam"], dtype=float)
             w += d
-            if not np.all(np.isfinite(w)):
+            step = float(np.abs(d).max())  # NaN or inf iff d (so w: it was finite) is not finite
+            if not math.isfinite(step):
                 return "non_finite", w, lam, k
-            if np.abs(d).max() <= self.step_tol:
+            if step <= step_tol:
                 return "Solve_Succeeded", w, lam, k
         return "max_iter", w, lam, self.max_iter
 

@@ -322,6 +322,38 @@ def test_sqp_falls_back_to_fatrop_when_it_does_not_converge():
     assert r.iterations > want.iterations  # the SQP's iteration counts too
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_sqp_stops_on_a_non_finite_step_and_fatrop_decides(sqp, bad):
+    """A QP step that is not finite (a fake daqp: the one stand-in here, real otherwise) ends the
+    SQP with ``non_finite`` at that iteration; the solve falls back to fatrop, which decides."""
+    import types
+
+    sqp.reset()
+    x0 = start("main", 20.0, 12.0)
+    want = sqp.solve("a", x0, "main", THETA)
+    fast = sqp.problem.sqp(True)
+    real = fast._daqp
+
+    def broken(H, f, A, bu, bl, sense, dual_start=None):
+        x, fval, flag, info = real.solve(H, f, A, bu, bl, sense, dual_start=dual_start)
+        x = np.array(x)
+        x[3] = bad
+        return x, fval, flag, info
+
+    fast._daqp = types.SimpleNamespace(solve=broken)
+    try:
+        w0 = np.zeros(fast.nw)
+        lam0 = np.zeros(fast.nw + fast.rows.size)
+        p = sqp.parameters(x0, "main", THETA, None, None, sqp._initial_guess(object(), "main", x0))
+        status, w, _, k = fast.run(w0, lam0, p)
+        assert status == "non_finite" and k == 1 and not np.isfinite(w).all()
+        sqp.reset()
+        r = sqp.solve("a", x0, "main", THETA)
+        assert r.success and r.solver == "fatrop" and np.allclose(r.u, want.u, atol=1e-4)
+    finally:
+        fast._daqp = real
+
+
 @pytest.mark.parametrize(
     ("key", "value"), [("solver", "osqp"), ("sqp_max_iter", 0), ("sqp_max_iter", 2.5), ("sqp_step_tol", 0.0)]
 )
