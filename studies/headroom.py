@@ -34,6 +34,10 @@ mean). Prints the totals and ONE line of JSON.
 points; each gets its ``front_gap_pct``: its ½u² against the front's at its travel time (the
 front linear between its points), in %, per demand level and over the envelope (negative:
 below the front; issue 27 asks a learned policy for <= -3 % over the envelope).
+
+``--final``: the one measurement after a choice (issue 27's acceptance), on TEST seeds
+(0-9, 200-229; validation seeds refused then) and without the oracle: the front and the
+chosen policy at the same points and seeds. Not for choosing anything.
 """
 
 from __future__ import annotations
@@ -215,9 +219,14 @@ def summarise(runs, out: Path) -> dict:
         "seeds": sorted(int(s) for s in runs.seed.unique()),
         "breaches": int(runs.breaches.sum()),
         "collisions": int(runs.collisions.sum()),
-        "infeasible_schedule": int(both.infeasible_total.sum()),
-        "infeasible_oracle": int(both.infeasible_total_oracle.sum()),
-        "oracle_ratio": round(both.infeasible_total_oracle.sum() / max(both.infeasible_total.sum(), 1), 3),
+        # (without oracle runs, --final: the schedule's own total, no oracle numbers)
+        "infeasible_schedule": int((both if len(both) else shipped).infeasible_total.sum()),
+        "infeasible_oracle": int(both.infeasible_total_oracle.sum()) if len(both) else None,
+        "oracle_ratio": (
+            round(both.infeasible_total_oracle.sum() / max(both.infeasible_total.sum(), 1), 3)
+            if len(both)
+            else None
+        ),
         "named_envelope": {
             r.spec: {
                 "travel_s": round(r.travel_time_s_mean, 3),
@@ -321,10 +330,18 @@ def main() -> None:
     )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--resume", action="store_true", help="keep the runs already in OUT/runs.csv")
+    ap.add_argument(
+        "--final", action="store_true", help="the one run after a choice: test seeds, no oracle"
+    )
     args = ap.parse_args()
-    bad = [s for s in args.seeds if not 100 <= s <= 109]
-    if bad:
-        ap.error(f"--seeds: {bad} are not validation seeds (100-109); the headroom is measured on those only")
+    if args.final:
+        bad = [s for s in args.seeds if not (0 <= s <= 9 or 200 <= s <= 229)]
+        if bad:
+            ap.error(f"--seeds: {bad} are not test seeds (0-9, 200-229), which --final is for")
+    else:
+        bad = [s for s in args.seeds if not 100 <= s <= 109]
+        if bad:
+            ap.error(f"--seeds: {bad} are not validation seeds (100-109); the headroom is measured on those only")
     import pandas as pd
 
     from cavmerge.controllers import check_name
@@ -349,7 +366,7 @@ def main() -> None:
     have = {tuple(r) for r in done[list(KEY)].itertuples(index=False)}
     # the shipped schedule always (the oracle's base), then the family, then the oracle
     specs = [(SCHEDULE_G, SCHEDULE_CV), *((g, SCHEDULE_CV) for g in args.gains)]
-    specs += [*((SCHEDULE_G, cv) for cv in args.cv), (None, None)]
+    specs += [*((SCHEDULE_G, cv) for cv in args.cv), *([] if args.final else [(None, None)])]
     specs = [(g, cv, None) for g, cv in dict.fromkeys(specs)]
     specs += [(None, None, c) for c in args.controllers]
     specs += [

@@ -61,3 +61,19 @@ def test_a_tiny_study_writes_its_tables_and_refuses_test_seeds(tmp_path: Path) -
     assert again.returncode == 2 and "--resume" in again.stderr
     bad = subprocess.run([*cmd[:3], str(tmp_path / "x"), "--seeds", "3"], capture_output=True, text=True)
     assert bad.returncode == 2 and "validation seeds" in bad.stderr
+
+
+def test_final_runs_the_front_and_the_policy_on_test_seeds_without_the_oracle(tmp_path: Path) -> None:
+    """--final: the one measurement after a choice: test seeds only, no oracle runs."""
+    out = tmp_path / "final"
+    cmd = [sys.executable, str(SCRIPT), "--out", str(out), "--scenario", str(ROOT / "scenarios" / "tiny.toml"),
+           "--rates", "0.3", "--shares", "1.0", "--gains", "0.35", "--cv", "--controllers", "rl", "--final"]  # fmt: skip
+    p = subprocess.run([*cmd, "--seeds", "200"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    runs = pd.read_csv(out / "runs.csv")
+    assert sorted(runs.spec) == ["rl", "schedule g=0.35 cv=1", "schedule g=0.5 cv=1"]
+    assert res["seeds"] == [200] and res["infeasible_oracle"] is None and res["oracle_ratio"] is None
+    assert res["infeasible_schedule"] == int(runs[runs.spec == "schedule g=0.5 cv=1"].infeasible_total.sum())
+    bad = subprocess.run([*cmd[:3], str(tmp_path / "x"), *cmd[4:], "--seeds", "100"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "not test seeds" in bad.stderr and not (tmp_path / "x").exists()
