@@ -75,6 +75,7 @@ def main() -> None:
     import cavmerge
     from cavmerge.config import load_scenario
     from cavmerge.control.mpc import MPC
+
     # the package layout of the tree measured (cavmerge/run/ since 29c; before it the run was
     # cavmerge/experiment.py): chosen by its files, since the editable install's finder
     # would otherwise lend an older tree this checkout's cavmerge.run

@@ -330,9 +330,7 @@ def main() -> None:
     )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--resume", action="store_true", help="keep the runs already in OUT/runs.csv")
-    ap.add_argument(
-        "--final", action="store_true", help="the one run after a choice: test seeds, no oracle"
-    )
+    ap.add_argument("--final", action="store_true", help="the one run after a choice: test seeds, no oracle")
     args = ap.parse_args()
     if args.final:
         bad = [s for s in args.seeds if not (0 <= s <= 9 or 200 <= s <= 229)]
@@ -341,7 +339,7 @@ def main() -> None:
     else:
         bad = [s for s in args.seeds if not 100 <= s <= 109]
         if bad:
-            ap.error(f"--seeds: {bad} are not validation seeds (100-109); the headroom is measured on those only")
+            ap.error(f"--seeds: {bad} are not validation seeds (100-109); the headroom is measured on those")
     import pandas as pd
 
     from cavmerge.controllers import check_name

@@ -80,7 +80,8 @@ def per_level(cells, policy: str, reference: str):
         if (rate, policy) not in m.index or (rate, reference) not in m.index:
             continue
         me, ref = m.loc[(rate, policy)], m.loc[(rate, reference)]
-        d = {k: 100.0 * (me[k] / ref[k] - 1.0) for k in ("travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")}
+        keys = ("travel_time_s_mean", "half_u2_mean", "fuel_ml_mean")
+        d = {k: 100.0 * (me[k] / ref[k] - 1.0) for k in keys}
         rows.append({
             "rate_vps": rate,
             "travel_s": round(float(me.travel_time_s_mean), 3),
@@ -137,10 +138,14 @@ def main() -> None:
         "collisions": int(pts.collisions.sum()),
         "infeasible_ok_points": int(pts.infeasible_ok.sum()),
         "infeasible_failed": [
-            {"rate_vps": r.rate_vps, "cav_share": r.cav_share, "infeasible": r.infeasible,
-             "best_safe_baseline": r.best_safe_baseline}
+            {
+                "rate_vps": r.rate_vps,
+                "cav_share": r.cav_share,
+                "infeasible": r.infeasible,
+                "best_safe_baseline": r.best_safe_baseline,
+            }
             for r in pts[~pts.infeasible_ok].itertuples()
-        ],  # fmt: skip
+        ],
         "levels_ok": int(lvl.ok.sum()),
         "levels": len(lvl),
         "travel_pct_by_level": dict(zip(lvl.rate_vps.astype(str), lvl.travel_pct, strict=True)),

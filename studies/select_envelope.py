@@ -139,7 +139,7 @@ def main() -> None:
     ap.add_argument("--policies", nargs="+", default=[], metavar="LABEL=PATH",
                     help="the candidates' checkpoints (for --ship)")  # fmt: skip
     ap.add_argument("--ship", action="store_true", help="ship the verdict's choice (if it ships)")
-    ap.add_argument("--into", type=Path, metavar="DIR", help="the folder to ship into (default: the package's)")
+    ap.add_argument("--into", type=Path, metavar="DIR", help="where to ship (default: the package's folder)")
     args = ap.parse_args()
     policies = {}
     for item in args.policies:

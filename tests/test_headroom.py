@@ -75,5 +75,7 @@ def test_final_runs_the_front_and_the_policy_on_test_seeds_without_the_oracle(tm
     assert sorted(runs.spec) == ["rl", "schedule g=0.35 cv=1", "schedule g=0.5 cv=1"]
     assert res["seeds"] == [200] and res["infeasible_oracle"] is None and res["oracle_ratio"] is None
     assert res["infeasible_schedule"] == int(runs[runs.spec == "schedule g=0.5 cv=1"].infeasible_total.sum())
-    bad = subprocess.run([*cmd[:3], str(tmp_path / "x"), *cmd[4:], "--seeds", "100"], capture_output=True, text=True)
+    bad = subprocess.run(
+        [*cmd[:3], str(tmp_path / "x"), *cmd[4:], "--seeds", "100"], capture_output=True, text=True
+    )
     assert bad.returncode == 2 and "not test seeds" in bad.stderr and not (tmp_path / "x").exists()

@@ -63,4 +63,6 @@ def test_more_infeasible_steps_than_0_6_of_the_best_fail_and_the_command_reports
     ]
     assert v["levels_ok"] == 1 and v["levels"] == 2
     gone = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path / "x")], capture_output=True, text=True)
-    assert gone.returncode == 2 and "cells.csv: no such file" in gone.stderr and "Traceback" not in gone.stderr
+    assert (
+        gone.returncode == 2 and "cells.csv: no such file" in gone.stderr and "Traceback" not in gone.stderr
+    )

@@ -1,7 +1,7 @@
 """The training's SB3 callbacks: env statistics to the logger (`EnvStatsCallback`), the
-time budget (`TimeBudgetCallback`), Ctrl-C between steps (`StopOnInterrupt`), the
-checkpoints (`StepCheckpoints`), seeded evaluations (`SeededEvalCallback`), the progress
-bar; the appending CSV logger format."""
+time budget (`TimeBudgetCallback`; held to full co-simulation runs: `RunsBudgetCallback`),
+Ctrl-C between steps (`StopOnInterrupt`), the checkpoints (`StepCheckpoints`), seeded
+evaluations (`SeededEvalCallback`), the progress bar; the appending CSV logger format."""
 
 from __future__ import annotations
 
@@ -126,6 +126,96 @@ class TimeBudgetCallback(BaseCallback):
         self.logger.record("train/time_price", st["price"])
         self.logger.record("train/time_budget", st["budget"])
         self.logger.record("train/time_lost_eval", lost)
+        return True
+
+
+class PolicyFile:
+    """A controller factory for `cavmerge.study.evaluation`: the ``rl`` controller with the policy
+    file ``path`` (picklable: it travels to the evaluation's worker processes)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __call__(self, sc: Any) -> Any:
+        from cavmerge.controllers import make
+
+        return make("rl", sc, policy=self.path)
+
+
+def budget_point(rate: float, share: float) -> dict[str, Any]:
+    """The scenario keys of a budget run's point (the envelope's ``sdf`` order)."""
+    return {"sequencing": "sdf", "demand.rate_main_vps": rate, "demand.rate_merge_vps": rate,
+            "demand.cav_share": share}  # fmt: skip
+
+
+class RunsBudgetCallback(BaseCallback):
+    """The time price as a Lagrange multiplier held to full co-simulation runs (``[fleet] budget
+    = "runs"``): every ``every`` env steps (transitions) the current actor drives EVERY CAV of
+    the runs of the ``scenario`` file at ``points`` x ``seeds`` (`cavmerge.study.evaluation`,
+    ``workers`` processes), and their mean travel time ``m`` is held to the gain schedule's
+    ``B`` on the same runs (measured once, at the start):
+    ``w <- clip(w * exp(rate * (m - B) / B), 0, time_price_max)``.
+
+    Unlike `TimeBudgetCallback` (an eval env whose other CAVs follow their study behaviour) it
+    sees what a policy costs when all CAVs follow it: the queues and admission waits one CAV's
+    slowing causes for the ones behind. State, logging and resume as `TimeBudgetCallback`
+    (``model.time_budget``; ``train/time_price``, ``train/time_budget``,
+    ``train/time_lost_eval``: here the runs' mean travel time [s])."""
+
+    def __init__(
+        self,
+        cfg: StudyEnvConfig,
+        scenario: Path,
+        points: tuple[tuple[float, float], ...],
+        seeds: tuple[int, ...],
+        every: int,
+        workers: int,
+        scratch: Path,
+    ) -> None:
+        super().__init__()
+        self.cfg, self.scenario, self.points, self.seeds = cfg, scenario, points, seeds
+        self.every, self.workers, self.scratch = max(1, every), workers, scratch
+
+    state = TimeBudgetCallback.state
+    apply = TimeBudgetCallback.apply
+
+    def mean_travel(self, controller: Any) -> float:
+        """The mean over the budget's runs of each run's mean travel time [s] with ``controller``."""
+        from cavmerge.study.evaluation import Case, evaluate_cases
+
+        cases = [
+            Case(controller, seed, self.scenario, budget_point(rate, share), label="budget")
+            for rate, share in self.points
+            for seed in self.seeds
+        ]
+        rows = evaluate_cases(cases, workers=self.workers, check=raise_if_interrupted)
+        return float(rows.travel_time_s_mean.mean())
+
+    def _init_callback(self) -> None:
+        st = self.state()
+        if st["budget"] is None:
+            st["budget"] = self.mean_travel("scheduled")
+            st["evaluations"].append([int(self.num_timesteps), st["budget"], st["price"]])
+        self.apply()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.every:
+            return True
+        st, cfg = self.state(), self.cfg
+        # a temporary's name (`remove_stale_temporaries` removes it after a kill)
+        path = self.scratch / ".budget_policy.tmp.zip"
+        self.model.save(path)
+        try:
+            m = self.mean_travel(PolicyFile(str(path)))
+        finally:
+            path.unlink(missing_ok=True)
+        rel = (m - st["budget"]) / max(abs(st["budget"]), 1e-6)
+        st["price"] = float(np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max))
+        self.apply()
+        st["evaluations"].append([int(self.num_timesteps), m, st["price"]])
+        self.logger.record("train/time_price", st["price"])
+        self.logger.record("train/time_budget", st["budget"])
+        self.logger.record("train/time_lost_eval", m)
         return True
 
 

@@ -287,7 +287,9 @@ def envelope_shipping_record(
         raise ConfigError(f"the chosen {label!r} has no checkpoint (--policies {label}=PATH)")
     ckpt = Path(policies[label])
     m, run, config, seed = _training_run(ckpt)
-    cands = [{**r, "policy": str(policies[r["label"]])} for r in verdict["candidates"] if r["label"] in policies]
+    cands = [
+        {**r, "policy": str(policies[r["label"]])} for r in verdict["candidates"] if r["label"] in policies
+    ]
     chosen = next(c for c in cands if c["label"] == label)
     doc = {
         "seeds": sorted(int(s) for s in seeds),

@@ -124,6 +124,7 @@ from cavmerge.rl.callbacks import (
     AppendingCSVOutputFormat,
     EnvStatsCallback,
     ProgressBarCallback,
+    RunsBudgetCallback,
     SeededEvalCallback,
     StepCheckpoints,
     StopOnInterrupt,
@@ -391,11 +392,18 @@ def _train(
             cfg.train.keep_policies_every_steps,
         )
         budgeted = isinstance(env_cfg, StudyEnvConfig) and env_cfg.time_price == "budget"
-        budget = TimeBudgetCallback(env_cfg) if budgeted else None
+        runs_budget = budgeted and env_cfg.episodes == "fleet" and cfg.fleet.budget == "runs"
+        budget = TimeBudgetCallback(env_cfg) if budgeted and not runs_budget else None
         if cfg.train.eval_freq_steps > 0:
             eval_cfg = env_cfg if budget is None else time_budget_eval_config(budget.cfg)
             eval_env = _eval_env(cfg, scenario, eval_cfg)
-        callbacks = _callbacks(cfg, out, checkpoints, eval_env, budget, quiet)
+        runs = None
+        if runs_budget:  # held to full runs with every CAV on the policy, not to the eval env
+            f = cfg.fleet
+            # the base scenario as the folder holds it (its file: the points are overrides of it)
+            runs = RunsBudgetCallback(env_cfg, out / "scenario.toml", f.budget_points, f.budget_seeds,
+                                      cfg.train.eval_freq_steps, max(1, f.workers), out)  # fmt: skip
+        callbacks = _callbacks(cfg, out, checkpoints, eval_env, budget, quiet, runs)
         wall, interrupted, signum = _learn(model, cfg, callbacks, start, resumed=ckpt is not None)
         # the closing writes and clean-up run to their end whatever signal comes now; one that
         # comes here, after the last step, is too late to stop anything (the training is done)
@@ -508,6 +516,7 @@ def _callbacks(
     eval_env: VecEnv | None,
     budget: BaseCallback | None,
     quiet: bool,
+    runs_budget: BaseCallback | None = None,
 ) -> list[BaseCallback]:
     """Ctrl-C, the env statistics, the checkpoints, the evaluations (with the time budget
     after each) and the progress bar."""
@@ -526,6 +535,8 @@ def _callbacks(
                 verbose=0,
             )
         )
+    if runs_budget is not None:
+        callbacks.append(runs_budget)
     if cfg.train.progress_bar and not quiet:
         callbacks.append(ProgressBarCallback())
     return callbacks

@@ -9,10 +9,10 @@ import logging
 import math
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, Strict, ValidationError, field_validator, model_validator
 
 from cavmerge.config import Scenario, StrictModel, load_scenario, one_line_error, settings_error
 from cavmerge.env import StudyEnvConfig
@@ -148,6 +148,40 @@ class FleetSettings(StrictModel):
     workers: int = Field(
         0, ge=0, le=64, description="collection worker processes (0: the collector runs in this process)"
     )
+    budget: Literal["eval", "runs"] = Field(
+        "eval",
+        description='with [env] time_price = "budget", what the budget holds: "eval" the eval env\'s ego '
+        'time lost (the other CAVs on their study behaviour); "runs" the mean travel time of full '
+        "co-simulation runs with EVERY CAV on the policy at budget_points, against the gain schedule's "
+        "on the same runs (measured every train.eval_freq_steps)",
+    )
+    budget_points: tuple[Annotated[tuple[float, float], Strict(False)], ...] = Field(
+        ((0.1, 1.0), (0.2, 0.7), (0.3, 0.3), (0.4, 1.0), (0.5, 0.7), (0.6, 0.3)),
+        strict=False,
+        min_length=1,
+        description='budget = "runs": the (demand per road [veh/s], CAV share) points of its runs',
+    )
+    budget_seeds: tuple[int, ...] = Field(
+        (1000,), strict=False, min_length=1, description='budget = "runs": its runs\' seeds (training seeds)'
+    )
+
+    @field_validator("budget_points")
+    @classmethod
+    def _points(cls, v: tuple[tuple[float, float], ...]) -> tuple[tuple[float, float], ...]:
+        for rate, share in v:
+            if not (math.isfinite(rate) and rate > 0 and math.isfinite(share) and 0 < share <= 1):
+                raise ValueError(f"each point must be [rate > 0, 0 < share <= 1], got {[rate, share]}")
+        return v
+
+    @field_validator("budget_seeds")
+    @classmethod
+    def _training_seeds(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        held = [s for s in v if 0 <= s <= 9 or 100 <= s <= 109 or 200 <= s <= 229 or s < 0]
+        if held:
+            raise ValueError(
+                f"{held} are validation (100-109), test (0-9, 200-229) or negative seeds; use training seeds"
+            )
+        return v
 
     @field_validator("rate_vps", "cav_share", "lane_width_m", "merge_radius_m")
     @classmethod

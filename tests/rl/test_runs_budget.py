@@ -1,0 +1,79 @@
+"""``[fleet] budget = "runs"``: the time price held to full co-simulation runs in which EVERY
+CAV follows the policy (`RunsBudgetCallback`), against the gain schedule on the same runs. A
+real (tiny) fleet training: real SUMO, CasADi solves and SB3 updates; the budget's runs are
+the study tools' own (`cavmerge.study.evaluation`), recomputed here independently."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from cavmerge.errors import ConfigError
+from cavmerge.rl.callbacks import budget_point
+from cavmerge.rl.sac import DualRateSAC
+from cavmerge.rl.train import train
+from cavmerge.rl.train_config import parse_train_config
+from cavmerge.study.evaluation import evaluate
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ROOT / "scenarios" / "tiny.toml"
+POINT = (0.3, 1.0)
+SEED = 1000
+
+
+def _config(**fleet) -> dict:
+    return {
+        "name": "runs-budget", "scenario": str(TINY), "seed": 3,
+        "train": {"total_steps": 400, "eval_freq_steps": 200, "eval_episodes": 1,
+                  "checkpoint_freq_steps": 200, "progress_bar": False},
+        "sac": {"net_arch": [16, 16], "batch_size": 16, "buffer_size": 2000, "learning_starts": 100,
+                "train_freq_steps": 4, "actor_delay_updates": 0},
+        "fleet": {"rate_vps": [0.3, 0.4], "cav_share": [1.0, 1.0], "budget": "runs",
+                  "budget_points": [list(POINT)], "budget_seeds": [SEED], **fleet},
+        "env": {"episodes": "fleet", "time_price": "budget", "w_time": 20.0, "time_price_rate": 4.0},
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "words"),
+    [("budget_seeds", [1000, 101], "[101] are validation"), ("budget_seeds", [3], "[3] are validation"),
+     ("budget_points", [[0.3, 1.5]], "each point must be"), ("budget", "eval_env", "budget")],
+)  # fmt: skip
+def test_bad_budget_settings_name_the_key_and_value(key, value, words) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_train_config(_config(**{key: value}))
+    assert f"fleet.{key}" in str(exc.value) and words in str(exc.value)
+
+
+@pytest.mark.slow
+def test_the_price_is_held_to_runs_with_every_cav_on_the_policy(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = train(parse_train_config(_config()), out, quiet=True)
+    assert res.steps_end == 400 and not res.interrupted
+    model = DualRateSAC.load(res.policy, device="cpu")
+    st = model.time_budget
+    # the budget: the gain schedule's mean travel time over the budget's runs, recomputed here
+    want = evaluate(TINY, ["scheduled"], [SEED], overrides=budget_point(*POINT), workers=1)
+    assert st["budget"] == pytest.approx(float(want.travel_time_s_mean.mean()), rel=0, abs=1e-12)
+    # one evaluation at the start (the schedule) and one every 200 transitions, each moving the
+    # price by exp(rate * relative excess) from the one before
+    evals = st["evaluations"]
+    assert [e[0] for e in evals] == [0, 200, 400]
+    price = 20.0
+    for _, m, p in evals[1:]:
+        price *= math.exp(4.0 * (m - st["budget"]) / st["budget"])
+        assert p == pytest.approx(price, rel=1e-12)
+        assert m > 0
+    assert st["price"] == pytest.approx(price, rel=1e-12)
+    with (out / "progress.csv").open(newline="") as fh:
+        logged = [r for r in csv.DictReader(fh) if r.get("train/time_lost_eval")]
+    # (logged at SB3's next dump: the last evaluation's comes after the last one)
+    got = [float(r["train/time_lost_eval"]) for r in logged]
+    assert got and got == pytest.approx([e[1] for e in evals[1 : 1 + len(got)]])
+    # the policy file of each evaluation is a temporary: nothing of it is left
+    assert not list(out.glob(".budget*")) and not list(out.glob("*.tmp*"))
