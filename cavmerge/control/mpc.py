@@ -828,19 +828,21 @@ class MPC:
             return L - R * math.atan2(x, R - y) if x >= 0.0 else L - x
 
         dx, dy = _step_back(x0, self.settings.dt_s)
-        s = [s_of(xh, yh) for xh, yh in v_guess[pb.ix_all[:N, :2]].tolist()]
-        # each stage's boundary primitives: the arc's before MP, the exit's from it (two rows)
-        inside = np.array([sh < L for sh in s])
-        stages[:, _SEG_FIELDS] = np.where(
-            inside[:, None], self._segment_fields(road, -math.inf), self._segment_fields(road, math.inf)
-        )
+        s_prev = s_of(float(x0[0] - dx), float(x0[1] - dy))
+        ic_d = ic_v = None
         if ic is not None:
-            # merge CBF on until the first sample at or past MP (so the crossing itself lies
-            # inside a constrained interval): on at stage h while stage h - 1 is before MP
-            on = np.flatnonzero(np.array([s_of(float(x0[0] - dx), float(x0[1] - dy)) < L, *inside[:-1]]))
-            stages[on, _D_C] = np.asarray(ic.d_m, dtype=float)[on]
-            stages[on, _V_C] = np.asarray(ic.v_mps, dtype=float)[on]
-            stages[on, _MERGE_ON] = 1.0
+            ic_d, ic_v = ic.d_m.tolist(), ic.v_mps.tolist()
+        # each stage's boundary primitives: the arc's before MP, the exit's from it (two rows)
+        inside, outside = self._segment_fields(road, -math.inf), self._segment_fields(road, math.inf)
+        for h, (xh, yh) in enumerate(v_guess[pb.ix_all[:N, :2]].tolist()):
+            s_h = s_of(xh, yh)
+            row = stages[h]
+            # merge CBF on until the first sample at or past MP (so the crossing itself
+            # lies inside a constrained interval): the previous stage is still before MP
+            if ic_d is not None and s_prev < L:
+                row[_D_C], row[_V_C], row[_MERGE_ON] = ic_d[h], ic_v[h], 1.0
+            row[_SEG_FIELDS] = inside if s_h < L else outside
+            s_prev = s_h
         return p
 
     # ----------------------------------------------------------------- solve

@@ -81,7 +81,6 @@ from cavmerge.cosim.traffic import (
     neighbours,
     neighbours_of,
     order_key,
-    path_position,
     rear_point,
     unwrap_near,
 )
@@ -498,19 +497,25 @@ class MergeSimulation:
             res = applied.get(o.vid)
             return None if res is None else float(res.u[0])
 
-        L = self.geom.road(veh.road).arc_length_m
+        geom = self.geom
+        L = geom.road(veh.road).arc_length_m
         lead, best = None, math.inf
         key = self._order_key(veh)
         ics = []
+        s_ego, road = veh.s_m, veh.road
         for o in self.vehicles.values():
             if o is veh:
                 continue
-            pos = path_position(veh, o, self.geom)  # i_p's definition: same road, or both on the exit
+            # i_p's definition (`traffic.path_position`, inlined): same road, or both on the exit
+            if o.road == road:
+                pos: float | None = o.s_m
+            else:
+                L_o = geom.road(o.road).arc_length_m
+                pos = L + (o.s_m - L_o) if (o.s_m > L_o and s_ego > L) else None
             if pos is not None:
-                if veh.s_m < pos < best:
+                if s_ego < pos < best:
                     lead, best = o, pos
-            elif veh.s_m < L and self._order_key(o) < key:  # the merge barrier's business, also past MP
-                L_o = self.geom.road(o.road).arc_length_m
+            elif s_ego < L and self._order_key(o) < key:  # the merge barrier's business, also past MP
                 ics.append(Braking(L_o - o.s_m, self._lane_speed(o.road, o.x), self._decel(o), hold(o)))
         ip = None
         if lead is not None:  # the gap as the rear-end barrier measures it (along the leader's heading)
