@@ -42,12 +42,18 @@ RULE = (
     "lowest gap averaged over the levels; shipped only if that gap is below 0 and below the shipped "
     "policy's in the same study"
 )
+RULE_3 = (
+    "; rule 3 (--max-travel-pct): eligible also only with a travel time over the envelope at most "
+    "{pct:g} % above the shipped schedule's"
+)
 SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
 KEYS = ["rate_vps", "cav_share", "seed"]
 
 
-def candidate_row(runs, front, label: str) -> dict:
-    """The rule's inputs for one named controller of the study."""
+def candidate_row(runs, front, label: str, max_travel_pct: float | None = None) -> dict:
+    """The rule's inputs for one named controller of the study; with ``max_travel_pct`` (rule
+    3) also eligible only with a travel time over the envelope at most that many % above the
+    shipped schedule's in the same study."""
     own = runs[runs.spec == label]
     sched = runs[runs.spec == SCHEDULE].merge(own[KEYS], on=KEYS)
     levels = front[(front.spec == label) & (front.rate_vps != "envelope")]
@@ -78,15 +84,24 @@ def candidate_row(runs, front, label: str) -> dict:
     if not defined:
         missing = [lv for lv, g in gaps.items() if g is None]
         why.append(f"no gap at {', '.join(missing) or 'any level'} veh/s (outside that level's front)")
+    if max_travel_pct is not None:
+        ref = front[(front.spec == SCHEDULE) & (front.rate_vps == "envelope")]
+        ref_s = float(ref.travel_time_s_mean.iloc[0]) if len(ref) else math.nan
+        pct = 100.0 * (row["travel_s"] / ref_s - 1.0) if row["travel_s"] is not None else math.nan
+        row["travel_pct_vs_schedule"] = None if math.isnan(pct) else round(pct, 2)
+        if not pct <= max_travel_pct:
+            why.append(f"travel time {pct:+.2f} % over the schedule's (more than {max_travel_pct:g} %)")
     row["eligible"] = not why
     row["why_not"] = "; ".join(why)
     return row
 
 
-def select(runs, front, candidates: list[str], shipped: str = "rl") -> dict:
+def select(
+    runs, front, candidates: list[str], shipped: str = "rl", max_travel_pct: float | None = None
+) -> dict:
     """The rule's verdict: every candidate's row, the chosen one and whether it ships."""
-    rows = [candidate_row(runs, front, c) for c in candidates]
-    ref = candidate_row(runs, front, shipped)
+    rows = [candidate_row(runs, front, c, max_travel_pct) for c in candidates]
+    ref = candidate_row(runs, front, shipped, max_travel_pct)
     eligible = [r for r in rows if r["eligible"]]
     chosen = min(eligible, key=lambda r: r["gap_pct_mean_over_levels"]) if eligible else None
     ship, reason = False, "no candidate is eligible"
@@ -136,6 +151,8 @@ def main() -> None:
     ap.add_argument("study", type=Path, help="a studies/headroom.py output folder")
     ap.add_argument("--candidates", nargs="+", required=True, metavar="LABEL")
     ap.add_argument("--shipped", default="rl", help="the shipped policy's label in the study")
+    ap.add_argument("--max-travel-pct", type=float, metavar="PCT",
+                    help="rule 3: eligible only within PCT %% of the schedule's travel time")  # fmt: skip
     ap.add_argument("--policies", nargs="+", default=[], metavar="LABEL=PATH",
                     help="the candidates' checkpoints (for --ship)")  # fmt: skip
     ap.add_argument("--ship", action="store_true", help="ship the verdict's choice (if it ships)")
@@ -162,14 +179,15 @@ def main() -> None:
     unknown = [c for c in [*args.candidates, args.shipped] if c not in set(runs.spec)]
     if unknown:
         _usage_error(f"{args.study / 'runs.csv'}: no runs of {', '.join(unknown)}")
-    verdict = select(runs, front, args.candidates, args.shipped)
+    verdict = select(runs, front, args.candidates, args.shipped, args.max_travel_pct)
     print(_table(verdict))
     print(json.dumps(verdict))
     if args.ship:
-        raise SystemExit(_ship(verdict, policies, args.study, sorted(set(runs.seed)), args.into))
+        rule = RULE if args.max_travel_pct is None else RULE + RULE_3.format(pct=args.max_travel_pct)
+        raise SystemExit(_ship(verdict, policies, args.study, sorted(set(runs.seed)), args.into, rule))
 
 
-def _ship(verdict: dict, policies: dict, study: Path, seeds: list, into: Path | None) -> int:
+def _ship(verdict: dict, policies: dict, study: Path, seeds: list, into: Path | None, rule: str) -> int:
     from cavmerge.config import load_scenario
     from cavmerge.errors import ConfigError
     from cavmerge.rl.release import SHIPPED, envelope_shipping_record, ship
@@ -179,7 +197,7 @@ def _ship(verdict: dict, policies: dict, study: Path, seeds: list, into: Path | 
         return 1
     solver = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml").mpc.solver
     try:
-        ckpt, run, doc = envelope_shipping_record(verdict, policies, study, seeds, RULE, solver)
+        ckpt, run, doc = envelope_shipping_record(verdict, policies, study, seeds, rule, solver)
     except ConfigError as exc:
         _usage_error(str(exc))
     ship(ckpt, run, doc, into or SHIPPED)

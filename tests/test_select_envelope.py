@@ -142,3 +142,18 @@ def test_ship_copies_the_rules_choice_with_its_run_and_refuses_what_does_not_shi
     runs.to_csv(study / "runs.csv", index=False)
     p = subprocess.run([*cmd[:7], f"x={ckpt}", "--into", str(other)], capture_output=True, text=True)
     assert p.returncode == 2 and "'d' has no checkpoint" in p.stderr and not other.exists()
+
+
+def test_rule_3_also_needs_the_travel_time_within_its_share_of_the_schedules():
+    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), e=((-1.0, -1.0), (0, 0), (0, 0)),
+                         rl=((1.0, 1.0), (0, 0), (0, 0)))  # fmt: skip
+    sched = {"rate_vps": "envelope", "spec": SCHED, "front_gap_pct": float("nan"),
+             "travel_time_s_mean": 11.9, "half_u2_mean": 5.5, "fuel_ml_mean": 12.9}  # fmt: skip
+    front = pd.concat([front, pd.DataFrame([sched])], ignore_index=True)
+    front.loc[(front.spec == "d") & (front.rate_vps == "envelope"), "travel_time_s_mean"] = 12.5
+    # without rule 3: d (the lowest gap); with it: d is 5.04 % slower than the schedule's 11.9 s
+    assert SEL.select(runs, front, ["d", "e"])["chosen"] == "d"
+    v = SEL.select(runs, front, ["d", "e"], max_travel_pct=1.0)
+    rows = {r["label"]: r for r in v["candidates"]}
+    assert not rows["d"]["eligible"] and "+5.04 % over the schedule's" in rows["d"]["why_not"]
+    assert rows["e"]["travel_pct_vs_schedule"] == 0.84 and v["chosen"] == "e" and v["ships"]
