@@ -9,6 +9,7 @@ import logging
 import os
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -237,10 +238,18 @@ class StepCheckpoints(CheckpointCallback):
     folder holds what an uninterrupted run's does. A replay buffer whose model zip never
     came (killed between the two renames) goes too."""
 
-    def __init__(self, save_freq: int, save_path: Path, keep: int, keep_policies_every: int = 0) -> None:
+    def __init__(
+        self,
+        save_freq: int,
+        save_path: Path,
+        keep: int,
+        keep_policies_every: int = 0,
+        on_saved: Callable[[int], None] | None = None,
+    ) -> None:
         super().__init__(save_freq, str(save_path), name_prefix=CKPT_PREFIX, save_replay_buffer=True)
         self.keep = keep
         self.keep_policies_every = keep_policies_every
+        self.on_saved = on_saved  # called with the step after each checkpoint (train.json's record)
         self.last_saved_step = -1
 
     def _on_step(self) -> bool:
@@ -270,6 +279,8 @@ class StepCheckpoints(CheckpointCallback):
             m = re.fullmatch(rf"{CKPT_PREFIX}_replay_buffer_(\d+)_steps\.pkl", buf.name)
             if m and not (Path(self.save_path) / f"{CKPT_PREFIX}_{m.group(1)}_steps.zip").exists():
                 buf.unlink(missing_ok=True)
+        if self.on_saved is not None:
+            self.on_saved(self.num_timesteps)
         return model_path
 
 

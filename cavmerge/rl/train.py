@@ -84,6 +84,7 @@ checkpoint is dropped and the RNG streams differ).
 from __future__ import annotations
 
 import contextlib
+import datetime
 import json
 import logging
 import math
@@ -307,6 +308,10 @@ def make_logger(out: Path) -> Logger:
 
 
 def _write_train_json(out: Path, entry: dict[str, Any]) -> None:
+    """Add ``entry`` (one invocation) to ``out/train.json``. An invocation writes a ``"running"``
+    entry at each checkpoint and replaces it with its ``"finished"`` / ``"interrupted"`` one at
+    its end (the same ``started_at``); a ``"running"`` entry of another invocation is one whose
+    process was killed after that checkpoint: it is kept, marked ``"killed"``."""
     path = out / "train.json"
     runs: list[dict[str, Any]] = []
     if path.is_file():
@@ -314,6 +319,11 @@ def _write_train_json(out: Path, entry: dict[str, Any]) -> None:
             runs = list(json.loads(path.read_text()).get("invocations", []))
         except (json.JSONDecodeError, AttributeError):
             log.warning("%s is not valid JSON; starting a new record", path)
+    if runs and runs[-1].get("status") == "running":
+        if runs[-1].get("started_at") == entry.get("started_at"):
+            runs.pop()  # this invocation's own record of its last checkpoint
+        else:
+            runs[-1] = {**runs[-1], "status": "killed", "interrupted": True}
     runs.append(entry)
     doc = {
         "steps": entry["steps_end"],
@@ -321,6 +331,40 @@ def _write_train_json(out: Path, entry: dict[str, Any]) -> None:
         "invocations": runs,
     }
     atomic_write(path, json.dumps(doc, indent=2) + "\n")
+
+
+def _invocation(
+    model: DualRateSAC,
+    cfg: TrainConfig,
+    cmd: str,
+    ckpt: Checkpoint | None,
+    dev: torch.device,
+    start: int,
+    wall: float,
+    status: str,
+    started_at: str,
+) -> dict[str, Any]:
+    """train.json's entry of this invocation at the model's current step."""
+    end = int(model.num_timesteps)
+    return {
+        "command": cmd,
+        "resumed_from": None if ckpt is None else str(ckpt.model),
+        "started_at": started_at,
+        "status": status,
+        "steps_start": start,
+        "steps_end": end,
+        "wall_s": round(wall, 3),
+        "steps_per_s": round((end - start) / wall, 3) if wall > 0 else None,
+        "interrupted": status == "interrupted",
+        "device": str(dev),
+        "torch_threads": cfg.torch_threads,
+        "seed": cfg.seed,
+        "learning_rates": model.learning_rates(),
+        "safety_breaches_total": model.safety_breaches,
+        "mpc_infeasible_steps_total": model.mpc_infeasible_steps,
+        "versions": versions(),
+        "git_commit": git_commit(),
+    }
 
 
 def train(
@@ -385,11 +429,21 @@ def _train(
         logger = make_logger(out)
         model.set_logger(logger)
         start = int(model.num_timesteps)
+        started_at = datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
+        t_start = time.perf_counter()
+
+        def running(_steps: int) -> None:  # at each checkpoint: what a kill after it leaves
+            wall = time.perf_counter() - t_start
+            _write_train_json(
+                out, _invocation(model, cfg, cmd, ckpt, dev, start, wall, "running", started_at)
+            )
+
         checkpoints = StepCheckpoints(
             cfg.train.checkpoint_freq_steps,
             out / "checkpoints",
             cfg.train.keep_checkpoints,
             cfg.train.keep_policies_every_steps,
+            on_saved=running,
         )
         budgeted = isinstance(env_cfg, StudyEnvConfig) and env_cfg.time_price == "budget"
         runs_budget = budgeted and env_cfg.episodes == "fleet" and cfg.fleet.budget == "runs"
@@ -408,7 +462,9 @@ def _train(
         # the closing writes and clean-up run to their end whatever signal comes now; one that
         # comes here, after the last step, is too late to stop anything (the training is done)
         with deferred_sigint(raise_pending=False):
-            result = _finish(model, cfg, out, checkpoints, cmd, ckpt, dev, start, wall, interrupted)
+            result = _finish(
+                model, cfg, out, checkpoints, cmd, ckpt, dev, start, wall, interrupted, started_at
+            )
             _close(logger, eval_env, train_env)
         if interrupted:
             raise TrainingInterrupted(result, signum)
@@ -580,6 +636,7 @@ def _finish(
     start: int,
     wall: float,
     interrupted: bool,
+    started_at: str,
 ) -> TrainResult:
     """The last checkpoint, policy.zip (unless interrupted) and train.json."""
     last = checkpoints.save(model)
@@ -587,26 +644,8 @@ def _finish(
     if not interrupted:
         atomic_save(model.save, policy)
     end = int(model.num_timesteps)
-    _write_train_json(
-        out,
-        {
-            "command": cmd,
-            "resumed_from": None if ckpt is None else str(ckpt.model),
-            "steps_start": start,
-            "steps_end": end,
-            "wall_s": round(wall, 3),
-            "steps_per_s": round((end - start) / wall, 3) if wall > 0 else None,
-            "interrupted": interrupted,
-            "device": str(dev),
-            "torch_threads": cfg.torch_threads,
-            "seed": cfg.seed,
-            "learning_rates": model.learning_rates(),
-            "safety_breaches_total": model.safety_breaches,
-            "mpc_infeasible_steps_total": model.mpc_infeasible_steps,
-            "versions": versions(),
-            "git_commit": git_commit(),
-        },
-    )
+    status = "interrupted" if interrupted else "finished"
+    _write_train_json(out, _invocation(model, cfg, cmd, ckpt, dev, start, wall, status, started_at))
     return TrainResult(out, start, end, wall, policy, last, interrupted)
 
 

@@ -179,6 +179,51 @@ def test_resume_continues_from_the_latest_checkpoint(trained: Path, tmp_path: Pa
     assert p.returncode == 2 and "sac.batch_size" in p.stderr and len(p.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
+def test_a_killed_invocation_keeps_its_record_up_to_its_last_checkpoint(
+    trained: Path, tmp_path: Path
+) -> None:
+    """train.json: each invocation writes a "running" entry at every checkpoint, replaced by its
+    end's; one whose process is killed (no end) keeps the entry of its last checkpoint, marked
+    "killed" by the next invocation, and its wall time counts in the total."""
+    import os
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    first = json.loads((run / "train.json").read_text())["invocations"]
+    assert [(r["status"], r["steps_end"]) for r in first] == [("finished", STEPS)] and first[0]["started_at"]
+    cmd = [sys.executable, "-m", "cavmerge.cli", "train", str(run / "config.toml"), "--resume", str(run),
+           "--steps", "1400", "--quiet"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tempfile.gettempdir(), start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while "sac_800_steps" not in str(sorted((run / "checkpoints").iterdir())):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1]
+            time.sleep(0.1)
+        time.sleep(0.5)  # its train.json entry follows the checkpoint's files
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    info = json.loads((run / "train.json").read_text())
+    last = info["invocations"][-1]
+    assert last["status"] == "running" and last["steps_start"] == STEPS
+    assert last["steps_end"] in (800, 1000, 1200) and last["wall_s"] > 0
+    killed_at = last["steps_end"]
+    p = train_cli(str(run / "config.toml"), "--resume", str(run), "--steps", "1400", "--quiet")
+    assert p.returncode == 0, p.stderr
+    runs = json.loads((run / "train.json").read_text())
+    assert [(r["status"], r["steps_start"], r["steps_end"], r["interrupted"]) for r in runs["invocations"]] == [
+        ("finished", 0, STEPS, False), ("killed", STEPS, killed_at, True), ("finished", killed_at, 1400, False),
+    ]  # fmt: skip
+    assert runs["wall_s_total"] == pytest.approx(sum(r["wall_s"] for r in runs["invocations"]), abs=2e-3)
+
+
 # the paper's rates, an update every step, the actor never held (the defaults are the shipped design's)
 PAPER_RATES = {
     "actor_lr": 1e-5, "critic_lr": 1e-4, "ent_coef_lr": 1e-4, "train_freq_steps": 1, "actor_delay_updates": 0,
