@@ -820,28 +820,21 @@ class MPC:
             stages[:, _REAR_ON] = 1.0
         else:  # a placeholder 100 m behind (its CBF row is switched off)
             stages[:, _IP] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
-        # arc length of the point one step back and of the guess's states 0..N-1: the geometry's
-        # `project` (its s only), inlined in Python floats -- the same operations and doubles
-        R, L = arc.radius_m, arc.arc_length_m
-
-        def s_of(x: float, y: float) -> float:
-            return L - R * math.atan2(x, R - y) if x >= 0.0 else L - x
-
+        # arc length of the point one step back and of the guess's states 0..N-1 (Python floats:
+        # the same doubles, the geometry's scalar math without NumPy scalars)
         dx, dy = _step_back(x0, self.settings.dt_s)
-        s_prev = s_of(float(x0[0] - dx), float(x0[1] - dy))
+        s_prev = geom.arc_length(road, float(x0[0] - dx), float(x0[1] - dy))
         ic_d = ic_v = None
         if ic is not None:
             ic_d, ic_v = ic.d_m.tolist(), ic.v_mps.tolist()
-        # each stage's boundary primitives: the arc's before MP, the exit's from it (two rows)
-        inside, outside = self._segment_fields(road, -math.inf), self._segment_fields(road, math.inf)
         for h, (xh, yh) in enumerate(v_guess[pb.ix_all[:N, :2]].tolist()):
-            s_h = s_of(xh, yh)
+            s_h = geom.arc_length(road, xh, yh)
             row = stages[h]
             # merge CBF on until the first sample at or past MP (so the crossing itself
             # lies inside a constrained interval): the previous stage is still before MP
-            if ic_d is not None and s_prev < L:
+            if ic_d is not None and s_prev < arc.arc_length_m:
                 row[_D_C], row[_V_C], row[_MERGE_ON] = ic_d[h], ic_v[h], 1.0
-            row[_SEG_FIELDS] = inside if s_h < L else outside
+            row[_SEG_FIELDS] = self._segment_fields(road, s_h)
             s_prev = s_h
         return p
 

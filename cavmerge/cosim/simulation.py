@@ -81,6 +81,7 @@ from cavmerge.cosim.traffic import (
     neighbours,
     neighbours_of,
     order_key,
+    path_position,
     rear_point,
     unwrap_near,
 )
@@ -497,25 +498,19 @@ class MergeSimulation:
             res = applied.get(o.vid)
             return None if res is None else float(res.u[0])
 
-        geom = self.geom
-        L = geom.road(veh.road).arc_length_m
+        L = self.geom.road(veh.road).arc_length_m
         lead, best = None, math.inf
         key = self._order_key(veh)
         ics = []
-        s_ego, road = veh.s_m, veh.road
         for o in self.vehicles.values():
             if o is veh:
                 continue
-            # i_p's definition (`traffic.path_position`, inlined): same road, or both on the exit
-            if o.road == road:
-                pos: float | None = o.s_m
-            else:
-                L_o = geom.road(o.road).arc_length_m
-                pos = L + (o.s_m - L_o) if (o.s_m > L_o and s_ego > L) else None
+            pos = path_position(veh, o, self.geom)  # i_p's definition: same road, or both on the exit
             if pos is not None:
-                if s_ego < pos < best:
+                if veh.s_m < pos < best:
                     lead, best = o, pos
-            elif s_ego < L and self._order_key(o) < key:  # the merge barrier's business, also past MP
+            elif veh.s_m < L and self._order_key(o) < key:  # the merge barrier's business, also past MP
+                L_o = self.geom.road(o.road).arc_length_m
                 ics.append(Braking(L_o - o.s_m, self._lane_speed(o.road, o.x), self._decel(o), hold(o)))
         ip = None
         if lead is not None:  # the gap as the rear-end barrier measures it (along the leader's heading)

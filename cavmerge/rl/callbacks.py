@@ -111,10 +111,15 @@ class TimeBudgetCallback(BaseCallback):
         self.apply()
 
     def _on_step(self) -> bool:  # called by the eval callback after each evaluation
-        st, cfg = self.state(), self.cfg
         parent = self.parent
         assert isinstance(parent, EvalCallback)
-        lost = -float(parent.last_mean_reward)
+        self.record(-float(parent.last_mean_reward))
+        return True
+
+    def record(self, lost: float) -> None:
+        """One evaluation's time lost: the budget if there is none yet, else the price moved
+        (and given to the training env); kept in the state and logged."""
+        st, cfg = self.state(), self.cfg
         if st["budget"] is None:
             st["budget"] = lost
         else:
@@ -127,7 +132,6 @@ class TimeBudgetCallback(BaseCallback):
         self.logger.record("train/time_price", st["price"])
         self.logger.record("train/time_budget", st["budget"])
         self.logger.record("train/time_lost_eval", lost)
-        return True
 
 
 class PolicyFile:
@@ -179,6 +183,7 @@ class RunsBudgetCallback(BaseCallback):
 
     state = TimeBudgetCallback.state
     apply = TimeBudgetCallback.apply
+    record = TimeBudgetCallback.record  # (the budget is set at the start: each call moves the price)
 
     def mean_travel(self, controller: Any) -> float:
         """The mean over the budget's runs of each run's mean travel time [s] with ``controller``."""
@@ -202,7 +207,6 @@ class RunsBudgetCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self.num_timesteps % self.every:
             return True
-        st, cfg = self.state(), self.cfg
         # a temporary's name (`remove_stale_temporaries` removes it after a kill)
         path = self.scratch / ".budget_policy.tmp.zip"
         self.model.save(path)
@@ -210,13 +214,7 @@ class RunsBudgetCallback(BaseCallback):
             m = self.mean_travel(PolicyFile(str(path)))
         finally:
             path.unlink(missing_ok=True)
-        rel = (m - st["budget"]) / max(abs(st["budget"]), 1e-6)
-        st["price"] = float(np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max))
-        self.apply()
-        st["evaluations"].append([int(self.num_timesteps), m, st["price"]])
-        self.logger.record("train/time_price", st["price"])
-        self.logger.record("train/time_budget", st["budget"])
-        self.logger.record("train/time_lost_eval", m)
+        self.record(m)
         return True
 
 

@@ -226,7 +226,7 @@ def shipping_record(
     if chosen is None:
         raise ConfigError("no candidate meets the rule")
     ckpt = Path(chosen["policy"])
-    m, run, config, seed = _training_run(ckpt)
+    run, info = _training_run(ckpt)
     rule = (
         RULE.format(ref=travel_ref)
         if schedule_tol is None
@@ -238,12 +238,7 @@ def shipping_record(
         "candidates": cands,
         "chosen": chosen,
         "rule": rule,
-        "steps": int(m.group(1)),
-        "reach": float(m.group(2)) if m.group(2) else 1.0,
-        "fields": m.group(3).split("+") if m.group(3) else None,  # None: every field it was trained on
-        "run": f"{run} ({config.group(1) if config else '?'}{f', --seed {seed.group(1)}' if seed else ''})",
-        "config": config.group(1) if config else None,
-        "seed": int(seed.group(1)) if seed else None,
+        **info,
         "note": note,
         # the MPC solver the rows were measured with (rows of before 2026-12-18 do not say)
         "mpc_solver": next((c["mpc_solver"] for c in cands if c.get("mpc_solver")), None),
@@ -251,8 +246,9 @@ def shipping_record(
     return ckpt, run, doc
 
 
-def _training_run(ckpt: Path) -> tuple[re.Match, Path, re.Match | None, re.Match | None]:
-    """(the checkpoint name's match, its training folder, the config and --seed in its command)."""
+def _training_run(ckpt: Path) -> tuple[Path, dict[str, Any]]:
+    """(its training folder, chosen.json's fields of the checkpoint and its run: steps, reach,
+    fields, run, config and seed from the run's command); checks the run's files."""
     m = _CANDIDATE.fullmatch(ckpt.name)
     if m is None or ckpt.parent.name != ("reach" if m.group(2) else "checkpoints"):
         raise ConfigError(f"the chosen {ckpt} is not a training run's checkpoint (or its reach copy)")
@@ -261,7 +257,15 @@ def _training_run(ckpt: Path) -> tuple[re.Match, Path, re.Match | None, re.Match
     if missing:
         raise ConfigError(f"{run}: missing {', '.join(missing)}")
     command = (run / "command.txt").read_text().splitlines()[0]
-    return m, run, re.search(r"train (\S+\.toml)", command), re.search(r"--seed (\d+)", command)
+    config, seed = re.search(r"train (\S+\.toml)", command), re.search(r"--seed (\d+)", command)
+    return run, {
+        "steps": int(m.group(1)),
+        "reach": float(m.group(2)) if m.group(2) else 1.0,
+        "fields": m.group(3).split("+") if m.group(3) else None,  # None: every field it was trained on
+        "run": f"{run} ({config.group(1) if config else '?'}{f', --seed {seed.group(1)}' if seed else ''})",
+        "config": config.group(1) if config else None,
+        "seed": int(seed.group(1)) if seed else None,
+    }
 
 
 def envelope_shipping_record(
@@ -286,7 +290,7 @@ def envelope_shipping_record(
     if label not in policies:
         raise ConfigError(f"the chosen {label!r} has no checkpoint (--policies {label}=PATH)")
     ckpt = Path(policies[label])
-    m, run, config, seed = _training_run(ckpt)
+    run, info = _training_run(ckpt)
     cands = [
         {**r, "policy": str(policies[r["label"]])} for r in verdict["candidates"] if r["label"] in policies
     ]
@@ -299,12 +303,7 @@ def envelope_shipping_record(
         "chosen": chosen,
         "reason": verdict.get("reason", ""),
         "rule": rule,
-        "steps": int(m.group(1)),
-        "reach": float(m.group(2)) if m.group(2) else 1.0,
-        "fields": m.group(3).split("+") if m.group(3) else None,
-        "run": f"{run} ({config.group(1) if config else '?'}{f', --seed {seed.group(1)}' if seed else ''})",
-        "config": config.group(1) if config else None,
-        "seed": int(seed.group(1)) if seed else None,
+        **info,
         "mpc_solver": mpc_solver,
     }
     return ckpt, run, doc

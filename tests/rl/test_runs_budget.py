@@ -77,3 +77,13 @@ def test_the_price_is_held_to_runs_with_every_cav_on_the_policy(tmp_path: Path) 
     assert got and got == pytest.approx([e[1] for e in evals[1 : 1 + len(got)]])
     # the policy file of each evaluation is a temporary: nothing of it is left
     assert not list(out.glob(".budget*")) and not list(out.glob("*.tmp*"))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _torch_cache_in_scratch():
+    """torch's compile cache (made with the first optimiser: the model loaded above) in a scratch
+    folder, as training's, so that nothing is left in the temp dir."""
+    from cavmerge.rl.train import torch_cache_scratch
+
+    with torch_cache_scratch():
+        yield
