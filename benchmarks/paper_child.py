@@ -7,9 +7,11 @@ times an older tree too. It builds the MPC first (untimed, as ``run_paper.py`` d
 times one `run_scenario` call into ``--out``, and prints ONE line of JSON: the run's wall
 time and the process's CPU time over it, vehicle-steps, the summary's counts, and the time
 spent inside compiled code of the solver: every evaluation of a compiled CasADi function through NumPy buffers
-(``control.mpc._BufferedCall``: the SQP's derivatives and check, fatrop, IPOPT) and every
-daqp QP solve, timed by wrappers installed here (~0.3 us per call, in both trees alike), and
-the sum of the MPC results' own ``solve_ms`` (the solver path, its Python included).
+(``control.mpc._BufferedCall``: the SQP's derivatives and check, fatrop, IPOPT), every
+daqp QP solve, and every call of the compiled SQP loop and check (``control.sqp_kernel``:
+its derivatives, QPs and loop in one C call), timed by wrappers installed here (~0.3 us per
+call, in both trees alike), and the sum of the MPC results' own ``solve_ms`` (the solver
+path, its Python included).
 
     PYTHONPATH=TREE python benchmarks/paper_child.py --scenario TREE/scenarios/paper.toml --out DIR
         [--controller moderately-conservative] [--seed 0] [--solver sqp]
@@ -52,6 +54,19 @@ def _instrument() -> dict[str, float]:
         self._eval = timed(self._eval)
 
     mpc_mod._BufferedCall.__init__ = buffered_init
+    try:  # the SQP loop compiled (`control.sqp_kernel`, issue 28): its C call, loop and QPs in one
+        from cavmerge.control import sqp_kernel
+    except ImportError:  # an older tree
+        sqp_kernel = None
+    if sqp_kernel is not None:
+        kinit = sqp_kernel.SQPKernel.__init__
+
+        def kernel_init(self, *a, **k):
+            kinit(self, *a, **k)
+            self._run = timed(self._run)
+            self._finish = timed(self._finish)
+
+        sqp_kernel.SQPKernel.__init__ = kernel_init
     solve = mpc_mod.MPC.solve
 
     def timed_solve(self, *a, **k):

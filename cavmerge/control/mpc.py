@@ -605,14 +605,16 @@ class _CondensedSQP:
         Jr = ca.jacobian(r, w)
         H = 2 * ca.mtimes(Jr.T, Jr)
         # one output vector: vec(H) (symmetric), grad f, g, vec(J^T) (= J row-major)
-        out = ca.vertcat(ca.vec(ca.densify(H)), ca.gradient(f, w), g, ca.vec(ca.densify(ca.jacobian(g, w).T)))
+        derivs = ca.vertcat(
+            ca.vec(ca.densify(H)), ca.gradient(f, w), g, ca.vec(ca.densify(ca.jacobian(g, w).T))
+        )
         name = f"sqp_{'hard' if hard else 'slack'}"
-        fun = ca.Function(name, [w, P], [out])
+        fun = ca.Function(name, [w, P], [derivs])
         opts: dict = {}
         if settings.jit and solver_cache.has_compiler():
             opts = solver_cache.jit_options()
         self.derivs = _BufferedCall(
-            solver_cache.build(name, fun, opts, lambda o: ca.Function(name, [w, P], [out], o))
+            solver_cache.build(name, fun, opts, lambda o: ca.Function(name, [w, P], [derivs], o))
         )
         self.sl_H = slice(0, nw * nw)
         self.sl_grad = slice(nw * nw, nw * nw + nw)
@@ -631,9 +633,8 @@ class _CondensedSQP:
             ca.mmax(ca.fmax(ca.DM(pb.lbg) - gv, gv - ca.DM(pb.ubg))),
             ca.mmax(ca.fmax(ca.DM(pb.lbx) - vs, vs - ca.DM(pb.ubx))),
         )
-        self.finish = _BufferedCall(
-            ca.Function(f"{name}_finish", [w, P], [ca.vertcat(vs, gv, cbf, violation)])
-        )
+        check = ca.vertcat(vs, gv, cbf, violation)
+        self.finish = _BufferedCall(ca.Function(f"{name}_finish", [w, P], [check]))
         # the variables' places in the NLP's vector, and their bounds (daqp: finite)
         self.iw = pb.iw_all[:, : self.nwv].ravel()
         big = 1e30
@@ -654,6 +655,17 @@ class _CondensedSQP:
         # shift_multipliers(lam_g, lam_x) has lam_x[lam_src_w] at iw and lam_g[lam_src_g] at rows
         self.lam_src_w = pb.shift_primal[self.iw]
         self.lam_src_g = pb.shift_rows[self.rows]
+        # the same loop compiled (`sqp_kernel`: the same iterates, bit for bit), where the
+        # derivatives are compiled too; else (no compiler, jit off, another daqp) `run`'s Python
+        self.kernel = None
+        if settings.jit and solver_cache.has_compiler():
+            from cavmerge.control import sqp_kernel
+
+            self.kernel = sqp_kernel.kernel_for(
+                ca.Function("derivs", [w, P], [derivs]), ca.Function("finish", [w, P], [check]),
+                nw, ng, self.max_iter, self.step_tol,
+                (self.ubw, self.lbw, self.ubg, self.lbg),
+            )  # fmt: skip
 
     def run(self, w: np.ndarray, lam: np.ndarray, p: np.ndarray) -> tuple[str, np.ndarray, np.ndarray, int]:
         """SQP from ``w`` and the multipliers ``lam`` (daqp's order: ``[bounds of w; rows]``).
@@ -661,6 +673,8 @@ class _CondensedSQP:
         Returns ``(status, w, lam, iterations)``; status ``"Solve_Succeeded"`` (the last
         step below ``sqp_step_tol``), ``"qp_infeasible"``, ``"qp_failed(<flag>)"`` or
         ``"max_iter"``."""
+        if self.kernel is not None:
+            return self.kernel.run(w, lam, p)
         nw = self.nw
         call = self.derivs
         call._args[1][:] = p
@@ -937,7 +951,7 @@ class MPC:
                     status = "sqp:hard:slack_needed"
                     continue
                 new_x[sqp.islack] = -z
-            out = sqp.finish(w, p)
+            out = sqp.kernel.finish(w, p) if sqp.kernel is not None else sqp.finish(w, p)
             n = pb.nv + pb.ng
             if out[-1] <= s.verify_tol and np.isfinite(out[:n]).all():
                 return (

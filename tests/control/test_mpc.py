@@ -325,7 +325,8 @@ def test_sqp_falls_back_to_fatrop_when_it_does_not_converge():
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_sqp_stops_on_a_non_finite_step_and_fatrop_decides(sqp, bad):
     """A QP step that is not finite (a fake daqp: the one stand-in here, real otherwise) ends the
-    SQP with ``non_finite`` at that iteration; the solve falls back to fatrop, which decides."""
+    SQP's Python loop with ``non_finite`` at that iteration; the solve falls back to fatrop,
+    which decides."""
     import types
 
     sqp.reset()
@@ -341,6 +342,7 @@ def test_sqp_stops_on_a_non_finite_step_and_fatrop_decides(sqp, bad):
         return x, fval, flag, info
 
     fast._daqp = types.SimpleNamespace(solve=broken)
+    kernel, fast.kernel = fast.kernel, None  # the Python loop (the compiled one: test_sqp_kernel.py)
     try:
         w0 = np.zeros(fast.nw)
         lam0 = np.zeros(fast.nw + fast.rows.size)
@@ -352,6 +354,7 @@ def test_sqp_stops_on_a_non_finite_step_and_fatrop_decides(sqp, bad):
         assert r.success and r.solver == "fatrop" and np.allclose(r.u, want.u, atol=1e-4)
     finally:
         fast._daqp = real
+        fast.kernel = kernel
 
 
 @pytest.mark.parametrize(
