@@ -65,6 +65,7 @@ def _instrument() -> dict[str, float]:
             kinit(self, *a, **k)
             self._run = timed(self._run)
             self._finish = timed(self._finish)
+            self._solve = timed(self._solve)
 
         sqp_kernel.SQPKernel.__init__ = kernel_init
     solve = mpc_mod.MPC.solve

@@ -666,6 +666,11 @@ class _CondensedSQP:
                 nw, ng, self.max_iter, self.step_tol,
                 (self.ubw, self.lbw, self.ubg, self.lbg),
             )  # fmt: skip
+        if self.kernel is not None:
+            self.kernel.setup(
+                pb.nv, pb.ng, self.iw, self.lam_src_w, self.lam_src_g, self.rows, settings.verify_tol,
+                (self.islack, self.rho_w, self.Js_T) if hard else None,
+            )  # fmt: skip
 
     def run(self, w: np.ndarray, lam: np.ndarray, p: np.ndarray) -> tuple[str, np.ndarray, np.ndarray, int]:
         """SQP from ``w`` and the multipliers ``lam`` (daqp's order: ``[bounds of w; rows]``).
@@ -926,6 +931,26 @@ class MPC:
         iterations, status = 0, ""
         for hard in (False,) if slack_on else (True, False):
             sqp = pb.sqp(hard)
+            if sqp.kernel is not None:  # this problem's steps below, compiled (`sqp_kernel`)
+                verdict, st, k, new_g, new_x, out = sqp.kernel.solve(guess, p, warm_lam)
+                iterations += k
+                status = f"sqp:{st}" if not hard else f"sqp:hard:{st}"
+                if verdict == 1:
+                    if hard and st == "qp_infeasible":
+                        continue
+                    break
+                if verdict == 2:
+                    status = "sqp:hard:slack_needed"
+                    continue
+                if verdict == 3:
+                    status = "sqp:check_failed"
+                    break
+                n = pb.nv + pb.ng
+                return (
+                    (out[: pb.nv], out[n:-1], "sqp:Solve_Succeeded", "sqp", (new_g, new_x)),
+                    status,
+                    iterations,
+                )
             # the previous multipliers shifted by one stage (`_Problem.shift_multipliers`), only
             # the entries this SQP has: one gather each
             lam0 = (
@@ -951,7 +976,7 @@ class MPC:
                     status = "sqp:hard:slack_needed"
                     continue
                 new_x[sqp.islack] = -z
-            out = sqp.kernel.finish(w, p) if sqp.kernel is not None else sqp.finish(w, p)
+            out = sqp.finish(w, p)
             n = pb.nv + pb.ng
             if out[-1] <= s.verify_tol and np.isfinite(out[:n]).all():
                 return (

@@ -79,13 +79,23 @@ typedef struct {
     casadi_real *wk;
     double *out, *upper, *lower, *d, *lam_new, *w_in;
     int *sense;
+    /* cavmerge_sqp_solve's data (cavmerge_sqp_setup): the variables' places in the NLP's
+       vector v (iw) and their bound multipliers' sources in the previous (lam_g, lam_x) (src_w,
+       at iw) and rows' (src_g, at rows); for the hard problem the slacks' places and
+       z = rho_w + Js_T lam_rows (Js_T: n_sl x ng, row-major) */
+    int nv, ngf, n_sl, n_check, hard;
+    const long long *iw_v, *src_w, *src_g, *rows, *islack;
+    const double *rho_w, *Js_T;
+    double verify_tol;
+    double *w_run, *lam_run;
 } cm_sqp;
 
 CASADI_SYMBOL_EXPORT void cavmerge_sqp_free(void *handle) {
     cm_sqp *s = (cm_sqp *)handle;
     if (!s) return;
     free(s->arg); free(s->res); free(s->iw); free(s->wk); free(s->out); free(s->upper);
-    free(s->lower); free(s->d); free(s->lam_new); free(s->w_in); free(s->sense); free(s);
+    free(s->lower); free(s->d); free(s->lam_new); free(s->w_in); free(s->sense);
+    free(s->w_run); free(s->lam_run); free(s);
 }
 
 CASADI_SYMBOL_EXPORT void *cavmerge_sqp_new(int nw, int ng, int max_iter, double step_tol,
@@ -117,8 +127,13 @@ CASADI_SYMBOL_EXPORT void *cavmerge_sqp_new(int nw, int ng, int max_iter, double
     s->lam_new = (double *)calloc(m, sizeof(double));
     s->w_in = (double *)calloc(nw, sizeof(double));
     s->sense = (int *)calloc(m, sizeof(int));
+    s->w_run = (double *)calloc(nw, sizeof(double));
+    s->lam_run = (double *)calloc(m, sizeof(double));
     if (!s->arg || !s->res || !s->iw || !s->wk || !s->out || !s->upper || !s->lower || !s->d
-            || !s->lam_new || !s->w_in || !s->sense) { cavmerge_sqp_free(s); return 0; }
+            || !s->lam_new || !s->w_in || !s->sense || !s->w_run || !s->lam_run) {
+        cavmerge_sqp_free(s);
+        return 0;
+    }
     return s;
 }
 
@@ -177,6 +192,57 @@ CASADI_SYMBOL_EXPORT int cavmerge_sqp_run(void *handle, const double *p, double 
     }
     *iters = s->max_iter;
     return 4;
+}
+
+CASADI_SYMBOL_EXPORT void cavmerge_sqp_setup(void *handle, int nv, int ngf, int n_check, int hard,
+        const long long *iw_v, const long long *src_w, const long long *src_g, const long long *rows,
+        int n_sl, const long long *islack, const double *rho_w, const double *Js_T, double verify_tol) {
+    cm_sqp *s = (cm_sqp *)handle;
+    s->nv = nv; s->ngf = ngf; s->n_check = n_check; s->hard = hard;
+    s->iw_v = iw_v; s->src_w = src_w; s->src_g = src_g; s->rows = rows;
+    s->n_sl = n_sl; s->islack = islack; s->rho_w = rho_w; s->Js_T = Js_T; s->verify_tol = verify_tol;
+}
+
+/* One problem's part of `MPC._solve_sqp`: the SQP from guess (v) at iw and the previous
+   multipliers shifted (lam_g, lam_x; NULL: zeros), then on success the new multipliers
+   scattered into new_g (ngf) and new_x (nv) (zeroed here), for the hard problem the slacks'
+   bound multipliers z = rho_w + Js_T lam_rows (all >= 0, else 2: the slack problem is needed;
+   new_x at the slacks = -z), and the check into check (n_check). Returns 0 accepted, 1 the SQP
+   did not succeed (*st: its STATUS code), 2 slacks needed, 3 the check failed. */
+CASADI_SYMBOL_EXPORT int cavmerge_sqp_solve(void *handle, const double *p, const double *guess,
+        const double *lam_g, const double *lam_x, double *new_g, double *new_x, double *check,
+        int *st, int *iters, int *flag) {
+    cm_sqp *s = (cm_sqp *)handle;
+    int nw = s->nw, ng = s->ng, i, j;
+    double *w = s->w_run, *lam = s->lam_run, zmin = 0.0;
+    for (i = 0; i < nw; ++i) w[i] = guess[s->iw_v[i]];
+    if (lam_g && lam_x) {
+        for (i = 0; i < nw; ++i) lam[i] = lam_x[s->src_w[i]];
+        for (i = 0; i < ng; ++i) lam[nw + i] = lam_g[s->src_g[i]];
+    } else {
+        memset(lam, 0, (nw + ng) * sizeof(double));
+    }
+    *st = cavmerge_sqp_run(handle, p, w, lam, iters, flag);
+    if (*st != 0) return 1;
+    memset(new_g, 0, s->ngf * sizeof(double));
+    memset(new_x, 0, s->nv * sizeof(double));
+    for (i = 0; i < ng; ++i) new_g[s->rows[i]] = lam[nw + i];
+    for (i = 0; i < nw; ++i) new_x[s->iw_v[i]] = lam[i];
+    if (s->hard) {
+        for (i = 0; i < s->n_sl; ++i) {
+            double acc = 0.0, z;  /* Js_T is 0/1 with at most two ones a row: exact in any order */
+            for (j = 0; j < ng; ++j) acc += s->Js_T[i * ng + j] * lam[nw + j];
+            z = s->rho_w[i] + acc;
+            if (i == 0 || z < zmin) zmin = z;
+            new_x[s->islack[i]] = -z;
+        }
+        if (s->n_sl > 0 && zmin < 0.0) return 2;
+    }
+    s->arg[0] = w; s->arg[1] = p; s->res[0] = check;
+    if (finish(s->arg, s->res, s->iw, s->wk, 0)) return 3;
+    for (i = 0; i < s->nv + s->ngf; ++i)
+        if (!isfinite(check[i])) return 3;
+    return check[s->n_check - 1] <= s->verify_tol ? 0 : 3;
 }
 """
 
@@ -274,6 +340,10 @@ def _load(path: Path) -> ctypes.CDLL | None:
     lib.cavmerge_sqp_new.restype = p
     lib.cavmerge_sqp_run.argtypes = [p, p, p, p, p, p]
     lib.cavmerge_sqp_run.restype = i
+    lib.cavmerge_sqp_setup.argtypes = [p, i, i, i, i, p, p, p, p, i, p, p, p, d]
+    lib.cavmerge_sqp_setup.restype = None
+    lib.cavmerge_sqp_solve.argtypes = [p] * 11
+    lib.cavmerge_sqp_solve.restype = i
     lib.cavmerge_sqp_free.argtypes = [p]
     lib.cavmerge_sqp_free.restype = None
     lib.cavmerge_sqp_derivs.argtypes = [p, p, p, p]
@@ -313,7 +383,58 @@ class SQPKernel:
         self._p = np.zeros(0)
         self._iters = ctypes.c_int(0)
         self._flag = ctypes.c_int(0)
+        self._st = ctypes.c_int(0)
         self._iters_ref, self._flag_ref = ctypes.byref(self._iters), ctypes.byref(self._flag)
+        self._st_ref = ctypes.byref(self._st)
+        self._solve = lib.cavmerge_sqp_solve
+
+    def setup(
+        self, nv: int, ngf: int, iw: np.ndarray, src_w: np.ndarray, src_g: np.ndarray, rows: np.ndarray,
+        verify_tol: float, slacks: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    ) -> None:  # fmt: skip
+        """The data `solve` needs: the NLP's sizes (``nv`` variables, ``ngf`` constraints), the
+        variables' places ``iw`` in v, their multipliers' sources in the previous (lam_x, lam_g)
+        (``src_w``, ``src_g``), the inequality rows, the check's tolerance, and for the hard
+        problem ``(islack, rho_w, Js_T)`` (`mpc._CondensedSQP`)."""
+        i64 = [np.ascontiguousarray(a, dtype=np.int64) for a in (iw, src_w, src_g, rows)]
+        if slacks is not None:
+            islack = np.ascontiguousarray(slacks[0], dtype=np.int64)
+            rho_w, Js_T = (np.ascontiguousarray(a, dtype=float) for a in slacks[1:])
+            if Js_T.shape != (islack.size, self.ng) or rho_w.shape != (islack.size,):
+                raise ValueError("the SQP kernel's slack data do not match its rows")
+        else:
+            islack, rho_w, Js_T = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
+        self._setup = (*i64, islack, rho_w, Js_T)  # kept alive: the C side points into them
+        self._nv, self._ngf = nv, ngf
+        self._lib.cavmerge_sqp_setup(
+            self._handle, nv, ngf, self._n_finish, int(slacks is not None),
+            *(a.ctypes.data for a in i64), islack.size, islack.ctypes.data, rho_w.ctypes.data,
+            Js_T.ctypes.data, float(verify_tol),
+        )  # fmt: skip
+
+    def solve(
+        self, guess: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None
+    ) -> tuple[int, str, int, np.ndarray, np.ndarray, np.ndarray]:
+        """One problem's part of `MPC._solve_sqp` (after `setup`): ``(verdict, SQP status,
+        iterations, new lam_g, new lam_x, check)``; verdict 0 accepted, 1 the SQP did not
+        succeed (its status says how), 2 the hard problem needs the slacks, 3 the check failed.
+        ``lam``: the previous solution's (lam_g, lam_x), or None (zeros)."""
+        new_g, new_x, check = np.empty(self._ngf), np.empty(self._nv), np.empty(self._n_finish)
+        g = np.ascontiguousarray(guess, dtype=float)
+        p = np.ascontiguousarray(p, dtype=float)
+        lam_g = lam_x = None
+        if lam is not None:
+            lam_g, lam_x = (np.ascontiguousarray(a, dtype=float) for a in lam)
+        verdict = self._solve(
+            self._handle, p.ctypes.data, g.ctypes.data,
+            None if lam_g is None else lam_g.ctypes.data, None if lam_x is None else lam_x.ctypes.data,
+            new_g.ctypes.data, new_x.ctypes.data, check.ctypes.data,
+            self._st_ref, self._iters_ref, self._flag_ref,
+        )  # fmt: skip
+        status = STATUS[self._st.value]
+        if self._st.value == 2:
+            status = f"qp_failed({self._flag.value})"
+        return verdict, status, self._iters.value, new_g, new_x, check
 
     def __del__(self) -> None:
         handle, self._handle = getattr(self, "_handle", None), None

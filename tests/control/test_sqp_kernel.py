@@ -36,31 +36,47 @@ def _python_run(sqp, w, lam, p):
         sqp.kernel = kernel
 
 
-def _recorded(mpc, steps=14):
-    """(hard, w, lam, p) of every SQP run of a closed loop behind a braking leader (both problems)."""
-    calls = []
-    for hard in (True, False):
-        sqp = mpc.problem.sqp(hard)
-        original = sqp.run
+def _closed_loop(mpc, steps=14):
+    """Every MPCResult of a closed loop behind a hard-braking leader (the slack problem too),
+    with the warm-start multipliers kept after each step."""
+    road = "merge"
+    x, lead = start(road, 10.0, 14.0), start(road, 24.0, 9.0)
+    mpc.reset()
+    out = []
+    for k in range(steps):
+        ip = predict_states(GEOM, road, lead, mpc.settings.horizon, DT)
+        r = mpc.solve("ego", x, road, THETA, ip=ip)
+        out.append((r, mpc._warm["ego"].lam if "ego" in mpc._warm else None))
+        x = plant_step(x, r.u, DT, LIM)
+        lead = plant_step(lead, np.array([-6.0 if k < 8 else 0.0, 0.0]), DT, LIM)
+    return out
 
-        def record(w, lam, p, _hard=hard, _run=original):
-            calls.append((_hard, w.copy(), lam.copy(), p.copy()))
-            return _run(w, lam, p)
 
-        sqp.run = record
-    try:
-        road = "merge"
-        x, lead = start(road, 10.0, 14.0), start(road, 24.0, 9.0)
-        mpc.reset()
-        for k in range(steps):
-            ip = predict_states(GEOM, road, lead, mpc.settings.horizon, DT)
-            r = mpc.solve("ego", x, road, THETA, ip=ip)
-            x = plant_step(x, r.u, DT, LIM)
-            lead = plant_step(lead, np.array([-6.0 if k < 8 else 0.0, 0.0]), DT, LIM)
-    finally:
-        for hard in (True, False):
-            del mpc.problem.sqp(hard).run  # the class's method again
-    return calls
+class _KernelsOff:
+    """Both SQP problems of ``mpc`` on their Python paths inside the block; ``runs`` records
+    every (hard, w, lam, p) the Python loop starts from."""
+
+    def __init__(self, mpc):
+        self.sqps = [mpc.problem.sqp(hard) for hard in (True, False)]
+        self.runs = []
+
+    def __enter__(self):
+        self.kernels = [sqp.kernel for sqp in self.sqps]
+        for sqp in self.sqps:
+            sqp.kernel = None
+            run = sqp.run
+
+            def record(w, lam, p, _hard=sqp.hard, _run=run):
+                self.runs.append((_hard, w.copy(), lam.copy(), p.copy()))
+                return _run(w, lam, p)
+
+            sqp.run = record
+        return self
+
+    def __exit__(self, *exc):
+        for sqp, kernel in zip(self.sqps, self.kernels, strict=True):
+            sqp.kernel = kernel
+            del sqp.run  # the class's method again
 
 
 def test_the_kernel_is_built_and_used_where_a_compiler_is(fast):
@@ -83,20 +99,97 @@ def test_derivatives_and_check_equal_the_casadi_functions_bit_for_bit(fast, hard
         assert np.array_equal(sqp.kernel.finish(w, p), sqp.finish(w, p), equal_nan=True)
 
 
+def test_the_kernel_gives_the_python_paths_results_bit_for_bit(fast):
+    """The same closed loop with the compiled steps and with the Python ones: every result
+    (input, plan, status, iterations, slacks, barrier values) and every warm-start multiplier
+    equal to the last bit; both problems were solved, by the kernel in the first loop."""
+    solved = []
+    for hard in (True, False):
+        kernel = fast.problem.sqp(hard).kernel
+        kernel.solve = lambda *a, _k=kernel, _h=hard: solved.append(_h) or type(_k).solve(_k, *a)
+    try:
+        compiled = _closed_loop(fast)
+    finally:
+        for hard in (True, False):
+            del fast.problem.sqp(hard).kernel.solve
+    with _KernelsOff(fast) as off:
+        python = _closed_loop(fast)
+    assert set(solved) == {True, False} and {h for h, *_ in off.runs} == {True, False}
+    assert any(r.solver == "sqp" and r.infeasible for r, _ in compiled)  # the slack problem decided
+    for (a, lam_a), (b, lam_b) in zip(compiled, python, strict=True):
+        assert (a.status, a.solver, a.iterations, a.infeasible, a.violated) == (
+            b.status, b.solver, b.iterations, b.infeasible, b.violated
+        )  # fmt: skip
+        assert np.array_equal(a.u, b.u) and np.array_equal(a.plan_x, b.plan_x)
+        for d_a, d_b in ((a.slacks, b.slacks), (a.cbf, b.cbf)):  # (NaN where a barrier is off)
+            assert d_a.keys() == d_b.keys()
+            assert np.array_equal(list(d_a.values()), list(d_b.values()), equal_nan=True)
+        assert (lam_a is None) == (lam_b is None)
+        if lam_a is not None:
+            assert all(np.array_equal(x, y) for x, y in zip(lam_a, lam_b, strict=True))
+
+
 def test_the_kernel_runs_the_python_loops_iterates_bit_for_bit(fast):
-    """Every SQP of a closed loop (the hard problem, and the slack problem where the leader
-    brakes too hard) from the same w, multipliers and parameters: the same status, the same
-    iteration count, the same iterate and multipliers to the last bit."""
-    calls = _recorded(fast)
-    assert {hard for hard, *_ in calls} == {True, False}  # both problems were solved
+    """Every SQP the Python path started in a closed loop (both problems), from the same w,
+    multipliers and parameters: the same status, iteration count, iterate and multipliers."""
+    with _KernelsOff(fast) as off:
+        _closed_loop(fast)
     statuses = set()
-    for hard, w, lam, p in calls:
+    for hard, w, lam, p in off.runs:
         sqp = fast.problem.sqp(hard)
         got, want = sqp.kernel.run(w, lam, p), _python_run(sqp, w, lam, p)
         statuses.add(want[0])
         assert got[0] == want[0] and got[3] == want[3], (hard, got[0], want[0], got[3], want[3])
         assert np.array_equal(got[1], want[1]) and np.array_equal(got[2], want[2])
     assert "Solve_Succeeded" in statuses
+
+
+@pytest.mark.parametrize("margin", [1.0, -1.0], ids=["slacks-needed", "hard-point-kept"])
+def test_the_slacks_multiplier_test_decides_as_numpy_does(fast, margin):
+    """The hard problem's exact-penalty test in C: with the penalty ``rho_w`` moved so that the
+    smallest slack multiplier ``rho_w + Js_T lam_rows`` (NumPy's, from the Python loop's
+    solution) is -1 the kernel says the slack problem is needed (verdict 2); at +1 it keeps
+    the hard point (verdict 0) with the slacks' multipliers -z, to the last bit."""
+    pb, sqp = fast.problem, fast.problem.sqp(True)
+    x0 = start("main", 20.0, 12.0)
+    guess = fast._initial_guess(object(), "main", x0)
+    p = fast.parameters(x0, "main", THETA, None, None, guess)
+    st, _, lam, _ = _python_run(sqp, guess[sqp.iw], np.zeros(sqp.nw + sqp.rows.size), p)
+    assert st == "Solve_Succeeded"
+    z = sqp.rho_w + sqp.Js_T @ lam[sqp.nw :]
+    rho = sqp.rho_w - (z.min() + margin)  # the smallest multiplier becomes -margin
+    k = sqp.kernel
+    moved = sqp_kernel.SQPKernel(k._lib, sqp_kernel._daqp()[0], k.nw, k.ng, k.max_iter, sqp.step_tol,
+                                 k._bounds, k._n_finish)  # fmt: skip
+    moved.setup(pb.nv, pb.ng, sqp.iw, sqp.lam_src_w, sqp.lam_src_g, sqp.rows, fast.settings.verify_tol,
+                (sqp.islack, rho, sqp.Js_T))  # fmt: skip
+    verdict, status, _, _, new_x, _ = moved.solve(guess, p, None)
+    assert status == "Solve_Succeeded"
+    if margin > 0:
+        assert verdict == 2
+    else:
+        assert verdict == 0
+        assert np.array_equal(new_x[sqp.islack], -(rho + sqp.Js_T @ lam[sqp.nw :]))
+
+
+@pytest.mark.parametrize("tol", [1e-4, -1.0], ids=["passes", "fails"])
+def test_the_check_decides_with_its_tolerance(fast, tol):
+    """The own check in C: the largest violation of the full NLP against ``verify_tol`` --
+    accepted at the settings' 1e-4, failed (verdict 3) at a tolerance nothing meets; the check's
+    values are those of the CasADi Function at the same point either way."""
+    pb, sqp = fast.problem, fast.problem.sqp(True)
+    x0 = start("main", 20.0, 12.0)
+    guess = fast._initial_guess(object(), "main", x0)
+    p = fast.parameters(x0, "main", THETA, None, None, guess)
+    k = sqp.kernel
+    strict = sqp_kernel.SQPKernel(k._lib, sqp_kernel._daqp()[0], k.nw, k.ng, k.max_iter, sqp.step_tol,
+                                  k._bounds, k._n_finish)  # fmt: skip
+    strict.setup(pb.nv, pb.ng, sqp.iw, sqp.lam_src_w, sqp.lam_src_g, sqp.rows, tol,
+                 (sqp.islack, sqp.rho_w, sqp.Js_T))  # fmt: skip
+    verdict, status, _, _, _, check = strict.solve(guess, p, None)
+    _, w, _, _ = _python_run(sqp, guess[sqp.iw], np.zeros(sqp.nw + sqp.rows.size), p)
+    assert status == "Solve_Succeeded" and verdict == (0 if tol > 0 else 3)
+    assert np.array_equal(check, sqp.finish(w, p), equal_nan=True)
 
 
 def test_the_iteration_cap_stops_both_loops_alike():
