@@ -87,6 +87,15 @@ def _contract_function(barrier: bf.BarrierParams, wheelbase_m: float) -> ca.Func
     )
 
 
+@lru_cache(maxsize=8)
+def _contract_call(barrier: bf.BarrierParams, wheelbase_m: float):  # -> mpc._BufferedCall
+    """`_contract_function` evaluated through fixed NumPy buffers (the same evaluation as a
+    call with CasADi matrices, without building them: ~0.1 ms a call less)."""
+    from cavmerge.control.mpc import _BufferedCall
+
+    return _BufferedCall(_contract_function(barrier, wheelbase_m))
+
+
 def check_entry(
     x: np.ndarray,
     radius_m: float,
@@ -100,11 +109,11 @@ def check_entry(
     """The contract at the ego state ``x`` (x, y, psi, v) on a road of ``radius_m`` and
     ``length_m``; ``ip_rear``: i_p's rear point state (as the MPC's rear-end barrier sees it),
     ``ic``: i_c's (distance to MP [m], speed [m/s]); ``gain_max``: the θ bounds' largest gain."""
-    fun = _contract_function(barrier, limits.wheelbase_m)
+    contract = _contract_call(barrier, limits.wheelbase_m)
     u = np.array([limits.a_min_mps2, 0.0])
     xp = np.asarray(ip_rear, dtype=float) if ip_rear is not None else np.asarray(x, dtype=float)
     d_c, v_c = ic if ic is not None else (0.0, 0.0)
-    out = np.asarray(fun(x, u, xp, d_c, v_c, radius_m, length_m, gain_max)).ravel()
+    out = contract(np.asarray(x, dtype=float), u, xp, d_c, v_c, radius_m, length_m, gain_max)
     nan = float("nan")
     return EntryCheck(
         b_rear=float(out[0]) if ip_rear is not None else nan,

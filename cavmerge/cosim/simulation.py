@@ -58,7 +58,7 @@ from cavmerge.config import Scenario
 from cavmerge.control import barriers as bf
 from cavmerge.control.dynamics import plant_step
 from cavmerge.control.entry import Braking, EntryCheck, bisect_viable, braking_viable, check_entry
-from cavmerge.control.geometry import RoadName, boundary_margins
+from cavmerge.control.geometry import MergeGeometry, RoadName, boundary_margins
 from cavmerge.control.mpc import MPC, MPCResult
 from cavmerge.control.prediction import MergeNeighbour, merge_neighbour, predict_states
 from cavmerge.control.theta import Theta
@@ -180,6 +180,40 @@ def scenario_vehicle_types(scenario: Scenario) -> VehicleTypes:
     )
 
 
+class _NeighbourTable:
+    """The vehicles of one step as arrays, for the safety filter's neighbour search of every CAV
+    (`MergeSimulation._braking_neighbours`): the same choices as its loop over the vehicles
+    (`traffic.path_position` and the order through MP), by the same double operations, in
+    a few array operations per CAV instead of a Python loop over every other vehicle."""
+
+    def __init__(self, vs: list[Vehicle], geom: MergeGeometry, order_key: Callable[[Vehicle], tuple]) -> None:
+        self.vs = vs
+        self.index = {v.vid: i for i, v in enumerate(vs)}
+        codes: dict[str, int] = {}
+        self.road = np.array([codes.setdefault(v.road, len(codes)) for v in vs], dtype=np.int64)
+        self.s = np.array([v.s_m for v in vs], dtype=float)
+        self.L = np.array([geom.road(v.road).arc_length_m for v in vs], dtype=float)
+        order = sorted(range(len(vs)), key=lambda i: order_key(vs[i]))  # keys are unique (ids)
+        self.rank = np.empty(len(vs), dtype=np.int64)
+        self.rank[order] = np.arange(len(vs))
+
+    def braking(self, veh: Vehicle, L: float) -> tuple[Vehicle | None, list[Vehicle]]:
+        """(``veh``'s i_p: the nearest vehicle ahead on its path, or None; the vehicles off its
+        path ahead of it in the order while it is before MP, in the vehicles' order)."""
+        i = self.index[veh.vid]
+        same = self.road == self.road[i]
+        on = same | ((self.s > self.L) & (veh.s_m > L))  # same road, or both on the exit
+        on[i] = False
+        pos = np.where(same, self.s, L + (self.s - self.L))
+        ahead = on & (veh.s_m < pos)
+        lead = self.vs[int(np.argmin(np.where(ahead, pos, np.inf)))] if ahead.any() else None
+        if not veh.s_m < L:
+            return lead, []
+        off = ~on
+        off[i] = False
+        return lead, [self.vs[j] for j in np.flatnonzero(off & (self.rank < self.rank[i]))]
+
+
 class MergeSimulation:
     """A merge scenario co-simulated in SUMO; `run_to_end` or `step` until `done`.
 
@@ -257,6 +291,7 @@ class MergeSimulation:
         # (kind, road, the state's bytes): a pure function of its key, so a hit is the same value;
         # emptied at every step
         self._memo: dict[tuple[str, str, bytes], object] = {}
+        self._table: _NeighbourTable | None = None  # during `_solve_cavs` only
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -499,19 +534,26 @@ class MergeSimulation:
             return None if res is None else float(res.u[0])
 
         L = self.geom.road(veh.road).arc_length_m
-        lead, best = None, math.inf
-        key = self._order_key(veh)
+        table = self._table
+        if table is not None and veh.vid in table.index:
+            lead, others = table.braking(veh, L)
+        else:
+            lead, best = None, math.inf
+            key = self._order_key(veh)
+            others = []
+            for o in self.vehicles.values():
+                if o is veh:
+                    continue
+                pos = path_position(veh, o, self.geom)  # i_p's definition: same road, or both on the exit
+                if pos is not None:
+                    if veh.s_m < pos < best:
+                        lead, best = o, pos
+                elif veh.s_m < L and self._order_key(o) < key:  # the merge barrier's, also past MP
+                    others.append(o)
         ics = []
-        for o in self.vehicles.values():
-            if o is veh:
-                continue
-            pos = path_position(veh, o, self.geom)  # i_p's definition: same road, or both on the exit
-            if pos is not None:
-                if veh.s_m < pos < best:
-                    lead, best = o, pos
-            elif veh.s_m < L and self._order_key(o) < key:  # the merge barrier's business, also past MP
-                L_o = self.geom.road(o.road).arc_length_m
-                ics.append(Braking(L_o - o.s_m, self._lane_speed(o.road, o.x), self._decel(o), hold(o)))
+        for o in others:
+            L_o = self.geom.road(o.road).arc_length_m
+            ics.append(Braking(L_o - o.s_m, self._lane_speed(o.road, o.x), self._decel(o), hold(o)))
         ip = None
         if lead is not None:  # the gap as the rear-end barrier measures it (along the leader's heading)
             gap = self._rear_gap(veh, lead.road, lead.x)
@@ -807,17 +849,25 @@ class MergeSimulation:
         theta_of = dict(zip((v.vid for v in ctrl_views), thetas, strict=True))
         theta_of.update({v.vid: agents[v.vid](v) for v in views if v.vid in agents})
         results: dict[str, MPCResult] = {}
-        for veh in sorted(cavs, key=lambda v: self._order_key(v)):  # leaders first
-            ip, ic = nb[veh.vid]
-            res = self.mpc.solve(
-                veh.vid,
-                veh.x,
-                veh.road,
-                theta_of[veh.vid],
-                self._predict(ip, results),
-                self._merge_pred(ic, results),
-            )
-            results[veh.vid] = self._safety_filter(veh, res, results) if self.sc.mpc.safety_filter else res
+        # the vehicles and their states are fixed until the plant step: the safety filter's
+        # neighbour search reads them from one table for all CAVs
+        self._table = _NeighbourTable(list(self.vehicles.values()), self.geom, self._order_key)
+        try:
+            for veh in sorted(cavs, key=lambda v: self._order_key(v)):  # leaders first
+                ip, ic = nb[veh.vid]
+                res = self.mpc.solve(
+                    veh.vid,
+                    veh.x,
+                    veh.road,
+                    theta_of[veh.vid],
+                    self._predict(ip, results),
+                    self._merge_pred(ic, results),
+                )
+                if self.sc.mpc.safety_filter:
+                    res = self._safety_filter(veh, res, results)
+                results[veh.vid] = res
+        finally:
+            self._table = None
         return results, theta_of
 
     def _applied(self, results: dict[str, MPCResult]) -> dict[str, np.ndarray]:
