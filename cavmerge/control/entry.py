@@ -216,6 +216,13 @@ def braking_viable(
     (the step an input is applied for) and brakes after it, against neighbours that hold
     their own input of the step where it is known and brake after it (else brake from now):
     the safety filter of `cosim.simulation` (is the MPC's input safe to apply?)."""
+    if ip is not None or ics:  # the kernel's one-row call (None: the batch path decides)
+        verdict = viability_kernel.viable_one(
+            s_m, v_mps, length_m, decel_mps2, barrier, ip, tuple(ics), travel_s, float(accel_mps2),
+            ic_rear_m, _KERNEL_CONSTANTS,
+        )  # fmt: skip
+        if verdict is not None:
+            return verdict
     return bool(
         braking_viable_many(
             s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, np.array([accel_mps2]), ic_rear_m

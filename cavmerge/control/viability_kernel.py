@@ -300,6 +300,27 @@ def viable_rows(
     return out.view(bool)
 
 
+def viable_one(
+    s_m: float, v_mps: float, length_m: float, decel_mps2: float, barrier: BarrierParams,
+    ip: Braking | None, ics: tuple[Braking, ...], travel_s: float, accel: float,
+    ic_rear_m: float, constants: tuple[float, float, float],
+) -> bool | None:  # fmt: skip
+    """`viable_rows` for the one acceleration ``accel`` (the safety filter's first question,
+    without the arrays of a batch): its verdict, or None (as `viable_rows`)."""
+    lib = kernel()
+    if lib is None or not math.isfinite(accel):
+        return None
+    packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
+    if packed is None:
+        return None
+    import ctypes
+
+    acc, out = ctypes.c_double(accel), ctypes.c_uint8(0)
+    if lib.cavmerge_viable(1, ctypes.addressof(acc), *packed[0], ctypes.addressof(out)) != 0:
+        return None
+    return bool(out.value)
+
+
 def bisect(
     s_m: float, v_mps: float, length_m: float, decel_mps2: float, barrier: BarrierParams,
     ip: Braking | None, ics: tuple[Braking, ...], travel_s: float, lo: float, hi: float,
