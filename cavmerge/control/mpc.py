@@ -72,6 +72,8 @@ from cavmerge.lazy import lazy_module
 if TYPE_CHECKING:
     import casadi as ca
     import numpy as np
+
+    from cavmerge.control import sqp_kernel
 else:
     ca = lazy_module("casadi")  # loaded at first use: `cavmerge check` never needs it
     np = lazy_module("numpy")  # (and numpy: check's config is made of these dataclasses)
@@ -655,22 +657,29 @@ class _CondensedSQP:
         # shift_multipliers(lam_g, lam_x) has lam_x[lam_src_w] at iw and lam_g[lam_src_g] at rows
         self.lam_src_w = pb.shift_primal[self.iw]
         self.lam_src_g = pb.shift_rows[self.rows]
-        # the same loop compiled (`sqp_kernel`: the same iterates, bit for bit), where the
-        # derivatives are compiled too; else (no compiler, jit off, another daqp) `run`'s Python
-        self.kernel = None
-        if settings.jit and solver_cache.has_compiler():
-            from cavmerge.control import sqp_kernel
+        self.kernel = self._compiled(pb, settings, ca.Function("derivs", [w, P], [derivs]),
+                                     ca.Function("finish", [w, P], [check]))  # fmt: skip
 
-            self.kernel = sqp_kernel.kernel_for(
-                ca.Function("derivs", [w, P], [derivs]), ca.Function("finish", [w, P], [check]),
-                nw, ng, self.max_iter, self.step_tol,
-                (self.ubw, self.lbw, self.ubg, self.lbg),
-            )  # fmt: skip
-        if self.kernel is not None:
-            self.kernel.setup(
+    def _compiled(
+        self, pb: _Problem, settings: MPCSettings, derivs: ca.Function, finish: ca.Function
+    ) -> sqp_kernel.SQPKernel | None:
+        """The same loop and solve steps compiled (`sqp_kernel`: the same iterates and results,
+        bit for bit) where the derivatives are compiled too; else None (no compiler, jit off,
+        another daqp): `run`'s and `MPC._solve_sqp`'s Python."""
+        if not (settings.jit and solver_cache.has_compiler()):
+            return None
+        from cavmerge.control import sqp_kernel
+
+        bounds = (self.ubw, self.lbw, self.ubg, self.lbg)
+        kernel = sqp_kernel.kernel_for(
+            derivs, finish, self.nw, self.rows.size, self.max_iter, self.step_tol, bounds
+        )
+        if kernel is not None:
+            kernel.setup(
                 pb.nv, pb.ng, self.iw, self.lam_src_w, self.lam_src_g, self.rows, settings.verify_tol,
-                (self.islack, self.rho_w, self.Js_T) if hard else None,
+                (self.islack, self.rho_w, self.Js_T) if self.hard else None,
             )  # fmt: skip
+        return kernel
 
     def run(self, w: np.ndarray, lam: np.ndarray, p: np.ndarray) -> tuple[str, np.ndarray, np.ndarray, int]:
         """SQP from ``w`` and the multipliers ``lam`` (daqp's order: ``[bounds of w; rows]``).
