@@ -91,8 +91,13 @@ class VehicleLimits:
         return np.array([self.a_max_mps2, self.steer_max_rad])
 
     def clip_input(self, u: np.ndarray) -> np.ndarray:
-        """Input clipped to the control box."""
-        return np.clip(np.asarray(u, dtype=float), self.u_lower, self.u_upper)
+        """Input clipped to the control box (NaN stays NaN)."""
+        u = np.asarray(u, dtype=float)
+        if u.shape == (2,):  # one input: np.clip's values (min(max(.)), NaN kept) without its overhead
+            a, steer = u.tolist()
+            lim = self.steer_max_rad
+            return np.array([min(max(a, self.a_min_mps2), self.a_max_mps2), min(max(steer, -lim), lim)])
+        return np.clip(u, self.u_lower, self.u_upper)
 
 
 def rhs(x: Any, u: Any, wheelbase: float, xp: ModuleType) -> Any:

@@ -196,15 +196,26 @@ class _NeighbourTable:
         order = sorted(range(len(vs)), key=lambda i: order_key(vs[i]))  # keys are unique (ids)
         self.rank = np.empty(len(vs), dtype=np.int64)
         self.rank[order] = np.arange(len(vs))
+        self._paths: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray]] = {}
+
+    def _path(self, i: int, L: float, past: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(on the path of a vehicle of vehicle ``i``'s road: same road, or both on the exit;
+        the position along that path), the same for every vehicle of that road and side of MP."""
+        key = (int(self.road[i]), past)
+        hit = self._paths.get(key)
+        if hit is None:
+            same = self.road == self.road[i]
+            on = same | (self.s > self.L) if past else same
+            hit = self._paths[key] = (on, np.where(same, self.s, L + (self.s - self.L)))
+        return hit
 
     def braking(self, veh: Vehicle, L: float) -> tuple[Vehicle | None, list[Vehicle]]:
         """(``veh``'s i_p: the nearest vehicle ahead on its path, or None; the vehicles off its
         path ahead of it in the order while it is before MP, in the vehicles' order)."""
         i = self.index[veh.vid]
-        same = self.road == self.road[i]
-        on = same | ((self.s > self.L) & (veh.s_m > L))  # same road, or both on the exit
+        on, pos = self._path(i, L, veh.s_m > L)
+        on = on.copy()
         on[i] = False
-        pos = np.where(same, self.s, L + (self.s - self.L))
         ahead = on & (veh.s_m < pos)
         lead = self.vs[int(np.argmin(np.where(ahead, pos, np.inf)))] if ahead.any() else None
         if not veh.s_m < L:

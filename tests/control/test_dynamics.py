@@ -114,3 +114,19 @@ def test_plant_step_of_one_vehicle_is_bitwise_its_row_in_a_batch():
     U = np.column_stack([rng.uniform(-5, 4, 25), rng.uniform(-0.7, 0.7, 25)])
     batch = plant_step(X, U, 0.2, LIM)
     assert all(np.array_equal(plant_step(X[i], U[i], 0.2, LIM), batch[i]) for i in range(25))
+
+
+def test_clip_input_is_np_clip_byte_for_byte():
+    """The one-input fast path of `VehicleLimits.clip_input` gives np.clip's bytes: NaN, signed
+    zeros, infinities, the box's own edges, random inputs; a batch of inputs goes to np.clip."""
+    import itertools
+
+    lim = VehicleLimits()
+    special = [np.nan, np.inf, -np.inf, 0.0, -0.0, lim.a_min_mps2, lim.a_max_mps2, lim.steer_max_rad, 9.0]
+    special += [-lim.steer_max_rad, -9.0, 0.3]
+    rng = np.random.default_rng(3)
+    cases = [np.array(p) for p in itertools.product(special, special)] + list(rng.normal(0, 5, (500, 2)))
+    for u in cases:
+        assert lim.clip_input(u).tobytes() == np.clip(u, lim.u_lower, lim.u_upper).tobytes(), u
+    batch = rng.normal(0, 5, (7, 2))
+    assert np.array_equal(lim.clip_input(batch), np.clip(batch, lim.u_lower, lim.u_upper))
