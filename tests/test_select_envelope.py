@@ -3,6 +3,7 @@ on small made-up study tables (a fast unit test of the rule's logic; the study's
 come from real runs in tests/test_headroom.py)."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -125,7 +126,10 @@ def test_ship_copies_the_rules_choice_with_its_run_and_refuses_what_does_not_shi
     assert doc["seeds"] == [100] and doc["study"] == str(study) and doc["steps"] == 950_000
     assert doc["chosen"]["label"] == "d" and doc["chosen"]["policy"] == str(ckpt)
     assert doc["reach"] == 1.0 and doc["shipped_before"]["label"] == "rl"
-    assert doc["config"] == "configs/train_sac_fleet.toml" and "fixed before" in doc["rule"]
+    # the config is the one the run's commands name (the shipped run's, copied in _training_run)
+    config = re.search(r"\btrain (configs/\S+\.toml)", (run / "command.txt").read_text()).group(1)
+    assert config.startswith("configs/train_sac_fleet")
+    assert doc["config"] == config and "fixed before" in doc["rule"]
     # a verdict that does not ship (the shipped policy's gap is lower) writes nothing, exit 1
     runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), rl=((-5.0, -5.0), (0, 0), (0, 0)))
     runs.to_csv(study / "runs.csv", index=False)
