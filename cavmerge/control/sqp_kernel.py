@@ -247,13 +247,6 @@ CASADI_SYMBOL_EXPORT int cavmerge_sqp_solve(void *handle, const double *p, const
 """
 
 
-def _cache_dir() -> Path:
-    base = os.environ.get("CAVMERGE_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "cavmerge"
-    )
-    return Path(base) / "kernels"
-
-
 def _daqp() -> tuple[ctypes.CDLL, str] | None:
     """daqp's extension module loaded as a C library (its C entry points), or None."""
     import ctypes
@@ -294,37 +287,10 @@ def source(derivs: ca.Function, finish: ca.Function) -> str:
 
 
 def _build(code: str, daqp_version: str) -> ctypes.CDLL | None:
-    import hashlib
-    import platform
-    import shutil
-    import subprocess
+    """The kernel of ``code`` from the cache, or built now; None where it cannot be had."""
+    from cavmerge.control import c_build
 
-    from cavmerge.io import temporary_dir
-
-    cc = shutil.which("gcc") or shutil.which("cc")
-    if cc is None:
-        return None
-    key = hashlib.sha256(f"{code}|{FLAGS}|{platform.machine()}|{daqp_version}".encode()).hexdigest()[:20]
-    path = _cache_dir() / f"sqp_{key}.so"
-    if not path.is_file():
-        with temporary_dir("cavmerge_kernel_") as tmp:
-            src, lib = Path(tmp) / "sqp.c", Path(tmp) / "sqp.so"
-            src.write_text(code)
-            proc = subprocess.run(
-                [cc, *FLAGS, "-o", str(lib), str(src), "-lm"], capture_output=True, text=True
-            )
-            if proc.returncode != 0:
-                log.warning("the SQP kernel did not compile (Python loop used): %s", proc.stderr[-500:])
-                return None
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp_path = path.with_suffix(f".{os.getpid()}.tmp")
-                shutil.copyfile(lib, tmp_path)
-                os.replace(tmp_path, path)
-            except OSError as exc:  # a read-only cache: load it from the scratch folder
-                log.warning("could not cache the SQP kernel at %s (%s)", path, exc)
-                return _load(lib)
-    return _load(path)
+    return c_build.build("sqp", code, FLAGS, _load, "the SQP kernel", key=daqp_version)
 
 
 def _load(path: Path) -> ctypes.CDLL | None:

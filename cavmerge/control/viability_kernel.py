@@ -180,46 +180,11 @@ int cavmerge_bisect(double lo, double hi, int bisections, double s, double v0, d
 _lib: ctypes.CDLL | bool | None = False  # False: not tried yet; None: unavailable
 
 
-def _cache_dir() -> Path:
-    base = os.environ.get("CAVMERGE_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "cavmerge"
-    )
-    return Path(base) / "kernels"
-
-
 def _build() -> ctypes.CDLL | None:
     """The compiled kernel, from the cache or built now; None where it cannot be had."""
-    import hashlib
-    import platform
-    import shutil
-    import subprocess
+    from cavmerge.control import c_build
 
-    from cavmerge.io import temporary_dir
-
-    cc = shutil.which("gcc") or shutil.which("cc")
-    if cc is None:
-        return None
-    key = hashlib.sha256(f"{SOURCE}|{FLAGS}|{platform.machine()}".encode()).hexdigest()[:20]
-    path = _cache_dir() / f"viability_{key}.so"
-    if not path.is_file():
-        with temporary_dir("cavmerge_kernel_") as tmp:
-            src, lib = Path(tmp) / "viability.c", Path(tmp) / "viability.so"
-            src.write_text(SOURCE)
-            proc = subprocess.run(
-                [cc, *FLAGS, "-o", str(lib), str(src), "-lm"], capture_output=True, text=True
-            )
-            if proc.returncode != 0:
-                log.warning("the viability kernel did not compile (NumPy path used): %s", proc.stderr[-500:])
-                return None
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp_path = path.with_suffix(f".{os.getpid()}.tmp")
-                shutil.copyfile(lib, tmp_path)
-                os.replace(tmp_path, path)
-            except OSError as exc:  # a read-only cache: load it from the scratch folder
-                log.warning("could not cache the viability kernel at %s (%s)", path, exc)
-                return _load(lib)
-    return _load(path)
+    return c_build.build("viability", SOURCE, FLAGS, _load, "the viability kernel")
 
 
 def _load(path: Path) -> ctypes.CDLL | None:

@@ -862,7 +862,8 @@ class MergeSimulation:
         results: dict[str, MPCResult] = {}
         # the vehicles and their states are fixed until the plant step: the safety filter's
         # neighbour search reads them from one table for all CAVs
-        self._table = _NeighbourTable(list(self.vehicles.values()), self.geom, self._order_key)
+        if self.sc.mpc.safety_filter:  # (its only reader)
+            self._table = _NeighbourTable(list(self.vehicles.values()), self.geom, self._order_key)
         try:
             for veh in sorted(cavs, key=lambda v: self._order_key(v)):  # leaders first
                 ip, ic = nb[veh.vid]
