@@ -8,9 +8,11 @@ What SUMO writes and how it relates to cavmerge's own numbers (the documented di
   its real trip is the last one, which ends at the exit. Its ``depart`` is vehicles.csv's
   ``depart_time_s``; its ``arrival`` is the removal, 1 or 2 steps after the exit that
   cavmerge interpolates within a step (``exit_time_s``); ``fuel_abs`` is vehicles.csv's
-  ``fuel_sumo_mg`` plus the one step SUMO adds at the removal;
+  ``fuel_sumo_mg`` plus the step the vehicle leaves the CZ in (which ``fuel_sumo_mg`` does
+  not count, for a CAV as for a human driver) and the one step SUMO adds at the removal;
 * emission: per step and vehicle the fuel rate [mg/s] of the pinned emission class; the
-  rates × dt of the steps after the departure step sum to ``fuel_sumo_mg``;
+  rates × dt of the steps after the departure step and before the exit sum to
+  ``fuel_sumo_mg``;
 * fcd: a pose per step from the departure to the last step before the removal.
 """
 
@@ -110,15 +112,24 @@ def test_sumo_outputs_agree_with_vehicles_csv(run_with_outputs):
         assert float(t.duration) == pytest.approx(arrival - depart, abs=2 * XML_ROUNDING)
         in_sumo = row.travel_time_s - (row.depart_time_s - row.arrival_time_s)  # exit - depart
         assert 0 < float(t.duration) - in_sumo <= 2 * DT + 2 * XML_ROUNDING, vid
-        # fuel: the emission output's rates x dt after the departure step are fuel_sumo_mg ...
-        steps = [(time, rate) for time, rate in fuel_rates[vid] if time > depart + 1e-9]
+        # fuel: the emission output's rates x dt after the departure step and up to the step
+        # it leaves the CZ in (a rate is SUMO's at the end of its step) are fuel_sumo_mg ...
+        steps = [(time, rate) for time, rate in fuel_rates[vid] if depart + 1e-9 < time < row.exit_time_s]
         assert steps, vid
         assert sum(rate * DT for _, rate in steps) == pytest.approx(
             row.fuel_sumo_mg, abs=len(steps) * XML_ROUNDING * DT + 0.01
         ), vid
-        # ... and tripinfo's total adds the one step SUMO counts at the removal
+        # ... and SUMO did burn fuel in that step, which tripinfo's total adds, with the one
+        # step SUMO counts at the removal
+        later = [rate for time, rate in fuel_rates[vid] if time > row.exit_time_s]
+        assert later and later[0] > 0, (vid, later)
         extra = float(t.emissions[0].fuel_abs) - row.fuel_sumo_mg
-        assert 0 <= extra <= max(rate for _, rate in steps) * DT + XML_ROUNDING, (vid, extra)
+        assert (
+            later[0] * DT - XML_ROUNDING <= extra <= 2 * max(rate for _, rate in steps) * DT + XML_ROUNDING
+        ), (
+            vid,
+            extra,
+        )
         # fcd: a pose from the departure to the step of (or just after) the exit
         times = [time for time, _ in poses[vid] if time >= depart - 1e-9]
         assert times[0] == pytest.approx(depart, abs=XML_ROUNDING)

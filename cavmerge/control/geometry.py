@@ -187,6 +187,29 @@ class MergeGeometry:
         """Arc length travelled from the origin, ``s`` [m]."""
         return self.project(name, x, y)[0]
 
+    def before_mp(self, name: RoadName, x: float, y: float) -> bool:
+        """``arc_length(name, x, y) < L``: whether a point lies before MP (the same doubles as
+        `project`'s, in one call: the MPC asks it for every stage of every solve)."""
+        arc = self.road(name)
+        L = arc.arc_length_m
+        if x >= 0.0:
+            return L - arc.radius_m * math.atan2(x, arc.radius_m - y) < L
+        return L - x < L
+
+    def arc_lengths(self, name: RoadName, points: list[list[float]]) -> list[float]:
+        """``arc_length(name, x, y)`` of every ``[x, y, ...]`` of ``points`` (the same doubles, in
+        one loop: a plan's states)."""
+        arc = self.road(name)
+        L, R = arc.arc_length_m, arc.radius_m
+        return [L - R * math.atan2(p[0], R - p[1]) if p[0] >= 0.0 else L - p[0] for p in points]
+
+    def headings_at(self, name: RoadName, points: list[list[float]]) -> list[float]:
+        """``heading(name, arc_length(name, x, y))`` of every ``[x, y, ...]`` of ``points`` (the
+        same doubles as those two calls, in one loop: the leaders' rear points of a step)."""
+        arc = self.road(name)
+        L, R = arc.arc_length_m, arc.radius_m
+        return [math.pi + (L - s) / R if s <= L else math.pi for s in self.arc_lengths(name, points)]
+
     def distance_to_mp(self, name: RoadName, x: float, y: float) -> float:
         """Arc length still to go to MP, ``d`` [m] (negative past MP)."""
         return self.road(name).arc_length_m - self.arc_length(name, x, y)

@@ -809,13 +809,15 @@ class MPC:
             seg = self._segments[key] = self.geometry.segment(road, s_m, self.settings.boundary_backoff_m)
         return seg
 
-    def _segment_fields(self, road: RoadName, s_m: float) -> np.ndarray:
+    def _segment_row(self, road: RoadName, before_mp: bool) -> np.ndarray:
         """`_segment`'s stage fields ``left, right, seg_line, seg_r`` (consecutive in `STAGE`) as
-        one row, cached: the doubles the four field assignments wrote."""
-        key = (road, s_m < self.geometry.road(road).arc_length_m)
+        one row, cached, of a point before MP (``before_mp``) or at/past it: the doubles the
+        four field assignments wrote."""
+        key = (road, before_mp)
         row = self._segment_rows.get(key)
         if row is None:
-            seg = self._segment(road, s_m)
+            L = self.geometry.road(road).arc_length_m
+            seg = self._segment(road, L - 1.0 if before_mp else L)
             row = np.zeros(NPS)
             row[_LEFT], row[_RIGHT] = seg.left, seg.right
             row[_SEG_LINE], row[_SEG_R] = seg.is_line, seg.radius_m
@@ -848,22 +850,22 @@ class MPC:
             stages[:, _REAR_ON] = 1.0
         else:  # a placeholder 100 m behind (its CBF row is switched off)
             stages[:, _IP] = (x0[0] - 100.0, x0[1], x0[2], x0[3])
-        # arc length of the point one step back and of the guess's states 0..N-1 (Python floats:
-        # the same doubles, the geometry's scalar math without NumPy scalars)
+        # whether the point one step back and the guess's states 0..N-1 lie before MP (Python
+        # floats: the same doubles, the geometry's scalar math without NumPy scalars)
         dx, dy = _step_back(x0, self.settings.dt_s)
-        s_prev = geom.arc_length(road, float(x0[0] - dx), float(x0[1] - dy))
+        before_prev = geom.before_mp(road, float(x0[0] - dx), float(x0[1] - dy))
         ic_d = ic_v = None
         if ic is not None:
             ic_d, ic_v = ic.d_m.tolist(), ic.v_mps.tolist()
         for h, (xh, yh) in enumerate(v_guess[pb.ix_all[:N, :2]].tolist()):
-            s_h = geom.arc_length(road, xh, yh)
+            before = geom.before_mp(road, xh, yh)
             row = stages[h]
             # merge CBF on until the first sample at or past MP (so the crossing itself
             # lies inside a constrained interval): the previous stage is still before MP
-            if ic_d is not None and s_prev < arc.arc_length_m:
+            if ic_d is not None and before_prev:
                 row[_D_C], row[_V_C], row[_MERGE_ON] = ic_d[h], ic_v[h], 1.0
-            row[_SEG_FIELDS] = self._segment_fields(road, s_h)
-            s_prev = s_h
+            row[_SEG_FIELDS] = self._segment_row(road, before)
+            before_prev = before
         return p
 
     # ----------------------------------------------------------------- solve

@@ -30,12 +30,13 @@ Conventions (all SI):
 
 Empirical findings (SUMO 1.28, libsumo, checked by ``tests/cosim/test_bridge.py``):
 
-* ``moveToXY(vid, edge, 0, x, y, angle, keepRoute=2)`` after ``setSpeedMode(0)`` and
+* ``moveToXY(vid, edge, 0, x, y, angle, keepRoute=3)`` after ``setSpeedMode(0)`` and
   ``setLaneChangeMode(0)`` places the front bumper *exactly* at (x, y) (error 0.0 m)
   with exactly the given angle, on the arcs, across MP and on the exit, also off the
   lane centre. The move takes effect in the next ``simulationStep``. The route stays
-  ``[road, exit]`` (route edges win the mapping, and the edge hint resolves the
-  overlap of the two approach lanes near MP).
+  ``[road, exit]``: keepRoute=3 (bit 1: the exact position; bit 0: mapped onto the
+  vehicle's own route) searches only the route's lanes, ~0.06 ms a call against ~0.08 ms
+  for keepRoute=2 (the whole network), with the same poses on SUMO's lanes (issue 28).
 * Speed: without ``setSpeed`` SUMO sets the *implied* speed = straight-line distance
   moved / step (a chord speed that includes lateral motion), so its speed and
   acceleration are not the plant's. ``setSpeed(v)`` together with the move (either
@@ -52,10 +53,13 @@ Empirical findings (SUMO 1.28, libsumo, checked by ``tests/cosim/test_bridge.py`
   rate x step over the steps *after* the departure step; :meth:`fuel_mg` sums the
   same steps. The arrival step of a SUMO-driven vehicle is not visible through
   libsumo, so for those the tripinfo total is one step larger than :meth:`fuel_mg`.
-* A pose beyond the end of the exit leaves the network: SUMO then reports an
-  invalid lane position and a meaningless acceleration, and the vehicle does not
-  arrive by itself. Call :meth:`remove` when a controlled vehicle leaves the CZ
-  (it is then reported as arrived, and tripinfo is written for it).
+* A pose up to ~4 m beyond the end of the exit (one step at v_max) stays exact, on the
+  exit's last lane position (keepRoute=2 took the vehicle off the network instead: no
+  lane, fuel 0, a meaningless acceleration and an emergency-stop warning; keepRoute=3
+  does that too from ~5 m on), and the vehicle does not arrive by itself. Call
+  :meth:`remove` when a controlled vehicle leaves the CZ (it is then reported as
+  arrived, and tripinfo is written for it). The step it leaves the CZ in counts no fuel
+  in the metrics (`MergeSimulation`), as for a human driver.
 * Collisions (``--collision.action warn``) are reported by
   ``simulation.getCollisions`` and nothing else happens: both vehicles stay and keep
   the poses we write. SUMO detects collisions between vehicles on the same lane
@@ -513,7 +517,7 @@ class SumoBridge:
 
         (x, y) [m] is the reference point (front bumper, or centre with
         ``reference="centre"``), ``psi_rad`` the math heading, ``v_mps`` >= 0 the speed
-        at the end of the step. Written with ``moveToXY(..., keepRoute=2)`` (edge hint:
+        at the end of the step. Written with ``moveToXY(..., keepRoute=3)`` (edge hint:
         the road's approach for x >= 0, the exit for x < 0) plus ``setSpeed``, so SUMO's
         speed is ``v_mps`` and its acceleration (v_mps - v_prev)/step. A pose past the
         end of the exit leaves the network: :meth:`remove` the vehicle instead.
@@ -528,7 +532,7 @@ class SumoBridge:
             fx, fy = x + h * math.cos(psi_rad), y + h * math.sin(psi_rad)
         edge_hint = self._road[vid] if fx >= 0.0 else EXIT_EDGE
         try:
-            self._sumo.vehicle.moveToXY(vid, edge_hint, 0, fx, fy, psi_to_sumo_angle(psi_rad), 2)
+            self._sumo.vehicle.moveToXY(vid, edge_hint, 0, fx, fy, psi_to_sumo_angle(psi_rad), 3)
             self._sumo.vehicle.setSpeed(vid, float(v_mps))
         except self._sumo.TraCIException as exc:
             raise SumoError(f"SUMO refused the pose of {vid!r} at ({fx:.3f}, {fy:.3f}) m: {exc}") from exc

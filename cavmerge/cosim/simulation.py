@@ -76,6 +76,7 @@ from cavmerge.cosim.demand import (
 from cavmerge.cosim.fez import FezVehicle
 from cavmerge.cosim.network import build_network
 from cavmerge.cosim.traffic import (
+    Progress,
     Vehicle,
     advance,
     neighbours,
@@ -181,48 +182,45 @@ def scenario_vehicle_types(scenario: Scenario) -> VehicleTypes:
 
 
 class _NeighbourTable:
-    """The vehicles of one step as arrays, for the safety filter's neighbour search of every CAV
-    (`MergeSimulation._braking_neighbours`): the same choices as its loop over the vehicles
-    (`traffic.path_position` and the order through MP), by the same double operations, in
-    a few array operations per CAV instead of a Python loop over every other vehicle."""
+    """The vehicles of one step as flat lists, for the safety filter's neighbour search of every
+    CAV (`MergeSimulation._braking_neighbours`): the same choices as its loop over the vehicles
+    (`traffic.path_position` and the order through MP), by the same double operations, with
+    the order through MP ranked once per step instead of its key asked for every pair."""
 
     def __init__(self, vs: list[Vehicle], geom: MergeGeometry, order_key: Callable[[Vehicle], tuple]) -> None:
         self.vs = vs
         self.index = {v.vid: i for i, v in enumerate(vs)}
-        codes: dict[str, int] = {}
-        self.road = np.array([codes.setdefault(v.road, len(codes)) for v in vs], dtype=np.int64)
-        self.s = np.array([v.s_m for v in vs], dtype=float)
-        self.L = np.array([geom.road(v.road).arc_length_m for v in vs], dtype=float)
+        self.road = [v.road for v in vs]
+        self.s = [v.s_m for v in vs]
+        self.L = [geom.road(v.road).arc_length_m for v in vs]
         order = sorted(range(len(vs)), key=lambda i: order_key(vs[i]))  # keys are unique (ids)
-        self.rank = np.empty(len(vs), dtype=np.int64)
-        self.rank[order] = np.arange(len(vs))
-        self._paths: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray]] = {}
-
-    def _path(self, i: int, L: float, past: bool) -> tuple[np.ndarray, np.ndarray]:
-        """(on the path of a vehicle of vehicle ``i``'s road: same road, or both on the exit;
-        the position along that path), the same for every vehicle of that road and side of MP."""
-        key = (int(self.road[i]), past)
-        hit = self._paths.get(key)
-        if hit is None:
-            same = self.road == self.road[i]
-            on = same | (self.s > self.L) if past else same
-            hit = self._paths[key] = (on, np.where(same, self.s, L + (self.s - self.L)))
-        return hit
+        self.rank = [0] * len(vs)
+        for r, i in enumerate(order):
+            self.rank[i] = r
 
     def braking(self, veh: Vehicle, L: float) -> tuple[Vehicle | None, list[Vehicle]]:
-        """(``veh``'s i_p: the nearest vehicle ahead on its path, or None; the vehicles off its
-        path ahead of it in the order while it is before MP, in the vehicles' order)."""
+        """(``veh``'s i_p: the nearest vehicle ahead on its path, or None (the first of equals, in
+        the vehicles' order); the vehicles off its path ahead of it in the order while it is
+        before MP, in the vehicles' order)."""
         i = self.index[veh.vid]
-        on, pos = self._path(i, L, veh.s_m > L)
-        on = on.copy()
-        on[i] = False
-        ahead = on & (veh.s_m < pos)
-        lead = self.vs[int(np.argmin(np.where(ahead, pos, np.inf)))] if ahead.any() else None
-        if not veh.s_m < L:
-            return lead, []
-        off = ~on
-        off[i] = False
-        return lead, [self.vs[j] for j in np.flatnonzero(off & (self.rank < self.rank[i]))]
+        s_i, road_i, rank_i = veh.s_m, self.road[i], self.rank[i]
+        past, before = s_i > L, s_i < L
+        lead, best = None, math.inf
+        others = []
+        for j, (road_j, s_j, L_j) in enumerate(zip(self.road, self.s, self.L, strict=True)):
+            if j == i:
+                continue
+            if road_j == road_i:
+                pos = s_j
+            elif past and s_j > L_j:  # both on the exit
+                pos = L + (s_j - L_j)
+            else:
+                if before and self.rank[j] < rank_i:
+                    others.append(self.vs[j])
+                continue
+            if s_i < pos < best:
+                lead, best = self.vs[j], pos
+        return lead, others
 
 
 class MergeSimulation:
@@ -731,9 +729,13 @@ class MergeSimulation:
     def _plan(self, other: Vehicle, results: dict[str, MPCResult]) -> np.ndarray | None:
         """``other``'s fresh MPC plan of this step, states at stages 0..N-1, if it has one."""
         res = results.get(other.vid)
-        if res is None or not np.all(np.isfinite(res.plan_x)):
+        if res is None:
             return None
-        return res.plan_x[: self.N]
+        key = ("finite", other.vid, b"")  # the step's results do not change once solved
+        finite = self._memo.get(key)
+        if finite is None or finite[0] is not res:
+            finite = self._memo[key] = (res, bool(np.isfinite(res.plan_x).all()))
+        return res.plan_x[: self.N] if finite[1] else None
 
     def _predict(self, ip: Vehicle | None, results: dict[str, MPCResult]) -> np.ndarray | None:
         """i_p's REAR bumper over the horizon: its plan if it is a CAV solved this step, else
@@ -753,7 +755,7 @@ class MergeSimulation:
         if plan is None:
             return merge_neighbour(self.geom, ic.road, ic.x, self.N, self.dt, self._predicted_accel(ic))
         L = self.geom.road(ic.road).arc_length_m
-        d = np.array([L - self.geom.arc_length(ic.road, p[0], p[1]) for p in plan])
+        d = np.array([L - s for s in self.geom.arc_lengths(ic.road, plan[:, :2].tolist())])
         return MergeNeighbour(d, plan[:, 3].copy())
 
     def neighbours(self) -> dict[str, Neighbours]:
@@ -967,12 +969,15 @@ class MergeSimulation:
         self, t: float, rows: dict[str, StepRow], plant_next: dict[str, np.ndarray]
     ) -> list[StepRow]:
         """SUMO's fuel into the rows, then every vehicle to its next sample (a CAV's plant state,
-        a human driver's SUMO pose; one SUMO let arrive leaves): the step's rows, in order."""
+        a human driver's SUMO pose; one SUMO let arrive leaves): the step's rows, in order.
+
+        The step a vehicle leaves the CZ in counts no SUMO fuel: a human driver SUMO let arrive
+        cannot be read any more, and a CAV's is not counted either (its pose at the end of
+        that step is past the end of the exit, where SUMO holds it at the end of its route)."""
         gone = set(self.bridge.arrived())
         done: list[StepRow] = []
         for veh in list(self.vehicles.values()):
             row = rows[veh.vid]
-            row.fuel_sumo_mg = self.bridge.fuel_rate_mgps(veh.vid) * self.dt if veh.vid not in gone else 0.0
             done.append(row)
             if veh.is_cav:
                 x_next = plant_next[veh.vid]
@@ -981,7 +986,10 @@ class MergeSimulation:
             else:
                 x_next = np.array(self.bridge.pose(veh.vid))
                 x_next[2] = unwrap_near(x_next[2], veh.x[2])
-            self._advance(veh, t, x_next, gone)
+            p = None if x_next is None else advance(self.geom, veh.road, veh.s_m, x_next, t, self.dt)
+            leaves = veh.vid in gone or (veh.is_cav and p is not None and p.exit_s is not None)
+            row.fuel_sumo_mg = 0.0 if leaves else self.bridge.fuel_rate_mgps(veh.vid) * self.dt
+            self._advance(veh, t, x_next, p, gone)
         return done
 
     def last_step(self, vid: str) -> CavStep | None:
@@ -989,13 +997,15 @@ class MergeSimulation:
         None if it was not controlled in the last step (a human driver, a new arrival)."""
         return self._last.get(vid)
 
-    def _advance(self, veh: Vehicle, t: float, x_next: np.ndarray | None, gone: set[str]) -> None:
-        """Move book-keeping to the next sample (`traffic.advance`); MP crossing and CZ exit."""
-        if x_next is None:  # a human-driven vehicle SUMO let arrive at the end of its route
+    def _advance(
+        self, veh: Vehicle, t: float, x_next: np.ndarray | None, p: Progress | None, gone: set[str]
+    ) -> None:
+        """Move book-keeping to the next sample ``x_next`` (``p``: `traffic.advance` to it; both
+        None for a vehicle SUMO let arrive); MP crossing and CZ exit."""
+        if p is None:  # a human-driven vehicle SUMO let arrive at the end of its route
             veh.exit_s = t + self.dt
             self._finish(veh)
             return
-        p = advance(self.geom, veh.road, veh.s_m, x_next, t, self.dt)
         if p.mp_s is not None and veh.mp_s is None:
             veh.mp_s = p.mp_s
         veh.d_prev_m = p.d_prev_m

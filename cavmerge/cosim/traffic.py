@@ -143,7 +143,7 @@ def rear_point(geom: MergeGeometry, road: RoadName, states: np.ndarray, length_m
     out = np.array(states, dtype=float, copy=True)
     flat = out.reshape(-1, 4)
     # Python floats (the same doubles): the geometry's scalar math without NumPy scalars' overhead
-    flat[:, 2] = [geom.heading(road, geom.arc_length(road, x, y)) for x, y in flat[:, :2].tolist()]
+    flat[:, 2] = geom.headings_at(road, flat[:, :2].tolist())
     return rear_bumper(out, length_m)
 
 

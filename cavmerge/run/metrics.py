@@ -94,7 +94,7 @@ VEHICLE_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "fuel_sumo_mg": (
         "mg",
         "SUMO's emission device (HBEFA4/default) on the speed and acceleration written to SUMO, "
-        "summed over the steps in the CZ",
+        "summed over the steps in the CZ but the one the vehicle leaves it in",
     ),
     "infeasible_steps": ("steps", "steps whose MPC-CBF was infeasible"),
     **{

@@ -85,7 +85,10 @@ def test_pose_speed_and_acceleration_are_the_written_ones(
             v_err = max(v_err, abs(pv - v))
             a_err = max(a_err, abs(bridge.acceleration(vid) - a))
             edges[vid].add(bridge.edge(vid))
-            assert libsumo.vehicle.getRoute(vid) == (roads[vid], "exit")  # keepRoute=2 kept the route
+            assert libsumo.vehicle.getRoute(vid) == (
+                roads[vid],
+                "exit",
+            )  # mapped on its own route (keepRoute=3)
         for dep in bridge.departed():
             bridge.take_control(dep.vid, v_mps=9.0)  # the run's drawn v0 replaces the insertion speed
             assert bridge.pose(dep.vid)[3] == pytest.approx(9.0)
@@ -175,6 +178,39 @@ def test_sumo_fuel_uses_our_speed_and_acceleration(
     emissions = trip.find("emissions")
     assert emissions is not None
     assert float(emissions.get("fuel_abs", "nan")) == pytest.approx(fuel, abs=1e-3)  # the device agrees
+
+
+def test_pose_past_the_end_of_the_exit_stays_on_it(
+    bridge: SumoBridge, geom: MergeGeometry, tmp_path: Path
+) -> None:
+    """keepRoute=3: a pose a few metres past the end of the exit (a CAV's pose at the end of
+    the step it leaves the CZ in: at most v_max dt = 4 m) stays exact and on the exit's last
+    lane position (SUMO lets ~5 m go off the network), with SUMO's fuel from
+    the written speed; the vehicle does not arrive by itself, and its removal is its arrival
+    (keepRoute=2 took it off the network: no lane, fuel 0)."""
+    start(bridge, geom, tmp_path, [Arrival(0.0, "main", 10.0)])
+    bridge.step()
+    (dep,) = bridge.departed()
+    bridge.take_control(dep.vid, v_mps=10.0)
+    total, L = geom.total_length("main"), geom.road("main").arc_length_m
+    s, past = 0.0, 0
+    while s < total + 3.0:  # 10 m/s: 2 m a step, the last two poses 1.3 and 3.3 m past the end
+        s += 2.0
+        x, y = geom.point("main", s)
+        bridge.set_pose(dep.vid, x, y, geom.heading("main", s), 10.0)
+        bridge.step()
+        assert bridge.arrived() == []
+        px, py, _, pv = bridge.pose(dep.vid)
+        assert math.hypot(px - x, py - y) <= POS_TOL_M and pv == pytest.approx(10.0)
+        if s > L + 1.0:
+            assert bridge.edge(dep.vid) == "exit"
+            assert libsumo.vehicle.getLanePosition(dep.vid) == pytest.approx(min(s, total) - L, abs=1e-2)
+            assert bridge.fuel_rate_mgps(dep.vid) > 0.0
+        past += s > total
+    assert past == 2
+    bridge.remove(dep.vid)
+    bridge.step()
+    assert bridge.arrived() == [dep.vid]
 
 
 def test_centre_reference(geom: MergeGeometry, tmp_path: Path) -> None:
