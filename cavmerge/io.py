@@ -26,9 +26,7 @@ import io as io_module
 import json
 import math
 import os
-import platform
 import re
-import secrets
 import shutil
 import subprocess
 import sys
@@ -37,7 +35,6 @@ import threading
 import tomllib
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -120,7 +117,7 @@ class AtomicStream:
         folder = os.open(self.path.parent, os.O_RDONLY | os.O_DIRECTORY)
         try:
             while True:
-                name = f".{self.path.name}.{secrets.token_hex(4)}.tmp"
+                name = f".{self.path.name}.{_token()}.tmp"
                 try:  # a dir fd makes os.link call linkat(AT_SYMLINK_FOLLOW); link() would not follow
                     os.link(self.data_path, name, dst_dir_fd=folder, follow_symlinks=True)
                 except FileExistsError:
@@ -350,9 +347,17 @@ def toml_text(resolved: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _token() -> str:
+    """8 random hex digits: a scratch name's unique part."""
+    return os.urandom(4).hex()
+
+
 # ------------------------------------------------------------------ provenance
 def versions() -> dict[str, str]:
     """Versions of cavmerge, Python and the libraries a result depends on (where installed)."""
+    import platform  # here: with importlib.metadata ~30 ms of every CLI start (`cavmerge check`)
+    from importlib import metadata
+
     out = {"cavmerge": __version__, "python": platform.python_version()}
     for pkg in (
         "eclipse-sumo",
@@ -514,7 +519,7 @@ def stage_path(out: Path) -> Path:
     """The name of a new folder beside ``out`` (hidden, with this process's id) in which a
     run writes its files before `replace_folder` puts it in ``out``'s place."""
     out = _real(out)
-    return out.parent / f".{out.name}.cavmerge-new-{os.getpid()}-{secrets.token_hex(4)}"
+    return out.parent / f".{out.name}.cavmerge-new-{os.getpid()}-{_token()}"
 
 
 def recover_stale_stages(out: Path) -> None:
@@ -564,7 +569,7 @@ def replace_folder(stage: Path, out: Path, own: Sequence[str] = RUN_FILES) -> No
     if _exchange(stage, out):
         shutil.rmtree(stage, ignore_errors=True)  # the earlier folder, under the stage's name now
     else:
-        aside = out.parent / f".{out.name}.cavmerge-old-{os.getpid()}-{secrets.token_hex(4)}"
+        aside = out.parent / f".{out.name}.cavmerge-old-{os.getpid()}-{_token()}"
         os.rename(out, aside)  # a kill between the two renames: `recover_stale_stages` puts it back
         os.rename(stage, out)
         shutil.rmtree(aside, ignore_errors=True)

@@ -127,7 +127,7 @@ def test_unnamed_file_lives_on_the_nearest_existing_folder(tmp_path):
 @pytest.mark.skipif(not UNNAMED, reason="no O_TMPFILE here")
 def test_commit_retries_a_taken_name_and_copies_where_linking_fails(tmp_path, monkeypatch, umask027):
     names = iter(["aaaa", "bbbb", "cccc"])
-    monkeypatch.setattr(cio.secrets, "token_hex", lambda n: next(names))
+    monkeypatch.setattr(cio, "_token", lambda: next(names))
     (tmp_path / ".s.csv.aaaa.tmp").write_text("taken")
     with cio.atomic_stream(tmp_path / "s.csv") as f:
         f.write("linked")
@@ -411,7 +411,7 @@ def test_versions_goes_on_past_a_missing_library(monkeypatch):
             raise metadata.PackageNotFoundError(pkg)
         return "1.0"
 
-    monkeypatch.setattr(cio.metadata, "version", version)
+    monkeypatch.setattr(metadata, "version", version)  # versions() imports it when called
     v = cio.versions()
     assert list(v) == [
         "cavmerge", "python", "libsumo", "casadi", "numpy", "scipy", "pandas", "torch", "stable-baselines3"

@@ -29,11 +29,16 @@ def cache_dir() -> Path:
 
 
 def build(
-    stem: str, source: str, flags: tuple[str, ...], load: Callable[[Path], T | None], what: str, key: str = ""
-) -> T | None:
+    stem: str, source: str | Callable[[], str], flags: tuple[str, ...], load: Callable[[Path], T | None],
+    what: str, key: str = "", source_id: str | None = None,
+) -> T | None:  # fmt: skip
     """``load(path)`` of ``source`` compiled with ``flags`` (from the cache, or built now), or
     None where there is no compiler or the build fails (``what``: the library's name in the
-    warnings, e.g. "the SQP kernel"; ``key``: more that the cached build depends on)."""
+    warnings, e.g. "the SQP kernel"; ``key``: more that the cached build depends on).
+
+    ``source_id``: what determines the source, standing in for it in the cache key, with
+    ``source`` a callable that writes it only when it must be compiled (the SQP kernel's
+    generated C costs ~0.15 s to write, its Functions' serialisation ~0.02 s)."""
     import hashlib
     import platform
     import shutil
@@ -44,12 +49,15 @@ def build(
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         return None
-    digest = hashlib.sha256(f"{source}|{flags}|{platform.machine()}|{key}".encode()).hexdigest()[:20]
+    if source_id is None and callable(source):
+        source = source()
+    ident = source if source_id is None else f"id:{source_id}"
+    digest = hashlib.sha256(f"{ident}|{flags}|{platform.machine()}|{key}".encode()).hexdigest()[:20]
     path = cache_dir() / f"{stem}_{digest}.so"
     if not path.is_file():
         with temporary_dir("cavmerge_kernel_") as tmp:
             src, lib = Path(tmp) / f"{stem}.c", Path(tmp) / f"{stem}.so"
-            src.write_text(source)
+            src.write_text(source() if callable(source) else source)
             cmd = [cc, *flags, "-o", str(lib), str(src), "-lm"]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:

@@ -615,18 +615,14 @@ class _CondensedSQP:
         opts: dict = {}
         if settings.jit and solver_cache.has_compiler():
             opts = solver_cache.jit_options()
-        self.derivs = _BufferedCall(
-            solver_cache.build(name, fun, opts, lambda o: ca.Function(name, [w, P], [derivs], o))
-        )
+        # the Python loop's derivatives (JIT-compiled), built when first asked for (`derivs`):
+        # with the kernel only the tests and the benchmarks ask
+        self._derivs: _BufferedCall | None = None
+        self._derivs_of = (name, fun, opts, lambda o: ca.Function(name, [w, P], [derivs], o))
         self.sl_H = slice(0, nw * nw)
         self.sl_grad = slice(nw * nw, nw * nw + nw)
         self.sl_g = slice(nw * nw + nw, nw * nw + nw + ng)
         self.sl_J = slice(nw * nw + nw + ng, nw * nw + nw + ng + ng * nw)
-        # views of the output memory (fixed: `_BufferedCall`) that `run` hands to daqp, and the
-        # QP's bound vectors [w; rows], written in place each iteration
-        out = self.derivs._out
-        self._H, self._grad = out[self.sl_H].reshape(nw, nw), out[self.sl_grad]
-        self._g, self._J = out[self.sl_g], out[self.sl_J].reshape(-1, nw)
         self._upper, self._lower = np.empty(nw + ng), np.empty(nw + ng)
         # [x; g(x); cbf(x); violation] of the full NLP at w, as `_Problem.solver` gives it
         vs = v_of_w
@@ -659,6 +655,20 @@ class _CondensedSQP:
         self.lam_src_g = pb.shift_rows[self.rows]
         self.kernel = self._compiled(pb, settings, ca.Function("derivs", [w, P], [derivs]),
                                      ca.Function("finish", [w, P], [check]))  # fmt: skip
+        if self.kernel is None:
+            self.derivs  # noqa: B018 -- built now: the Python loop is the path
+
+    @property
+    def derivs(self) -> _BufferedCall:
+        """The Python loop's derivatives ``(w, p) -> [vec H; grad; g; vec J^T]`` (the JIT's, from
+        the disk cache), with `run`'s views of their output memory (fixed: `_BufferedCall`) that
+        it hands to daqp: built at the first call (~0.03 s a problem at a CLI start)."""
+        if self._derivs is None:
+            self._derivs = _BufferedCall(solver_cache.build(*self._derivs_of))
+            out, nw = self._derivs._out, self.nw
+            self._H, self._grad = out[self.sl_H].reshape(nw, nw), out[self.sl_grad]
+            self._g, self._J = out[self.sl_g], out[self.sl_J].reshape(-1, nw)
+        return self._derivs
 
     def _compiled(
         self, pb: _Problem, settings: MPCSettings, derivs: ca.Function, finish: ca.Function
@@ -758,6 +768,7 @@ class MPC:
         self._warm: dict[Hashable, _Warm] = {}
         self._segments: dict[tuple[RoadName, bool], Segment] = {}
         self._segment_rows: dict[tuple[RoadName, bool], np.ndarray] = {}
+        self._lane_segments: dict[tuple[RoadName, bool], Segment] = {}  # `_lane_keep_steer`'s
 
     # ------------------------------------------------------------ warm start
     def reset(self, key: Hashable | None = None) -> None:
@@ -769,9 +780,14 @@ class MPC:
 
     def _lane_keep_steer(self, road: RoadName, x: np.ndarray) -> float:
         """Curvature feed-forward plus a heading correction (0 for a non-finite state)."""
-        if not np.all(np.isfinite(x)):
+        xf = x.tolist()
+        if not all(map(math.isfinite, xf)):
             return 0.0
-        seg = self.geometry.segment(road, self.geometry.arc_length(road, x[0], x[1]))
+        before = self.geometry.before_mp(road, xf[0], xf[1])
+        seg = self._lane_segments.get((road, before))
+        if seg is None:  # the lane's primitives before MP and from MP on (no back-off), cached
+            L = self.geometry.road(road).arc_length_m
+            seg = self._lane_segments[(road, before)] = self.geometry.segment(road, L - 1.0 if before else L)
         wb = self.limits.wheelbase_m
         ff = 0.0 if seg.kind == "line" else -wb / seg.radius_m
         psi_ref = float(
@@ -779,7 +795,8 @@ class MPC:
         )
         # turn the heading error away within one step: psi_dot = v phi / wb
         steer = ff + (psi_ref - x[2]) * wb / (self.settings.dt_s * max(x[3], 1.0))
-        return float(np.clip(steer, -self.limits.steer_max_rad, self.limits.steer_max_rad))
+        lim = self.limits.steer_max_rad
+        return float(min(max(steer, -lim), lim))  # np.clip's value (NaN stays NaN), without its cost
 
     def _initial_guess(self, key: Hashable, road: RoadName, x0: np.ndarray) -> np.ndarray:
         pb = self.problem

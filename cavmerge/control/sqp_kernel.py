@@ -34,6 +34,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     import ctypes
+    from collections.abc import Callable
 
     import casadi as ca
 
@@ -286,11 +287,28 @@ def source(derivs: ca.Function, finish: ca.Function) -> str:
     return cg.dump() + LOOP_SOURCE
 
 
-def _build(code: str, daqp_version: str) -> ctypes.CDLL | None:
-    """The kernel of ``code`` from the cache, or built now; None where it cannot be had."""
+def _build(
+    code: str | Callable[[], str], daqp_version: str, source_id: str | None = None
+) -> ctypes.CDLL | None:
+    """The kernel of ``code`` (or of what ``source_id`` names, ``code`` writing it when called)
+    from the cache, or built now; None where it cannot be had."""
     from cavmerge.control import c_build
 
-    return c_build.build("sqp", code, FLAGS, _load, "the SQP kernel", key=daqp_version)
+    return c_build.build("sqp", code, FLAGS, _load, "the SQP kernel", key=daqp_version, source_id=source_id)
+
+
+def source_id(derivs: ca.Function, finish: ca.Function) -> str:
+    """What determines `source`'s text: the two Functions (serialised), the loop and CasADi's
+    version (its code generator), as a digest."""
+    import hashlib
+
+    import casadi as ca
+
+    h = hashlib.sha256()
+    for part in (derivs.serialize(), finish.serialize(), LOOP_SOURCE, ca.__version__):
+        h.update(part.encode())
+        h.update(b"|")
+    return h.hexdigest()
 
 
 def _load(path: Path) -> ctypes.CDLL | None:
@@ -353,6 +371,7 @@ class SQPKernel:
         self._iters_ref, self._flag_ref = ctypes.byref(self._iters), ctypes.byref(self._flag)
         self._st_ref = ctypes.byref(self._st)
         self._solve = lib.cavmerge_sqp_solve
+        self._buf: tuple[tuple[np.ndarray, ...], tuple[int, ...]] | None = None  # `_buffers`
 
     def setup(
         self, nv: int, ngf: int, iw: np.ndarray, src_w: np.ndarray, src_g: np.ndarray, rows: np.ndarray,
@@ -372,6 +391,7 @@ class SQPKernel:
             islack, rho_w, Js_T = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
         self._setup = (*i64, islack, rho_w, Js_T)  # kept alive: the C side points into them
         self._nv, self._ngf = nv, ngf
+        self._buf = None
         self._lib.cavmerge_sqp_setup(
             self._handle, nv, ngf, self._n_finish, int(slacks is not None),
             *(a.ctypes.data for a in i64), islack.size, islack.ctypes.data, rho_w.ctypes.data,
@@ -385,22 +405,32 @@ class SQPKernel:
         iterations, new lam_g, new lam_x, check)``; verdict 0 accepted, 1 the SQP did not
         succeed (its status says how), 2 the hard problem needs the slacks, 3 the check failed.
         ``lam``: the previous solution's (lam_g, lam_x), or None (zeros)."""
-        new_g, new_x, check = np.empty(self._ngf), np.empty(self._nv), np.empty(self._n_finish)
-        g = np.ascontiguousarray(guess, dtype=float)
-        p = np.ascontiguousarray(p, dtype=float)
-        lam_g = lam_x = None
+        buf = self._buf
+        if buf is None or buf[0][0].size != p.size:
+            buf = self._buf = self._buffers(p.size)
+        (p_in, g_in, lg_in, lx_in, new_g, new_x, check), addr = buf
+        # into buffers whose addresses are known: an array's ``.ctypes.data`` costs ~3 us
+        p_in[:] = p
+        g_in[:] = guess
+        a_lg = a_lx = None
         if lam is not None:
-            lam_g, lam_x = (np.ascontiguousarray(a, dtype=float) for a in lam)
+            lg_in[:], lx_in[:] = lam
+            a_lg, a_lx = addr[2], addr[3]
         verdict = self._solve(
-            self._handle, p.ctypes.data, g.ctypes.data,
-            None if lam_g is None else lam_g.ctypes.data, None if lam_x is None else lam_x.ctypes.data,
-            new_g.ctypes.data, new_x.ctypes.data, check.ctypes.data,
+            self._handle, addr[0], addr[1], a_lg, a_lx, addr[4], addr[5], addr[6],
             self._st_ref, self._iters_ref, self._flag_ref,
         )  # fmt: skip
         status = STATUS[self._st.value]
         if self._st.value == 2:
             status = f"qp_failed({self._flag.value})"
-        return verdict, status, self._iters.value, new_g, new_x, check
+        return verdict, status, self._iters.value, new_g.copy(), new_x.copy(), check.copy()
+
+    def _buffers(self, n_p: int) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
+        """`solve`'s arrays (p, guess, lam_g, lam_x in; new lam_g, new lam_x, check out) and
+        their addresses, for ``n_p`` parameters (after `setup`)."""
+        sizes = (n_p, self._nv, self._ngf, self._nv, self._ngf, self._nv, self._n_finish)
+        arrays = tuple(np.zeros(n) for n in sizes)
+        return arrays, tuple(a.ctypes.data for a in arrays)
 
     def __del__(self) -> None:
         handle, self._handle = getattr(self, "_handle", None), None
@@ -451,7 +481,7 @@ def kernel_for(
     if found is None:
         return None
     daqp_lib, ver = found
-    lib = _build(source(derivs, finish), ver)
+    lib = _build(lambda: source(derivs, finish), ver, source_id(derivs, finish))
     if lib is None:
         return None
     return SQPKernel(lib, daqp_lib, nw, ng, max_iter, step_tol, bounds, finish.numel_out(0))

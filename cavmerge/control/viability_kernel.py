@@ -238,10 +238,20 @@ def _arguments(
     ]
     if not math.isfinite(sum(flat) + s_m + v_mps + length_m + decel_mps2 + travel_s + ic_rear_m):
         return None
-    nb = np.array(flat, dtype=float)
+    nb, nb_address = _scratch()[0]
+    nb[: len(flat)] = flat  # a buffer whose address is known (an array's ``.ctypes.data``: ~3 us)
     bp, bp_address = _barrier_row(barrier, *constants)
     args = (s_m, v_mps, length_m, decel_mps2, bp_address, travel_s, ic_rear_m, ip is not None, len(nbs))
-    return (*args, nb.ctypes.data), (nb, bp)
+    return (*args, nb_address), (nb, bp)
+
+
+@lru_cache(maxsize=1)
+def _scratch() -> tuple[tuple[np.ndarray, int], tuple[np.ndarray, int], tuple[np.ndarray, int]]:
+    """The one-call buffers and their addresses: the neighbours' rows (64 x 5), one
+    acceleration or result (a double), one verdict (a byte). One process, one thread at a
+    time: each call fills them before its C call and reads them right after it."""
+    arrays = (np.zeros(64 * 5), np.zeros(1), np.zeros(1, dtype=np.uint8))
+    return tuple((a, a.ctypes.data) for a in arrays)  # type: ignore[return-value]
 
 
 def viable_rows(
@@ -278,12 +288,11 @@ def viable_one(
     packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
     if packed is None:
         return None
-    import ctypes
-
-    acc, out = ctypes.c_double(accel), ctypes.c_uint8(0)
-    if lib.cavmerge_viable(1, ctypes.addressof(acc), *packed[0], ctypes.addressof(out)) != 0:
+    _, (acc, acc_address), (out, out_address) = _scratch()
+    acc[0] = accel
+    if lib.cavmerge_viable(1, acc_address, *packed[0], out_address) != 0:
         return None
-    return bool(out.value)
+    return bool(out[0])
 
 
 def bisect(
@@ -299,9 +308,7 @@ def bisect(
     packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
     if packed is None:
         return None
-    import ctypes
-
-    res = ctypes.c_double()
-    if lib.cavmerge_bisect(lo, hi, bisections, *packed[0], ctypes.byref(res)) != 0:
+    res, res_address = _scratch()[1]
+    if lib.cavmerge_bisect(lo, hi, bisections, *packed[0], res_address) != 0:
         return None
-    return res.value
+    return float(res[0])

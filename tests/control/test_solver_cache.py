@@ -14,9 +14,9 @@ SCRIPT = textwrap.dedent(
     """
     import json, logging, numpy as np
     logging.basicConfig(level=logging.DEBUG)
-    from cavmerge.control.mpc import MPC
+    from cavmerge.control.mpc import MPC, MPCSettings
     from cavmerge.control.theta import preset
-    m = MPC(); g = m.geometry
+    m = MPC(settings=MPCSettings(solver="fatrop")); g = m.geometry
     x = np.array([*g.point("merge", 0.0), g.heading("merge", 0.0), 9.0])
     us = [m.solve("v", x, "merge", preset("aggressive")).u.tolist() for _ in range(3)]
     import os
@@ -48,11 +48,12 @@ def test_second_process_loads_the_compiled_solver(tmp_path):
     if shutil.which("gcc") is None and shutil.which("cc") is None:
         pytest.skip("no C compiler: the solver is not JIT-compiled, nothing is cached")
     first, err1 = run(tmp_path)
-    # the default path (sqp) builds what its solves use: the SQP without slacks here
+    # the fatrop path JIT-compiles its solver through the cache (the sqp path's compiled
+    # kernel has a cache of its own, `c_build`; its JIT-compiled fallbacks are built lazily)
     files = sorted((tmp_path / "jit").glob("mpc_*.casadi"))
-    assert files and "built sqp_hard solver" in err1 and "loaded the compiled" not in err1
+    assert files and "built fatrop solver" in err1 and "loaded the compiled" not in err1
     second, err2 = run(tmp_path)
-    assert "loaded the compiled sqp_hard solver from the cache" in err2 and "built " not in err2
+    assert "loaded the compiled fatrop solver from the cache" in err2 and "built " not in err2
     assert second == pytest.approx(first, abs=1e-9)
     for f in files:
         f.write_bytes(b"not a casadi file")

@@ -82,6 +82,13 @@ class _KernelsOff:
 def test_the_kernel_is_built_and_used_where_a_compiler_is(fast):
     for hard in (True, False):
         assert isinstance(fast.problem.sqp(hard).kernel, sqp_kernel.SQPKernel)
+    # the Python loop's JIT-compiled derivatives are built only when asked for
+    mpc = MPC(GEOM, LIM, PRM, MPCSettings(solver="sqp"))
+    r = mpc.solve("ego", start("main", 20.0, 12.0), "main", THETA)
+    assert r.success and r.solver == "sqp"
+    sqp = mpc.problem.sqp(True)
+    assert sqp._derivs is None
+    assert sqp.derivs is sqp._derivs is not None and sqp._H.shape == (sqp.nw, sqp.nw)
 
 
 @pytest.mark.parametrize("hard", [True, False], ids=["hard", "slack"])
