@@ -89,21 +89,33 @@ def path_position(ego: Vehicle, other: Vehicle, geom: MergeGeometry) -> float | 
 
 
 def _ip_ic(
-    ego: Vehicle, k: int, order: Sequence[Vehicle], vs: Sequence[Vehicle], geom: MergeGeometry
+    ego: Vehicle, k: int, order: Sequence[Vehicle], vs: Sequence[Vehicle], L: dict[str, float]
 ) -> Neighbours:
-    """i_p: the nearest vehicle ahead on ``ego``'s path; i_c: ``order[k - 1]`` if it comes
-    from the other road and ``ego`` has not passed MP (``order[k]`` is ``ego``)."""
+    """i_p: the nearest vehicle ahead on ``ego``'s path (`path_position`, inlined over the roads'
+    arc lengths ``L`` by id: the same comparisons of the same doubles); i_c: ``order[k - 1]``
+    if it comes from the other road and ``ego`` has not passed MP (``order[k]`` is ``ego``)."""
     ip, best = None, math.inf
+    s_ego, L_ego, road = ego.s_m, L[ego.vid], ego.road
+    past = s_ego > L_ego
     for other in vs:
         if other is ego:
             continue
-        p = path_position(ego, other, geom)
-        if p is not None and ego.s_m < p < best:
+        if other.road == road:
+            p = other.s_m
+        elif past and other.s_m > L[other.vid]:  # both on the exit
+            p = L_ego + (other.s_m - L[other.vid])
+        else:
+            continue
+        if s_ego < p < best:
             ip, best = other, p
     ic = None
-    if k > 0 and order[k - 1].road != ego.road and ego.d_prev_m > 0.0:
+    if k > 0 and order[k - 1].road != road and ego.d_prev_m > 0.0:
         ic = order[k - 1]
     return ip, ic
+
+
+def _lengths(vs: Sequence[Vehicle], geom: MergeGeometry) -> dict[str, float]:
+    return {v.vid: geom.road(v.road).arc_length_m for v in vs}
 
 
 def neighbours(
@@ -112,7 +124,8 @@ def neighbours(
     """(i_p, i_c) of every vehicle, by id, in the order through MP."""
     vs = list(vehicles)
     order = in_order(vs, sequencing, geom)
-    return {ego.vid: _ip_ic(ego, k, order, vs, geom) for k, ego in enumerate(order)}
+    L = _lengths(vs, geom)
+    return {ego.vid: _ip_ic(ego, k, order, vs, L) for k, ego in enumerate(order)}
 
 
 def neighbours_of(
@@ -120,14 +133,19 @@ def neighbours_of(
 ) -> Neighbours:
     """(i_p, i_c) of ``ego`` among ``vehicles`` (which holds ``ego``)."""
     order = in_order(vehicles, sequencing, geom)
-    return _ip_ic(ego, next(k for k, v in enumerate(order) if v is ego), order, vehicles, geom)
+    k = next(k for k, v in enumerate(order) if v is ego)
+    return _ip_ic(ego, k, order, vehicles, _lengths(vehicles, geom))
 
 
 # ---------------------------------------------------------------- the bumpers
 def rear_bumper(states: np.ndarray, length_m: float) -> np.ndarray:
     """States (..., 4) with the position moved from the front to the rear bumper, ``length_m``
     back along each state's heading."""
-    out = np.array(states, dtype=float, copy=True)
+    return _moved_back(np.array(states, dtype=float, copy=True), length_m)
+
+
+def _moved_back(out: np.ndarray, length_m: float) -> np.ndarray:
+    """``out`` (..., 4) with its positions moved ``length_m`` back along its headings, in place."""
     out[..., 0] -= length_m * np.cos(out[..., 2])
     out[..., 1] -= length_m * np.sin(out[..., 2])
     return out
@@ -144,7 +162,7 @@ def rear_point(geom: MergeGeometry, road: RoadName, states: np.ndarray, length_m
     flat = out.reshape(-1, 4)
     # Python floats (the same doubles): the geometry's scalar math without NumPy scalars' overhead
     flat[:, 2] = geom.headings_at(road, flat[:, :2].tolist())
-    return rear_bumper(out, length_m)
+    return _moved_back(out, length_m)  # `rear_bumper` of its own copy
 
 
 # ----------------------------------------------------------------- the advance
