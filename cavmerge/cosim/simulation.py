@@ -299,7 +299,7 @@ class MergeSimulation:
         # current-state values asked for many times a step (each CAV's neighbours, filter, rows), by
         # (kind, road, the state's bytes): a pure function of its key, so a hit is the same value;
         # emptied at every step
-        self._memo: dict[tuple[str, str, bytes], object] = {}
+        self._memo: dict[tuple[object, ...], object] = {}
         self._table: _NeighbourTable | None = None  # during `_solve_cavs` only
 
     # ------------------------------------------------------------- lifecycle
@@ -560,9 +560,15 @@ class MergeSimulation:
                 elif veh.s_m < L and self._order_key(o) < key:  # the merge barrier's, also past MP
                     others.append(o)
         ics = []
+        memo = self._memo  # a merge predecessor's Braking is the same for every ego of the step
         for o in others:
-            L_o = self.geom.road(o.road).arc_length_m
-            ics.append(Braking(L_o - o.s_m, self._lane_speed(o.road, o.x), self._decel(o), hold(o)))
+            h = hold(o)
+            key = ("ic", o.vid, h)
+            b = memo.get(key)
+            if b is None:
+                L_o = self.geom.road(o.road).arc_length_m
+                b = memo[key] = Braking(L_o - o.s_m, self._lane_speed(o.road, o.x), self._decel(o), h)
+            ics.append(b)  # type: ignore[arg-type]
         ip = None
         if lead is not None:  # the gap as the rear-end barrier measures it (along the leader's heading)
             gap = self._rear_gap(veh, lead.road, lead.x)
