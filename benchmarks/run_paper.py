@@ -40,7 +40,11 @@ timed by wrappers) and inside the MPC solver path as ``MPCResult.solve_ms`` time
 (``solve_share``), and the counts; then ``speedup_vs_against`` (this tree's vehicle-steps/s
 over REV's, wall time) and ``cpu_speedup_vs_against`` (the same per second of the run's process
 CPU time: on a shared machine the wall time is mostly time-slicing, the CPU time much less
-so), ``counts_equal`` (infeasible steps, breaches, collisions), and
+so), ``speedup_pairs`` (each pair's REV wall time over this tree's: the two runs of a pair
+are adjacent in time, so a machine that speeds up and slows down under other tenants' load
+moves both) with its median ``speedup_pairs_median``, ``speedup_best`` (the fastest run of
+REV over the fastest of this tree: the least disturbed of each), ``counts_equal``
+(infeasible steps, breaches, collisions), and
 ``vehicles_csv_byte_equal`` / ``vehicles_csv_max_abs_diff`` (the first runs' vehicles.csv of
 the two trees). Uncommitted changes of this tree are timed as they are (``this_dirty``).
 
@@ -276,6 +280,9 @@ def against(rev: str, solver: str, controller: str, seed: int, repeat: int) -> d
         )
     this, base = _summary(recs["this"]), _summary(recs["against"])
     counts = ("collisions", "breaches", "infeasible_total")
+    # each pair's two runs are adjacent in time: their ratio sees the same machine (module doc)
+    pairs = [b["wall_s"] / t["wall_s"] for t, b in zip(recs["this"], recs["against"], strict=True)]
+    best = min(r["wall_s"] for r in recs["against"]) / min(r["wall_s"] for r in recs["this"])
     return {
         "against": rev,
         "against_commit": commit,
@@ -289,6 +296,9 @@ def against(rev: str, solver: str, controller: str, seed: int, repeat: int) -> d
         "against_run": base,
         "speedup_vs_against": round(this["vehicle_steps_per_s"] / base["vehicle_steps_per_s"], 3),
         "cpu_speedup_vs_against": round(this["vehicle_steps_per_cpu_s"] / base["vehicle_steps_per_cpu_s"], 3),
+        "speedup_pairs": [round(r, 3) for r in pairs],
+        "speedup_pairs_median": round(statistics.median(pairs), 3),
+        "speedup_best": round(best, 3),
         "compiled_share": this["compiled_share"],
         "solve_share": this["solve_share"],
         "counts_equal": all(this[c] == base[c] for c in counts),
