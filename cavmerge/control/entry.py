@@ -303,6 +303,46 @@ def braking_viable_many(
     return ~bad
 
 
+def filter_viable(
+    s_m: float,
+    v_mps: float,
+    length_m: float,
+    decel_mps2: float,
+    barrier: bf.BarrierParams,
+    neighbours: tuple[Braking | None, tuple[Braking, ...]],
+    travel_s: float,
+    accel_mps2: float,
+    lo: float,
+    bisections: int,
+    ic_rear_m: float = 0.0,
+    *,
+    compiled: bool = True,
+) -> tuple[bool, float]:
+    """The safety filter's two questions: whether ``accel_mps2`` held over ``travel_s`` is
+    viable (`braking_viable`), and when it is not, the largest viable acceleration in
+    [``lo``, ``accel_mps2``] (`bisect_viable`): ``(viable, that acceleration, or accel_mps2
+    when viable)``. One kernel call where the kernel decides both (the same rows, the same
+    results), else the two calls."""
+    ip, ics = neighbours
+    if compiled and (ip is not None or ics):
+        out = viability_kernel.filter_accel(
+            s_m, v_mps, length_m, decel_mps2, barrier, ip, tuple(ics), travel_s, float(accel_mps2), lo,
+            bisections, ic_rear_m, _KERNEL_CONSTANTS,
+        )  # fmt: skip
+        if out is not None:
+            return out
+    viable = braking_viable(
+        s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s=travel_s, accel_mps2=accel_mps2,
+        ic_rear_m=ic_rear_m,
+    )  # fmt: skip
+    if viable:
+        return True, accel_mps2
+    return False, bisect_viable(
+        s_m, v_mps, length_m, decel_mps2, barrier, neighbours, travel_s, lo, accel_mps2, bisections,
+        ic_rear_m, compiled=compiled,
+    )  # fmt: skip
+
+
 def bisect_viable(
     s_m: float,
     v_mps: float,

@@ -175,6 +175,27 @@ int cavmerge_bisect(double lo, double hi, int bisections, double s, double v0, d
     *res = lo;
     return 0;
 }
+
+/* the safety filter's question in one call: *viable = whether a0 is viable; when it is not, *res =
+   cavmerge_bisect(lo, a0, bisections) on the same neighbours (else *res = a0) */
+int cavmerge_filter(double a0, double lo, int bisections, double s, double v0, double L, double dec,
+                    const double *bp, double travel, double ic_rear, int has_ip, int n_nb,
+                    const double *nb, unsigned char *viable, double *res) {
+    check_t c;
+    double hi = a0;
+    if (setup(&c, s, v0, L, dec, bp, travel, ic_rear, has_ip, n_nb, nb)) return -1;
+    *viable = (unsigned char)row_viable(&c, a0);
+    *res = a0;
+    if (*viable) return 0;
+    *res = lo;
+    if (!row_viable(&c, lo)) return 0;
+    for (int i = 0; i < bisections; i++) {
+        double mid = 0.5 * (lo + hi);
+        if (row_viable(&c, mid)) lo = mid; else hi = mid;
+    }
+    *res = lo;
+    return 0;
+}
 """
 
 _lib: ctypes.CDLL | bool | None = False  # False: not tried yet; None: unavailable
@@ -199,7 +220,8 @@ def _load(path: Path) -> ctypes.CDLL | None:
     common = [d, d, d, d, p, d, d, i, i, p]  # s, v0, L, decel, bp, travel, ic_rear, has_ip, n_nb, nb
     lib.cavmerge_viable.argtypes = [i, p, *common, p]
     lib.cavmerge_bisect.argtypes = [d, d, i, *common, p]
-    lib.cavmerge_viable.restype = lib.cavmerge_bisect.restype = i
+    lib.cavmerge_filter.argtypes = [d, d, i, *common, p, p]
+    lib.cavmerge_viable.restype = lib.cavmerge_bisect.restype = lib.cavmerge_filter.restype = i
     return lib
 
 
@@ -312,3 +334,22 @@ def bisect(
     if lib.cavmerge_bisect(lo, hi, bisections, *packed[0], res_address) != 0:
         return None
     return float(res[0])
+
+
+def filter_accel(
+    s_m: float, v_mps: float, length_m: float, decel_mps2: float, barrier: BarrierParams,
+    ip: Braking | None, ics: tuple[Braking, ...], travel_s: float, accel: float, lo: float,
+    bisections: int, ic_rear_m: float, constants: tuple[float, float, float],
+) -> tuple[bool, float] | None:  # fmt: skip
+    """`viable_one` for ``accel`` and, when it is not viable, `bisect` from ``lo`` to it, in one
+    call: ``(viable, the bisection's result, or accel when viable)``, or None (as `viable_rows`)."""
+    lib = kernel()
+    if lib is None or not (math.isfinite(accel) and math.isfinite(lo)):
+        return None
+    packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
+    if packed is None:
+        return None
+    _, (res, res_address), (out, out_address) = _scratch()
+    if lib.cavmerge_filter(accel, lo, bisections, *packed[0], out_address, res_address) != 0:
+        return None
+    return bool(out[0]), float(res[0])

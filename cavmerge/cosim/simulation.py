@@ -57,7 +57,7 @@ import numpy as np
 from cavmerge.config import Scenario
 from cavmerge.control import barriers as bf
 from cavmerge.control.dynamics import plant_step
-from cavmerge.control.entry import Braking, EntryCheck, bisect_viable, braking_viable, check_entry
+from cavmerge.control.entry import Braking, EntryCheck, braking_viable, check_entry, filter_viable
 from cavmerge.control.geometry import MergeGeometry, RoadName, boundary_margins
 from cavmerge.control.mpc import MPC, MPCResult
 from cavmerge.control.prediction import MergeNeighbour, merge_neighbour, predict_states
@@ -622,7 +622,13 @@ class MergeSimulation:
         a_min = self.limits.a_min_mps2
         a0 = float(res.u[0])
         nb = self._braking_neighbours(veh, applied)  # once: the bisection only moves the ego's input
-        if self._viable(veh, a0, nb):
+        # is a0 viable, and if not, the largest viable acceleration (viability is monotone in
+        # the acceleration: a bisection), in one call (`entry.filter_viable`)
+        viable, a = filter_viable(
+            veh.s_m, float(veh.x[3]), self.geom.road(veh.road).arc_length_m, -a_min, self.barrier, nb,
+            self.dt, a0, a_min, FILTER_BISECTIONS, self.length_m,
+        )  # fmt: skip
+        if viable:
             if res.fallback != "least_violation":
                 return res
             # an infeasible step's steer is not held by the boundary barriers (the least-violation
@@ -630,11 +636,6 @@ class MergeSimulation:
             # lane-keeping steer (a CAV entering closing on its i_c swerved 2.5 m to the left edge
             # over three such steps and crossed it by 0.16 m)
             a = a0
-        else:
-            a = bisect_viable(  # viability is monotone in the acceleration: bisect for the largest
-                veh.s_m, float(veh.x[3]), self.geom.road(veh.road).arc_length_m, -a_min, self.barrier, nb,
-                self.dt, a_min, a0, FILTER_BISECTIONS, self.length_m,
-            )  # fmt: skip
         # the backup's steer keeps the lane (the braking fallback's): the MPC's steer was chosen
         # for its own acceleration and plan, which the trimmed input no longer follows
         steer = float(self.mpc.brake_input(veh.road, veh.x)[1])

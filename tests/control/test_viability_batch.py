@@ -19,6 +19,7 @@ from cavmerge.control.entry import (
     bisect_viable,
     braking_viable,
     braking_viable_many,
+    filter_viable,
 )
 
 BARRIER = BarrierParams()
@@ -139,6 +140,25 @@ def test_the_filters_batched_bisection_is_the_sequential_bisection(seed, compile
         assert batched == lo  # bit for bit
         checked += 1
     assert checked > 20
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["kernel", "numpy"])
+def test_the_filters_one_call_is_its_check_then_its_bisection(compiled):
+    """`filter_viable` (the kernel's one call) answers as `braking_viable` for the input and,
+    where that fails, as `bisect_viable` from a_min to it, bit for bit."""
+    from cavmerge.cosim import simulation
+
+    rng = np.random.default_rng(5)
+    n, seen = simulation.FILTER_BISECTIONS, set()
+    for _ in range(300):
+        s, v, ip, ics = _case(rng)
+        a0 = float(rng.choice([rng.uniform(-5, 4), 0.0, -5.0]))
+        viable = braking_viable(s, v, L, 5.0, BARRIER, ip, ics, 0.2, a0, 3.4)
+        expect = a0 if viable else bisect_viable(s, v, L, 5.0, BARRIER, (ip, ics), 0.2, -5.0, a0, n, 3.4)
+        got = filter_viable(s, v, L, 5.0, BARRIER, (ip, ics), 0.2, a0, -5.0, n, 3.4, compiled=compiled)
+        assert got == (viable, expect) and type(got[0]) is bool
+        seen.add((viable, expect == -5.0))
+    assert seen >= {(True, False), (False, False), (False, True)}  # viable, bisected, and lo itself
 
 
 def test_the_compiled_kernel_is_built_and_used_where_a_compiler_is():
