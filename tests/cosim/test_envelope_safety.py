@@ -154,6 +154,9 @@ def test_past_mp_check_removes_the_breach_traced_on_the_envelope(monkeypatch):
     assert summary["breaches"] + summary["breaches_not_counted"] == 0 and summary["collisions"] == 0
     full = sim_module.braking_viable
     monkeypatch.setattr(sim_module, "braking_viable", lambda *a, **k: full(*a, **{**k, "ic_rear_m": 0.0}))
+    # the safety filter asks its check and bisection in one call: ic_rear_m is its 11th argument
+    both = sim_module.filter_viable
+    monkeypatch.setattr(sim_module, "filter_viable", lambda *a, **k: both(*a[:10], 0.0, **k))
     assert _run(sc, "random", 2)[2]["breaches"] > 0
 
 
