@@ -102,6 +102,7 @@ def instrument(t: Timers, problem: mpc_mod._Problem) -> None:
     if lib is not None:
         lib.cavmerge_viable = t.wrap(lib.cavmerge_viable, "compiled_other")
         lib.cavmerge_bisect = t.wrap(lib.cavmerge_bisect, "compiled_other")
+        lib.cavmerge_filter = t.wrap(lib.cavmerge_filter, "compiled_other")
     for domain in SUMO_DOMAINS:
         cls = getattr(libsumo, domain, None)
         for name in [n for n in vars(cls) if not n.startswith("_")] if cls is not None else []:
