@@ -148,6 +148,17 @@ static int setup(check_t *c, double s, double v0, double L, double dec, const do
     return 0;
 }
 
+/* lo if lo is not viable, else `bisections` halvings of [lo, hi], each keeping the upper half when
+   its midpoint 0.5 * (a + b) is viable */
+static double bisect_rows(const check_t *c, double lo, double hi, int bisections) {
+    if (!row_viable(c, lo)) return lo;
+    for (int i = 0; i < bisections; i++) {
+        double mid = 0.5 * (lo + hi);
+        if (row_viable(c, mid)) lo = mid; else hi = mid;
+    }
+    return lo;
+}
+
 /* entry.braking_viable_many: out[r] = 1 if acceleration acc[r] is viable. bp = (ellipse a2, phi_r,
    delta, margin, tol, sample step); nb: n_nb rows of 5 (i_p first if has_ip, then i_c's) */
 int cavmerge_viable(int k, const double *acc, double s, double v0, double L, double dec, const double *bp,
@@ -166,13 +177,7 @@ int cavmerge_bisect(double lo, double hi, int bisections, double s, double v0, d
                     const double *nb, double *res) {
     check_t c;
     if (setup(&c, s, v0, L, dec, bp, travel, ic_rear, has_ip, n_nb, nb)) return -1;
-    *res = lo;
-    if (!row_viable(&c, lo)) return 0;
-    for (int i = 0; i < bisections; i++) {
-        double mid = 0.5 * (lo + hi);
-        if (row_viable(&c, mid)) lo = mid; else hi = mid;
-    }
-    *res = lo;
+    *res = bisect_rows(&c, lo, hi, bisections);
     return 0;
 }
 
@@ -182,18 +187,9 @@ int cavmerge_filter(double a0, double lo, int bisections, double s, double v0, d
                     const double *bp, double travel, double ic_rear, int has_ip, int n_nb,
                     const double *nb, unsigned char *viable, double *res) {
     check_t c;
-    double hi = a0;
     if (setup(&c, s, v0, L, dec, bp, travel, ic_rear, has_ip, n_nb, nb)) return -1;
     *viable = (unsigned char)row_viable(&c, a0);
-    *res = a0;
-    if (*viable) return 0;
-    *res = lo;
-    if (!row_viable(&c, lo)) return 0;
-    for (int i = 0; i < bisections; i++) {
-        double mid = 0.5 * (lo + hi);
-        if (row_viable(&c, mid)) lo = mid; else hi = mid;
-    }
-    *res = lo;
+    *res = *viable ? a0 : bisect_rows(&c, lo, a0, bisections);
     return 0;
 }
 """
@@ -276,6 +272,20 @@ def _scratch() -> tuple[tuple[np.ndarray, int], tuple[np.ndarray, int], tuple[np
     return tuple((a, a.ctypes.data) for a in arrays)  # type: ignore[return-value]
 
 
+def _ready(
+    finite: bool, s_m: float, v_mps: float, length_m: float, decel_mps2: float, barrier: BarrierParams,
+    ip: Braking | None, ics: tuple[Braking, ...], travel_s: float, ic_rear_m: float,
+    constants: tuple[float, float, float],
+) -> tuple[ctypes.CDLL, tuple] | None:  # fmt: skip
+    """(the kernel, its common arguments `_arguments`) for a call whose own inputs are
+    ``finite``, or None: no kernel, a non-finite input, more than 64 neighbours."""
+    lib = kernel()
+    if lib is None or not finite:
+        return None
+    packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
+    return None if packed is None else (lib, packed)
+
+
 def viable_rows(
     s_m: float, v_mps: float, length_m: float, decel_mps2: float, barrier: BarrierParams,
     ip: Braking | None, ics: tuple[Braking, ...], travel_s: float, accels: np.ndarray,
@@ -284,13 +294,12 @@ def viable_rows(
     """`entry.braking_viable_many`'s verdicts (k,) from the kernel, or None (no kernel, a
     non-finite input, more than 64 neighbours): then the NumPy path decides. ``constants``:
     (margin [m], tolerance, sample spacing [s]) of the check."""
-    lib = kernel()
     acc = np.ascontiguousarray(accels, dtype=float)
-    if lib is None or not np.isfinite(acc).all():
+    ready = _ready(bool(np.isfinite(acc).all()), s_m, v_mps, length_m, decel_mps2, barrier, ip, ics,
+                   travel_s, ic_rear_m, constants)  # fmt: skip
+    if ready is None:
         return None
-    packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
-    if packed is None:
-        return None
+    lib, packed = ready
     out = np.zeros(acc.size, dtype=np.uint8)
     if lib.cavmerge_viable(acc.size, acc.ctypes.data, *packed[0], out.ctypes.data) != 0:
         return None
@@ -304,12 +313,11 @@ def viable_one(
 ) -> bool | None:  # fmt: skip
     """`viable_rows` for the one acceleration ``accel`` (the safety filter's first question,
     without the arrays of a batch): its verdict, or None (as `viable_rows`)."""
-    lib = kernel()
-    if lib is None or not math.isfinite(accel):
+    ready = _ready(math.isfinite(accel), s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s,
+                   ic_rear_m, constants)  # fmt: skip
+    if ready is None:
         return None
-    packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
-    if packed is None:
-        return None
+    lib, packed = ready
     _, (acc, acc_address), (out, out_address) = _scratch()
     acc[0] = accel
     if lib.cavmerge_viable(1, acc_address, *packed[0], out_address) != 0:
@@ -324,12 +332,11 @@ def bisect(
 ) -> float | None:  # fmt: skip
     """`entry.bisect_viable`'s result from the kernel (the sequential bisection: ``bisections + 1``
     rows checked, not the whole tree), or None (as `viable_rows`)."""
-    lib = kernel()
-    if lib is None or not (math.isfinite(lo) and math.isfinite(hi)):
+    ready = _ready(math.isfinite(lo) and math.isfinite(hi), s_m, v_mps, length_m, decel_mps2, barrier,
+                   ip, ics, travel_s, ic_rear_m, constants)  # fmt: skip
+    if ready is None:
         return None
-    packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
-    if packed is None:
-        return None
+    lib, packed = ready
     res, res_address = _scratch()[1]
     if lib.cavmerge_bisect(lo, hi, bisections, *packed[0], res_address) != 0:
         return None
@@ -343,12 +350,11 @@ def filter_accel(
 ) -> tuple[bool, float] | None:  # fmt: skip
     """`viable_one` for ``accel`` and, when it is not viable, `bisect` from ``lo`` to it, in one
     call: ``(viable, the bisection's result, or accel when viable)``, or None (as `viable_rows`)."""
-    lib = kernel()
-    if lib is None or not (math.isfinite(accel) and math.isfinite(lo)):
+    ready = _ready(math.isfinite(accel) and math.isfinite(lo), s_m, v_mps, length_m, decel_mps2, barrier,
+                   ip, ics, travel_s, ic_rear_m, constants)  # fmt: skip
+    if ready is None:
         return None
-    packed = _arguments(s_m, v_mps, length_m, decel_mps2, barrier, ip, ics, travel_s, ic_rear_m, constants)
-    if packed is None:
-        return None
+    lib, packed = ready
     _, (res, res_address), (out, out_address) = _scratch()
     if lib.cavmerge_filter(accel, lo, bisections, *packed[0], out_address, res_address) != 0:
         return None

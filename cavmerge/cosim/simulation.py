@@ -738,7 +738,7 @@ class MergeSimulation:
         res = results.get(other.vid)
         if res is None:
             return None
-        key = ("finite", other.vid, b"")  # the step's results do not change once solved
+        key = ("finite", other.vid)  # the step's results do not change once solved
         finite = self._memo.get(key)
         if finite is None or finite[0] is not res:
             finite = self._memo[key] = (res, bool(np.isfinite(res.plan_x).all()))
