@@ -23,7 +23,13 @@ from cavmerge.interrupts import raise_if_interrupted
 from cavmerge.io import (
     atomic_save,
 )
-from cavmerge.rl.checkpoints import CKPT_PREFIX, list_checkpoints
+from cavmerge.rl.checkpoints import (
+    CKPT_PREFIX,
+    EXACT_FORMAT,
+    list_checkpoints,
+    state_path,
+    write_exact_state,
+)
 from cavmerge.rl.sac import DualRateSAC
 
 log = logging.getLogger(__name__)
@@ -231,10 +237,15 @@ class StepCheckpoints(CheckpointCallback):
     """Model + replay buffer at every multiple of ``save_freq`` env steps (counted from
     step 0, also across ``--resume``), atomically; keeps the newest ``keep``.
 
+    A fleet training's (`FleetSAC`) scheduled checkpoints are EXACT: written once the
+    step's transition is done with (every callback run, its episode counted), with the
+    state that continues the run bit for bit (``sac_state_<N>_steps.pkl``, written first,
+    `FleetSAC.exact_state`); ``--resume`` starts from the newest exact one.
+
     A checkpoint off that schedule (of a Ctrl-C, or at a total not a multiple of it) is
     kept only while it is the newest: once a run resumed from it writes the next one, the
-    folder holds what an uninterrupted run's does. A replay buffer whose model zip never
-    came (killed between the two renames) goes too."""
+    folder holds what an uninterrupted run's does. A replay buffer or exact state whose
+    model zip never came (killed between the renames) goes too."""
 
     def __init__(
         self,
@@ -252,31 +263,49 @@ class StepCheckpoints(CheckpointCallback):
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.save_freq == 0:
-            self.save(self.model)
+            if hasattr(self.model, "exact_state"):  # `FleetSAC`: with its exact state, once
+                self.model._fleet_checkpoint_due = self.save_exact  # the step is done with
+            else:
+                self.save(self.model)
         return True
 
-    def save(self, model: Any) -> Path:
-        """Save ``model``'s checkpoint at its current step (once per step); the model's path."""
+    def save_exact(self, model: Any, rollout_done: int) -> Path:
+        """The checkpoint with the model's exact state (`FleetSAC.exact_state`), written
+        first: a resume from it continues the run bit for bit."""
+        return self.save(model, {"format": EXACT_FORMAT, **model.exact_state(rollout_done)})
+
+    def save(self, model: Any, exact: dict[str, Any] | None = None) -> Path:
+        """Save ``model``'s checkpoint at its current step (once per step), with ``exact``
+        (its exact state) if given; the model's path."""
         self.num_timesteps = int(model.num_timesteps)
         model_path = Path(self._checkpoint_path(extension="zip"))
         if self.last_saved_step == self.num_timesteps:
             return model_path
+        folder = Path(self.save_path)
+        folder.mkdir(parents=True, exist_ok=True)
+        if exact is not None:
+            write_exact_state(state_path(folder, self.num_timesteps), exact)
+        else:  # (one left at this step by an earlier invocation would call it exact)
+            state_path(folder, self.num_timesteps).unlink(missing_ok=True)
         buffer_path = Path(self._checkpoint_path("replay_buffer_", extension="pkl"))
         atomic_save(model.save_replay_buffer, buffer_path)
         atomic_save(model.save, model_path)  # the model's zip marks a complete checkpoint
         self.last_saved_step = self.num_timesteps
         log.info("checkpoint at step %d: %s", self.num_timesteps, model_path)
-        found = list_checkpoints(Path(self.save_path))
+        found = list_checkpoints(folder)
         off_schedule = [c for c in found[:-1] if c.steps % self.save_freq != 0]
         every = self.keep_policies_every
         for old in off_schedule + [c for c in found if c not in off_schedule][: -self.keep]:
             if not (every and old.steps % every == 0):  # a selection candidate keeps its policy
                 old.model.unlink(missing_ok=True)
             old.replay_buffer.unlink(missing_ok=True)
-        for buf in Path(self.save_path).glob(f"{CKPT_PREFIX}_replay_buffer_*_steps.pkl"):
-            m = re.fullmatch(rf"{CKPT_PREFIX}_replay_buffer_(\d+)_steps\.pkl", buf.name)
-            if m and not (Path(self.save_path) / f"{CKPT_PREFIX}_{m.group(1)}_steps.zip").exists():
-                buf.unlink(missing_ok=True)
+            if old.state is not None:
+                old.state.unlink(missing_ok=True)
+        for kind in ("replay_buffer_", "state_"):  # of a checkpoint whose model zip never came
+            for part in folder.glob(f"{CKPT_PREFIX}_{kind}*_steps.pkl"):
+                m = re.fullmatch(rf"{CKPT_PREFIX}_{kind}(\d+)_steps\.pkl", part.name)
+                if m and not (folder / f"{CKPT_PREFIX}_{m.group(1)}_steps.zip").exists():
+                    part.unlink(missing_ok=True)
         if self.on_saved is not None:
             self.on_saved(self.num_timesteps)
         return model_path

@@ -28,6 +28,7 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from cavmerge.rl.checkpoints import list_checkpoints
     from cavmerge.rl.train import TrainingInterrupted, one_line, train
 
     if args.check:
@@ -46,9 +47,11 @@ def _train(args: argparse.Namespace) -> int:
     except TrainingInterrupted as exc:
         r = exc.result
         by = "" if exc.signum == signal.SIGINT else f" by {signal.Signals(exc.signum).name}"
+        exact = [c.steps for c in list_checkpoints(r.out_dir / "checkpoints") if c.exact]
+        again = f" (exactly, from step {exact[-1]}: its newest exact checkpoint)" if exact else ""
         print(
             f"cavmerge: interrupted{by} at step {r.steps_end}; checkpoint {r.checkpoint} saved, continue "
-            f"with --resume {r.out_dir}",
+            f"with --resume {r.out_dir}{again}",
             file=sys.stderr,
         )
         return 128 + exc.signum
@@ -75,7 +78,8 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--resume",
         metavar="DIR",
-        help="continue the training folder DIR from its latest checkpoint (model, replay buffer, step count)",
+        help="continue the training folder DIR from its latest checkpoint (model, replay buffer, step count; "
+        "a fleet training: from its newest exact checkpoint, as if never stopped)",
     )
     p.add_argument("--device", help="torch device: cpu, cuda, cuda:N or auto (default: the config's, cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

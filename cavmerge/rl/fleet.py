@@ -39,7 +39,9 @@ collection goes on while the learner updates and a seed still gives one buffer.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import random
 import signal
 import tempfile
 import time
@@ -50,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -183,6 +186,7 @@ class _FleetController:
         actions = np.asarray(c.act(obs), dtype=np.float32).reshape(len(views), -1)
         if actions.shape[1] != Theta.size() or not np.all(np.isfinite(actions)):
             raise ValueError(f"policy actions of shape {actions.shape}: need (n, {Theta.size()}), finite")
+        c._journal_actions.append(actions)  # the run's journal (`FleetCollector.snapshot`)
         thetas = c.action_map.thetas(views, actions)
         for v, o, a, th in zip(views, obs, actions, thetas, strict=True):
             ag = c.agents.setdefault(v.vid, _Agent())
@@ -220,6 +224,10 @@ class FleetCollector:
         self._tmp: tempfile.TemporaryDirectory | None = None
         self.n_episodes = 0  # CAVs that left the CZ or breached, all runs
         self._t0 = time.perf_counter()
+        # the current run's journal: what `snapshot` needs to rebuild it (`restore`)
+        self._run_start: dict[str, Any] | None = None  # the draws' RNG state and counters at its start
+        self._journal_prices: list[float] = []  # the time price of each of its steps
+        self._journal_actions: list[np.ndarray] = []  # every policy call's actions, in order
 
     def _random(self, obs: np.ndarray) -> np.ndarray:
         return self.rng.uniform(-1.0, 1.0, (len(obs), Theta.size())).astype(np.float32)
@@ -237,6 +245,8 @@ class FleetCollector:
         out = self._close_run()
         _check_free(self)  # type: ignore[arg-type]
         cfg = self.config
+        self._run_start = {"rng": self.rng.bit_generator.state, "counters": self._counters()}
+        self._journal_prices, self._journal_actions = [], []
         sc, point = self.envelope.draw(self.base, self.rng)
         seed = int(self.rng.integers(cfg.study_seeds[0], cfg.study_seeds[1] + 1))
         self.scenario = sc
@@ -278,6 +288,7 @@ class FleetCollector:
             self._new_run()
         sim = self.sim
         assert sim is not None
+        self._journal_prices.append(self.time_price)
         sim.admit()
         before = self._behind(sim) if self.config.w_others_time > 0 else {}
         pos = {vid: (sim.time_s, v.s_m, v.collisions) for vid, v in sim.vehicles.items() if v.is_cav}
@@ -416,6 +427,64 @@ class FleetCollector:
                 lost += self.dt - (v.s_m - s0) / self.v_des
         return float(lost)
 
+    # ------------------------------------------------------- exact resume
+    COUNTERS = ("runs", "sim_steps", "vehicle_steps", "transitions", "n_episodes")
+
+    def _counters(self) -> dict[str, int]:
+        return {k: int(getattr(self, k)) for k in self.COUNTERS}
+
+    def _digest(self) -> str:
+        """A fingerprint of the run in progress (time, every vehicle's state and arc length,
+        the finished count): what a replay must reproduce bit for bit."""
+        sim = self.sim
+        assert sim is not None
+        state = [(vid, v.s_m, v.x.tobytes(), v.collisions) for vid, v in sim.vehicles.items()]
+        return hashlib.sha256(repr((sim.time_s, state, len(sim.finished))).encode()).hexdigest()
+
+    def snapshot(self) -> dict[str, Any]:
+        """What rebuilds this collector exactly (`restore`): the draws' RNG state, the
+        counters, the time price and, for a run in progress, its journal -- the RNG state
+        and counters at its start, the time price of each of its steps and every policy
+        call's actions -- with a fingerprint of its state now. Picklable; SUMO's own state
+        is not in it: `restore` replays the run."""
+        run = None
+        if self.sim is not None and not self.sim.done:
+            assert self._run_start is not None
+            actions = [a.copy() for a in self._journal_actions]
+            run = {**self._run_start, "prices": list(self._journal_prices), "actions": actions,
+                   "digest": self._digest()}  # fmt: skip
+        return {"rng": self.rng.bit_generator.state, "counters": self._counters(),
+                "time_price": self.time_price, "run": run}  # fmt: skip
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Be the collector `snapshot` saw: the run in progress replayed from its start
+        with the journal's actions in place of the policy's (the same scenario, SUMO seed
+        and θ give the same run), its transitions dropped, the recorders not called;
+        `RuntimeError` if the replay does not end in the saved state."""
+        self._close_run()
+        run = snap["run"]
+        if run is not None:
+            self.rng.bit_generator.state = run["rng"]
+            for k, v in run["counters"].items():
+                setattr(self, k, int(v))
+            actions = iter(run["actions"])
+            act, recorders = self.act, self.recorders
+            self.act, self.recorders = (lambda _obs: next(actions)), []
+            try:
+                for price in run["prices"]:
+                    self.time_price = float(price)
+                    self.step()
+            finally:
+                self.act, self.recorders = act, recorders
+            if self.sim is not None:
+                self.sim.recorders = list(recorders)
+            if next(actions, None) is not None or self.sim is None or self._digest() != run["digest"]:
+                raise RuntimeError("FleetCollector.restore: the replayed run does not reach the saved state")
+        self.rng.bit_generator.state = snap["rng"]
+        for k, v in snap["counters"].items():
+            setattr(self, k, int(v))
+        self.time_price = float(snap["time_price"])
+
     # ----------------------------------------------------------------- close
     def close(self) -> None:
         self._close_run()
@@ -495,11 +564,62 @@ class FleetSAC(DualRateSAC):
     checkpoints, evaluations and ``--resume`` work as for one env. Before
     ``learning_starts`` the CAVs act uniformly at random (as SB3 does), then with the
     stochastic policy, all CAVs of a step in one batched call. A co-simulation step's
-    transitions beyond the ``train_freq_steps`` asked for wait for the next rollout (not
-    saved in a checkpoint: a resumed run starts a new co-simulation run)."""
+    transitions beyond the ``train_freq_steps`` asked for wait for the next rollout. Its
+    scheduled checkpoints are written once a transition is done with, with `exact_state`
+    (`StepCheckpoints`), so that ``--resume`` continues the run bit for bit."""
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_fleet_pending"]
+        # the pending transitions and the collector are in the exact state (`exact_state`)
+        return [*super()._excluded_save_params(), "_fleet_pending", "_fleet_checkpoint_due",
+                "_fleet_resume_done"]  # fmt: skip
+
+    # ------------------------------------------------------- exact resume
+    def exact_state(self, rollout_done: int) -> dict[str, Any]:
+        """What, beside the model's zip and its replay buffer, continues this training
+        exactly from the transition just processed (its callbacks run, its episode
+        counted): every RNG the learner draws from (numpy's, torch's, Python's, the action
+        space's), the transitions fetched but not yet stored, how many transitions of the
+        current rollout are stored, and the collector's state (`FleetCollector.snapshot`;
+        `ParallelFleet.exact_state`: each worker's batch in flight received first)."""
+        env = self.env
+        assert isinstance(env, FleetVecEnv)
+        c = env.collector
+        fleet = c.exact_state() if isinstance(c, ParallelFleet) else {"collector": c.snapshot()}
+        return {
+            "rng": {
+                "numpy": np.random.get_state(),
+                "torch": torch.get_rng_state(),
+                "python": random.getstate(),
+                "action_space": self.action_space.np_random.bit_generator.state,
+            },
+            "pending": list(getattr(self, "_fleet_pending", None) or ()),
+            "rollout_done": int(rollout_done),
+            "workers": c.n if isinstance(c, ParallelFleet) else 0,
+            "fleet": fleet,
+        }
+
+    def restore_exact(self, state: dict[str, Any]) -> None:
+        """Take an `exact_state`: the collector rebuilt (its runs replayed), the pending
+        transitions and the rollout's place. The RNGs come last (`restore_rngs`, just
+        before ``learn``: loading and starting the envs draw from them)."""
+        env = self.env
+        assert isinstance(env, FleetVecEnv)
+        c = env.collector
+        if isinstance(c, ParallelFleet):
+            c.restore_exact(state["fleet"], self)
+        else:
+            c.set_policy(self._fleet_act)
+            c.restore(state["fleet"]["collector"])
+        self._fleet_pending = deque(state["pending"])
+        self._fleet_resume_done = int(state["rollout_done"])
+
+    @staticmethod
+    def restore_rngs(state: dict[str, Any], model: Any) -> None:
+        rng = state["rng"]
+        np.random.set_state(rng["numpy"])
+        torch.set_rng_state(rng["torch"])
+        random.setstate(rng["python"])
+        model.action_space.np_random.bit_generator.state = rng["action_space"]
 
     def _fleet_act(self, obs: np.ndarray) -> np.ndarray:
         if self.num_timesteps < self.learning_starts:
@@ -535,6 +655,10 @@ class FleetSAC(DualRateSAC):
         n_steps = n_episodes = 0
         # never past the total (SB3's loop would overshoot it after a resume at an odd step)
         want = max(1, min(train_freq.frequency, self._total_timesteps - self.num_timesteps))
+        done = getattr(self, "_fleet_resume_done", 0)
+        if done:  # an exact resume inside a rollout (or at its end): collect only its rest
+            self._fleet_resume_done = 0
+            want = min(train_freq.frequency - done, self._total_timesteps - self.num_timesteps)
         callback.on_rollout_start()
         while n_steps < want:
             while not pending:
@@ -559,6 +683,10 @@ class FleetSAC(DualRateSAC):
                 self._episode_num += 1
                 if log_interval is not None and self._episode_num % log_interval == 0:
                     self.dump_logs()
+            due = getattr(self, "_fleet_checkpoint_due", None)
+            if due is not None:  # `StepCheckpoints`: saved once the transition is done with
+                self._fleet_checkpoint_due = None
+                due(self, done + n_steps)
         callback.on_rollout_end()
         return RolloutReturn(n_steps, n_episodes, continue_training=True)
 
@@ -569,9 +697,10 @@ def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: En
     """A collection worker: its own `FleetCollector` (its own SUMO) and a copy of the actor.
 
     Commands: ``("collect", n_sim_steps, actor_state | None, random, time_price)`` ->
-    ``(transitions, counters)``; ``("close",)`` or a closed pipe: close and exit. Ctrl-C
-    and SIGTERM are ignored (the learner closes its workers)."""
-    import torch
+    ``(transitions, counters)``; ``("snapshot",)`` -> ``(collector snapshot, torch RNG
+    state)``; ``("restore", snapshot, torch RNG state)`` -> ``counters`` (the run replayed,
+    `FleetCollector.restore`); ``("close",)`` or a closed pipe: close and exit. Ctrl-C and
+    SIGTERM are ignored (the learner closes its workers)."""
     from stable_baselines3.sac.policies import SACPolicy
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -598,27 +727,42 @@ def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: En
                 msg = conn.recv()
             except (EOFError, OSError):
                 return
+            if msg[0] == "snapshot":
+                reply: Any = (collector.snapshot(), torch.get_rng_state())
+            elif msg[0] == "restore":
+                collector.restore(msg[1])
+                torch.set_rng_state(msg[2])
+                reply = _worker_counters(collector)
+            if msg[0] in ("snapshot", "restore"):
+                try:
+                    conn.send(reply)
+                except (BrokenPipeError, OSError):
+                    return
+                continue
             if msg[0] != "collect":
                 return
-            _, n, state, random, price = msg
+            _, n, state, at_random, price = msg
             if state is not None:
                 policy.actor.load_state_dict(state)
-            use_random[0] = bool(random)
+            use_random[0] = bool(at_random)
             collector.set_time_price(price)
             out: list[Transition] = []
             for _ in range(n):
                 out.extend(collector.step())
             for tr in out:
                 tr.info["worker"] = worker
-            counters = {"sim_steps": collector.sim_steps, "vehicle_steps": collector.vehicle_steps,
-                        "transitions": collector.transitions, "runs": collector.runs,
-                        "cpu_s": time.process_time()}  # fmt: skip
             try:
-                conn.send((out, counters))
+                conn.send((out, _worker_counters(collector)))
             except (BrokenPipeError, OSError):
                 return
     finally:
         collector.close()
+
+
+def _worker_counters(collector: FleetCollector) -> dict[str, Any]:
+    return {"sim_steps": collector.sim_steps, "vehicle_steps": collector.vehicle_steps,
+            "transitions": collector.transitions, "runs": collector.runs,
+            "cpu_s": time.process_time()}  # fmt: skip
 
 
 class ParallelFleet:
@@ -649,6 +793,8 @@ class ParallelFleet:
         self._conns: list[Any] = []
         self._next = 0
         self.counters: list[dict[str, int]] = []
+        # a worker's batch received before its turn (`exact_state`): (transitions, counters)
+        self._ready: list[tuple[list[Transition], dict[str, Any]] | None] = []
 
     # the FleetCollector attributes SB3's side reads
     def set_time_price(self, w_time: float) -> None:
@@ -662,6 +808,11 @@ class ParallelFleet:
         self.seed_value = int(seed)
 
     def _start(self, model: Any) -> None:
+        self._spawn(model)
+        for i in range(self.n):
+            self._send(i, model)
+
+    def _spawn(self, model: Any) -> None:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
@@ -686,13 +837,14 @@ class ParallelFleet:
             self._procs.append(p)
             self._conns.append(parent)
         self.counters = [{} for _ in range(self.n)]
-        for i in range(self.n):
-            self._send(i, model)
+        self._ready = [None] * self.n
 
     def _send(self, i: int, model: Any) -> None:
-        random = model.num_timesteps < model.learning_starts
-        state = None if random else {k: v.detach().cpu().clone() for k, v in model.actor.state_dict().items()}
-        self._conns[i].send(("collect", self.batch, state, random, self.time_price))
+        at_random = model.num_timesteps < model.learning_starts
+        state = None
+        if not at_random:
+            state = {k: v.detach().cpu().clone() for k, v in model.actor.state_dict().items()}
+        self._conns[i].send(("collect", self.batch, state, at_random, self.time_price))
 
     def transitions(self, model: Any) -> list[Transition]:
         """The next worker's batch (round-robin); that worker gets its next command at once."""
@@ -700,15 +852,55 @@ class ParallelFleet:
             self._start(model)
         i = self._next
         self._next = (i + 1) % self.n
-        conn = self._conns[i]
-        try:
-            out, counters = conn.recv()
-        except (EOFError, OSError):
-            code = self._procs[i].exitcode
-            raise RuntimeError(f"fleet worker {i} stopped (exit code {code})") from None
+        ready, self._ready[i] = self._ready[i], None
+        out, counters = ready if ready is not None else self._recv(i)
         self.counters[i] = counters
         self._send(i, model)
         return out
+
+    def _recv(self, i: int) -> Any:
+        try:
+            return self._conns[i].recv()
+        except (EOFError, OSError):
+            code = self._procs[i].exitcode
+            raise RuntimeError(f"fleet worker {i} stopped (exit code {code})") from None
+
+    def exact_state(self) -> dict[str, Any]:
+        """The state `restore_exact` continues from: each worker's batch in flight received
+        (kept for its turn: a batch depends on its command, not on when it is read), then
+        each worker's snapshot (`FleetCollector.snapshot` and its torch RNG state) after it;
+        the turn and the counters. The workers wait, idle, until their turn comes."""
+        state: dict[str, Any] = {"seed": self.seed_value, "n": self.n, "started": bool(self._procs)}
+        if not self._procs:
+            return state
+        for i in range(self.n):
+            if self._ready[i] is None:
+                self._ready[i] = self._recv(i)
+        snaps = []
+        for i in range(self.n):
+            self._conns[i].send(("snapshot",))
+            snaps.append(self._recv(i))
+        return {**state, "next": self._next, "ready": list(self._ready), "snapshots": snaps,
+                "counters": [dict(c) for c in self.counters], "time_price": self.time_price}  # fmt: skip
+
+    def restore_exact(self, state: dict[str, Any], model: Any) -> None:
+        """Continue from an `exact_state`: the workers started and each given its snapshot
+        (its run replayed, in parallel), the received batches kept for their turns."""
+        if int(state["n"]) != self.n:
+            raise ValueError(f"the exact state has {state['n']} fleet workers, this fleet {self.n}")
+        self.close()
+        self.seed_value = int(state["seed"])
+        if not state["started"]:
+            return
+        self._spawn(model)
+        for i, (snap, torch_rng) in enumerate(state["snapshots"]):
+            self._conns[i].send(("restore", snap, torch_rng))
+        for i in range(self.n):
+            self._recv(i)
+        self._next = int(state["next"])
+        self._ready = list(state["ready"])
+        self.counters = [dict(c) for c in state["counters"]]
+        self.time_price = float(state["time_price"])
 
     def total(self, key: str) -> int:
         return int(sum(c.get(key, 0) for c in self.counters))
@@ -740,7 +932,7 @@ class ParallelFleet:
                 p.join(timeout=10)
         for conn in self._conns:
             conn.close()
-        self._procs, self._conns, self._next = [], [], 0
+        self._procs, self._conns, self._next, self._ready = [], [], 0, []
 
     def __del__(self) -> None:
         try:

@@ -72,13 +72,28 @@ The training folder (``--out DIR``):
 * ``train.json`` -- one entry per invocation (steps from/to, wall time [s], steps/s,
   device, versions, git commit) and the totals.
 
-``--resume DIR`` loads DIR's latest checkpoint (model with its step count and
-optimiser states, replay buffer) and trains on to ``train.total_steps`` (``--steps``);
-the config must equal DIR's ``config.toml`` except ``train.total_steps``, ``device``,
-``torch_threads``, ``train.progress_bar`` and ``fleet.workers``. The resumed training env is seeded from
-(seed, step count), so it does not replay the episodes of step 0; a resumed run is a
-continuation, not bit-identical to an uninterrupted one (the episode in progress at the
-checkpoint is dropped and the RNG streams differ).
+``--resume DIR`` loads a checkpoint of DIR (model with its step count and optimiser
+states, replay buffer) and trains on to ``train.total_steps`` (``--steps``); the config
+must equal DIR's ``config.toml`` except ``train.total_steps``, ``device``,
+``torch_threads``, ``train.progress_bar`` and ``fleet.workers``.
+
+* A fleet training (``episodes = "fleet"``) resumes EXACTLY: its scheduled checkpoints
+  carry the state that continues the run bit for bit (``sac_state_<N>_steps.pkl``,
+  `FleetSAC.exact_state`: every RNG of the learner, the transitions fetched but not yet
+  stored, the rollout's place, and each collector's current co-simulation run as a
+  journal -- its start's RNG state, its time prices and every policy action -- that is
+  replayed to rebuild SUMO's state, checked against a fingerprint). ``--resume`` starts
+  from the newest exact checkpoint written with the same ``fleet.workers``, removes the
+  checkpoints and progress.csv rows after it (a stop's), and collects what came after it
+  again, as the run collected it: a stopped and resumed run ends with the uninterrupted
+  run's networks and replay buffer (``tests/rl/test_fleet.py``), on the same machine,
+  versions and ``torch_threads``. A Ctrl-C therefore costs the work since the last
+  scheduled checkpoint.
+* Otherwise (a study or three-vehicle env, a fleet checkpoint without its state, or other
+  ``fleet.workers``) it resumes from the newest complete checkpoint, its training env
+  seeded from (seed, step count), so it does not replay the episodes of step 0: a
+  continuation, not bit-identical to an uninterrupted run (the episode in progress at the
+  checkpoint is dropped and the RNG streams differ).
 """
 
 from __future__ import annotations
@@ -139,6 +154,8 @@ from cavmerge.rl.checkpoints import (
     _load_checkpoint,
     latest_checkpoint,
     list_checkpoints,
+    read_exact_state,
+    resume_checkpoint,
 )
 from cavmerge.rl.sac import DualRateSAC
 from cavmerge.rl.train_config import TrainConfig, load_train_config, with_overrides
@@ -424,7 +441,7 @@ def _train(
     logger: Logger | None = None
     try:
         torch.set_num_threads(cfg.torch_threads)
-        model = _model(cfg, train_env, dev, ckpt)
+        model, exact = _model(cfg, train_env, dev, ckpt)
         cmd = _prepare_folder(cfg, scenario, out, ckpt, command)
         logger = make_logger(out)
         model.set_logger(logger)
@@ -458,7 +475,7 @@ def _train(
             runs = RunsBudgetCallback(env_cfg, out / "scenario.toml", f.budget_points, f.budget_seeds,
                                       cfg.train.eval_freq_steps, max(1, f.workers), out)  # fmt: skip
         callbacks = _callbacks(cfg, out, checkpoints, eval_env, budget, quiet, runs)
-        wall, interrupted, signum = _learn(model, cfg, callbacks, start, resumed=ckpt is not None)
+        wall, interrupted, signum = _learn(model, cfg, callbacks, start, ckpt is not None, exact)
         # the closing writes and clean-up run to their end whatever signal comes now; one that
         # comes here, after the last step, is too late to stop anything (the training is done)
         with deferred_sigint(raise_pending=False):
@@ -487,8 +504,17 @@ def _resolve_folder(
             )
         return None, out
     resume_dir = Path(resume)
-    ckpt = latest_checkpoint(resume_dir)
+    latest_checkpoint(resume_dir)  # (a clear error for a folder without one)
     _check_resumable(cfg, scenario, resume_dir)
+    ckpt, newest = resume_checkpoint(resume_dir, cfg.fleet.workers)
+    if ckpt.exact and ckpt is not newest:
+        log.info(
+            "resuming exactly from step %d (the newest checkpoint, at step %d, is not an exact "
+            "one: the transitions after %d are collected again, as the run collected them)",
+            ckpt.steps, newest.steps, ckpt.steps,
+        )  # fmt: skip
+    elif not ckpt.exact and cfg.env_config().episodes == "fleet":
+        log.warning("resuming from step %d without an exact state: a continuation", ckpt.steps)
     if ckpt.steps >= cfg.train.total_steps:
         raise ConfigError(
             f"--resume {resume_dir}: its latest checkpoint is at step {ckpt.steps} >= total steps "
@@ -503,21 +529,30 @@ def _resolve_folder(
     return ckpt, out
 
 
-def _model(cfg: TrainConfig, train_env: VecEnv, dev: torch.device, ckpt: Checkpoint | None) -> DualRateSAC:
-    """A fresh model, or the checkpoint's (its env seeded from (seed, step count)); in study
-    episodes the other CAVs follow it in a share of them."""
+def _model(
+    cfg: TrainConfig, train_env: VecEnv, dev: torch.device, ckpt: Checkpoint | None
+) -> tuple[DualRateSAC, dict[str, Any] | None]:
+    """A fresh model, or the checkpoint's: from an exact one with its state taken (the
+    collector rebuilt; the state is returned for its RNGs, restored just before ``learn``),
+    else its env seeded from (seed, step count); in study episodes the other CAVs follow it
+    in a share of them."""
+    exact = None
     if ckpt is None:
         model = build_model(cfg, train_env, dev)
     else:
         model = _load_checkpoint(ckpt, train_env, dev, model_class(cfg))
-        model.set_random_seed(
-            int(np.random.SeedSequence([cfg.seed, RESUME_STREAM, ckpt.steps]).generate_state(1)[0])
-        )
-        log.info("resumed from %s (step %d)", ckpt.model, ckpt.steps)
+        if ckpt.state is not None:
+            exact = read_exact_state(ckpt.state)
+            model.restore_exact(exact)  # type: ignore[attr-defined]
+        else:
+            model.set_random_seed(
+                int(np.random.SeedSequence([cfg.seed, RESUME_STREAM, ckpt.steps]).generate_state(1)[0])
+            )
+        log.info("resumed from %s (step %d%s)", ckpt.model, ckpt.steps, ", exact" if exact else "")
     for e in getattr(train_env, "envs", []):
         if isinstance(e.unwrapped, StudyMergeEnv):
             e.unwrapped.set_behaviour_policy(lambda obs, m=model: m.predict(obs, deterministic=True)[0])
-    return model
+    return model, exact
 
 
 def _prepare_folder(
@@ -531,6 +566,8 @@ def _prepare_folder(
             (out / name).unlink(missing_ok=True)
         for name in ("tb", "eval"):
             shutil.rmtree(out / name, ignore_errors=True)
+    elif ckpt.exact:  # the run goes on from ckpt: what came after it is collected again
+        _drop_after(out, ckpt.steps)
     for folder in (out, out / "checkpoints", out / "eval"):  # of a process killed while saving
         remove_stale_temporaries(folder)
     out.mkdir(parents=True, exist_ok=True)
@@ -540,6 +577,28 @@ def _prepare_folder(
     with (out / "command.txt").open("a") as f:
         f.write(cmd + "\n")
     return cmd
+
+
+def _drop_after(out: Path, steps: int) -> None:
+    """Before an exact resume from ``steps``: the checkpoints after it (of the stop; the run
+    writes its own again) and progress.csv's rows after it (so the file reads as one run's)."""
+    for c in list_checkpoints(out / "checkpoints"):
+        if c.steps > steps:
+            log.info("removing the checkpoint at step %d (after the exact one resumed from)", c.steps)
+            for part in (c.state, c.replay_buffer, c.model):
+                if part is not None:
+                    part.unlink(missing_ok=True)
+    progress = out / "progress.csv"
+    if progress.is_file():
+        import pandas as pd
+
+        try:
+            table = pd.read_csv(progress)
+        except (pd.errors.EmptyDataError, pd.errors.ParserError):
+            return
+        if "time/total_timesteps" in table and (table["time/total_timesteps"] > steps).any():
+            kept = table[~(table["time/total_timesteps"] > steps)]
+            atomic_write(progress, kept.to_csv(index=False))
 
 
 def _eval_env(cfg: TrainConfig, scenario: Scenario, eval_cfg: Any) -> VecEnv:
@@ -599,12 +658,20 @@ def _callbacks(
 
 
 def _learn(
-    model: DualRateSAC, cfg: TrainConfig, callbacks: list[BaseCallback], start: int, resumed: bool
+    model: DualRateSAC,
+    cfg: TrainConfig,
+    callbacks: list[BaseCallback],
+    start: int,
+    resumed: bool,
+    exact: dict[str, Any] | None = None,
 ) -> tuple[float, bool, int]:
-    """SB3's learn loop to ``train.total_steps``: (wall [s], interrupted, the signal's number)."""
+    """SB3's learn loop to ``train.total_steps`` (after an exact state's RNGs are restored):
+    (wall [s], interrupted, the signal's number)."""
     t0 = time.perf_counter()
     interrupted = False
     signum = int(signal.SIGINT)
+    if exact is not None:
+        type(model).restore_rngs(exact, model)  # type: ignore[attr-defined]
     try:
         with deferred_sigint(), warnings.catch_warnings():
             # in-process training env, eval env in a subprocess (libsumo: one SUMO per process)

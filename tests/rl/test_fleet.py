@@ -9,6 +9,7 @@ hold them against each other. Two trainings with worker processes give the same 
 
 from __future__ import annotations
 
+import io
 import itertools
 import json
 import math
@@ -18,11 +19,14 @@ import subprocess
 import sys
 import tempfile
 import time
+import zipfile
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
+import torch
 
 pytest.importorskip("stable_baselines3")
 
@@ -33,7 +37,7 @@ from cavmerge.config import Scenario, load_scenario, read_toml
 from cavmerge.control.theta import Theta
 from cavmerge.env import env_config
 from cavmerge.errors import ConfigError
-from cavmerge.rl.checkpoints import latest_checkpoint
+from cavmerge.rl.checkpoints import latest_checkpoint, list_checkpoints
 from cavmerge.rl.fleet import (
     RESERVED_SEEDS,
     Envelope,
@@ -380,17 +384,39 @@ def test_an_interrupted_fleet_training_resumes(tmp_path: Path) -> None:
     assert 800 <= stopped < 1600
     assert load_from_pkl(latest_checkpoint(out).replay_buffer).pos == stopped  # every transition kept
     assert not (out / "policy.zip").exists()
+    # the scheduled checkpoints are exact (with their state), the interrupt's is not
+    exact = [c.steps for c in list_checkpoints(out / "checkpoints") if c.exact]
+    assert exact and exact[-1] % 400 == 0 and 0 <= stopped - exact[-1] <= 400, (exact, stopped)
     p = subprocess.run([*cmd[:-1], "--resume", str(out), "--quiet"], capture_output=True, text=True,
                        cwd=tempfile.gettempdir(), timeout=300)  # fmt: skip
     assert p.returncode == 0, p.stderr
-    assert f"steps {stopped} -> 1600" in p.stdout
+    assert f"steps {exact[-1]} -> 1600" in p.stdout  # from the newest exact checkpoint
     buf = load_from_pkl(latest_checkpoint(out).replay_buffer)
     assert buf.pos == 1600 and latest_checkpoint(out).steps == 1600
     runs = json.loads((out / "train.json").read_text())["invocations"]
     assert [(r["steps_start"], r["steps_end"], r["interrupted"]) for r in runs] == [
-        (0, stopped, True), (stopped, 1600, False),
+        (0, stopped, True), (exact[-1], 1600, False),
     ]  # fmt: skip
     assert (out / "policy.zip").is_file() and math.isfinite(runs[-1]["wall_s"])
+    assert [c.steps for c in list_checkpoints(out / "checkpoints")] == [1200, 1600]  # the stop's went
+    # the stopped and resumed run IS the uninterrupted run: every tensor, every transition
+    whole = tmp_path / "whole"
+    p = subprocess.run([*cmd[:6], str(whole), "--quiet"], capture_output=True, text=True,
+                       cwd=tempfile.gettempdir(), timeout=300)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    mine, theirs = _tensors(out / "policy.zip"), _tensors(whole / "policy.zip")
+    assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+    ref = load_from_pkl(latest_checkpoint(whole).replay_buffer)
+    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        assert np.array_equal(getattr(buf, name), getattr(ref, name)), name
+    progress = pd.read_csv(out / "progress.csv")["time/total_timesteps"]
+    assert progress.is_monotonic_increasing  # the stop's rows after the exact checkpoint went
+
+
+def _tensors(path: Path) -> dict:
+    """The networks of an SB3 model zip (its ``policy.pth``)."""
+    with zipfile.ZipFile(path) as z:
+        return torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
 
 
 @pytest.fixture(autouse=True, scope="module")
