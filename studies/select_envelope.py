@@ -12,6 +12,12 @@ the shipped policy (``--controllers rl``) beside the schedule family on validati
 2. chosen: the eligible candidate with the lowest gap averaged over the demand levels;
 3. shipped only if that gap is below 0 and below the shipped policy's (same invocation).
 
+Rule 3 (``--max-travel-pct PCT``) adds to 1: a travel time over the envelope at most PCT %
+above the shipped schedule's. Rule 4 (``--no-shipped-bar``, with rule 3's PCT = 1) takes
+candidates only from training runs that their command reproduces, and drops the bar of
+3's second half: the shipped policy came from a run that cannot be reproduced (issue
+27's last line), so its row is reported beside the choice but does not stop it.
+
 Prints one row per candidate (and the shipped policy, for reference) and ONE line of JSON
 with the verdict. Reads only; writes nothing -- unless ``--ship`` is given with the
 candidates' checkpoints (``--policies LABEL=PATH``, as the study ran them): then, if the
@@ -45,6 +51,11 @@ RULE = (
 RULE_3 = (
     "; rule 3 (--max-travel-pct): eligible also only with a travel time over the envelope at most "
     "{pct:g} % above the shipped schedule's"
+)
+RULE_4 = (
+    "; rule 4 (--no-shipped-bar): the candidates are only policies of training runs that their "
+    "command reproduces (uninterrupted, or resumed exactly), and the shipped policy, whose run cannot be "
+    "reproduced, is reported but is no bar: shipped if the gap is below 0"
 )
 SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
 KEYS = ["rate_vps", "cav_share", "seed"]
@@ -97,9 +108,15 @@ def candidate_row(runs, front, label: str, max_travel_pct: float | None = None) 
 
 
 def select(
-    runs, front, candidates: list[str], shipped: str = "rl", max_travel_pct: float | None = None
+    runs,
+    front,
+    candidates: list[str],
+    shipped: str = "rl",
+    max_travel_pct: float | None = None,
+    shipped_bar: bool = True,
 ) -> dict:
-    """The rule's verdict: every candidate's row, the chosen one and whether it ships."""
+    """The rule's verdict: every candidate's row, the chosen one and whether it ships (with
+    ``shipped_bar`` False, rule 4: the shipped policy's row is reported, not a bar)."""
     rows = [candidate_row(runs, front, c, max_travel_pct) for c in candidates]
     ref = candidate_row(runs, front, shipped, max_travel_pct)
     eligible = [r for r in rows if r["eligible"]]
@@ -109,6 +126,8 @@ def select(
         gap, ref_gap = chosen["gap_pct_mean_over_levels"], ref["gap_pct_mean_over_levels"]
         if gap >= 0:
             reason = f"{chosen['label']}'s gap {gap:+.2f} % is not below 0"
+        elif not shipped_bar:
+            ship, reason = True, f"{chosen['label']}: gap {gap:+.2f} % < 0 (rule 4: no shipped-policy bar)"
         elif ref_gap is not None and gap >= ref_gap:
             reason = (
                 f"{chosen['label']}'s gap {gap:+.2f} % is not below the shipped policy's {ref_gap:+.2f} %"
@@ -153,6 +172,8 @@ def main() -> None:
     ap.add_argument("--shipped", default="rl", help="the shipped policy's label in the study")
     ap.add_argument("--max-travel-pct", type=float, metavar="PCT",
                     help="rule 3: eligible only within PCT %% of the schedule's travel time")  # fmt: skip
+    ap.add_argument("--no-shipped-bar", action="store_true",
+                    help="rule 4: the shipped policy (its run not reproducible) is no bar")  # fmt: skip
     ap.add_argument("--policies", nargs="+", default=[], metavar="LABEL=PATH",
                     help="the candidates' checkpoints (for --ship)")  # fmt: skip
     ap.add_argument("--ship", action="store_true", help="ship the verdict's choice (if it ships)")
@@ -179,11 +200,12 @@ def main() -> None:
     unknown = [c for c in [*args.candidates, args.shipped] if c not in set(runs.spec)]
     if unknown:
         _usage_error(f"{args.study / 'runs.csv'}: no runs of {', '.join(unknown)}")
-    verdict = select(runs, front, args.candidates, args.shipped, args.max_travel_pct)
+    verdict = select(runs, front, args.candidates, args.shipped, args.max_travel_pct, not args.no_shipped_bar)
     print(_table(verdict))
     print(json.dumps(verdict))
     if args.ship:
         rule = RULE if args.max_travel_pct is None else RULE + RULE_3.format(pct=args.max_travel_pct)
+        rule += RULE_4 if args.no_shipped_bar else ""
         raise SystemExit(_ship(verdict, policies, args.study, sorted(set(runs.seed)), args.into, rule))
 
 

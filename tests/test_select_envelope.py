@@ -161,3 +161,13 @@ def test_rule_3_also_needs_the_travel_time_within_its_share_of_the_schedules():
     rows = {r["label"]: r for r in v["candidates"]}
     assert not rows["d"]["eligible"] and "+5.04 % over the schedule's" in rows["d"]["why_not"]
     assert rows["e"]["travel_pct_vs_schedule"] == 0.84 and v["chosen"] == "e" and v["ships"]
+
+
+def test_rule_4_reports_the_shipped_policy_but_holds_no_bar_with_it():
+    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), rl=((-5.0, -5.0), (0, 0), (0, 0)))
+    assert not SEL.select(runs, front, ["d"])["ships"]  # rules 1-3: above the shipped policy's gap
+    v = SEL.select(runs, front, ["d"], shipped_bar=False)
+    assert v["chosen"] == "d" and v["ships"] and "rule 4" in v["reason"]
+    assert v["shipped_policy"]["gap_pct_mean_over_levels"] == -5.0  # reported beside it
+    runs, front = _study(d=((1.0, 1.0), (0, 0), (0, 0)), rl=((3.0, 3.0), (0, 0), (0, 0)))
+    assert not SEL.select(runs, front, ["d"], shipped_bar=False)["ships"]  # still below 0 only
