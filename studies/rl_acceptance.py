@@ -70,11 +70,18 @@ def per_point(cells, policy: str, reference: str):
 
 def per_level(cells, policy: str, reference: str):
     """A row per demand level: the policy's and the reference's means over the level's runs
-    (shares >= 0.3), the relative differences [%] and the verdict."""
+    (shares >= 0.3), the relative differences [%] and the verdict. Where the cells have the
+    admission wait, also where the travel time goes: the wait's difference [s] and the time
+    in the zone (travel time less the wait) [%]."""
     import pandas as pd
 
-    ok = cells[(cells.status == "ok") & (cells[SHARE] >= 0.3)]
-    m = ok.groupby([RATE, "controller"])[["travel_time_s_mean", "half_u2_mean", "fuel_ml_mean"]].mean()
+    ok = cells[(cells.status == "ok") & (cells[SHARE] >= 0.3)].copy()
+    cols = ["travel_time_s_mean", "half_u2_mean", "fuel_ml_mean"]
+    wait = "admission_wait_s_mean" in ok.columns
+    if wait:
+        ok["zone_s"] = ok.travel_time_s_mean - ok.admission_wait_s_mean
+        cols += ["admission_wait_s_mean", "zone_s"]
+    m = ok.groupby([RATE, "controller"])[cols].mean()
     rows = []
     for rate in sorted(ok[RATE].unique()):
         if (rate, policy) not in m.index or (rate, reference) not in m.index:
@@ -92,6 +99,9 @@ def per_level(cells, policy: str, reference: str):
             "ok": bool(abs(d["travel_time_s_mean"]) <= 100 * TRAVEL_TOL
                        and d["half_u2_mean"] < 0 and d["fuel_ml_mean"] < 0),
         })  # fmt: skip
+        if wait:
+            rows[-1]["wait_s_diff"] = round(float(me.admission_wait_s_mean - ref.admission_wait_s_mean), 3)
+            rows[-1]["zone_pct"] = round(100.0 * (me.zone_s / ref.zone_s - 1.0), 2)
     return pd.DataFrame(rows)
 
 

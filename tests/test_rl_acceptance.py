@@ -66,3 +66,14 @@ def test_more_infeasible_steps_than_0_6_of_the_best_fail_and_the_command_reports
     assert (
         gone.returncode == 2 and "cells.csv: no such file" in gone.stderr and "Traceback" not in gone.stderr
     )
+
+
+def test_levels_split_the_travel_time_into_the_wait_and_the_zone_where_the_cells_have_the_wait():
+    cells = _cells()
+    assert "wait_s_diff" not in ACC.per_level(cells, "rl", "scheduled").columns  # no wait column
+    cells["admission_wait_s_mean"] = 1.0
+    cells.loc[cells.controller == "rl", "admission_wait_s_mean"] = 1.5  # waits 0.5 s longer
+    lvl = ACC.per_level(cells, "rl", "scheduled").set_index("rate_vps")
+    assert lvl.loc[0.1, "wait_s_diff"] == 0.5
+    # zone: 12.01 - 1.5 = 10.51 against 12.0 - 1.0 = 11.0: 4.45 % less time in the zone
+    assert lvl.loc[0.1, "zone_pct"] == round(100 * (10.51 / 11.0 - 1), 2) < 0
