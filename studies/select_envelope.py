@@ -57,14 +57,22 @@ RULE_4 = (
     "command reproduces (uninterrupted, or resumed exactly), and the shipped policy, whose run cannot be "
     "reproduced, is reported but is no bar: shipped if the gap is below 0"
 )
+RULE_5 = (
+    "; rule 5 (--max-fuel-pct with --no-shipped-bar): the candidates are only policies of training runs "
+    "that their command reproduces; eligible also only with a fuel use over the envelope at most {pct:g} % "
+    "above the shipped schedule's; the shipped policy, which fails that line, is reported but is no bar: "
+    "shipped if the gap is below 0"
+)
 SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
 KEYS = ["rate_vps", "cav_share", "seed"]
 
 
-def candidate_row(runs, front, label: str, max_travel_pct: float | None = None) -> dict:
+def candidate_row(
+    runs, front, label: str, max_travel_pct: float | None = None, max_fuel_pct: float | None = None
+) -> dict:
     """The rule's inputs for one named controller of the study; with ``max_travel_pct`` (rule
     3) also eligible only with a travel time over the envelope at most that many % above the
-    shipped schedule's in the same study."""
+    shipped schedule's in the same study, with ``max_fuel_pct`` (rule 5) the same for fuel."""
     own = runs[runs.spec == label]
     sched = runs[runs.spec == SCHEDULE].merge(own[KEYS], on=KEYS)
     levels = front[(front.spec == label) & (front.rate_vps != "envelope")]
@@ -95,13 +103,16 @@ def candidate_row(runs, front, label: str, max_travel_pct: float | None = None) 
     if not defined:
         missing = [lv for lv, g in gaps.items() if g is None]
         why.append(f"no gap at {', '.join(missing) or 'any level'} veh/s (outside that level's front)")
-    if max_travel_pct is not None:
-        ref = front[(front.spec == SCHEDULE) & (front.rate_vps == "envelope")]
-        ref_s = float(ref.travel_time_s_mean.iloc[0]) if len(ref) else math.nan
-        pct = 100.0 * (row["travel_s"] / ref_s - 1.0) if row["travel_s"] is not None else math.nan
-        row["travel_pct_vs_schedule"] = None if math.isnan(pct) else round(pct, 2)
-        if not pct <= max_travel_pct:
-            why.append(f"travel time {pct:+.2f} % over the schedule's (more than {max_travel_pct:g} %)")
+    ref = front[(front.spec == SCHEDULE) & (front.rate_vps == "envelope")]
+    for key, col, limit, what in (("travel_s", "travel_time_s_mean", max_travel_pct, "travel time"),
+                                  ("fuel_ml", "fuel_ml_mean", max_fuel_pct, "fuel")):  # fmt: skip
+        if limit is None:
+            continue
+        ref_v = float(ref[col].iloc[0]) if len(ref) else math.nan
+        pct = 100.0 * (row[key] / ref_v - 1.0) if row[key] is not None else math.nan
+        row[f"{key.split('_')[0]}_pct_vs_schedule"] = None if math.isnan(pct) else round(pct, 2)
+        if not pct <= limit:
+            why.append(f"{what} {pct:+.2f} % over the schedule's (more than {limit:g} %)")
     row["eligible"] = not why
     row["why_not"] = "; ".join(why)
     return row
@@ -114,11 +125,12 @@ def select(
     shipped: str = "rl",
     max_travel_pct: float | None = None,
     shipped_bar: bool = True,
+    max_fuel_pct: float | None = None,
 ) -> dict:
     """The rule's verdict: every candidate's row, the chosen one and whether it ships (with
     ``shipped_bar`` False, rule 4: the shipped policy's row is reported, not a bar)."""
-    rows = [candidate_row(runs, front, c, max_travel_pct) for c in candidates]
-    ref = candidate_row(runs, front, shipped, max_travel_pct)
+    rows = [candidate_row(runs, front, c, max_travel_pct, max_fuel_pct) for c in candidates]
+    ref = candidate_row(runs, front, shipped, max_travel_pct, max_fuel_pct)
     eligible = [r for r in rows if r["eligible"]]
     chosen = min(eligible, key=lambda r: r["gap_pct_mean_over_levels"]) if eligible else None
     ship, reason = False, "no candidate is eligible"
@@ -172,6 +184,8 @@ def main() -> None:
     ap.add_argument("--shipped", default="rl", help="the shipped policy's label in the study")
     ap.add_argument("--max-travel-pct", type=float, metavar="PCT",
                     help="rule 3: eligible only within PCT %% of the schedule's travel time")  # fmt: skip
+    ap.add_argument("--max-fuel-pct", type=float, metavar="PCT",
+                    help="rule 5: eligible only within PCT %% of the schedule's fuel")  # fmt: skip
     ap.add_argument("--no-shipped-bar", action="store_true",
                     help="rule 4: the shipped policy (its run not reproducible) is no bar")  # fmt: skip
     ap.add_argument("--policies", nargs="+", default=[], metavar="LABEL=PATH",
@@ -200,12 +214,23 @@ def main() -> None:
     unknown = [c for c in [*args.candidates, args.shipped] if c not in set(runs.spec)]
     if unknown:
         _usage_error(f"{args.study / 'runs.csv'}: no runs of {', '.join(unknown)}")
-    verdict = select(runs, front, args.candidates, args.shipped, args.max_travel_pct, not args.no_shipped_bar)
+    verdict = select(
+        runs,
+        front,
+        args.candidates,
+        args.shipped,
+        args.max_travel_pct,
+        not args.no_shipped_bar,
+        args.max_fuel_pct,
+    )
     print(_table(verdict))
     print(json.dumps(verdict))
     if args.ship:
         rule = RULE if args.max_travel_pct is None else RULE + RULE_3.format(pct=args.max_travel_pct)
-        rule += RULE_4 if args.no_shipped_bar else ""
+        if args.max_fuel_pct is not None:
+            rule += RULE_5.format(pct=args.max_fuel_pct)
+        elif args.no_shipped_bar:
+            rule += RULE_4
         raise SystemExit(_ship(verdict, policies, args.study, sorted(set(runs.seed)), args.into, rule))
 
 

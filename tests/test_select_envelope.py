@@ -171,3 +171,22 @@ def test_rule_4_reports_the_shipped_policy_but_holds_no_bar_with_it():
     assert v["shipped_policy"]["gap_pct_mean_over_levels"] == -5.0  # reported beside it
     runs, front = _study(d=((1.0, 1.0), (0, 0), (0, 0)), rl=((3.0, 3.0), (0, 0), (0, 0)))
     assert not SEL.select(runs, front, ["d"], shipped_bar=False)["ships"]  # still below 0 only
+
+
+def test_rule_5_also_needs_the_fuel_within_its_share_of_the_schedules():
+    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), e=((-1.0, -1.0), (0, 0), (0, 0)),
+                         rl=((1.0, 1.0), (0, 0), (0, 0)))  # fmt: skip
+    sched = {"rate_vps": "envelope", "spec": SCHED, "front_gap_pct": float("nan"),
+             "travel_time_s_mean": 12.0, "half_u2_mean": 5.5, "fuel_ml_mean": 12.5}  # fmt: skip
+    front = pd.concat([front, pd.DataFrame([sched])], ignore_index=True)
+    front.loc[(front.spec == "d") & (front.rate_vps == "envelope"), "fuel_ml_mean"] = 12.75
+    # without rule 5: d (the lowest gap); with it: d uses 2 % more fuel than the schedule's 12.5 mL
+    assert SEL.select(runs, front, ["d", "e"], max_travel_pct=1.0)["chosen"] == "d"
+    v = SEL.select(runs, front, ["d", "e"], max_travel_pct=1.0, shipped_bar=False, max_fuel_pct=0.0)
+    rows = {r["label"]: r for r in v["candidates"]}
+    assert (
+        not rows["d"]["eligible"]
+        and rows["d"]["why_not"] == "fuel +2.00 % over the schedule's (more than 0 %)"
+    )
+    assert rows["e"]["fuel_pct_vs_schedule"] == 0.0 and rows["e"]["travel_pct_vs_schedule"] == 0.0
+    assert v["chosen"] == "e" and v["ships"]
