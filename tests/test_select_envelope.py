@@ -148,12 +148,18 @@ def test_ship_copies_the_rules_choice_with_its_run_and_refuses_what_does_not_shi
     assert p.returncode == 2 and "'d' has no checkpoint" in p.stderr and not other.exists()
 
 
-def test_rule_3_also_needs_the_travel_time_within_its_share_of_the_schedules():
+def _study_with_schedule(travel: float, fuel: float):
+    """Candidates d (mean gap -2) and e (-1) and the shipped rl, with the shipped schedule's
+    row over the envelope (its travel time and fuel, what rules 3 and 5 compare with)."""
     runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), e=((-1.0, -1.0), (0, 0), (0, 0)),
                          rl=((1.0, 1.0), (0, 0), (0, 0)))  # fmt: skip
     sched = {"rate_vps": "envelope", "spec": SCHED, "front_gap_pct": float("nan"),
-             "travel_time_s_mean": 11.9, "half_u2_mean": 5.5, "fuel_ml_mean": 12.9}  # fmt: skip
-    front = pd.concat([front, pd.DataFrame([sched])], ignore_index=True)
+             "travel_time_s_mean": travel, "half_u2_mean": 5.5, "fuel_ml_mean": fuel}  # fmt: skip
+    return runs, pd.concat([front, pd.DataFrame([sched])], ignore_index=True)
+
+
+def test_rule_3_also_needs_the_travel_time_within_its_share_of_the_schedules():
+    runs, front = _study_with_schedule(travel=11.9, fuel=12.9)
     front.loc[(front.spec == "d") & (front.rate_vps == "envelope"), "travel_time_s_mean"] = 12.5
     # without rule 3: d (the lowest gap); with it: d is 5.04 % slower than the schedule's 11.9 s
     assert SEL.select(runs, front, ["d", "e"])["chosen"] == "d"
@@ -174,11 +180,7 @@ def test_rule_4_reports_the_shipped_policy_but_holds_no_bar_with_it():
 
 
 def test_rule_5_also_needs_the_fuel_within_its_share_of_the_schedules():
-    runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), e=((-1.0, -1.0), (0, 0), (0, 0)),
-                         rl=((1.0, 1.0), (0, 0), (0, 0)))  # fmt: skip
-    sched = {"rate_vps": "envelope", "spec": SCHED, "front_gap_pct": float("nan"),
-             "travel_time_s_mean": 12.0, "half_u2_mean": 5.5, "fuel_ml_mean": 12.5}  # fmt: skip
-    front = pd.concat([front, pd.DataFrame([sched])], ignore_index=True)
+    runs, front = _study_with_schedule(travel=12.0, fuel=12.5)
     front.loc[(front.spec == "d") & (front.rate_vps == "envelope"), "fuel_ml_mean"] = 12.75
     # without rule 5: d (the lowest gap); with it: d uses 2 % more fuel than the schedule's 12.5 mL
     assert SEL.select(runs, front, ["d", "e"], max_travel_pct=1.0)["chosen"] == "d"
