@@ -207,13 +207,16 @@ base = "{base}"
 [overrides]
 demand.n_vehicles = 3
 [grid]
-seed = [0, 1, 2, 3, 4, 5]
+seed = [{seeds}]
 """
+# enough cells that the sweep is still running 0.5 s after its first cell (6 tiny cells
+# could all finish by then on a fast machine with warm caches, and the Ctrl-C came too late)
+SWEEP_SEEDS = ", ".join(str(s) for s in range(60))
 
 
 def test_sigint_stops_a_sweep_without_warnings(tmp_path):
     sweep = tmp_path / "s.toml"
-    sweep.write_text(SWEEP.format(base=TINY.as_posix()))
+    sweep.write_text(SWEEP.format(base=TINY.as_posix(), seeds=SWEEP_SEEDS))
     out = tmp_path / "out"
     w = Watched("sweep", str(sweep), "--out", str(out), "--workers", "2", cwd=tmp_path)
     w.wait_for(1)
