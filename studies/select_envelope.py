@@ -104,13 +104,14 @@ def candidate_row(
         missing = [lv for lv, g in gaps.items() if g is None]
         why.append(f"no gap at {', '.join(missing) or 'any level'} veh/s (outside that level's front)")
     ref = front[(front.spec == SCHEDULE) & (front.rate_vps == "envelope")]
-    for key, col, limit, what in (("travel_s", "travel_time_s_mean", max_travel_pct, "travel time"),
-                                  ("fuel_ml", "fuel_ml_mean", max_fuel_pct, "fuel")):  # fmt: skip
+    lines = (("travel", "travel_s", "travel_time_s_mean", max_travel_pct, "travel time"),
+             ("fuel", "fuel_ml", "fuel_ml_mean", max_fuel_pct, "fuel"))  # fmt: skip
+    for name, key, col, limit, what in lines:
         if limit is None:
             continue
         ref_v = float(ref[col].iloc[0]) if len(ref) else math.nan
         pct = 100.0 * (row[key] / ref_v - 1.0) if row[key] is not None else math.nan
-        row[f"{key.split('_')[0]}_pct_vs_schedule"] = None if math.isnan(pct) else round(pct, 2)
+        row[f"{name}_pct_vs_schedule"] = None if math.isnan(pct) else round(pct, 2)
         if not pct <= limit:
             why.append(f"{what} {pct:+.2f} % over the schedule's (more than {limit:g} %)")
     row["eligible"] = not why

@@ -433,6 +433,10 @@ class FleetCollector:
     def _counters(self) -> dict[str, int]:
         return {k: int(getattr(self, k)) for k in self.COUNTERS}
 
+    def _set_counters(self, counters: dict[str, int]) -> None:
+        for k, v in counters.items():
+            setattr(self, k, int(v))
+
     def _digest(self) -> str:
         """A fingerprint of the run in progress (time, every vehicle's state and arc length,
         the finished count): what a replay must reproduce bit for bit."""
@@ -465,8 +469,7 @@ class FleetCollector:
         run = snap["run"]
         if run is not None:
             self.rng.bit_generator.state = run["rng"]
-            for k, v in run["counters"].items():
-                setattr(self, k, int(v))
+            self._set_counters(run["counters"])
             actions = iter(run["actions"])
             act, recorders = self.act, self.recorders
             self.act, self.recorders = (lambda _obs: next(actions)), []
@@ -481,8 +484,7 @@ class FleetCollector:
             if next(actions, None) is not None or self.sim is None or self._digest() != run["digest"]:
                 raise RuntimeError("FleetCollector.restore: the replayed run does not reach the saved state")
         self.rng.bit_generator.state = snap["rng"]
-        for k, v in snap["counters"].items():
-            setattr(self, k, int(v))
+        self._set_counters(snap["counters"])
         self.time_price = float(snap["time_price"])
 
     # ----------------------------------------------------------------- close
@@ -727,13 +729,13 @@ def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: En
                 msg = conn.recv()
             except (EOFError, OSError):
                 return
-            if msg[0] == "snapshot":
-                reply: Any = (collector.snapshot(), torch.get_rng_state())
-            elif msg[0] == "restore":
-                collector.restore(msg[1])
-                torch.set_rng_state(msg[2])
-                reply = _worker_counters(collector)
             if msg[0] in ("snapshot", "restore"):
+                if msg[0] == "snapshot":
+                    reply: Any = (collector.snapshot(), torch.get_rng_state())
+                else:
+                    collector.restore(msg[1])
+                    torch.set_rng_state(msg[2])
+                    reply = _worker_counters(collector)
                 try:
                     conn.send(reply)
                 except (BrokenPipeError, OSError):
