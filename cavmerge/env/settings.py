@@ -231,6 +231,20 @@ class StudyEnvConfig(_EnvConfig):
     time_price_max: float = Field(
         500.0, ge=0, allow_inf_nan=False, description="budget: the price's upper clip"
     )
+    fuel_price: Literal["fixed", "budget"] = Field(
+        "fixed",
+        description=(
+            "the fuel term's weight: w_fuel throughout (fixed), or a Lagrange multiplier that "
+            "`cavmerge train` moves with the time price, holding the mean fuel of the runs of "
+            '[fleet] budget = "runs" to the gain schedule\'s on the same runs (budget)'
+        ),
+    )
+    fuel_price_rate: float = Field(
+        4.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="fuel_price = budget: price x exp(rate x relative excess) per check",
+    )
     action_map: controllers.ActionMode = Field(
         _ACTION.action_map, description="how an action becomes θ: the affine map (absolute) or a residual"
     )
@@ -281,6 +295,15 @@ class StudyEnvConfig(_EnvConfig):
             raise settings_error(
                 f"env.time_price = 'budget' starts from env.w_time, which must be in (0, time_price_max = "
                 f"{self.time_price_max:g}], got {self.w_time:g}"
+            )
+        if self.fuel_price == "budget" and not (0 < self.w_fuel <= self.time_price_max):
+            raise settings_error(
+                f"env.fuel_price = 'budget' starts from env.w_fuel, which must be in (0, time_price_max = "
+                f"{self.time_price_max:g}], got {self.w_fuel:g}"
+            )
+        if self.fuel_price == "budget" and self.time_price != "budget":
+            raise settings_error(
+                "env.fuel_price = 'budget' is moved with the time price: it needs env.time_price = 'budget'"
             )
         return self
 

@@ -386,12 +386,15 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             pass
 
 
-def reward_weights(cfg: StudyEnvConfig, time_price: float) -> dict[str, float]:
-    """The weight of each reward term (`STUDY_REWARD_TERMS`) at the current time price: the
-    study env's and the fleet collector's one definition."""
+def reward_weights(
+    cfg: StudyEnvConfig, time_price: float, fuel_price: float | None = None
+) -> dict[str, float]:
+    """The weight of each reward term (`STUDY_REWARD_TERMS`) at the current time price (and
+    fuel price, ``fuel_price = "budget"``; None: ``w_fuel``): the study env's and the fleet
+    collector's one definition."""
     return {
         "half_u2": cfg.w_half_u2,
-        "fuel": cfg.w_fuel,
+        "fuel": cfg.w_fuel if fuel_price is None else fuel_price,
         "time": time_price,
         "others_time": time_price * cfg.w_others_time,
         "infeasibility": cfg.infeasible_penalty,

@@ -171,7 +171,14 @@ class RunsBudgetCallback(BaseCallback):
     sees what a policy costs when all CAVs follow it: the queues and admission waits one CAV's
     slowing causes for the ones behind. State, logging and resume as `TimeBudgetCallback`
     (``model.time_budget``; ``train/time_price``, ``train/time_budget``,
-    ``train/time_lost_eval``: here the runs' mean travel time [s])."""
+    ``train/time_lost_eval``: here the runs' mean travel time [s]).
+
+    With ``[env] fuel_price = "budget"`` the same runs' mean fuel ``f`` holds the fuel price
+    (the reward's weight per mL, starting at ``w_fuel``) to the schedule's ``F`` the same way:
+    ``w_f <- clip(w_f * exp(fuel_price_rate * (f - F) / F), 0, time_price_max)``; both
+    constraints (travel and fuel not above the schedule's) are then held by their prices and
+    ½u² is what is left to minimise (``fuel_price``, ``fuel_budget``, ``fuel_evaluations`` in
+    the state)."""
 
     def __init__(
         self,
@@ -188,11 +195,21 @@ class RunsBudgetCallback(BaseCallback):
         self.every, self.workers, self.scratch = max(1, every), workers, scratch
 
     state = TimeBudgetCallback.state
-    apply = TimeBudgetCallback.apply
     record = TimeBudgetCallback.record  # (the budget is set at the start: each call moves the price)
 
-    def mean_travel(self, controller: Any) -> float:
-        """The mean over the budget's runs of each run's mean travel time [s] with ``controller``."""
+    @property
+    def fuel_held(self) -> bool:
+        return self.cfg.fuel_price == "budget"
+
+    def apply(self) -> None:
+        """Give the training env the current prices (at the start, and after a resume)."""
+        TimeBudgetCallback.apply(self)
+        if self.fuel_held:
+            self.training_env.env_method("set_fuel_price", self.state()["fuel_price"])
+
+    def means(self, controller: Any) -> tuple[float, float]:
+        """The means over the budget's runs of each run's mean travel time [s] and mean fuel
+        [mL] with ``controller``."""
         from cavmerge.study.evaluation import Case, evaluate_cases
 
         cases = [
@@ -201,14 +218,32 @@ class RunsBudgetCallback(BaseCallback):
             for seed in self.seeds
         ]
         rows = evaluate_cases(cases, workers=self.workers, check=raise_if_interrupted)
-        return float(rows.travel_time_s_mean.mean())
+        return float(rows.travel_time_s_mean.mean()), float(rows.fuel_ml_mean.mean())
 
     def _init_callback(self) -> None:
         st = self.state()
         if st["budget"] is None:
-            st["budget"] = self.mean_travel("scheduled")
+            st["budget"], fuel = self.means("scheduled")
             st["evaluations"].append([int(self.num_timesteps), st["budget"], st["price"]])
+            if self.fuel_held:
+                st["fuel_price"], st["fuel_budget"] = float(self.cfg.w_fuel), fuel
+                st["fuel_evaluations"] = [[int(self.num_timesteps), fuel, st["fuel_price"]]]
         self.apply()
+
+    def record_fuel(self, fuel: float) -> None:
+        """One check's mean fuel: the fuel price moved as the time price is (same clip), given
+        to the training env, kept in the state and logged (``train/fuel_price``,
+        ``train/fuel_budget``, ``train/fuel_eval``)."""
+        st, cfg = self.state(), self.cfg
+        rel = (fuel - st["fuel_budget"]) / max(abs(st["fuel_budget"]), 1e-6)
+        st["fuel_price"] = float(
+            np.clip(st["fuel_price"] * np.exp(cfg.fuel_price_rate * rel), 0.0, cfg.time_price_max)
+        )
+        st["fuel_evaluations"].append([int(self.num_timesteps), fuel, st["fuel_price"]])
+        self.training_env.env_method("set_fuel_price", st["fuel_price"])
+        self.logger.record("train/fuel_price", st["fuel_price"])
+        self.logger.record("train/fuel_budget", st["fuel_budget"])
+        self.logger.record("train/fuel_eval", fuel)
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.every:
@@ -217,10 +252,12 @@ class RunsBudgetCallback(BaseCallback):
         path = self.scratch / ".budget_policy.tmp.zip"
         self.model.save(path)
         try:
-            m = self.mean_travel(PolicyFile(str(path)))
+            m, fuel = self.means(PolicyFile(str(path)))
         finally:
             path.unlink(missing_ok=True)
         self.record(m)
+        if self.fuel_held:
+            self.record_fuel(fuel)
         return True
 
 

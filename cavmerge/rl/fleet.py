@@ -86,6 +86,13 @@ RESERVED_SEEDS = frozenset(VALIDATION_SEEDS + TEST_SEEDS)
 ActFn = Callable[[np.ndarray], np.ndarray]  # observations (n, 14) -> actions (n, |θ|) in [-1, 1]
 
 
+def _price(term: str, w: float) -> float:
+    """A reward term's price as set by the trainer, checked."""
+    if not (np.isfinite(w) and w >= 0):
+        raise ValueError(f"{term} price must be a finite number >= 0, got {w}")
+    return float(w)
+
+
 def check_training_seeds(seeds: tuple[int, int], key: str = "env.study_seeds") -> None:
     """Refuse a training seed range (inclusive) that meets a validation or test seed."""
     lo, hi = int(seeds[0]), int(seeds[1])
@@ -214,6 +221,7 @@ class FleetCollector:
         self.act: ActFn = act if act is not None else self._random
         self.recorders = list(recorders)  # given every run's step rows (e.g. a `StepTally`'s add)
         self.time_price = float(config.w_time)
+        self.fuel_price = float(config.w_fuel)
         self.sim: MergeSimulation | None = None
         self.agents: dict[str, _Agent] = {}
         self.run: dict[str, Any] = {}
@@ -226,7 +234,7 @@ class FleetCollector:
         self._t0 = time.perf_counter()
         # the current run's journal: what `snapshot` needs to rebuild it (`restore`)
         self._run_start: dict[str, Any] | None = None  # the draws' RNG state and counters at its start
-        self._journal_prices: list[float] = []  # the time price of each of its steps
+        self._journal_prices: list[tuple[float, float]] = []  # each step's (time, fuel) prices
         self._journal_actions: list[np.ndarray] = []  # every policy call's actions, in order
 
     def _random(self, obs: np.ndarray) -> np.ndarray:
@@ -236,9 +244,10 @@ class FleetCollector:
         self.act = act if act is not None else self._random
 
     def set_time_price(self, w_time: float) -> None:
-        if not (np.isfinite(w_time) and w_time >= 0):
-            raise ValueError(f"time price must be a finite number >= 0, got {w_time}")
-        self.time_price = float(w_time)
+        self.time_price = _price("time", w_time)
+
+    def set_fuel_price(self, w_fuel: float) -> None:
+        self.fuel_price = _price("fuel", w_fuel)
 
     # ----------------------------------------------------------------- runs
     def _new_run(self) -> list[Transition]:
@@ -288,7 +297,7 @@ class FleetCollector:
             self._new_run()
         sim = self.sim
         assert sim is not None
-        self._journal_prices.append(self.time_price)
+        self._journal_prices.append((self.time_price, self.fuel_price))
         sim.admit()
         before = self._behind(sim) if self.config.w_others_time > 0 else {}
         pos = {vid: (sim.time_s, v.s_m, v.collisions) for vid, v in sim.vehicles.items() if v.is_cav}
@@ -388,7 +397,7 @@ class FleetCollector:
 
     def _weights(self) -> dict[str, float]:
         """The reward terms' weights (the study env's: `StudyMergeEnv._reward`)."""
-        return reward_weights(self.config, self.time_price)
+        return reward_weights(self.config, self.time_price, self.fuel_price)
 
     # -------------------------------------------------------------- others' time
     @staticmethod
@@ -458,7 +467,7 @@ class FleetCollector:
             run = {**self._run_start, "prices": list(self._journal_prices), "actions": actions,
                    "digest": self._digest()}  # fmt: skip
         return {"rng": self.rng.bit_generator.state, "counters": self._counters(),
-                "time_price": self.time_price, "run": run}  # fmt: skip
+                "time_price": self.time_price, "fuel_price": self.fuel_price, "run": run}  # fmt: skip
 
     def restore(self, snap: dict[str, Any]) -> None:
         """Be the collector `snapshot` saw: the run in progress replayed from its start
@@ -474,8 +483,9 @@ class FleetCollector:
             act, recorders = self.act, self.recorders
             self.act, self.recorders = (lambda _obs: next(actions)), []
             try:
-                for price in run["prices"]:
-                    self.time_price = float(price)
+                for price in run["prices"]:  # (a state written before the fuel price: one float)
+                    pair = price if isinstance(price, (list, tuple)) else (price, self.config.w_fuel)
+                    self.time_price, self.fuel_price = (float(p) for p in pair)
                     self.step()
             finally:
                 self.act, self.recorders = act, recorders
@@ -486,6 +496,7 @@ class FleetCollector:
         self.rng.bit_generator.state = snap["rng"]
         self._set_counters(snap["counters"])
         self.time_price = float(snap["time_price"])
+        self.fuel_price = float(snap.get("fuel_price", self.config.w_fuel))
 
     # ----------------------------------------------------------------- close
     def close(self) -> None:
@@ -698,7 +709,7 @@ def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: En
                  policy_kwargs: dict[str, Any], worker: int) -> None:  # fmt: skip
     """A collection worker: its own `FleetCollector` (its own SUMO) and a copy of the actor.
 
-    Commands: ``("collect", n_sim_steps, actor_state | None, random, time_price)`` ->
+    Commands: ``("collect", n_sim_steps, actor_state | None, random, time_price, fuel_price)`` ->
     ``(transitions, counters)``; ``("snapshot",)`` -> ``(collector snapshot, torch RNG
     state)``; ``("restore", snapshot, torch RNG state)`` -> ``counters`` (the run replayed,
     `FleetCollector.restore`); ``("close",)`` or a closed pipe: close and exit. Ctrl-C and
@@ -743,11 +754,12 @@ def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: En
                 continue
             if msg[0] != "collect":
                 return
-            _, n, state, at_random, price = msg
+            _, n, state, at_random, price, fuel_price = msg
             if state is not None:
                 policy.actor.load_state_dict(state)
             use_random[0] = bool(at_random)
             collector.set_time_price(price)
+            collector.set_fuel_price(fuel_price)
             out: list[Transition] = []
             for _ in range(n):
                 out.extend(collector.step())
@@ -791,6 +803,7 @@ class ParallelFleet:
         self.seed_value = int(seed)
         self.batch = int(sim_steps_per_batch)
         self.time_price = float(config.w_time)
+        self.fuel_price = float(config.w_fuel)
         self._procs: list[Any] = []
         self._conns: list[Any] = []
         self._next = 0
@@ -800,9 +813,10 @@ class ParallelFleet:
 
     # the FleetCollector attributes SB3's side reads
     def set_time_price(self, w_time: float) -> None:
-        if not (np.isfinite(w_time) and w_time >= 0):
-            raise ValueError(f"time price must be a finite number >= 0, got {w_time}")
-        self.time_price = float(w_time)
+        self.time_price = _price("time", w_time)
+
+    def set_fuel_price(self, w_fuel: float) -> None:
+        self.fuel_price = _price("fuel", w_fuel)
 
     def reseed(self, seed: int) -> None:
         """Workers seeded from (seed, worker) from now on (running ones are restarted)."""
@@ -846,7 +860,7 @@ class ParallelFleet:
         state = None
         if not at_random:
             state = {k: v.detach().cpu().clone() for k, v in model.actor.state_dict().items()}
-        self._conns[i].send(("collect", self.batch, state, at_random, self.time_price))
+        self._conns[i].send(("collect", self.batch, state, at_random, self.time_price, self.fuel_price))
 
     def transitions(self, model: Any) -> list[Transition]:
         """The next worker's batch (round-robin); that worker gets its next command at once."""
@@ -883,7 +897,8 @@ class ParallelFleet:
             self._conns[i].send(("snapshot",))
             snaps.append(self._recv(i))
         return {**state, "next": self._next, "ready": list(self._ready), "snapshots": snaps,
-                "counters": [dict(c) for c in self.counters], "time_price": self.time_price}  # fmt: skip
+                "counters": [dict(c) for c in self.counters], "time_price": self.time_price,
+                "fuel_price": self.fuel_price}  # fmt: skip
 
     def restore_exact(self, state: dict[str, Any], model: Any) -> None:
         """Continue from an `exact_state`: the workers started and each given its snapshot
@@ -903,6 +918,7 @@ class ParallelFleet:
         self._ready = list(state["ready"])
         self.counters = [dict(c) for c in state["counters"]]
         self.time_price = float(state["time_price"])
+        self.fuel_price = float(state.get("fuel_price", self.config.w_fuel))
 
     def total(self, key: str) -> int:
         return int(sum(c.get(key, 0) for c in self.counters))

@@ -271,6 +271,15 @@ def parse_train_config(
             f"{source}: env.time_price = 'budget' is measured at the evaluations: train.eval_freq_steps "
             "must be > 0, got 0"
         )
+    if (
+        isinstance(env, StudyEnvConfig)
+        and env.fuel_price == "budget"
+        and not (env.episodes == "fleet" and cfg.fleet.budget == "runs")
+    ):
+        raise ConfigError(
+            f"{source}: env.fuel_price = 'budget' is held to the runs of a fleet training: it needs "
+            "env.episodes = 'fleet' and fleet.budget = 'runs'"
+        )
     if cfg.scenario is not None:
         path = cfg.scenario if cfg.scenario.is_absolute() else (base_dir or Path.cwd()) / cfg.scenario
         path = path.resolve()

@@ -50,6 +50,84 @@ def test_bad_budget_settings_name_the_key_and_value(key, value, words) -> None:
     assert f"fleet.{key}" in str(exc.value) and words in str(exc.value)
 
 
+@pytest.mark.parametrize(
+    ("fleet", "env", "words"),
+    [({"budget": "eval"}, {}, "fleet.budget = 'runs'"),
+     ({}, {"time_price": "fixed"}, "env.time_price = 'budget'"),
+     ({}, {"w_fuel": 0.0}, "env.w_fuel")],
+)  # fmt: skip
+def test_a_fuel_price_needs_the_runs_budget(fleet, env, words) -> None:
+    cfg = _config(**fleet)
+    cfg["env"].update({"fuel_price": "budget", **env})
+    with pytest.raises(ConfigError) as exc:
+        parse_train_config(cfg)
+    assert "env.fuel_price" in str(exc.value) and words in str(exc.value)
+
+
+def _fuel_weight_seen(transitions, price: float) -> None:
+    """Every transition's fuel term is minus ``price`` times its fuel [mL] (the reward's own
+    weights), and the terms still sum to the reward."""
+    assert transitions
+    for tr in transitions:
+        terms, raw = tr.info["reward_terms"], tr.info["reward_raw"]
+        assert terms["fuel"] == pytest.approx(-price * raw["fuel"], rel=1e-12)
+        assert sum(terms.values()) == pytest.approx(tr.reward, rel=1e-12, abs=1e-12)
+
+
+def test_the_fuel_price_set_is_the_one_every_collector_charges() -> None:
+    from types import SimpleNamespace
+
+    from cavmerge.config import load_scenario
+    from cavmerge.rl.fleet import FleetCollector, ParallelFleet
+
+    cfg = parse_train_config(_config())
+    env = cfg.env_config().model_copy(update={"fuel_price": "budget", "w_fuel": 3.0})
+    sc = load_scenario(TINY)
+    one = FleetCollector(sc, env, envelope=cfg.fleet.envelope(), seed=5)
+    try:
+        _fuel_weight_seen([t for _ in range(40) for t in one.step()], 3.0)
+        one.set_fuel_price(7.5)
+        _fuel_weight_seen([t for _ in range(40) for t in one.step()], 7.5)
+        assert one.snapshot()["fuel_price"] == 7.5
+        with pytest.raises(ValueError, match="fuel price"):
+            one.set_fuel_price(float("nan"))
+    finally:
+        one.close()
+    # the worker processes get the price with each command
+    fleet = ParallelFleet(sc, env, workers=1, envelope=cfg.fleet.envelope(), seed=5, sim_steps_per_batch=40)
+    model = SimpleNamespace(num_timesteps=0, learning_starts=10**9, policy_kwargs={"net_arch": [8, 8]})
+    try:
+        fleet.set_fuel_price(7.5)
+        _fuel_weight_seen(fleet.transitions(model), 7.5)
+        state = fleet.exact_state()  # (what a resume continues from: the price, and the worker's)
+        assert state["fuel_price"] == 7.5 and state["snapshots"][0][0]["fuel_price"] == 7.5
+    finally:
+        fleet.close()
+
+
+@pytest.mark.slow
+def test_the_fuel_price_is_held_to_the_same_runs(tmp_path: Path) -> None:
+    cfg = _config()
+    cfg["env"].update({"fuel_price": "budget", "w_fuel": 3.0, "fuel_price_rate": 6.0})
+    res = train(parse_train_config(cfg), tmp_path / "run", quiet=True)
+    st = DualRateSAC.load(res.policy, device="cpu").time_budget
+    # the fuel budget: the gain schedule's mean fuel over the budget's runs, recomputed here
+    want = evaluate(TINY, ["scheduled"], [SEED], overrides=budget_point(*POINT), workers=1)
+    assert st["fuel_budget"] == pytest.approx(float(want.fuel_ml_mean.mean()), rel=0, abs=1e-12)
+    evals = st["fuel_evaluations"]
+    assert [e[0] for e in evals] == [0, 200, 400] and evals[0][1:] == [st["fuel_budget"], 3.0]
+    price = 3.0
+    for _, f, p in evals[1:]:
+        price *= math.exp(6.0 * (f - st["fuel_budget"]) / st["fuel_budget"])
+        assert p == pytest.approx(price, rel=1e-12) and f > 0
+    assert st["fuel_price"] == pytest.approx(price, rel=1e-12)
+    # the time price is held beside it as before (one evaluation per check)
+    assert [e[0] for e in st["evaluations"]] == [0, 200, 400]
+    with (tmp_path / "run" / "progress.csv").open(newline="") as fh:
+        logged = [float(r["train/fuel_eval"]) for r in csv.DictReader(fh) if r.get("train/fuel_eval")]
+    assert logged and logged == pytest.approx([e[1] for e in evals[1 : 1 + len(logged)]])
+
+
 @pytest.mark.slow
 def test_the_price_is_held_to_runs_with_every_cav_on_the_policy(tmp_path: Path) -> None:
     out = tmp_path / "run"
