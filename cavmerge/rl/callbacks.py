@@ -175,7 +175,8 @@ class RunsBudgetCallback(BaseCallback):
 
     With ``[env] fuel_price = "budget"`` the same runs' mean fuel ``f`` holds the fuel price
     (the reward's weight per mL, starting at ``w_fuel``) to the schedule's ``F`` the same way:
-    ``w_f <- clip(w_f * exp(fuel_price_rate * (f - F) / F), 0, time_price_max)``; both
+    ``w_f <- clip(w_f * exp(fuel_price_rate * (f - F) / F), 0, time_price_max)`` (``F``: the
+    schedule's plus ``fuel_budget_pct`` %, 0 by default); both
     constraints (travel and fuel not above the schedule's) are then held by their prices and
     ½u² is what is left to minimise (``fuel_price``, ``fuel_budget``, ``fuel_evaluations`` in
     the state)."""
@@ -226,7 +227,8 @@ class RunsBudgetCallback(BaseCallback):
             st["budget"], fuel = self.means("scheduled")
             st["evaluations"].append([int(self.num_timesteps), st["budget"], st["price"]])
             if self.fuel_held:
-                st["fuel_price"], st["fuel_budget"] = float(self.cfg.w_fuel), fuel
+                st["fuel_price"] = float(self.cfg.w_fuel)
+                st["fuel_budget"] = fuel * (1 + self.cfg.fuel_budget_pct / 100)
                 st["fuel_evaluations"] = [[int(self.num_timesteps), fuel, st["fuel_price"]]]
         self.apply()
 

@@ -108,14 +108,21 @@ def test_the_fuel_price_set_is_the_one_every_collector_charges() -> None:
 @pytest.mark.slow
 def test_the_fuel_price_is_held_to_the_same_runs(tmp_path: Path) -> None:
     cfg = _config()
-    cfg["env"].update({"fuel_price": "budget", "w_fuel": 3.0, "fuel_price_rate": 6.0})
+    cfg["env"].update(
+        {"fuel_price": "budget", "w_fuel": 3.0, "fuel_price_rate": 6.0, "fuel_budget_pct": -1.5}
+    )
     res = train(parse_train_config(cfg), tmp_path / "run", quiet=True)
     st = DualRateSAC.load(res.policy, device="cpu").time_budget
     # the fuel budget: the gain schedule's mean fuel over the budget's runs, recomputed here
     want = evaluate(TINY, ["scheduled"], [SEED], overrides=budget_point(*POINT), workers=1)
-    assert st["fuel_budget"] == pytest.approx(float(want.fuel_ml_mean.mean()), rel=0, abs=1e-12)
+    # (held 1.5 % below it: fuel_budget_pct)
+    schedule = float(want.fuel_ml_mean.mean())
+    assert st["fuel_budget"] == pytest.approx(schedule * 0.985, rel=0, abs=1e-12)
     evals = st["fuel_evaluations"]
-    assert [e[0] for e in evals] == [0, 200, 400] and evals[0][1:] == [st["fuel_budget"], 3.0]
+    assert [e[0] for e in evals] == [0, 200, 400] and evals[0][1:] == [
+        pytest.approx(schedule, abs=1e-12),
+        3.0,
+    ]
     price = 3.0
     for _, f, p in evals[1:]:
         price *= math.exp(6.0 * (f - st["fuel_budget"]) / st["fuel_budget"])
