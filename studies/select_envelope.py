@@ -17,6 +17,12 @@ above the shipped schedule's. Rule 4 (``--no-shipped-bar``, with rule 3's PCT = 
 candidates only from training runs that their command reproduces, and drops the bar of
 3's second half: the shipped policy came from a run that cannot be reproduced (issue
 27's last line), so its row is reported beside the choice but does not stop it.
+Rule 5 (``--max-fuel-pct PCT``) adds the same line for fuel. Rule 9
+(``--max-level-travel-pct PCT``) adds a travel time line at EVERY demand level: the median
+over the level's runs of the candidate's travel time over the shipped schedule's on the
+same run (rate, share, seed) at most 1 + PCT / 100 -- a median, so that the few runs where
+the schedule jams (−24 % at 0.5–0.6 veh/s with 30 % CAVs on seeds 100–104) do not hide a
+policy that is slower at every other run of that level.
 
 Prints one row per candidate (and the shipped policy, for reference) and ONE line of JSON
 with the verdict. Reads only; writes nothing -- unless ``--ship`` is given with the
@@ -63,16 +69,37 @@ RULE_5 = (
     "above the shipped schedule's; the shipped policy, which fails that line, is reported but is no bar: "
     "shipped if the gap is below 0"
 )
+RULE_9 = (
+    "; rule 9 (--max-level-travel-pct): eligible also only if at every demand level the median over the "
+    "level's runs of the travel time over the shipped schedule's on the same run is at most {pct:g} % above 1"
+)
 SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
 KEYS = ["rate_vps", "cav_share", "seed"]
 
 
+def level_travel_pct(runs, label: str) -> dict[str, float]:
+    """Per demand level: the median over its runs of 100 x (the travel time of ``label`` over
+    the shipped schedule's on the same run - 1) [%] (rule 9)."""
+    own = runs[runs.spec == label][[*KEYS, "travel_time_s_mean"]]
+    sched = runs[runs.spec == SCHEDULE][[*KEYS, "travel_time_s_mean"]]
+    paired = own.merge(sched, on=KEYS, suffixes=("", "_schedule"))
+    paired["pct"] = 100.0 * (paired.travel_time_s_mean / paired.travel_time_s_mean_schedule - 1.0)
+    return {f"{r:g}": round(float(g.pct.median()), 2) for r, g in paired.groupby("rate_vps")}
+
+
 def candidate_row(
-    runs, front, label: str, max_travel_pct: float | None = None, max_fuel_pct: float | None = None
+    runs,
+    front,
+    label: str,
+    max_travel_pct: float | None = None,
+    max_fuel_pct: float | None = None,
+    max_level_travel_pct: float | None = None,
 ) -> dict:
     """The rule's inputs for one named controller of the study; with ``max_travel_pct`` (rule
     3) also eligible only with a travel time over the envelope at most that many % above the
-    shipped schedule's in the same study, with ``max_fuel_pct`` (rule 5) the same for fuel."""
+    shipped schedule's in the same study, with ``max_fuel_pct`` (rule 5) the same for fuel,
+    with ``max_level_travel_pct`` (rule 9) only with `level_travel_pct` at most that at every
+    demand level."""
     own = runs[runs.spec == label]
     sched = runs[runs.spec == SCHEDULE].merge(own[KEYS], on=KEYS)
     levels = front[(front.spec == label) & (front.rate_vps != "envelope")]
@@ -114,6 +141,14 @@ def candidate_row(
         row[f"{name}_pct_vs_schedule"] = None if math.isnan(pct) else round(pct, 2)
         if not pct <= limit:
             why.append(f"{what} {pct:+.2f} % over the schedule's (more than {limit:g} %)")
+    if max_level_travel_pct is not None:
+        by_level = row["travel_pct_by_level"] = level_travel_pct(runs, label)
+        over = [f"{lv} ({pct:+.2f} %)" for lv, pct in by_level.items() if not pct <= max_level_travel_pct]
+        if over or not by_level:
+            why.append(
+                f"median travel time over the schedule's above +{max_level_travel_pct:g} % at "
+                f"{', '.join(over) or 'every level (no paired runs)'} veh/s"
+            )
     row["eligible"] = not why
     row["why_not"] = "; ".join(why)
     return row
@@ -127,11 +162,13 @@ def select(
     max_travel_pct: float | None = None,
     shipped_bar: bool = True,
     max_fuel_pct: float | None = None,
+    max_level_travel_pct: float | None = None,
 ) -> dict:
     """The rule's verdict: every candidate's row, the chosen one and whether it ships (with
     ``shipped_bar`` False, rule 4: the shipped policy's row is reported, not a bar)."""
-    rows = [candidate_row(runs, front, c, max_travel_pct, max_fuel_pct) for c in candidates]
-    ref = candidate_row(runs, front, shipped, max_travel_pct, max_fuel_pct)
+    limits = (max_travel_pct, max_fuel_pct, max_level_travel_pct)
+    rows = [candidate_row(runs, front, c, *limits) for c in candidates]
+    ref = candidate_row(runs, front, shipped, *limits)
     eligible = [r for r in rows if r["eligible"]]
     chosen = min(eligible, key=lambda r: r["gap_pct_mean_over_levels"]) if eligible else None
     ship, reason = False, "no candidate is eligible"
@@ -187,6 +224,9 @@ def main() -> None:
                     help="rule 3: eligible only within PCT %% of the schedule's travel time")  # fmt: skip
     ap.add_argument("--max-fuel-pct", type=float, metavar="PCT",
                     help="rule 5: eligible only within PCT %% of the schedule's fuel")  # fmt: skip
+    ap.add_argument("--max-level-travel-pct", type=float, metavar="PCT",
+                    help="rule 9: eligible only within PCT %% of the schedule's travel time at every "
+                         "demand level (median of the paired runs)")  # fmt: skip
     ap.add_argument("--no-shipped-bar", action="store_true",
                     help="rule 4: the shipped policy (its run not reproducible) is no bar")  # fmt: skip
     ap.add_argument("--policies", nargs="+", default=[], metavar="LABEL=PATH",
@@ -223,6 +263,7 @@ def main() -> None:
         args.max_travel_pct,
         not args.no_shipped_bar,
         args.max_fuel_pct,
+        args.max_level_travel_pct,
     )
     print(_table(verdict))
     print(json.dumps(verdict))
@@ -232,6 +273,8 @@ def main() -> None:
             rule += RULE_5.format(pct=args.max_fuel_pct)
         elif args.no_shipped_bar:
             rule += RULE_4
+        if args.max_level_travel_pct is not None:
+            rule += RULE_9.format(pct=args.max_level_travel_pct)
         raise SystemExit(_ship(verdict, policies, args.study, sorted(set(runs.seed)), args.into, rule))
 
 

@@ -192,3 +192,24 @@ def test_rule_5_also_needs_the_fuel_within_its_share_of_the_schedules():
     )
     assert rows["e"]["fuel_pct_vs_schedule"] == 0.0 and rows["e"]["travel_pct_vs_schedule"] == 0.0
     assert v["chosen"] == "e" and v["ships"]
+
+
+def test_rule_9_also_needs_the_median_paired_travel_time_within_its_share_at_every_level():
+    runs, front = _study_with_schedule(travel=12.0, fuel=12.5)
+    runs["travel_time_s_mean"] = 12.0
+    more = []  # a second and third seed per level: d 2 % slower on two of three runs at 0.2
+    for seed, d_travel in ((101, 12.24), (102, 12.24)):
+        for spec in (SCHED, "d", "e", "rl"):
+            for rate in (0.1, 0.2):
+                slow = spec == "d" and rate == 0.2
+                more.append({"spec": spec, "rate_vps": rate, "cav_share": 1.0, "seed": seed, "infeasible_total": 0,
+                             "breaches": 0, "collisions": 0, "travel_time_s_mean": d_travel if slow else 12.0})  # fmt: skip
+    runs = pd.concat([runs, pd.DataFrame(more)], ignore_index=True)
+    # one run where the schedule jams: d 30 % faster there, so its MEAN at 0.2 is below the schedule's
+    runs.loc[(runs.spec == SCHED) & (runs.rate_vps == 0.2) & (runs.seed == 100), "travel_time_s_mean"] = 17.0
+    assert SEL.select(runs, front, ["d", "e"], max_travel_pct=1.0)["chosen"] == "d"  # rules 3-5 see no fault
+    v = SEL.select(runs, front, ["d", "e"], max_travel_pct=1.0, max_level_travel_pct=0.5)
+    rows = {r["label"]: r for r in v["candidates"]}
+    assert rows["d"]["travel_pct_by_level"] == {"0.1": 0.0, "0.2": 2.0}
+    assert not rows["d"]["eligible"] and "above +0.5 % at 0.2 (+2.00 %) veh/s" in rows["d"]["why_not"]
+    assert rows["e"]["eligible"] and v["chosen"] == "e"

@@ -215,6 +215,13 @@ class StudyEnvConfig(_EnvConfig):
             "of the time price (0: not counted)"
         ),
     )
+    others_waits: Literal["first", "all"] = Field(
+        "first",
+        description=(
+            "w_others_time: per road whose next entrant waits, dt once (first: the queue's head) or "
+            "dt for every vehicle waiting in its queue (all)"
+        ),
+    )
     time_price: Literal["fixed", "budget"] = Field(
         "budget",
         description=(
@@ -307,6 +314,11 @@ class StudyEnvConfig(_EnvConfig):
             raise settings_error(
                 f"env.fuel_price = 'budget' starts from env.w_fuel, which must be in (0, time_price_max = "
                 f"{self.time_price_max:g}], got {self.w_fuel:g}"
+            )
+        if self.others_waits == "all" and self.w_others_time == 0:
+            raise settings_error(
+                "env.others_waits = 'all' counts the waits that env.w_others_time charges: it needs "
+                "env.w_others_time > 0 (got 0)"
             )
         if self.fuel_price == "budget" and self.time_price != "budget":
             raise settings_error(

@@ -39,7 +39,8 @@ and ``- w_time * w_others_time * τ_others`` (0 by default): the time that the e
 behaviour costs the others this step -- τ_others sums dt - Δs / v_des over the CAVs in the
 CZ that have the ego as their i_p or i_c, plus dt for each road whose next entrant waits
 at its origin while the ego is the latest vehicle to have entered the CZ on that road or
-on either road (the entrant's i_p or i_c would be the ego); under the entry protocol a
+on either road (the entrant's i_p or i_c would be the ego; ``others_waits = "all"``: dt
+for every vehicle waiting in that road's queue, each of them held by it); under the entry protocol a
 vehicle's admission wait is part of its travel time, and without this term no ego pays
 for the waits and the slowing down it causes behind it;
 
@@ -339,7 +340,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
                 continue
             on_road = [v for v in order if sim.vehicles[v].road == road]
             if ego == latest or (on_road and on_road[-1] == ego):
-                waits += 1
+                waits += len(queue) if self.config.others_waits == "all" else 1
         return behind, waits
 
     def _others_lost(self, behind: dict[str, float], waits: int) -> float:

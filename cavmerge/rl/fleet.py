@@ -15,8 +15,9 @@ step into a transition ``(obs, action, reward, next_obs, terminated)`` of its ow
   steps and breaches -- and the time the CAV costs the others this
   step (``w_others_time``): dt - Δs / v_des of every vehicle in the CZ (CAV or human) whose
   i_p or i_c it is, plus dt for each road whose next entrant waits at its origin while it
-  is the latest vehicle to have entered on that road or on either road, so that waits and
-  slowdowns are charged to the vehicle that causes them (the study env counts only CAVs
+  is the latest vehicle to have entered on that road or on either road (``[env]
+  others_waits = "all"``: dt for every vehicle waiting in that road's queue), so that waits
+  and slowdowns are charged to the vehicle that causes them (the study env counts only CAVs
   behind the ego; here human drivers behind count too);
 * terminated: the CAV left the CZ (next_obs: its state at the exit) or breached (the
   termination penalty; its later steps give no transitions, it drives on with the
@@ -299,7 +300,7 @@ class FleetCollector:
         assert sim is not None
         self._journal_prices.append((self.time_price, self.fuel_price))
         sim.admit()
-        before = self._behind(sim) if self.config.w_others_time > 0 else {}
+        before = self._behind(sim, self.config.others_waits == "all") if self.config.w_others_time > 0 else {}
         pos = {vid: (sim.time_s, v.s_m, v.collisions) for vid, v in sim.vehicles.items() if v.is_cav}
         for ag in self.agents.values():
             ag.action = None
@@ -401,10 +402,11 @@ class FleetCollector:
 
     # -------------------------------------------------------------- others' time
     @staticmethod
-    def _behind(sim: MergeSimulation) -> dict[str, tuple[dict[str, float], int]]:
+    def _behind(sim: MergeSimulation, every_wait: bool = False) -> dict[str, tuple[dict[str, float], int]]:
         """Before a step, per CAV: the arc positions of the vehicles in the CZ whose i_p or
         i_c it is, and the number of roads whose next entrant waits while it is the latest
-        vehicle to have entered the CZ on that road or on either road."""
+        vehicle to have entered the CZ on that road or on either road (``every_wait``,
+        ``[env] others_waits = "all"``: the number of vehicles waiting in those roads' queues)."""
         out: dict[str, tuple[dict[str, float], int]] = {
             vid: ({}, 0) for vid, v in sim.vehicles.items() if v.is_cav
         }
@@ -422,7 +424,7 @@ class FleetCollector:
                 for vid in {latest, *(on_road[-1:])}:
                     if vid in out:
                         behind, waits = out[vid]
-                        out[vid] = (behind, waits + 1)
+                        out[vid] = (behind, waits + (len(queue) if every_wait else 1))
         return out
 
     def _others_lost(self, sim: MergeSimulation, before: tuple[dict[str, float], int] | None) -> float:

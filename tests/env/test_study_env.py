@@ -120,6 +120,8 @@ def test_bad_study_settings_are_refused() -> None:
         ({"study_seeds": [5, 1]}, "env.study_seeds: must be [low, high] with 0 <= low <= high (got [5, 1])"),
         ({"p_self": 1.5}, "env.p_self: must be <= 1 (got 1.5)"),
         ({"beta_accel": 0.5}, "env.beta_accel: a key of episodes = 'hand', not of episodes = 'study'"),
+        ({"others_waits": "all"}, "env.others_waits = 'all' counts the waits that env.w_others_time charges"),
+        ({"others_waits": "every", "w_others_time": 1.0}, "env.others_waits"),
     ):
         with pytest.raises(ConfigError) as e:
             env_config(values)
@@ -128,14 +130,25 @@ def test_bad_study_settings_are_refused() -> None:
         StudyMergeEnv(None, env_config(episodes="hand"))  # type: ignore[arg-type]
 
 
-def test_others_time_is_what_the_ego_costs_the_cavs_behind_it_and_the_next_entrants(make_env) -> None:
+@pytest.mark.parametrize("others_waits", ["first", "all"])
+def test_others_time_is_what_the_ego_costs_the_cavs_behind_it_and_the_next_entrants(
+    make_env, others_waits
+) -> None:
     """``w_others_time``: per step, dt - Δs / v_des of every CAV whose i_p or i_c is the ego,
     plus dt per road whose next entrant waits while the ego is the latest to have entered
-    (on that road or on either); priced at w_time * w_others_time. Recomputed here from the
-    simulation's own state before and after each step, over episodes that do have followers."""
-    env = make_env(study_behaviours=("conservative",), p_self=0.0, w_others_time=0.5, w_time=2.0)
+    (on that road or on either; ``others_waits = "all"``: dt per vehicle in that road's
+    queue); priced at w_time * w_others_time. Recomputed here from the simulation's own
+    state before and after each step, over episodes that do have followers and queues."""
+    env = make_env(
+        study_behaviours=("conservative",),
+        p_self=0.0,
+        w_others_time=0.5,
+        w_time=2.0,
+        others_waits=others_waits,
+    )
     a = PRESETS["conservative"].to_action(env.theta_bounds).astype(np.float32)
     dt, v_des, seen_followers, seen_waits = 0.2, env.v_des, 0, 0
+    seen_queues = 0  # steps where a charged queue held more than one vehicle
     env.reset(seed=11)
     for _ in range(6):  # episodes
         sim, ego = env.simulation, env.episode["ego_id"]
@@ -148,12 +161,14 @@ def test_others_time_is_what_the_ego_costs_the_cavs_behind_it_and_the_next_entra
                 and ego in {getattr(x, "vid", None) for x in (ip, ic)}
             }
             order = list(sim.vehicles)
-            waits = sum(
-                1
+            charged = [
+                len(q)
                 for road, q in sim.waiting.items()
                 if q
                 and (order[-1] == ego or [v for v in order if sim.vehicles[v].road == road][-1:] == [ego])
-            )
+            ]
+            waits = sum(charged) if others_waits == "all" else len(charged)
+            seen_queues += any(n > 1 for n in charged)
             _, r, term, trunc, info = env.step(a)
             want = waits * dt + sum(
                 dt - (sim.vehicles[v].s_m - s0) / v_des
@@ -168,7 +183,12 @@ def test_others_time_is_what_the_ego_costs_the_cavs_behind_it_and_the_next_entra
             if term or trunc:
                 break
         env.reset()
-    assert seen_followers > 0 and seen_waits > 0, (seen_followers, seen_waits)  # both parts were exercised
+    # both parts were exercised, and a queue of several vehicles (where "all" and "first" differ)
+    assert seen_followers > 0 and seen_waits > 0 and seen_queues > 0, (
+        seen_followers,
+        seen_waits,
+        seen_queues,
+    )
     env.close()  # libsumo: one simulation per process
     off = make_env(study_behaviours=("conservative",), p_self=0.0)
     off.reset(seed=11)

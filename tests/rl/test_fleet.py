@@ -53,6 +53,7 @@ from cavmerge.run.metrics import StepTally
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "scenarios" / "tiny.toml"
+PAPER = ROOT / "scenarios" / "paper.toml"
 N = 1000  # transitions of the fixture's training
 CONFIG = {
     "name": "fleet-test",
@@ -208,6 +209,61 @@ def test_per_vehicle_rewards_are_the_study_metrics(fleet_run) -> None:
     assert checked >= 10
     # waits and slowdowns are charged: some vehicle was charged for others in this traffic
     assert any(t.info["reward_raw"]["others_time"] > 0 for t in seen)
+
+
+def _charged_waits(sim, every_wait: bool) -> dict[str, int]:
+    """Per CAV in the CZ: the waits it is charged for before a step, recomputed from the
+    simulation's state (a road's queue counts while the CAV is the latest vehicle to have
+    entered on that road or on either; once, or once per waiting vehicle)."""
+    order = list(sim.vehicles)
+    out = {vid: 0 for vid, v in sim.vehicles.items() if v.is_cav}
+    for road, queue in sim.waiting.items():
+        on_road = [v for v in order if sim.vehicles[v].road == road]
+        for vid in {order[-1], *on_road[-1:]} if queue and order else ():
+            if vid in out:
+                out[vid] += len(queue) if every_wait else 1
+    return out
+
+
+@pytest.mark.parametrize("others_waits", ["first", "all"])
+def test_the_waits_a_cav_causes_are_charged_to_it_once_or_per_waiting_vehicle(others_waits) -> None:
+    """``[env] others_waits``: before each step the collector charges a CAV dt for a road's
+    next entrant (first) or for every vehicle in that road's queue (all) while it is the
+    latest to have entered; each transition's others_time is those waits plus the slowdowns
+    of the vehicles whose i_p or i_c it is. Recomputed here from the live simulation, at
+    saturation (0.6 veh/s per road, CAVs only), where queues of several vehicles form."""
+    cfg = parse_train_config({**CONFIG, "fleet": {"rate_vps": [0.6, 0.6], "cav_share": [1.0, 1.0]},
+                              "env": {**CONFIG["env"], "others_waits": others_waits}})  # fmt: skip
+    collector = FleetCollector(load_scenario(PAPER), cfg.env_config(), envelope=cfg.fleet.envelope(), seed=3)
+    behind_of = collector._behind
+    seen: list = []
+
+    def spy(sim, every_wait=False):
+        out = behind_of(sim, every_wait)
+        every, once = _charged_waits(sim, True), _charged_waits(sim, False)
+        seen.append((every_wait, out, every if others_waits == "all" else once, every != once))
+        return out
+
+    collector._behind = spy
+    dt, long_queues = 0.2, 0
+    try:
+        for _ in range(400):
+            transitions = collector.step()
+            every_wait, out, want, differ = seen[-1]
+            assert every_wait == (others_waits == "all")
+            assert {vid: w for vid, (_, w) in out.items()} == want
+            sim = collector.sim
+            long_queues += differ
+            for t in transitions:  # the waits charged plus the slowdowns behind
+                behind = out[t.vid][0]
+                slow = sum(dt - (sim.vehicles[v].s_m - s0) / collector.v_des
+                           for v, s0 in behind.items() if v in sim.vehicles and sim.vehicles[v].exit_s is None)  # fmt: skip
+                assert t.info["reward_raw"]["others_time"] == pytest.approx(
+                    want[t.vid] * dt + slow, abs=1e-12
+                )
+    finally:
+        collector.close()
+    assert long_queues > 0  # steps where a queue held several vehicles (the two settings differ)
 
 
 def test_episodes_end_at_the_exit_and_follow_each_vehicle(fleet_run) -> None:
