@@ -17,6 +17,11 @@
   removed when the session ends; the temp dir's entries new since the start are then
   listed, and fail the run under ``CI`` (the machine is CI's alone; on a shared machine
   another process's files would be counted too, so there they are only reported).
+  torch makes its compile cache folder (``torchinductor_<user>``) in the temp dir when
+  ``torch._dynamo`` is first imported, which an in-process test's first optimiser does:
+  when the collected tests imported torch, it is imported once after collection with that
+  folder in the session's own (``TORCHINDUCTOR_CACHE_DIR`` set for the import only, so the
+  CLI subprocesses the tests start still show whether they leave one).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import os
 import random
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -113,6 +119,25 @@ def new_temp_entries(before: set[str], settle_s: float = 3.0) -> list[str]:
         time.sleep(0.2)
         left &= _temp_entries()
     return sorted(left)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """torch's compile cache folder made in the session's own folder (module doc)."""
+    if (
+        "torch" not in sys.modules
+        or "torch._dynamo" in sys.modules
+        or os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    ):
+        return
+    own = session.config.stash.get(_OWN_BASETEMP, None)
+    if own is None:  # --basetemp given, or an xdist worker: a folder of its own, removed at the end
+        own = Path(tempfile.mkdtemp(prefix="cavmerge-pytest-torch-"))
+        session.config.stash[_OWN_BASETEMP] = own
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(own / "torch_cache")
+    try:
+        import torch._dynamo  # noqa: F401
+    finally:
+        os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
