@@ -19,6 +19,7 @@ from stable_baselines3.common.logger import CSVOutputFormat
 from stable_baselines3.common.vec_env import VecEnv
 
 from cavmerge.env import StudyEnvConfig
+from cavmerge.errors import ConfigError
 from cavmerge.interrupts import raise_if_interrupted
 from cavmerge.io import (
     atomic_save,
@@ -179,7 +180,15 @@ class RunsBudgetCallback(BaseCallback):
     schedule's plus ``fuel_budget_pct`` %, 0 by default); both
     constraints (travel and fuel not above the schedule's) are then held by their prices and
     ½u² is what is left to minimise (``fuel_price``, ``fuel_budget``, ``fuel_evaluations`` in
-    the state)."""
+    the state).
+
+    With ``stat = "paired_median"`` (``[fleet] budget_stat``) the relative excess of each
+    check is not that of the means but the median over the runs of the policy's value over
+    the schedule's on the same run, less 1 (``rel = median_i(m_i / B_i) - 1``, fuel
+    ``median_i(f_i / F_i) - 1`` with ``F_i`` the schedule's run i plus ``fuel_budget_pct``
+    %): a run where the schedule (or the policy) jams moves it no more than any other. The
+    schedule's runs are kept in the state (``budget_runs``, ``fuel_budget_runs``) and each
+    evaluation records, after the price, its ``rel`` and the policy's runs."""
 
     def __init__(
         self,
@@ -190,10 +199,12 @@ class RunsBudgetCallback(BaseCallback):
         every: int,
         workers: int,
         scratch: Path,
+        stat: str = "mean",
     ) -> None:
         super().__init__()
         self.cfg, self.scenario, self.points, self.seeds = cfg, scenario, points, seeds
         self.every, self.workers, self.scratch = max(1, every), workers, scratch
+        self.stat = stat
 
     state = TimeBudgetCallback.state
     record = TimeBudgetCallback.record  # (the budget is set at the start: each call moves the price)
@@ -208,9 +219,9 @@ class RunsBudgetCallback(BaseCallback):
         if self.fuel_held:
             self.training_env.env_method("set_fuel_price", self.state()["fuel_price"])
 
-    def means(self, controller: Any) -> tuple[float, float]:
-        """The means over the budget's runs of each run's mean travel time [s] and mean fuel
-        [mL] with ``controller``."""
+    def runs(self, controller: Any) -> tuple[list[float], list[float]]:
+        """Each budget run's mean travel time [s] and mean fuel [mL] with ``controller``, in
+        the order of the points, then the seeds."""
         from cavmerge.study.evaluation import Case, evaluate_cases
 
         cases = [
@@ -219,29 +230,76 @@ class RunsBudgetCallback(BaseCallback):
             for seed in self.seeds
         ]
         rows = evaluate_cases(cases, workers=self.workers, check=raise_if_interrupted)
-        return float(rows.travel_time_s_mean.mean()), float(rows.fuel_ml_mean.mean())
+        return [float(v) for v in rows.travel_time_s_mean], [float(v) for v in rows.fuel_ml_mean]
 
     def _init_callback(self) -> None:
         st = self.state()
+        if st["budget"] is not None and self.stat == "paired_median" and "budget_runs" not in st:
+            raise ConfigError(
+                "fleet.budget_stat = 'paired_median': this run's budget was set as a mean (budget_stat = "
+                "'mean'); resume it as it started"
+            )
         if st["budget"] is None:
-            st["budget"], fuel = self.means("scheduled")
+            travel, fuel_runs = self.runs("scheduled")
+            st["budget"], fuel = float(np.mean(travel)), float(np.mean(fuel_runs))
             st["evaluations"].append([int(self.num_timesteps), st["budget"], st["price"]])
+            if self.stat == "paired_median":
+                st["budget_runs"] = travel
             if self.fuel_held:
                 st["fuel_price"] = float(self.cfg.w_fuel)
                 st["fuel_budget"] = fuel * (1 + self.cfg.fuel_budget_pct / 100)
                 st["fuel_evaluations"] = [[int(self.num_timesteps), fuel, st["fuel_price"]]]
+                if self.stat == "paired_median":
+                    st["fuel_budget_runs"] = [f * (1 + self.cfg.fuel_budget_pct / 100) for f in fuel_runs]
         self.apply()
 
-    def record_fuel(self, fuel: float) -> None:
-        """One check's mean fuel: the fuel price moved as the time price is (same clip), given
-        to the training env, kept in the state and logged (``train/fuel_price``,
-        ``train/fuel_budget``, ``train/fuel_eval``)."""
+    @staticmethod
+    def paired_excess(values: list[float], budget: list[float]) -> float:
+        """``median_i(values_i / budget_i) - 1``: the relative excess of ``stat =
+        "paired_median"``."""
+        if len(values) != len(budget):
+            raise RuntimeError(f"budget runs: {len(values)} runs against the schedule's {len(budget)}")
+        return float(np.median(np.asarray(values) / np.maximum(np.abs(budget), 1e-6))) - 1.0
+
+    def record_time(self, travel: list[float]) -> None:
+        """One check's runs: the time price moved by the mean's excess (`TimeBudgetCallback.record`)
+        or, paired, by `paired_excess` (the same formula and clip), given to the training env,
+        kept in the state and logged."""
         st, cfg = self.state(), self.cfg
-        rel = (fuel - st["fuel_budget"]) / max(abs(st["fuel_budget"]), 1e-6)
+        m = float(np.mean(travel))
+        if self.stat != "paired_median":
+            self.record(m)
+            return
+        rel = self.paired_excess(travel, st["budget_runs"])
+        st["price"] = float(np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max))
+        self.apply()
+        st["evaluations"].append([int(self.num_timesteps), m, st["price"], rel, list(travel)])
+        self.logger.record("train/time_price", st["price"])
+        self.logger.record("train/time_budget", st["budget"])
+        self.logger.record("train/time_lost_eval", m)
+        self.logger.record("train/time_excess_eval", rel)
+
+    def record_fuel(self, fuel_runs: list[float]) -> None:
+        """One check's fuel: the fuel price moved as the time price is (same clip, the mean's
+        excess or, paired, `paired_excess`), given to the training env, kept in the state
+        and logged (``train/fuel_price``, ``train/fuel_budget``, ``train/fuel_eval``)."""
+        st, cfg = self.state(), self.cfg
+        fuel = float(np.mean(fuel_runs))
+        if self.stat == "paired_median":
+            rel = self.paired_excess(fuel_runs, st["fuel_budget_runs"])
+        else:
+            rel = (fuel - st["fuel_budget"]) / max(abs(st["fuel_budget"]), 1e-6)
         st["fuel_price"] = float(
             np.clip(st["fuel_price"] * np.exp(cfg.fuel_price_rate * rel), 0.0, cfg.time_price_max)
         )
-        st["fuel_evaluations"].append([int(self.num_timesteps), fuel, st["fuel_price"]])
+        st["fuel_evaluations"].append(
+            [
+                int(self.num_timesteps),
+                fuel,
+                st["fuel_price"],
+                *([rel, list(fuel_runs)] if self.stat == "paired_median" else []),
+            ]
+        )
         self.training_env.env_method("set_fuel_price", st["fuel_price"])
         self.logger.record("train/fuel_price", st["fuel_price"])
         self.logger.record("train/fuel_budget", st["fuel_budget"])
@@ -254,10 +312,10 @@ class RunsBudgetCallback(BaseCallback):
         path = self.scratch / ".budget_policy.tmp.zip"
         self.model.save(path)
         try:
-            m, fuel = self.means(PolicyFile(str(path)))
+            travel, fuel = self.runs(PolicyFile(str(path)))
         finally:
             path.unlink(missing_ok=True)
-        self.record(m)
+        self.record_time(travel)
         if self.fuel_held:
             self.record_fuel(fuel)
         return True

@@ -164,6 +164,12 @@ class FleetSettings(StrictModel):
     budget_seeds: tuple[int, ...] = Field(
         (1000,), strict=False, min_length=1, description='budget = "runs": its runs\' seeds (training seeds)'
     )
+    budget_stat: Literal["mean", "paired_median"] = Field(
+        "mean",
+        description='budget = "runs": what is held to the schedule\'s -- the mean over the runs of each '
+        "run's mean travel time (and fuel) (mean), or the median over the runs of the policy's over the "
+        "schedule's on the same run (paired_median: a few runs where one of them jams do not move it)",
+    )
 
     @field_validator("budget_points")
     @classmethod

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import math
+import statistics
 from pathlib import Path
 
 import pytest
@@ -172,3 +173,48 @@ def _torch_cache_in_scratch():
 
     with torch_cache_scratch():
         yield
+
+
+@pytest.mark.slow
+def test_a_paired_median_budget_holds_the_median_run_to_the_schedules_same_run(tmp_path: Path) -> None:
+    """``[fleet] budget_stat = "paired_median"``: each check moves the prices by the median
+    over the budget's runs of the policy's over the schedule's on the same run, less 1; the
+    schedule's runs and the policy's at a check are recomputed here (the policy's from the
+    checkpoint written at that step)."""
+    from cavmerge.rl.callbacks import PolicyFile
+
+    seeds = [1000, 1001, 1002]
+    cfg = _config(budget_seeds=seeds, budget_stat="paired_median")
+    cfg["env"].update(
+        {"fuel_price": "budget", "w_fuel": 3.0, "fuel_price_rate": 6.0, "fuel_budget_pct": -1.5}
+    )
+    out = tmp_path / "run"
+    res = train(parse_train_config(cfg), out, quiet=True)
+    st = DualRateSAC.load(res.policy, device="cpu").time_budget
+    sched = evaluate(TINY, ["scheduled"], seeds, overrides=budget_point(*POINT), workers=1)
+    assert st["budget_runs"] == pytest.approx(list(sched.travel_time_s_mean), rel=0, abs=1e-12)
+    assert st["fuel_budget_runs"] == pytest.approx([f * 0.985 for f in sched.fuel_ml_mean], rel=0, abs=1e-12)
+    (ckpt,) = [c for c in (out / "checkpoints").glob("sac_200_steps.zip")]
+    policy = evaluate(TINY, {"budget": PolicyFile(str(ckpt))}, seeds, overrides=budget_point(*POINT), workers=1)
+    price, fuel_price = 20.0, 3.0
+    for i, (step, m, p, rel, runs) in enumerate(st["evaluations"][1:]):
+        want = statistics.median(r / b for r, b in zip(runs, st["budget_runs"], strict=True)) - 1
+        assert rel == pytest.approx(want, rel=0, abs=1e-12) and m == pytest.approx(statistics.fmean(runs))
+        price *= math.exp(4.0 * rel)
+        assert p == pytest.approx(price, rel=1e-12)
+        step_f, _, fp, frel, fruns = st["fuel_evaluations"][1 + i]
+        want_f = statistics.median(f / b for f, b in zip(fruns, st["fuel_budget_runs"], strict=True)) - 1
+        assert step_f == step and frel == pytest.approx(want_f, rel=0, abs=1e-12)
+        fuel_price *= math.exp(6.0 * frel)
+        assert fp == pytest.approx(fuel_price, rel=1e-12)
+        if step == 200:  # the policy's runs at this check, as the study tools give them
+            assert runs == pytest.approx(list(policy.travel_time_s_mean), rel=0, abs=1e-12)
+            assert fruns == pytest.approx(list(policy.fuel_ml_mean), rel=0, abs=1e-12)
+    assert [e[0] for e in st["evaluations"]] == [0, 200, 400]
+    assert st["price"] == pytest.approx(price, rel=1e-12) and st["fuel_price"] == pytest.approx(fuel_price)
+
+
+def test_a_budget_stat_outside_its_choices_is_refused_by_name() -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_train_config(_config(budget_stat="trimmed"))
+    assert "fleet.budget_stat" in str(exc.value) and "'trimmed'" in str(exc.value)
