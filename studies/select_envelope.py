@@ -77,14 +77,17 @@ SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headro
 KEYS = ["rate_vps", "cav_share", "seed"]
 
 
-def level_travel_pct(runs, label: str) -> dict[str, float]:
-    """Per demand level: the median over its runs of 100 x (the travel time of ``label`` over
-    the shipped schedule's on the same run - 1) [%] (rule 9)."""
+def level_travel_pct(runs, label: str) -> dict[str, float | None]:
+    """Per demand level of the schedule's runs: the median over its runs of 100 x (the travel
+    time of ``label`` over the shipped schedule's on the same run - 1) [%] (rule 9); None at a
+    level where ``label`` has no run (which fails the rule)."""
     own = runs[runs.spec == label][[*KEYS, "travel_time_s_mean"]]
     sched = runs[runs.spec == SCHEDULE][[*KEYS, "travel_time_s_mean"]]
     paired = own.merge(sched, on=KEYS, suffixes=("", "_schedule"))
     paired["pct"] = 100.0 * (paired.travel_time_s_mean / paired.travel_time_s_mean_schedule - 1.0)
-    return {f"{r:g}": round(float(g.pct.median()), 2) for r, g in paired.groupby("rate_vps")}
+    levels = sorted(set(runs[runs.spec == SCHEDULE].rate_vps.tolist()))
+    by = {r: g.pct for r, g in paired.groupby("rate_vps")}
+    return {f"{r:g}": round(float(by[r].median()), 2) if r in by else None for r in levels}
 
 
 def candidate_row(
@@ -143,7 +146,11 @@ def candidate_row(
             why.append(f"{what} {pct:+.2f} % over the schedule's (more than {limit:g} %)")
     if max_level_travel_pct is not None:
         by_level = row["travel_pct_by_level"] = level_travel_pct(runs, label)
-        over = [f"{lv} ({pct:+.2f} %)" for lv, pct in by_level.items() if not pct <= max_level_travel_pct]
+        over = [
+            f"{lv} ({'no run' if pct is None else f'{pct:+.2f} %'})"
+            for lv, pct in by_level.items()
+            if pct is None or not pct <= max_level_travel_pct
+        ]
         if over or not by_level:
             why.append(
                 f"median travel time over the schedule's above +{max_level_travel_pct:g} % at "
@@ -244,6 +251,8 @@ def main() -> None:
         policies[label] = Path(path)
     if args.ship and not policies:
         _usage_error("--ship needs --policies LABEL=PATH for the candidates")
+    if args.max_fuel_pct is not None and not args.no_shipped_bar:
+        _usage_error("--max-fuel-pct is rule 5, which has no shipped-policy bar: give --no-shipped-bar too")
     for name in ("runs.csv", "front.csv"):
         if not (args.study / name).is_file():
             _usage_error(f"{args.study / name}: no such file (a headroom.py folder?)")

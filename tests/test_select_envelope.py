@@ -213,3 +213,13 @@ def test_rule_9_also_needs_the_median_paired_travel_time_within_its_share_at_eve
     assert rows["d"]["travel_pct_by_level"] == {"0.1": 0.0, "0.2": 2.0}
     assert not rows["d"]["eligible"] and "above +0.5 % at 0.2 (+2.00 %) veh/s" in rows["d"]["why_not"]
     assert rows["e"]["eligible"] and v["chosen"] == "e"
+    # a level without any run of the candidate fails the line too
+    runs = runs[~((runs.spec == "e") & (runs.rate_vps == 0.1))]
+    row = SEL.candidate_row(runs, front, "e", max_level_travel_pct=0.5)
+    assert row["travel_pct_by_level"] == {"0.1": None, "0.2": 0.0} and "0.1 (no run)" in row["why_not"]
+
+
+def test_rule_5_without_no_shipped_bar_is_refused(tmp_path: Path):
+    p = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path), "--candidates", "d", "--max-fuel-pct", "0"],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert p.returncode == 2 and "--no-shipped-bar" in p.stderr and len(p.stderr.strip().splitlines()) == 1

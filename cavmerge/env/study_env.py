@@ -324,7 +324,8 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
     def _behind(self) -> tuple[dict[str, float], int]:
         """Before a step: the arc positions of the CAVs in the CZ whose i_p or i_c is the
         ego, and the number of roads whose next entrant waits while the ego is the latest
-        vehicle to have entered the CZ on that road or on either road."""
+        vehicle to have entered the CZ on that road or on either road (``others_waits =
+        "all"``: the number of vehicles waiting in those roads' queues)."""
         sim, ego = self._sim, self._ego_id
         assert sim is not None
         behind = {}

@@ -459,7 +459,7 @@ class FleetCollector:
     def snapshot(self) -> dict[str, Any]:
         """What rebuilds this collector exactly (`restore`): the draws' RNG state, the
         counters, the time price and, for a run in progress, its journal -- the RNG state
-        and counters at its start, the time price of each of its steps and every policy
+        and counters at its start, the time and fuel prices of each of its steps and every policy
         call's actions -- with a fingerprint of its state now. Picklable; SUMO's own state
         is not in it: `restore` replays the run."""
         run = None

@@ -81,7 +81,7 @@ must equal DIR's ``config.toml`` except ``train.total_steps``, ``device``,
   carry the state that continues the run bit for bit (``sac_state_<N>_steps.pkl``,
   `FleetSAC.exact_state`: every RNG of the learner, the transitions fetched but not yet
   stored, the rollout's place, and each collector's current co-simulation run as a
-  journal -- its start's RNG state, its time prices and every policy action -- that is
+  journal -- its start's RNG state, its time and fuel prices and every policy action -- that is
   replayed to rebuild SUMO's state, checked against a fingerprint). ``--resume`` starts
   from the newest exact checkpoint written with the same ``fleet.workers``, removes the
   checkpoints and progress.csv rows after it (a stop's), and collects what came after it

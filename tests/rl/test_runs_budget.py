@@ -195,7 +195,9 @@ def test_a_paired_median_budget_holds_the_median_run_to_the_schedules_same_run(t
     assert st["budget_runs"] == pytest.approx(list(sched.travel_time_s_mean), rel=0, abs=1e-12)
     assert st["fuel_budget_runs"] == pytest.approx([f * 0.985 for f in sched.fuel_ml_mean], rel=0, abs=1e-12)
     (ckpt,) = [c for c in (out / "checkpoints").glob("sac_200_steps.zip")]
-    policy = evaluate(TINY, {"budget": PolicyFile(str(ckpt))}, seeds, overrides=budget_point(*POINT), workers=1)
+    policy = evaluate(
+        TINY, {"budget": PolicyFile(str(ckpt))}, seeds, overrides=budget_point(*POINT), workers=1
+    )
     price, fuel_price = 20.0, 3.0
     for i, (step, m, p, rel, runs) in enumerate(st["evaluations"][1:]):
         want = statistics.median(r / b for r, b in zip(runs, st["budget_runs"], strict=True)) - 1
