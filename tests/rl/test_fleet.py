@@ -392,7 +392,8 @@ scenario = "{scenario}"
 seed = 2
 [train]
 total_steps = 1600
-eval_freq_steps = 0
+eval_freq_steps = 400      # the prices move at each check: the stop and resume carry them
+eval_episodes = 1
 checkpoint_freq_steps = 400
 keep_checkpoints = 2
 log_interval_episodes = 5
@@ -404,12 +405,21 @@ buffer_size = 5000
 learning_starts = 200
 train_freq_steps = 2
 gradient_steps = 1
+actor_delay_updates = 0
 [fleet]
 workers = 2
+budget = "runs"            # time and fuel prices held to runs, as the shipped design's
+budget_points = [[0.3, 1.0]]
+budget_seeds = [1000, 1001, 1002]
+budget_stat = "paired_median"
 [env]
 episodes = "fleet"
 time_cost = "progress"
-time_price = "fixed"       # the default, a budget, needs evaluations
+time_price = "budget"
+fuel_price = "budget"
+fuel_budget_pct = -1.5
+w_others_time = 1.0
+others_waits = "all"
 """
 
 
@@ -467,6 +477,12 @@ def test_an_interrupted_fleet_training_resumes(tmp_path: Path) -> None:
         assert np.array_equal(getattr(buf, name), getattr(ref, name)), name
     progress = pd.read_csv(out / "progress.csv")["time/total_timesteps"]
     assert progress.is_monotonic_increasing  # the stop's rows after the exact checkpoint went
+    # the prices moved at the checks, and the resumed run's are the uninterrupted run's
+    from cavmerge.rl.sac import DualRateSAC
+
+    st, ref_st = (DualRateSAC.load(f / "policy.zip", device="cpu").time_budget for f in (out, whole))
+    assert st == ref_st and [e[0] for e in st["evaluations"]] == [0, 400, 800, 1200, 1600]
+    assert len({e[2] for e in st["evaluations"]}) > 1 and len({e[2] for e in st["fuel_evaluations"]}) > 1
 
 
 def _tensors(path: Path) -> dict:
