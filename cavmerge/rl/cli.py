@@ -101,6 +101,13 @@ def _policy_reach(args: argparse.Namespace) -> int:
     return 0
 
 
+def _policy_average(args: argparse.Namespace) -> int:
+    from cavmerge.rl.release import average_copy
+
+    print(average_copy(args.checkpoints))
+    return 0
+
+
 def _policy_select(args: argparse.Namespace) -> int:
     import json
 
@@ -141,7 +148,7 @@ def _policy_ship(args: argparse.Namespace) -> int:
 
 
 def add_policy_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``policy reach|select|ship`` (`cavmerge.rl.release`) to an ``add_subparsers()`` object."""
+    """Add ``policy reach|average|select|ship`` (`cavmerge.rl.release`) to an ``add_subparsers()`` object."""
     from pathlib import Path
 
     from cavmerge.rl.release import SEEDS  # the module imports no torch, SUMO or CasADi
@@ -157,6 +164,10 @@ def add_policy_parser(subparsers: Any) -> argparse.ArgumentParser:
     rch.add_argument("--fields", nargs="+", metavar="FIELD",
                      help="move only these of the policy's fields (default: all)")  # fmt: skip
     rch.set_defaults(func=_policy_reach)
+    avg = sub.add_parser("average", help="the weight average of consecutive checkpoints of one training run")
+    avg.add_argument("checkpoints", type=Path, nargs="+",
+                     help="two or more equally spaced checkpoints/sac_<N>_steps.zip of one run")  # fmt: skip
+    avg.set_defaults(func=_policy_average)
 
     sel = sub.add_parser("select", help="run candidates on the validation seeds; the rule's choice (JSON)")
     sel.add_argument("folders", type=Path, nargs="*", help="training folders (checkpoints/sac_*_steps.zip)")

@@ -191,6 +191,40 @@ def write_reach(
     return atomic_save(model.save, dst)
 
 
+def write_average(srcs: Sequence[str | Path], dst: str | Path) -> Path:
+    """Write ``dst``: the policy file whose every network tensor (actor, critics, target
+    critics) is the mean of those of the policy files ``srcs``, atomically; every other
+    setting and the training state are the last file's, and ``averaged_from`` names the
+    files. `ConfigError` unless they are policies of the same design (action settings and
+    network shapes)."""
+    from cavmerge.io import atomic_save
+
+    if len(srcs) < 2:
+        raise ConfigError(f"average: two or more policy files, got {len(srcs)}")
+    first = load_policy(srcs[0])  # checks each file first
+    for src in srcs[1:]:
+        if load_policy(src).action_map != first.action_map:
+            raise ConfigError(f"average: {src} maps actions otherwise than {srcs[0]}")
+    models = [DualRateSAC.load(Path(src), device="cpu") for src in srcs]
+    states = [m.policy.state_dict() for m in models]
+    for src, m, st in zip(srcs[1:], models[1:], states[1:], strict=True):
+        same = st.keys() == states[0].keys() and all(st[k].shape == states[0][k].shape for k in st)
+        if not same or m.action_settings != models[0].action_settings:
+            raise ConfigError(f"average: {src} is not a policy of the design of {srcs[0]}")
+    mean = {
+        k: (
+            torch.stack([st[k] for st in states]).mean(0)
+            if states[0][k].is_floating_point()
+            else states[-1][k]
+        )
+        for k in states[0]
+    }
+    model = models[-1]
+    model.policy.load_state_dict(mean)
+    model.averaged_from = [str(src) for src in srcs]
+    return atomic_save(model.save, dst)
+
+
 class RLController:
     """θ per CAV per step from a trained policy (see the module doc).
 

@@ -7,6 +7,11 @@ reach|select|ship``, `cavmerge.rl.cli`).
   (`cavmerge.rl.controller.write_reach`), as candidates. Each copy is
   ``<run>/reach/sac_<N>_steps_reach<κ>[_<field>+<field>].zip`` beside the run's checkpoints
   (so that ship finds the training run it came from).
+* **average** (`average_copy`): the policy whose every network weight is the mean of
+  consecutive checkpoints of one training run (a window of them: the networks of one
+  trajectory, 50 000 transitions apart, averaged as in stochastic weight averaging), so
+  that a candidate is not one point of the swing between neighbouring checkpoints. Written
+  as ``<run>/average/sac_<N>_steps_avg<k>.zip`` (N the last checkpoint, k of them).
 * **select** (`measure`, `choose`): every candidate (``sac_<N>_steps.zip`` of training
   folders, extra policy files, ``scheduled``) runs `scenarios/paper.toml` (the default
   protocol) as controller ``rl`` on the validation seeds `SEEDS` (`cavmerge.study.evaluation.evaluate`);
@@ -38,6 +43,7 @@ reach|select|ship``, `cavmerge.rl.cli`).
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 import shutil
@@ -66,7 +72,7 @@ RULE_2 = (
     "travel reference ({ref} s), and half_u2 and fuel each below the schedule's, the lowest half_u2 + fuel"
 )
 _CHECKPOINT = re.compile(r"sac_(\d+)_steps\.zip")
-_CANDIDATE = re.compile(r"sac_(\d+)_steps(?:_reach([0-9.]+)(?:_([a-z_+]+))?)?\.zip")
+_CANDIDATE = re.compile(r"sac_(\d+)_steps(?:_reach([0-9.]+)(?:_([a-z_+]+))?)?(?:_avg(\d+))?\.zip")
 
 
 # ----------------------------------------------------------------------- reach
@@ -92,6 +98,35 @@ def reach_copies(
             dst.parent.mkdir(exist_ok=True)
             out.append(write_reach(ckpt, dst, k, fields))
     return out
+
+
+# --------------------------------------------------------------------- average
+def average_copy(checkpoints: Sequence[Path]) -> Path:
+    """Write the weight average of ``checkpoints`` (two or more consecutive scheduled
+    checkpoints ``checkpoints/sac_<N>_steps.zip`` of ONE training run, equally spaced) to
+    ``<run>/average/sac_<last>_steps_avg<k>.zip``; returns its path. `ConfigError` for
+    anything else (`cavmerge.rl.controller.write_average` checks that the networks match)."""
+    from cavmerge.rl.controller import write_average
+
+    found = []
+    for ckpt in checkpoints:
+        m = _CHECKPOINT.fullmatch(Path(ckpt).name)
+        if m is None or Path(ckpt).parent.name != "checkpoints":
+            raise ConfigError(f"{ckpt}: not a training run's checkpoints/sac_<N>_steps.zip")
+        found.append((int(m.group(1)), Path(ckpt)))
+    found.sort()
+    runs = {p.parent.parent.resolve() for _, p in found}
+    steps = [n for n, _ in found]
+    gaps = {b - a for a, b in itertools.pairwise(steps)}
+    if len(found) < 2 or len(runs) != 1 or len(gaps) != 1 or 0 in gaps:
+        raise ConfigError(
+            "average: two or more equally spaced checkpoints of one training run, got "
+            f"{[str(p) for _, p in found]}"
+        )
+    run = found[-1][1].parent.parent
+    dst = run / "average" / f"sac_{steps[-1]}_steps_avg{len(found)}.zip"
+    dst.parent.mkdir(exist_ok=True)
+    return write_average([p for _, p in found], dst)
 
 
 # ---------------------------------------------------------------------- select
@@ -250,8 +285,11 @@ def _training_run(ckpt: Path) -> tuple[Path, dict[str, Any]]:
     """(its training folder, chosen.json's fields of the checkpoint and its run: steps, reach,
     fields, run, config and seed from the run's command); checks the run's files."""
     m = _CANDIDATE.fullmatch(ckpt.name)
-    if m is None or ckpt.parent.name != ("reach" if m.group(2) else "checkpoints"):
-        raise ConfigError(f"the chosen {ckpt} is not a training run's checkpoint (or its reach copy)")
+    want = None if m is None else ("average" if m.group(4) else "reach" if m.group(2) else "checkpoints")
+    if m is None or ckpt.parent.name != want or (m.group(2) and m.group(4)):
+        raise ConfigError(
+            f"the chosen {ckpt} is not a training run's checkpoint (or its reach or average copy)"
+        )
     run = ckpt.parent.parent
     missing = [n for n in RUN_FILES if not (run / n).is_file()] + ([] if ckpt.is_file() else [ckpt.name])
     if missing:
@@ -262,6 +300,7 @@ def _training_run(ckpt: Path) -> tuple[Path, dict[str, Any]]:
         "steps": int(m.group(1)),
         "reach": float(m.group(2)) if m.group(2) else 1.0,
         "fields": m.group(3).split("+") if m.group(3) else None,  # None: every field it was trained on
+        "averaged": int(m.group(4)) if m.group(4) else 1,  # checkpoints averaged, ending at steps
         "run": f"{run} ({config.group(1) if config else '?'}{f', --seed {seed.group(1)}' if seed else ''})",
         "config": config.group(1) if config else None,
         "seed": int(seed.group(1)) if seed else None,

@@ -142,3 +142,51 @@ def test_policy_select_runs_the_candidates_on_the_scenario(capsys) -> None:
     assert lines[-1]["seeds"] == [100] and len(lines[-1]["candidates"]) == 2
     for c in lines[:2]:
         assert c["breaches"] == 0 and c["collisions"] == 0 and c["travel_time_s_mean"] > 0
+
+
+def test_policy_average_writes_the_mean_of_consecutive_checkpoints_beside_them(
+    tmp_path: Path, capsys
+) -> None:
+    """``cavmerge policy average``: every network tensor the mean of the checkpoints'; it runs
+    as the ``rl`` controller and ships as its run's (chosen.json says how many it averages)."""
+    pytest.importorskip("stable_baselines3")
+    import torch
+
+    from cavmerge.config import load_scenario
+    from cavmerge.controllers import VehicleView
+    from cavmerge.rl.controller import RLController
+    from cavmerge.rl.release import envelope_shipping_record
+    from cavmerge.rl.sac import DualRateSAC
+
+    run = _training_run(tmp_path)
+    first = run / "checkpoints" / "sac_15000_steps.zip"
+    model = DualRateSAC.load(first, device="cpu")
+    moved = {k: v + 0.01 * (i + 1) if v.is_floating_point() else v
+             for i, (k, v) in enumerate(model.policy.state_dict().items())}  # fmt: skip
+    model.policy.load_state_dict(moved)
+    model.save(run / "checkpoints" / "sac_20000_steps.zip")
+    assert cli.main(["policy", "average", str(run / "checkpoints" / "sac_20000_steps.zip"), str(first)]) == 0
+    avg = run / "average" / "sac_20000_steps_avg2.zip"
+    assert capsys.readouterr().out.split() == [str(avg)]
+    got = DualRateSAC.load(avg, device="cpu")
+    base = DualRateSAC.load(first, device="cpu").policy.state_dict()
+    for k, v in got.policy.state_dict().items():
+        want = (base[k] + moved[k]) / 2 if v.is_floating_point() else moved[k]
+        assert torch.allclose(v, want, rtol=0, atol=1e-7), k
+    assert got.averaged_from == [str(first), str(run / "checkpoints" / "sac_20000_steps.zip")]
+    sc = load_scenario(Path(__file__).resolve().parents[2] / "scenarios" / "tiny.toml")
+    x0 = [104.0, 5.4, 3.24, 12.0]
+    view = VehicleView("a", "main", torch.tensor(x0).numpy(), torch.zeros(2).numpy(), None, None, None, 0.0)
+    assert len(RLController(avg, sc).thetas([view])) == 1
+    verdict = {"ships": True, "chosen": "a", "candidates": [{"label": "a"}], "reason": "test"}
+    _, folder, doc = envelope_shipping_record(verdict, {"a": avg}, tmp_path, [100], "rule")
+    assert folder == run and doc["steps"] == 20000 and doc["averaged"] == 2 and doc["reach"] == 1.0
+    # one checkpoint, two runs, or unequal spacing: refused in one line
+    other = _training_run(tmp_path / "other")
+    shutil.copyfile(first, run / "checkpoints" / "sac_30000_steps.zip")
+    for bad in ([first], [first, other / "checkpoints" / "sac_15000_steps.zip"],
+                [first, run / "checkpoints" / "sac_20000_steps.zip", run / "checkpoints" / "sac_30000_steps.zip"],
+                [first, avg]):  # fmt: skip
+        assert cli.main(["policy", "average", *map(str, bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 4 and all("average" in e or "checkpoints/sac_<N>_steps.zip" in e for e in err), err
