@@ -188,7 +188,17 @@ class RunsBudgetCallback(BaseCallback):
     ``median_i(f_i / F_i) - 1`` with ``F_i`` the schedule's run i plus ``fuel_budget_pct``
     %): a run where the schedule (or the policy) jams moves it no more than any other. The
     schedule's runs are kept in the state (``budget_runs``, ``fuel_budget_runs``) and each
-    evaluation records, after the price, its ``rel`` and the policy's runs."""
+    evaluation records, after the price, its ``rel`` and the policy's runs.
+
+    With ``per = "level"`` (``[fleet] budget_per``) each demand level of the points (their
+    distinct rates) has its own time and fuel price, each moved by the same formula with the
+    excess (of ``stat``) of that level's runs only, and the training env gets them as a table
+    of (rate, price) pairs (`cavmerge.rl.fleet.price_at`: a run at a rate between two levels
+    pays the linear interpolation): each level's travel time and fuel are held to the
+    schedule's on that level's runs, not only their mean over the envelope (``levels``,
+    ``level_prices``, ``level_fuel_prices`` in the state; ``price`` and ``fuel_price`` their
+    means, for the logs; each evaluation records, after the mean price, each level's excess,
+    the policy's runs and the level prices)."""
 
     def __init__(
         self,
@@ -200,11 +210,19 @@ class RunsBudgetCallback(BaseCallback):
         workers: int,
         scratch: Path,
         stat: str = "mean",
+        per: str = "envelope",
     ) -> None:
         super().__init__()
         self.cfg, self.scenario, self.points, self.seeds = cfg, scenario, points, seeds
         self.every, self.workers, self.scratch = max(1, every), workers, scratch
-        self.stat = stat
+        self.stat, self.per = stat, per
+        self.levels = sorted({float(r) for r, _ in points})
+        # the budget runs of each level, as indices into the runs (points, then seeds)
+        n = len(seeds)
+        self.level_runs = [
+            [i * n + j for i, (r, _) in enumerate(points) if float(r) == lv for j in range(n)]
+            for lv in self.levels
+        ]
 
     state = TimeBudgetCallback.state
     record = TimeBudgetCallback.record  # (the budget is set at the start: each call moves the price)
@@ -214,10 +232,20 @@ class RunsBudgetCallback(BaseCallback):
         return self.cfg.fuel_price == "budget"
 
     def apply(self) -> None:
-        """Give the training env the current prices (at the start, and after a resume)."""
+        """Give the training env the current prices (at the start, and after a resume): one
+        each, or with ``per = "level"`` a (rate, price) table each."""
+        st = self.state()
+        if self.per == "level":
+            self.training_env.env_method(
+                "set_time_price", [*zip(st["levels"], st["level_prices"], strict=True)]
+            )
+            if self.fuel_held:
+                table = [*zip(st["levels"], st["level_fuel_prices"], strict=True)]
+                self.training_env.env_method("set_fuel_price", table)
+            return
         TimeBudgetCallback.apply(self)
         if self.fuel_held:
-            self.training_env.env_method("set_fuel_price", self.state()["fuel_price"])
+            self.training_env.env_method("set_fuel_price", st["fuel_price"])
 
     def runs(self, controller: Any) -> tuple[list[float], list[float]]:
         """Each budget run's mean travel time [s] and mean fuel [mL] with ``controller``, in
@@ -234,24 +262,48 @@ class RunsBudgetCallback(BaseCallback):
 
     def _init_callback(self) -> None:
         st = self.state()
-        if st["budget"] is not None and self.stat == "paired_median" and "budget_runs" not in st:
+        if st["budget"] is not None and self._keeps_runs() and "budget_runs" not in st:
             raise ConfigError(
-                "fleet.budget_stat = 'paired_median': this run's budget was set as a mean (budget_stat = "
-                "'mean'); resume it as it started"
+                "fleet.budget_stat / budget_per: this run's budget was set as one mean over the runs; "
+                "resume it as it started"
             )
         if st["budget"] is None:
             travel, fuel_runs = self.runs("scheduled")
             st["budget"], fuel = float(np.mean(travel)), float(np.mean(fuel_runs))
             st["evaluations"].append([int(self.num_timesteps), st["budget"], st["price"]])
-            if self.stat == "paired_median":
+            if self._keeps_runs():
                 st["budget_runs"] = travel
+            if self.per == "level":
+                st["levels"] = list(self.levels)
+                st["level_prices"] = [float(self.cfg.w_time)] * len(self.levels)
             if self.fuel_held:
                 st["fuel_price"] = float(self.cfg.w_fuel)
                 st["fuel_budget"] = fuel * (1 + self.cfg.fuel_budget_pct / 100)
                 st["fuel_evaluations"] = [[int(self.num_timesteps), fuel, st["fuel_price"]]]
-                if self.stat == "paired_median":
+                if self._keeps_runs():
                     st["fuel_budget_runs"] = [f * (1 + self.cfg.fuel_budget_pct / 100) for f in fuel_runs]
+                if self.per == "level":
+                    st["level_fuel_prices"] = [float(self.cfg.w_fuel)] * len(self.levels)
         self.apply()
+
+    def _keeps_runs(self) -> bool:
+        """Whether the state keeps the schedule's runs (a paired statistic, or prices per level)."""
+        return self.stat == "paired_median" or self.per == "level"
+
+    def excess(self, values: list[float], budget: list[float]) -> float:
+        """The relative excess of ``values`` over the schedule's ``budget`` runs (the same
+        runs): `paired_excess`, or with ``stat = "mean"`` that of the means."""
+        if self.stat == "paired_median":
+            return self.paired_excess(values, budget)
+        b = float(np.mean(budget))
+        return (float(np.mean(values)) - b) / max(abs(b), 1e-6)
+
+    def _move_levels(self, key: str, runs: list[float], budget: list[float], rate: float) -> list[float]:
+        """Each level's price ``st[key][l]`` moved by its runs' excess; returns the excesses."""
+        st, cap = self.state(), self.cfg.time_price_max
+        rels = [self.excess([runs[i] for i in idx], [budget[i] for i in idx]) for idx in self.level_runs]
+        st[key] = [float(np.clip(w * np.exp(rate * r), 0.0, cap)) for w, r in zip(st[key], rels, strict=True)]
+        return rels
 
     @staticmethod
     def paired_excess(values: list[float], budget: list[float]) -> float:
@@ -267,17 +319,25 @@ class RunsBudgetCallback(BaseCallback):
         kept in the state and logged."""
         st, cfg = self.state(), self.cfg
         m = float(np.mean(travel))
-        if self.stat != "paired_median":
+        if not self._keeps_runs():
             self.record(m)
             return
-        rel = self.paired_excess(travel, st["budget_runs"])
-        st["price"] = float(np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max))
+        if self.per == "level":
+            rel: Any = self._move_levels("level_prices", travel, st["budget_runs"], cfg.time_price_rate)
+            st["price"] = float(np.mean(st["level_prices"]))
+            extra = [list(st["level_prices"])]
+        else:
+            rel = self.paired_excess(travel, st["budget_runs"])
+            st["price"] = float(
+                np.clip(st["price"] * np.exp(cfg.time_price_rate * rel), 0.0, cfg.time_price_max)
+            )
+            extra = []
         self.apply()
-        st["evaluations"].append([int(self.num_timesteps), m, st["price"], rel, list(travel)])
+        st["evaluations"].append([int(self.num_timesteps), m, st["price"], rel, list(travel), *extra])
         self.logger.record("train/time_price", st["price"])
         self.logger.record("train/time_budget", st["budget"])
         self.logger.record("train/time_lost_eval", m)
-        self.logger.record("train/time_excess_eval", rel)
+        self.logger.record("train/time_excess_eval", float(np.mean(rel)))  # (per level: their mean)
 
     def record_fuel(self, fuel_runs: list[float]) -> None:
         """One check's fuel: the fuel price moved as the time price is (same clip, the mean's
@@ -285,22 +345,27 @@ class RunsBudgetCallback(BaseCallback):
         and logged (``train/fuel_price``, ``train/fuel_budget``, ``train/fuel_eval``)."""
         st, cfg = self.state(), self.cfg
         fuel = float(np.mean(fuel_runs))
-        if self.stat == "paired_median":
-            rel = self.paired_excess(fuel_runs, st["fuel_budget_runs"])
+        extra: list[Any] = []
+        if self.per == "level":
+            rels = self._move_levels(
+                "level_fuel_prices", fuel_runs, st["fuel_budget_runs"], cfg.fuel_price_rate
+            )
+            st["fuel_price"] = float(np.mean(st["level_fuel_prices"]))
+            extra = [rels, list(fuel_runs), list(st["level_fuel_prices"])]
         else:
-            rel = (fuel - st["fuel_budget"]) / max(abs(st["fuel_budget"]), 1e-6)
-        st["fuel_price"] = float(
-            np.clip(st["fuel_price"] * np.exp(cfg.fuel_price_rate * rel), 0.0, cfg.time_price_max)
-        )
-        st["fuel_evaluations"].append(
-            [
-                int(self.num_timesteps),
-                fuel,
-                st["fuel_price"],
-                *([rel, list(fuel_runs)] if self.stat == "paired_median" else []),
-            ]
-        )
-        self.training_env.env_method("set_fuel_price", st["fuel_price"])
+            if self.stat == "paired_median":
+                rel = self.paired_excess(fuel_runs, st["fuel_budget_runs"])
+                extra = [rel, list(fuel_runs)]
+            else:
+                rel = (fuel - st["fuel_budget"]) / max(abs(st["fuel_budget"]), 1e-6)
+            st["fuel_price"] = float(
+                np.clip(st["fuel_price"] * np.exp(cfg.fuel_price_rate * rel), 0.0, cfg.time_price_max)
+            )
+        st["fuel_evaluations"].append([int(self.num_timesteps), fuel, st["fuel_price"], *extra])
+        if self.per == "level":
+            self.apply()
+        else:
+            self.training_env.env_method("set_fuel_price", st["fuel_price"])
         self.logger.record("train/fuel_price", st["fuel_price"])
         self.logger.record("train/fuel_budget", st["fuel_budget"])
         self.logger.record("train/fuel_eval", fuel)

@@ -87,11 +87,30 @@ RESERVED_SEEDS = frozenset(VALIDATION_SEEDS + TEST_SEEDS)
 ActFn = Callable[[np.ndarray], np.ndarray]  # observations (n, 14) -> actions (n, |θ|) in [-1, 1]
 
 
-def _price(term: str, w: float) -> float:
-    """A reward term's price as set by the trainer, checked."""
+# a reward term's price as the trainer sets it: one number, or one per demand level -- pairs
+# (demand rate per road [veh/s], price), the rates increasing (``[fleet] budget_per = "level"``)
+Price = float | tuple[tuple[float, float], ...]
+
+
+def _price(term: str, w: Any) -> Price:
+    """A reward term's price as set by the trainer, checked (a table as a tuple of pairs)."""
+    if isinstance(w, (list, tuple)):
+        table = tuple((float(r), float(_price(term, p))) for r, p in w)  # type: ignore[arg-type]
+        rates = [r for r, _ in table]
+        if not table or rates != sorted(set(rates)) or not all(np.isfinite(rates)):
+            raise ValueError(f"{term} price table must be (rate, price) pairs with increasing rates, got {w}")
+        return table
     if not (np.isfinite(w) and w >= 0):
         raise ValueError(f"{term} price must be a finite number >= 0, got {w}")
     return float(w)
+
+
+def price_at(price: Price, rate: float) -> float:
+    """The price in effect in a run at demand ``rate`` per road: the one price, or the table's
+    linear interpolation in the rate (its end values outside its rates)."""
+    if isinstance(price, tuple):
+        return float(np.interp(rate, [r for r, _ in price], [p for _, p in price]))
+    return float(price)
 
 
 def check_training_seeds(seeds: tuple[int, int], key: str = "env.study_seeds") -> None:
@@ -221,8 +240,12 @@ class FleetCollector:
         self.rng = np.random.default_rng(seed)
         self.act: ActFn = act if act is not None else self._random
         self.recorders = list(recorders)  # given every run's step rows (e.g. a `StepTally`'s add)
+        # the prices as set (one, or one per demand level) and the ones in effect in this run
+        self.time_prices: Price = float(config.w_time)
+        self.fuel_prices: Price = float(config.w_fuel)
         self.time_price = float(config.w_time)
         self.fuel_price = float(config.w_fuel)
+        self._replaying = False  # `restore`: the journal's prices, not the tables', in effect
         self.sim: MergeSimulation | None = None
         self.agents: dict[str, _Agent] = {}
         self.run: dict[str, Any] = {}
@@ -244,11 +267,16 @@ class FleetCollector:
     def set_policy(self, act: ActFn | None) -> None:
         self.act = act if act is not None else self._random
 
-    def set_time_price(self, w_time: float) -> None:
-        self.time_price = _price("time", w_time)
+    def set_time_price(self, w_time: Any) -> None:
+        """The time price from now on: one number, or (rate, price) per demand level (`price_at`
+        the run's rate; in effect at once, also in the run in progress)."""
+        self.time_prices = _price("time", w_time)
+        self.time_price = price_at(self.time_prices, self.run.get("rate_vps", 0.0))
 
-    def set_fuel_price(self, w_fuel: float) -> None:
-        self.fuel_price = _price("fuel", w_fuel)
+    def set_fuel_price(self, w_fuel: Any) -> None:
+        """The fuel price from now on, as `set_time_price`."""
+        self.fuel_prices = _price("fuel", w_fuel)
+        self.fuel_price = price_at(self.fuel_prices, self.run.get("rate_vps", 0.0))
 
     # ----------------------------------------------------------------- runs
     def _new_run(self) -> list[Transition]:
@@ -280,6 +308,9 @@ class FleetCollector:
         self.agents = {}
         self.runs += 1
         self.run = {"sumo_seed": seed, **point, "run": self.runs}
+        if not self._replaying:  # (a replay sets each step's prices from the journal)
+            self.time_price = price_at(self.time_prices, point["rate_vps"])
+            self.fuel_price = price_at(self.fuel_prices, point["rate_vps"])
         return out
 
     def _close_run(self) -> list[Transition]:
@@ -387,6 +418,7 @@ class FleetCollector:
             "theta": ag.theta.as_dict() if ag.theta is not None else {},
             "time_s": round(float(row.time_s), 6),
             "run": self.runs,
+            "rate_vps": self.run["rate_vps"],  # the demand of its run (a price per level is at this rate)
         }
         self.transitions += 1
         next_obs = self.encoder.encode(view).astype(np.float32)
@@ -469,7 +501,8 @@ class FleetCollector:
             run = {**self._run_start, "prices": list(self._journal_prices), "actions": actions,
                    "digest": self._digest()}  # fmt: skip
         return {"rng": self.rng.bit_generator.state, "counters": self._counters(),
-                "time_price": self.time_price, "fuel_price": self.fuel_price, "run": run}  # fmt: skip
+                "time_price": self.time_price, "fuel_price": self.fuel_price, "time_prices": self.time_prices,
+                "fuel_prices": self.fuel_prices, "run": run}  # fmt: skip
 
     def restore(self, snap: dict[str, Any]) -> None:
         """Be the collector `snapshot` saw: the run in progress replayed from its start
@@ -484,6 +517,7 @@ class FleetCollector:
             actions = iter(run["actions"])
             act, recorders = self.act, self.recorders
             self.act, self.recorders = (lambda _obs: next(actions)), []
+            self._replaying = True
             try:
                 for price in run["prices"]:  # (a state written before the fuel price: one float)
                     pair = price if isinstance(price, (list, tuple)) else (price, self.config.w_fuel)
@@ -491,6 +525,7 @@ class FleetCollector:
                     self.step()
             finally:
                 self.act, self.recorders = act, recorders
+                self._replaying = False
             if self.sim is not None:
                 self.sim.recorders = list(recorders)
             if next(actions, None) is not None or self.sim is None or self._digest() != run["digest"]:
@@ -499,6 +534,8 @@ class FleetCollector:
         self._set_counters(snap["counters"])
         self.time_price = float(snap["time_price"])
         self.fuel_price = float(snap.get("fuel_price", self.config.w_fuel))
+        self.time_prices = _price("time", snap.get("time_prices", self.time_price))
+        self.fuel_prices = _price("fuel", snap.get("fuel_prices", self.fuel_price))
 
     # ----------------------------------------------------------------- close
     def close(self) -> None:
@@ -813,11 +850,11 @@ class ParallelFleet:
         # a worker's batch received before its turn (`exact_state`): (transitions, counters)
         self._ready: list[tuple[list[Transition], dict[str, Any]] | None] = []
 
-    # the FleetCollector attributes SB3's side reads
-    def set_time_price(self, w_time: float) -> None:
+    # the FleetCollector attributes SB3's side reads (a price as set: one, or a table per level)
+    def set_time_price(self, w_time: Any) -> None:
         self.time_price = _price("time", w_time)
 
-    def set_fuel_price(self, w_fuel: float) -> None:
+    def set_fuel_price(self, w_fuel: Any) -> None:
         self.fuel_price = _price("fuel", w_fuel)
 
     def reseed(self, seed: int) -> None:
@@ -919,8 +956,8 @@ class ParallelFleet:
         self._next = int(state["next"])
         self._ready = list(state["ready"])
         self.counters = [dict(c) for c in state["counters"]]
-        self.time_price = float(state["time_price"])
-        self.fuel_price = float(state.get("fuel_price", self.config.w_fuel))
+        self.time_price = _price("time", state["time_price"])
+        self.fuel_price = _price("fuel", state.get("fuel_price", self.config.w_fuel))
 
     def total(self, key: str) -> int:
         return int(sum(c.get(key, 0) for c in self.counters))

@@ -474,7 +474,7 @@ def _train(
             # the base scenario as the folder holds it (its file: the points are overrides of it)
             runs = RunsBudgetCallback(env_cfg, out / "scenario.toml", f.budget_points, f.budget_seeds,
                                       cfg.train.eval_freq_steps, max(1, f.workers), out,
-                                      stat=f.budget_stat)  # fmt: skip
+                                      stat=f.budget_stat, per=f.budget_per)  # fmt: skip
         callbacks = _callbacks(cfg, out, checkpoints, eval_env, budget, quiet, runs)
         wall, interrupted, signum = _learn(model, cfg, callbacks, start, ckpt is not None, exact)
         # the closing writes and clean-up run to their end whatever signal comes now; one that

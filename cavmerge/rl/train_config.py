@@ -164,6 +164,12 @@ class FleetSettings(StrictModel):
     budget_seeds: tuple[int, ...] = Field(
         (1000,), strict=False, min_length=1, description='budget = "runs": its runs\' seeds (training seeds)'
     )
+    budget_per: Literal["envelope", "level"] = Field(
+        "envelope",
+        description='budget = "runs": one time (and fuel) price held over all the runs (envelope), or one '
+        "per demand level of budget_points, each held by that level's runs, a run paying the linear "
+        "interpolation of the levels' prices at its rate (level)",
+    )
     budget_stat: Literal["mean", "paired_median"] = Field(
         "mean",
         description='budget = "runs": what is held to the schedule\'s -- the mean over the runs of each '

@@ -409,9 +409,10 @@ actor_delay_updates = 0
 [fleet]
 workers = 2
 budget = "runs"            # time and fuel prices held to runs, as the shipped design's
-budget_points = [[0.3, 1.0]]
-budget_seeds = [1000, 1001, 1002]
+budget_points = [[0.3, 1.0], [0.5, 1.0]]
+budget_seeds = [1000, 1001]
 budget_stat = "paired_median"
+budget_per = "level"       # a price per demand level: tables in the journal, the workers, the state
 [env]
 episodes = "fleet"
 time_cost = "progress"
@@ -483,6 +484,7 @@ def test_an_interrupted_fleet_training_resumes(tmp_path: Path) -> None:
     st, ref_st = (DualRateSAC.load(f / "policy.zip", device="cpu").time_budget for f in (out, whole))
     assert st == ref_st and [e[0] for e in st["evaluations"]] == [0, 400, 800, 1200, 1600]
     assert len({e[2] for e in st["evaluations"]}) > 1 and len({e[2] for e in st["fuel_evaluations"]}) > 1
+    assert st["levels"] == [0.3, 0.5] and st["level_prices"][0] != st["level_prices"][1]
 
 
 def _tensors(path: Path) -> dict:

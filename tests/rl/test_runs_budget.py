@@ -10,6 +10,7 @@ import math
 import statistics
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("stable_baselines3")
@@ -220,3 +221,106 @@ def test_a_budget_stat_outside_its_choices_is_refused_by_name() -> None:
     with pytest.raises(ConfigError) as exc:
         parse_train_config(_config(budget_stat="trimmed"))
     assert "fleet.budget_stat" in str(exc.value) and "'trimmed'" in str(exc.value)
+
+
+def test_a_price_per_level_is_charged_at_each_runs_demand() -> None:
+    """A (rate, price) table per demand level (``[fleet] budget_per = "level"``): every
+    transition of a run at rate r pays the table's linear interpolation at r (its end values
+    outside), in the collector and in the worker processes alike; a snapshot keeps the table."""
+    from types import SimpleNamespace
+
+    from cavmerge.config import load_scenario
+    from cavmerge.rl.fleet import FleetCollector, ParallelFleet, price_at
+
+    cfg = parse_train_config(_config(rate_vps=[0.2, 0.5]))
+    env = cfg.env_config().model_copy(update={"fuel_price": "budget", "w_fuel": 3.0})
+    table, fuel_table = [[0.3, 10.0], [0.4, 30.0]], [[0.3, 2.0], [0.4, 6.0]]
+    assert price_at(tuple(map(tuple, table)), 0.35) == pytest.approx(20.0) and price_at(5.0, 0.35) == 5.0
+    assert price_at(tuple(map(tuple, table)), 0.1) == 10.0 and price_at(tuple(map(tuple, table)), 0.6) == 30.0
+
+    def charged(transitions) -> set:
+        rates = set()
+        for tr in transitions:
+            terms, raw, r = tr.info["reward_terms"], tr.info["reward_raw"], tr.info["rate_vps"]
+            w, wf = float(np.interp(r, [0.3, 0.4], [10.0, 30.0])), float(np.interp(r, [0.3, 0.4], [2.0, 6.0]))
+            assert terms["time"] == pytest.approx(-w * raw["time"], rel=1e-12, abs=1e-15)
+            assert terms["fuel"] == pytest.approx(-wf * raw["fuel"], rel=1e-12, abs=1e-15)
+            rates.add(r)
+        return rates
+
+    sc = load_scenario(TINY)
+    one = FleetCollector(sc, env, envelope=cfg.fleet.envelope(), seed=5)
+    try:
+        one.set_time_price(table)
+        one.set_fuel_price(fuel_table)
+        assert len(charged([t for _ in range(400) for t in one.step()])) >= 2  # runs at different rates
+        snap = one.snapshot()
+        assert snap["time_prices"] == ((0.3, 10.0), (0.4, 30.0)) and snap["fuel_prices"] == (
+            (0.3, 2.0),
+            (0.4, 6.0),
+        )
+        with pytest.raises(ValueError, match="increasing rates"):
+            one.set_time_price([[0.4, 1.0], [0.3, 2.0]])
+    finally:
+        one.close()
+    fleet = ParallelFleet(sc, env, workers=1, envelope=cfg.fleet.envelope(), seed=5, sim_steps_per_batch=200)
+    model = SimpleNamespace(num_timesteps=0, learning_starts=10**9, policy_kwargs={"net_arch": [8, 8]})
+    try:
+        fleet.set_time_price(table)
+        fleet.set_fuel_price(fuel_table)
+        assert len(charged([t for _ in range(3) for t in fleet.transitions(model)])) >= 2
+    finally:
+        fleet.close()
+
+
+@pytest.mark.slow
+def test_a_price_per_level_is_held_by_that_levels_runs(tmp_path: Path, monkeypatch) -> None:
+    """``[fleet] budget_per = "level"``: each demand level of the budget points has its own
+    time and fuel price, moved by the excess of that level's runs only (here ``stat =
+    "mean"``: of their means), and the training's collector is given them as tables;
+    recomputed from the runs each check records, the schedule's runs with the study tools."""
+    from cavmerge.rl.fleet import FleetCollector
+
+    given: list = []
+    set_time = FleetCollector.set_time_price
+    monkeypatch.setattr(FleetCollector, "set_time_price", lambda c, w: (given.append(w), set_time(c, w))[1])
+    points, seeds = [[0.3, 1.0], [0.4, 1.0]], [1000, 1001]
+    cfg = _config(budget_points=points, budget_seeds=seeds, budget_per="level")
+    cfg["env"].update({"fuel_price": "budget", "w_fuel": 3.0, "fuel_price_rate": 6.0})
+    res = train(parse_train_config(cfg), tmp_path / "run", quiet=True)
+    st = DualRateSAC.load(res.policy, device="cpu").time_budget
+    sched = [evaluate(TINY, ["scheduled"], seeds, overrides=budget_point(*pt), workers=1) for pt in points]
+    assert st["levels"] == [0.3, 0.4]
+    assert st["budget_runs"] == pytest.approx(
+        [v for d in sched for v in d.travel_time_s_mean], rel=0, abs=1e-12
+    )
+    prices, fuel_prices = [20.0, 20.0], [3.0, 3.0]
+    for (step, m, p, rels, runs, level_p), (_, _, fp, frels, fruns, level_fp) in zip(
+        st["evaluations"][1:], st["fuel_evaluations"][1:], strict=True
+    ):
+        for lv, idx in enumerate(([0, 1], [2, 3])):  # the runs of each level (points, then seeds)
+            want = (
+                statistics.fmean(runs[i] for i in idx) / statistics.fmean(st["budget_runs"][i] for i in idx)
+                - 1
+            )
+            fwant = statistics.fmean(fruns[i] for i in idx) / statistics.fmean(
+                st["fuel_budget_runs"][i] for i in idx
+            )
+            assert rels[lv] == pytest.approx(want, abs=1e-12) and frels[lv] == pytest.approx(
+                fwant - 1, abs=1e-12
+            )
+            prices[lv] *= math.exp(4.0 * rels[lv])
+            fuel_prices[lv] *= math.exp(6.0 * frels[lv])
+        assert level_p == pytest.approx(prices, rel=1e-12) and level_fp == pytest.approx(
+            fuel_prices, rel=1e-12
+        )
+        assert p == pytest.approx(statistics.fmean(prices)) and fp == pytest.approx(
+            statistics.fmean(fuel_prices)
+        )
+        assert m == pytest.approx(statistics.fmean(runs)) and step in (200, 400)
+    assert st["level_prices"] == pytest.approx(prices) and st["level_fuel_prices"] == pytest.approx(
+        fuel_prices
+    )
+    assert rels[0] != rels[1]  # the levels' runs differ, and so do their prices' moves
+    # the collector got each check's levels and prices as a (rate, price) table
+    assert given[-1] == [(0.3, pytest.approx(prices[0])), (0.4, pytest.approx(prices[1]))]
