@@ -188,6 +188,10 @@ class ActionSettings:
       ``residual_on = "base"`` the residual moves the gain schedule's own base θ instead,
       which then goes through the schedule's state rule (`ScheduledController.theta_for`): a
       lowered rear-end or merge gain is still raised to what the state needs.
+      ``residual_base_gain`` (with ``residual_on = "base"`` only) replaces that base θ's
+      rear-end and merge gains (the conservative preset's 0.5) by one value: the zero action
+      is then the schedule of that base gain (e.g. 0.35, the schedule front's point that is
+      faster and smoother than the shipped schedule over the envelope, docs/results.md).
     """
 
     action_map: ActionMode = "residual"
@@ -195,6 +199,7 @@ class ActionSettings:
     residual_scale: float = 2.0  # θ_i = base_i * residual_scale ** a_i, > 1
     residual_fields: tuple[str, ...] = ("alpha_rear", "alpha_merge", "c_v")  # () moves all
     residual_on: ResidualOn = "base"
+    residual_base_gain: float | None = None  # residual_on = "base": the base θ's two gains
 
     def __post_init__(self) -> None:
         if self.action_map not in ("absolute", "residual"):
@@ -215,16 +220,29 @@ class ActionSettings:
                 raise ConfigError(
                     f"env.residual_on = 'base' needs residual_base = 'scheduled', got {self.residual_base!r}"
                 )
+        g = self.residual_base_gain
+        if g is not None:
+            if self.action_map != "residual" or self.residual_on != "base":
+                raise ConfigError(
+                    "env.residual_base_gain moves the gain schedule's base: it needs action_map = "
+                    f"'residual' and residual_on = 'base', got {self.action_map!r} and {self.residual_on!r}"
+                )
+            if isinstance(g, bool) or not isinstance(g, (int, float)) or not (math.isfinite(g) and g > 0):
+                raise ConfigError(f"env.residual_base_gain must be a finite number > 0, got {g!r}")
 
     def as_dict(self) -> dict[str, object]:
-        """What a policy file records (`cavmerge.rl.train.build_model`)."""
-        return {
+        """What a policy file records (`cavmerge.rl.train.build_model`; ``residual_base_gain``
+        only where it is set, so files of the designs before it record what they did)."""
+        out: dict[str, object] = {
             "action_map": self.action_map,
             "residual_base": self.residual_base,
             "residual_scale": self.residual_scale,
             "residual_fields": list(self.residual_fields),
             "residual_on": self.residual_on,
         }
+        if self.residual_base_gain is not None:
+            out["residual_base_gain"] = float(self.residual_base_gain)
+        return out
 
 
 ABSOLUTE = ActionSettings(action_map="absolute")  # the affine map (the three-vehicle env's)
@@ -247,6 +265,16 @@ class ActionMap:
         self.base: Controller | None = None
         if self.mode == "residual":
             self.base = make(settings.residual_base, scenario)
+        g = settings.residual_base_gain
+        if g is not None:
+            assert isinstance(self.base, ScheduledController)  # checked by ActionSettings
+            lo, hi = scenario.theta_bounds.gains
+            if not lo <= g <= hi:
+                raise ConfigError(
+                    f"env.residual_base_gain must lie within the scenario's gain bounds "
+                    f"[{lo:g}, {hi:g}], got {g:g}"
+                )
+            self.base.base = replace(self.base.base, alpha_rear=float(g), alpha_merge=float(g))
 
     def thetas(self, views: Sequence[VehicleView], actions: np.ndarray) -> list[Theta]:
         actions = np.asarray(actions, dtype=float).reshape(len(views), Theta.size())

@@ -279,6 +279,15 @@ class StudyEnvConfig(_EnvConfig):
             "which then goes through the schedule's state rule (base)"
         ),
     )
+    residual_base_gain: float | None = Field(
+        _ACTION.residual_base_gain,
+        gt=0,
+        allow_inf_nan=False,
+        description=(
+            "residual_on = base: the schedule's base rear-end and merge gain (unset: the "
+            "conservative preset's 0.5); the zero action is the schedule of that gain"
+        ),
+    )
 
     @field_validator("study_seeds")
     @classmethod
@@ -328,7 +337,12 @@ class StudyEnvConfig(_EnvConfig):
 
     def action_settings(self) -> ActionSettings:
         return ActionSettings(
-            self.action_map, self.residual_base, self.residual_scale, self.residual_fields, self.residual_on
+            self.action_map,
+            self.residual_base,
+            self.residual_scale,
+            self.residual_fields,
+            self.residual_on,
+            self.residual_base_gain,
         )
 
 

@@ -309,3 +309,61 @@ def test_a_schedule_around_a_given_theta_is_the_schedule_of_that_base() -> None:
     th_closing, th_free = ScheduledController(sc, low).thetas([closing, free])
     assert th_free == low
     assert th_closing.alpha_rear > low.alpha_rear and th_closing.c_v == 2.0
+
+
+def test_a_base_gain_makes_the_zero_action_that_gains_schedule(tmp_path: Path) -> None:
+    """``residual_base_gain`` (design 20): the schedule's base rear-end and merge gains
+    replaced by one value, so the zero action is the schedule of that gain (the schedule
+    front's g = 0.35, `studies/headroom.py`'s family), and the residual moves it; checked
+    where it cannot apply; recorded in the policy file and applied by the ``rl`` controller."""
+    sc = Scenario()
+    closing = _closing_view()
+    free = replace(closing, ip=None, ip_rear=None)
+    g035 = ScheduledController(sc, replace(preset("conservative"), alpha_rear=0.35, alpha_merge=0.35))
+    settings = ActionSettings(
+        "residual", "scheduled", 2.0, ("alpha_rear", "alpha_merge", "c_v"), "base", 0.35
+    )
+    amap = ActionMap(sc, settings)
+    assert amap.thetas([closing, free], np.zeros((2, 13))) == g035.thetas([closing, free])
+    assert amap.thetas([free], np.zeros((1, 13)))[0].alpha_rear == pytest.approx(0.35)  # not 0.5
+    assert amap.thetas([closing], np.zeros((1, 13)))[0].alpha_rear > 0.7  # the state's raise stays
+    a = np.zeros((1, 13))
+    a[0, 1] = 1.0  # alpha_merge * 2 around 0.35
+    assert amap.thetas([free], a)[0].alpha_merge == pytest.approx(0.7)
+    assert ScheduledController(sc).base.alpha_rear == pytest.approx(0.5)  # the registry's untouched
+    assert settings.as_dict()["residual_base_gain"] == pytest.approx(0.35)
+    assert "residual_base_gain" not in ActionSettings().as_dict()  # earlier files record what they did
+    with pytest.raises(
+        ConfigError, match=r"env\.residual_base_gain moves the gain schedule's base: .*'theta'"
+    ):
+        ActionSettings("residual", "scheduled", 2.0, (), "theta", 0.35)
+    with pytest.raises(ConfigError, match=r"env\.residual_base_gain must be a finite number > 0, got 0\.0"):
+        ActionSettings("residual", "scheduled", 2.0, (), "base", 0.0)
+    lo, hi = sc.theta_bounds.gains
+    with pytest.raises(ConfigError, match=rf"gain bounds \[{lo:g}, {hi:g}\], got {hi * 2:g}"):
+        ActionMap(sc, replace(settings, residual_base_gain=hi * 2))
+    with pytest.raises(ConfigError, match=r"env\.residual_base_gain"):
+        env_config(residual_base_gain=-1.0)
+    cfg = parse_train_config(
+        {
+            "scenario": TINY_SCENARIO.as_posix(),
+            "sac": {"buffer_size": 100, "batch_size": 8, "learning_starts": 0, "net_arch": [16, 16]},
+            "env": {"episodes": "study", "residual_base_gain": 0.35, "study_behaviours": ["conservative"],
+                    "p_self": 0.0},
+        },
+        source="t.toml", base_dir=tmp_path,
+    )  # fmt: skip
+    env = DummyVecEnv([EnvFactory(cfg.load_scenario(), cfg.env_config())])
+    try:
+        model = build_model(cfg, env)
+        assert model.action_settings["residual_base_gain"] == pytest.approx(0.35)
+        path = tmp_path / "policy.zip"
+        model.save(path)
+    finally:
+        env.close()
+    tiny = load_scenario(TINY_SCENARIO)
+    ctrl = RLController(path, tiny)
+    assert ctrl.action_map.settings == replace(ActionSettings(), residual_base_gain=0.35)
+    acts = ctrl.actions([free])
+    assert ctrl.thetas([free]) == ActionMap(tiny, ctrl.action_map.settings).thetas([free], acts)
+    assert ctrl.thetas([free]) != ActionMap(tiny, ActionSettings()).thetas([free], acts)
