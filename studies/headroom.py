@@ -434,6 +434,16 @@ def main() -> None:
             ap.error(f"--policies: {p!r} is not LABEL=PATH (a label of its own)")
         if not Path(path).is_file():
             ap.error(f"--policies: {path}: no such policy file")
+    for p in args.fallback_policies:
+        from cavmerge.rl.controller import load_policy
+
+        path = p.partition("=")[2]
+        try:
+            on = load_policy(path).theta_fallback
+        except ConfigError as exc:
+            ap.error(f"--fallback-policies: {exc}")
+        if on:
+            ap.error(f"--fallback-policies: {path} runs with the θ fallback already; give it with --policies")
     args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "runs.csv"
     if runs_path.exists() and not args.resume:

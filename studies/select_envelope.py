@@ -73,6 +73,11 @@ RULE_9 = (
     "; rule 9 (--max-level-travel-pct): eligible also only if at every demand level the median over the "
     "level's runs of the travel time over the shipped schedule's on the same run is at most {pct:g} % above 1"
 )
+RULE_13 = (
+    "; rule 13 (--theta-fallback): the candidates ran with the θ fallback (an infeasible solve with the "
+    "policy's θ solved again with its zero action's θ, then the θ oracle's candidates), and the choice "
+    "ships with it on"
+)
 SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
 KEYS = ["rate_vps", "cav_share", "seed"]
 
@@ -240,6 +245,9 @@ def main() -> None:
                     help="the candidates' checkpoints (for --ship)")  # fmt: skip
     ap.add_argument("--ship", action="store_true", help="ship the verdict's choice (if it ships)")
     ap.add_argument("--into", type=Path, metavar="DIR", help="where to ship (default: the package's folder)")
+    ap.add_argument("--theta-fallback", action="store_true",
+                    help="ship the choice run with the θ fallback (rule 13: candidates measured with "
+                    "studies/headroom.py --fallback-policies)")  # fmt: skip
     args = ap.parse_args()
     policies = {}
     for item in args.policies:
@@ -284,10 +292,21 @@ def main() -> None:
             rule += RULE_4
         if args.max_level_travel_pct is not None:
             rule += RULE_9.format(pct=args.max_level_travel_pct)
-        raise SystemExit(_ship(verdict, policies, args.study, sorted(set(runs.seed)), args.into, rule))
+        if args.theta_fallback:
+            rule += RULE_13
+        seeds = sorted(set(runs.seed))
+        raise SystemExit(_ship(verdict, policies, args.study, seeds, args.into, rule, args.theta_fallback))
 
 
-def _ship(verdict: dict, policies: dict, study: Path, seeds: list, into: Path | None, rule: str) -> int:
+def _ship(
+    verdict: dict,
+    policies: dict,
+    study: Path,
+    seeds: list,
+    into: Path | None,
+    rule: str,
+    theta_fallback: bool = False,
+) -> int:
     from cavmerge.config import load_scenario
     from cavmerge.errors import ConfigError
     from cavmerge.rl.release import SHIPPED, envelope_shipping_record, ship
@@ -300,8 +319,8 @@ def _ship(verdict: dict, policies: dict, study: Path, seeds: list, into: Path | 
         ckpt, run, doc = envelope_shipping_record(verdict, policies, study, seeds, rule, solver)
     except ConfigError as exc:
         _usage_error(str(exc))
-    ship(ckpt, run, doc, into or SHIPPED)
-    print(f"shipped {ckpt} -> {into or SHIPPED}")
+    ship(ckpt, run, doc, into or SHIPPED, theta_fallback)
+    print(f"shipped {ckpt} -> {into or SHIPPED}{' (with the θ fallback)' if theta_fallback else ''}")
     return 0
 
 

@@ -48,27 +48,10 @@ TARGET_RATIO = 0.5  # issue 4: RL's total infeasibility <= 50 % of the best base
 
 
 def candidates(base_name: str, n_random: int, bounds) -> list:
-    import numpy as np
+    """The candidates around the preset ``base_name`` (`cavmerge.control.theta.fallback_candidates`)."""
+    from cavmerge.control.theta import PRESETS, fallback_candidates
 
-    from cavmerge.control.theta import PRESETS, Theta
-
-    base = PRESETS[base_name]
-    (glo, ghi), (wlo, whi) = bounds.gains, bounds.weights
-    gains = [n for n in Theta.names() if Theta.group(n) == "c"]
-    out = [
-        dataclasses.replace(base, alpha_merge=glo),
-        dataclasses.replace(base, alpha_merge=ghi),
-        dataclasses.replace(base, alpha_merge=glo, alpha_rear=glo),
-        dataclasses.replace(base, alpha_merge=ghi, alpha_rear=ghi),
-        dataclasses.replace(base, **{n: glo for n in gains}),
-        dataclasses.replace(base, **{n: ghi for n in gains}),
-        dataclasses.replace(base, alpha_merge=glo, w_accel=wlo, w_steer=wlo),
-        dataclasses.replace(base, alpha_merge=glo, w_accel=whi, w_steer=whi),
-        *PRESETS.values(),
-    ]
-    rng = np.random.default_rng(0)
-    out += [Theta.from_action(rng.uniform(-1.0, 1.0, Theta.size()), bounds) for _ in range(n_random)]
-    return [c for c in out if c != base]
+    return fallback_candidates(PRESETS[base_name], n_random, bounds)
 
 
 class MergeGainRule:

@@ -47,13 +47,28 @@ def test_a_tiny_study_writes_its_tables_and_refuses_test_seeds(tmp_path: Path) -
     ]
     cmd += ["--rates", "0.3", "--shares", "1.0", "--seeds", "100", "--gains", "0.35", "--cv", "--random", "1"]
     cmd += ["--controllers", "rl"]  # the shipped policy: registered in a fresh process too
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    from cavmerge.rl.controller import DEFAULT_POLICY, write_fallback
+
+    off = write_fallback(DEFAULT_POLICY, tmp_path / "off.zip", on=False)  # the shipped one without it
+    p = subprocess.run(
+        [*cmd, "--fallback-policies", f"fb={off}"], capture_output=True, text=True, timeout=600
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     res = json.loads(p.stdout.strip().splitlines()[-1])
     runs = pd.read_csv(out / "runs.csv")
-    # g 0.35 and the shipped 0.5 (c_v 1), the oracle, the shipped policy: one run each
-    assert sorted(runs.spec) == ["oracle", "rl", "schedule g=0.35 cv=1", "schedule g=0.5 cv=1"]
-    assert res["runs"] == 4 and res["breaches"] == 0 and res["collisions"] == 0
+    # g 0.35 and the shipped 0.5 (c_v 1), the oracle, the shipped policy, the study's θ
+    # fallback around it: one run each
+    assert sorted(runs.spec) == ["fb", "oracle", "rl", "schedule g=0.35 cv=1", "schedule g=0.5 cv=1"]
+    assert res["runs"] == 5 and res["breaches"] == 0 and res["collisions"] == 0
+    # the study's θ fallback is the shipped rl controller's own (the same run)
+    metrics = ["infeasible_total", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean"]
+    fb, rl = runs[runs.spec == "fb"].iloc[0], runs[runs.spec == "rl"].iloc[0]
+    assert fb[metrics].tolist() == rl[metrics].tolist() and fb.rescued <= fb.first_infeasible
+    already = subprocess.run(
+        [*cmd[:3], str(tmp_path / "y"), "--fallback-policies", f"x={DEFAULT_POLICY}"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert already.returncode == 2 and "runs with the θ fallback already" in already.stderr
     assert {"front.csv", "headroom.csv", "front.png", "runs.csv"} <= {f.name for f in out.iterdir()}
     # the oracle never has more infeasible steps than the schedule it starts from
     assert res["infeasible_oracle"] <= res["infeasible_schedule"]

@@ -129,7 +129,18 @@ def test_ship_copies_the_rules_choice_with_its_run_and_refuses_what_does_not_shi
     # the config is the one the run's commands name (the shipped run's, copied in _training_run)
     config = re.search(r"\btrain (configs/\S+\.toml)", (run / "command.txt").read_text()).group(1)
     assert config.startswith("configs/train_sac_fleet")
-    assert doc["config"] == config and "fixed before" in doc["rule"]
+    assert doc["config"] == config and "fixed before" in doc["rule"] and "theta_fallback" not in doc
+    # --theta-fallback (rule 13): the same choice, its copy run with the θ fallback, and said so
+    with_fb = tmp_path / "shipped-fb"
+    p = subprocess.run(
+        [*cmd[:-1], str(with_fb), "--theta-fallback"], capture_output=True, text=True, timeout=300
+    )
+    assert p.returncode == 0 and "with the θ fallback" in p.stdout, p.stderr
+    from cavmerge.rl.controller import load_policy
+
+    assert load_policy(with_fb / "policy.zip").theta_fallback and not load_policy(ckpt).theta_fallback
+    doc_fb = json.loads((with_fb / "chosen.json").read_text())
+    assert doc_fb["theta_fallback"] is True and "rule 13" in doc_fb["rule"]
     # a verdict that does not ship (the shipped policy's gap is lower) writes nothing, exit 1
     runs, front = _study(d=((-3.0, -1.0), (0, 0), (0, 0)), rl=((-5.0, -5.0), (0, 0), (0, 0)))
     runs.to_csv(study / "runs.csv", index=False)

@@ -54,7 +54,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING, Literal, get_args
@@ -941,6 +941,39 @@ class MPC:
         solve_ms = (time.perf_counter() - t0) * 1e3
         res = self._result(key, road, x0, accepted, status, iterations, solve_ms)
         return self._unstick(road, x0, res)
+
+    def solve_first_feasible(
+        self,
+        key: Hashable,
+        x0: np.ndarray,
+        road: RoadName,
+        theta: Theta,
+        fallbacks: Callable[[], Sequence[Theta]],
+        ip: np.ndarray | None = None,
+        ic: MergeNeighbour | None = None,
+    ) -> tuple[MPCResult, int | None]:
+        """`solve` with ``theta``; when that is infeasible, with each θ of ``fallbacks()`` in
+        turn (called only then), every one from the warm start the first solve had, until one
+        is feasible. (the result, 0 for ``theta`` or i for the i-th fallback), or (``theta``'s
+        result, None) with its warm start kept when none is feasible."""
+        warm = self._warm.get(key)
+        first = self.solve(key, x0, road, theta, ip, ic)
+        if not first.infeasible:
+            return first, 0
+        after = self._warm.get(key)
+        for i, alt_theta in enumerate(fallbacks(), start=1):
+            self._set_warm(key, warm)
+            res = self.solve(key, x0, road, alt_theta, ip, ic)
+            if not res.infeasible:
+                return res, i
+        self._set_warm(key, after)
+        return first, None
+
+    def _set_warm(self, key: Hashable, warm: _Warm | None) -> None:
+        if warm is None:
+            self._warm.pop(key, None)
+        else:
+            self._warm[key] = warm
 
     def _solve_sqp(
         self, key: Hashable, guess: np.ndarray, p: np.ndarray

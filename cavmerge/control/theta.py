@@ -232,3 +232,31 @@ def preset(name: str) -> Theta:
         return PRESETS[name]
     except KeyError:
         raise ConfigError(f"unknown baseline {name!r}; choose one of: {', '.join(PRESETS)}") from None
+
+
+FALLBACK_RANDOM = 10  # random θ in `fallback_candidates`' list (the θ oracle's default)
+
+
+def fallback_candidates(base: Theta, n_random: int, bounds: ThetaBounds) -> list[Theta]:
+    """The θ oracle's candidates around ``base``, in their order: ``base`` with its merge gain,
+    then both gains, then every class-K gain at the gain bounds; its merge gain at the lower
+    bound with the input weights at either weight bound; the four presets; ``n_random``
+    random θ within ``bounds`` (`numpy.random.default_rng(0)`: the same list every time).
+    ``base`` itself is left out. The θ fallback of the ``rl`` controller tries them in turn
+    (`cavmerge.rl.controller`), as `studies/theta_oracle.py` does."""
+    (glo, ghi), (wlo, whi) = bounds.gains, bounds.weights
+    gains = [n for n in Theta.names() if Theta.group(n) == "c"]
+    out = [
+        replace(base, alpha_merge=glo),
+        replace(base, alpha_merge=ghi),
+        replace(base, alpha_merge=glo, alpha_rear=glo),
+        replace(base, alpha_merge=ghi, alpha_rear=ghi),
+        replace(base, **{n: glo for n in gains}),
+        replace(base, **{n: ghi for n in gains}),
+        replace(base, alpha_merge=glo, w_accel=wlo, w_steer=wlo),
+        replace(base, alpha_merge=glo, w_accel=whi, w_steer=whi),
+        *PRESETS.values(),
+    ]
+    rng = np.random.default_rng(0)
+    out += [Theta.from_action(rng.uniform(-1.0, 1.0, Theta.size()), bounds) for _ in range(n_random)]
+    return [c for c in out if c != base]

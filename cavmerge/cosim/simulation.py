@@ -279,6 +279,9 @@ class MergeSimulation:
         self.recorders = list(recorders)
         self.last_rows: list[StepRow] = []  # the rows of the last step, in the order of `vehicles`
         self.collision_pairs: set[tuple[str, str]] = set()  # distinct colliding pairs (ids sorted)
+        # a controller's θ fallback: its CAVs' solves infeasible with their θ, and those of them
+        # a fallback θ made feasible (`_solve_with_fallback`)
+        self.theta_fallback_counts = {"first_infeasible": 0, "rescued": 0}
         self.n_target = scenario.demand.n_vehicles
         self.time_s = 0.0
         self._started = False
@@ -868,6 +871,10 @@ class MergeSimulation:
         thetas = self.controller.thetas(ctrl_views) if ctrl_views else []
         theta_of = dict(zip((v.vid for v in ctrl_views), thetas, strict=True))
         theta_of.update({v.vid: agents[v.vid](v) for v in views if v.vid in agents})
+        # a controller's θ fallback (the rl controller's, where its policy file asks for it):
+        # the θ to try, in turn, when a CAV's solve with its θ is infeasible
+        fallback = getattr(self.controller, "fallback_thetas", None)
+        view_of = {v.vid: v for v in ctrl_views} if fallback is not None else {}
         results: dict[str, MPCResult] = {}
         # the vehicles and their states are fixed until the plant step: the safety filter's
         # neighbour search reads them from one table for all CAVs
@@ -876,20 +883,39 @@ class MergeSimulation:
         try:
             for veh in sorted(cavs, key=lambda v: self._order_key(v)):  # leaders first
                 ip, ic = nb[veh.vid]
-                res = self.mpc.solve(
-                    veh.vid,
-                    veh.x,
-                    veh.road,
-                    theta_of[veh.vid],
-                    self._predict(ip, results),
-                    self._merge_pred(ic, results),
-                )
+                ip_pred, ic_pred = self._predict(ip, results), self._merge_pred(ic, results)
+                if veh.vid in view_of:
+                    res = self._solve_with_fallback(veh, theta_of, view_of[veh.vid], ip_pred, ic_pred)
+                else:
+                    res = self.mpc.solve(veh.vid, veh.x, veh.road, theta_of[veh.vid], ip_pred, ic_pred)
                 if self.sc.mpc.safety_filter:
                     res = self._safety_filter(veh, res, results)
                 results[veh.vid] = res
         finally:
             self._table = None
         return results, theta_of
+
+    def _solve_with_fallback(
+        self, veh: Vehicle, theta_of: dict[str, Theta], view: VehicleView, ip_pred, ic_pred
+    ) -> MPCResult:
+        """The CAV's solve with its θ; when infeasible, with each θ of the controller's
+        ``fallback_thetas(view)`` in turn (`MPC.solve_first_feasible`), the first feasible one
+        kept and recorded as the step's θ; counted in ``theta_fallback_counts``."""
+        tried: list[Theta] = []
+
+        def fallbacks() -> list[Theta]:
+            tried.extend(self.controller.fallback_thetas(view))
+            return tried
+
+        res, i = self.mpc.solve_first_feasible(
+            veh.vid, veh.x, veh.road, theta_of[veh.vid], fallbacks, ip_pred, ic_pred
+        )
+        if i != 0:
+            self.theta_fallback_counts["first_infeasible"] += 1
+        if i:
+            self.theta_fallback_counts["rescued"] += 1
+            theta_of[veh.vid] = tried[i - 1]
+        return res
 
     def _applied(self, results: dict[str, MPCResult]) -> dict[str, np.ndarray]:
         """The input each CAV's plant integrates: its result's, through ``perturb_input`` (clipped)."""

@@ -108,6 +108,16 @@ def _policy_average(args: argparse.Namespace) -> int:
     return 0
 
 
+def _policy_fallback(args: argparse.Namespace) -> int:
+    from cavmerge.errors import ConfigError
+    from cavmerge.rl.controller import write_fallback
+
+    if args.out.resolve() == args.policy.resolve():
+        raise ConfigError(f"--out {args.out}: the policy file itself; write the copy elsewhere")
+    print(write_fallback(args.policy, args.out, on=not args.off))
+    return 0
+
+
 def _policy_select(args: argparse.Namespace) -> int:
     import json
 
@@ -148,7 +158,8 @@ def _policy_ship(args: argparse.Namespace) -> int:
 
 
 def add_policy_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``policy reach|average|select|ship`` (`cavmerge.rl.release`) to an ``add_subparsers()`` object."""
+    """Add ``policy reach|average|fallback|select|ship`` (`cavmerge.rl.release`) to an
+    ``add_subparsers()`` object."""
     from pathlib import Path
 
     from cavmerge.rl.release import SEEDS  # the module imports no torch, SUMO or CasADi
@@ -168,6 +179,13 @@ def add_policy_parser(subparsers: Any) -> argparse.ArgumentParser:
     avg.add_argument("checkpoints", type=Path, nargs="+",
                      help="two or more equally spaced checkpoints/sac_<N>_steps.zip of one run")  # fmt: skip
     avg.set_defaults(func=_policy_average)
+    fb = sub.add_parser(
+        "fallback", help="a copy of a policy run with the θ fallback on infeasible solves (or without it)"
+    )
+    fb.add_argument("policy", type=Path, help="a policy file (policy.zip, a checkpoint or a copy)")
+    fb.add_argument("--out", type=Path, required=True, help="the copy to write")
+    fb.add_argument("--off", action="store_true", help="the copy without the fallback")
+    fb.set_defaults(func=_policy_fallback)
 
     sel = sub.add_parser("select", help="run candidates on the validation seeds; the rule's choice (JSON)")
     sel.add_argument("folders", type=Path, nargs="*", help="training folders (checkpoints/sac_*_steps.zip)")

@@ -28,7 +28,7 @@ import torch
 from stable_baselines3.common.policies import BasePolicy
 
 from cavmerge.config import Scenario
-from cavmerge.control.theta import Theta
+from cavmerge.control.theta import FALLBACK_RANDOM, Theta, fallback_candidates, preset
 from cavmerge.controllers import ActionMap, ActionSettings, VehicleView
 from cavmerge.env import OBS_NAMES, ObservationEncoder, StudyEnvConfig
 from cavmerge.errors import ConfigError
@@ -72,6 +72,10 @@ class TrainedPolicy:
     # actions a become κ·a, i.e. ``residual_scale ** κ`` per unit action (1 = as trained;
     # `write_reach` sets it, chosen on validation seeds like a checkpoint)
     residual_reach: float = 1.0
+    # the θ fallback (`write_fallback` sets it): a CAV whose solve with the policy's θ is
+    # infeasible is solved again with the θ of the policy's zero action, then with each of
+    # `cavmerge.control.theta.fallback_candidates` (`RLController.fallback_thetas`)
+    theta_fallback: bool = False
 
     @property
     def action_map(self) -> str:
@@ -138,6 +142,9 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     reach = acts.pop("residual_reach", 1.0)
     if not _is_reach(reach):
         raise ConfigError(f"policy file {p}: residual_reach must be a number in (0, 1], got {reach!r}")
+    fallback = acts.pop("theta_fallback", False)
+    if not isinstance(fallback, bool):
+        raise ConfigError(f"policy file {p}: theta_fallback must be true or false, got {fallback!r}")
     if acts.pop("residual_floor", None):  # a knob of earlier designs, no longer applied
         raise ConfigError(
             f"policy file {p}: trained with residual_floor, which this cavmerge no longer applies"
@@ -158,6 +165,7 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         ),
         actions=actions,
         residual_reach=float(reach),
+        theta_fallback=fallback,
     )
 
 
@@ -188,6 +196,17 @@ def write_reach(
         settings["residual_fields"] = [f for f in moved if f in fields]
     model = DualRateSAC.load(Path(src), device="cpu")
     model.action_settings = {**model.action_settings, **settings}
+    return atomic_save(model.save, dst)
+
+
+def write_fallback(src: str | Path, dst: str | Path, on: bool = True) -> Path:
+    """Write ``dst``: the policy file ``src`` run with the θ fallback on (or off), every other
+    setting and the networks unchanged (`TrainedPolicy.theta_fallback`); atomically."""
+    from cavmerge.io import atomic_save
+
+    load_policy(src)  # checks the file first
+    model = DualRateSAC.load(Path(src), device="cpu")
+    model.action_settings = {**model.action_settings, "theta_fallback": bool(on)}
     return atomic_save(model.save, dst)
 
 
@@ -252,6 +271,13 @@ class RLController:
         )
         self.bounds = scenario.theta_bounds_params()
         self.action_map = ActionMap(scenario, self.trained.run_settings())
+        # the simulation tries `fallback_thetas` on an infeasible solve where it is not None
+        self.fallback_thetas = self._fallback_thetas if self.trained.theta_fallback else None
+        self._candidates = (
+            fallback_candidates(preset("conservative"), FALLBACK_RANDOM, self.bounds)
+            if self.trained.theta_fallback
+            else []
+        )
 
     def actions(self, views: Sequence[VehicleView]) -> np.ndarray:
         """The policy's deterministic actions, shape (len(views), |θ|), in [-1, 1]."""
@@ -263,6 +289,13 @@ class RLController:
 
     def thetas(self, views: Sequence[VehicleView]) -> list[Theta]:
         return self.action_map.thetas(views, self.actions(views))
+
+    def _fallback_thetas(self, view: VehicleView) -> list[Theta]:
+        """The θ fallback of a CAV whose solve with the policy's θ was infeasible, in the
+        order they are tried: the θ of the policy's zero action (the schedule its residual
+        moves; the affine map's middle of the bounds), then `fallback_candidates` around the
+        conservative preset (the θ oracle's list, `studies/theta_oracle.py`)."""
+        return [self.action_map.thetas([view], np.zeros((1, Theta.size())))[0], *self._candidates]
 
 
 def make_rl_controller(scenario: Scenario, policy: Path | None) -> RLController:

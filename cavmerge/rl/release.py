@@ -348,8 +348,12 @@ def envelope_shipping_record(
     return ckpt, run, doc
 
 
-def ship(ckpt: Path, run: Path, doc: dict[str, Any], into: Path = SHIPPED) -> None:
-    """Copy the checkpoint, its run's `RUN_FILES` and training curves into ``into``, then ``chosen.json``."""
+def ship(
+    ckpt: Path, run: Path, doc: dict[str, Any], into: Path = SHIPPED, theta_fallback: bool = False
+) -> None:
+    """Copy the checkpoint, its run's `RUN_FILES` and training curves into ``into``, then
+    ``chosen.json``; with ``theta_fallback`` the copy is run with the θ fallback on
+    (`cavmerge.rl.controller.write_fallback`) and ``chosen.json`` says so."""
     from cavmerge.io import atomic_write
     from cavmerge.study.plot import plot_training
 
@@ -357,7 +361,13 @@ def ship(ckpt: Path, run: Path, doc: dict[str, Any], into: Path = SHIPPED) -> No
     for name in RUN_FILES:
         atomic_write(into / name, (run / name).read_text())
     with tempfile.TemporaryDirectory() as tmp:
-        shutil.copyfile(ckpt, Path(tmp) / "policy.zip")
+        if theta_fallback:
+            from cavmerge.rl.controller import write_fallback
+
+            write_fallback(ckpt, Path(tmp) / "policy.zip")
+            doc = {**doc, "theta_fallback": True}
+        else:
+            shutil.copyfile(ckpt, Path(tmp) / "policy.zip")
         Path(tmp, "policy.zip").replace(into / "policy.zip.new")
     (into / "policy.zip.new").replace(into / "policy.zip")
     with tempfile.TemporaryDirectory() as tmp:

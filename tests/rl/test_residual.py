@@ -55,8 +55,10 @@ def test_the_map_defaults_are_the_shipped_policys() -> None:
 
     assert StudyEnvConfig().action_settings() == ActionSettings()
     shipped = load_policy(DEFAULT_POLICY)
-    # the fleet run shipped on 2026-12-24 kept the default map and runs as trained (reach 1)
-    assert shipped.actions == ActionSettings() and shipped.residual_reach == pytest.approx(1.0)
+    # the policy shipped on 2026-12-24 by the thirteenth rule: the default map around the
+    # schedule of base gain 0.35 (`residual_base_gain`), run as trained (reach 1)
+    assert shipped.actions == replace(ActionSettings(), residual_base_gain=0.35)
+    assert shipped.residual_reach == pytest.approx(1.0)
 
 
 def test_residual_map_is_the_schedule_at_zero_and_moves_it_otherwise() -> None:
