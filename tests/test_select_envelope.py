@@ -102,7 +102,10 @@ def _training_run(root: Path) -> Path:
     (run / "checkpoints").mkdir(parents=True)
     for name in ("config.toml", "scenario.toml", "progress.csv", "train.json", "command.txt"):
         shutil.copyfile(shipped / name, run / name)
-    shutil.copyfile(shipped / "policy.zip", run / "checkpoints" / "sac_950000_steps.zip")
+    from cavmerge.rl.controller import write_fallback
+
+    # a training run's checkpoint: the shipped network without the shipped θ fallback
+    write_fallback(shipped / "policy.zip", run / "checkpoints" / "sac_950000_steps.zip", on=False)
     return run
 
 
