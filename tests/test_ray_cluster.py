@@ -24,6 +24,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -132,10 +133,13 @@ def test_sweep_on_a_real_cluster_equals_the_local_pool(tmp_path_factory):
     pytest.importorskip("ray", reason="Ray is not installed (pip install 'cavmerge[study]')")
     if not RAY.is_file():
         pytest.skip(f"the ray command is not in {BIN}")
-    # a short folder: Ray's unix sockets (<temp>/session_<date>_<pid>/sockets/plasma_store)
-    # must stay under 107 characters
+    # a short folder: Ray's unix sockets (<temp>/session_<date>_<pid>/sockets/plasma_store,
+    # 62 characters after <temp> for a 7-digit pid) must stay under 107 characters; under a
+    # long $TMPDIR the cluster's folder goes to one of its own in /tmp, removed below
     base = tmp_path_factory.mktemp("rc")
     temp_dir = base / "ray"
+    if len(str(temp_dir)) + 62 > 107:
+        temp_dir = Path(tempfile.mkdtemp(prefix="rc", dir="/tmp")) / "ray"
     token = base / "auth_token"
     token.write_text(secrets.token_hex(32) + "\n")
     token.chmod(0o600)
@@ -182,6 +186,8 @@ def test_sweep_on_a_real_cluster_equals_the_local_pool(tmp_path_factory):
     finally:
         how = _stop(env, temp_dir)
         shutil.rmtree(temp_dir, ignore_errors=True)
+        if temp_dir.parent != base:
+            shutil.rmtree(temp_dir.parent, ignore_errors=True)
     assert not temp_dir.exists()
 
     local = subprocess.run(
