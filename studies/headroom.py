@@ -36,15 +36,15 @@ points; each gets its ``front_gap_pct``: its ½u² against the front's at its tr
 front linear between its points), in %, per demand level and over the envelope (negative:
 below the front; issue 27 asks a learned policy for <= -3 % over the envelope).
 
-``--fallback-policies LABEL=PATH``: policy files run as the ``rl`` controller with a **θ
-fallback**, a measurement of what a shield would buy, not a controller the product ships:
-whenever a CAV's solve with the policy's θ is infeasible, the same step is solved again
-(from the same warm start) with the θ of the policy's zero action (the schedule its
-residual moves), then with each of the oracle's candidates in its order (the conservative
-preset moved to the gain bounds, the four presets, ``--random`` random θ of a fixed seed),
-and the first feasible one is kept; ``first_infeasible`` counts the policy's infeasible
-solves, ``rescued`` those the fallback made feasible, and ``infeasible_total`` the steps
-infeasible after it.
+``--fallback-policies LABEL=PATH``: policy files run as the ``rl`` controller with its **θ
+fallback** on (a copy of the file written with it, `cavmerge policy fallback`, in a scratch
+folder removed after): whenever a CAV's solve with the policy's θ is infeasible, the same
+step is solved again (from the same warm start) with the θ of the policy's zero action (the
+schedule its residual moves), then with each of the oracle's candidates in its order (its
+ten random θ whatever ``--random``), and the first feasible one is kept (docs/method.md
+§7); ``first_infeasible`` counts the policy's infeasible solves, ``rescued`` those the
+fallback made feasible (the run summary's ``theta_fallback_tried`` and
+``theta_fallback_rescued``), and ``infeasible_total`` the steps infeasible after it.
 
 ``--final``: the one measurement after a choice (issue 27's acceptance), on TEST seeds
 (0-9, 200-229; validation seeds refused then) and without the oracle: the front and the
@@ -88,9 +88,8 @@ class Family:
         cv: float | None,
         n_random: int,
         named: str | None = None,
-        fallback: bool = False,
     ) -> None:
-        self.g, self.cv, self.n_random, self.named, self.fallback = g, cv, n_random, named, fallback
+        self.g, self.cv, self.n_random, self.named = g, cv, n_random, named
 
     def __call__(self, sc) -> Setup:
         from cavmerge.control.theta import preset
@@ -103,8 +102,6 @@ class Family:
             from cavmerge.controllers import make
 
             controller = make("rl", sc, policy=self.named.partition("=")[2])
-            if self.fallback:
-                controller, mpc = theta_fallback(sc, controller, counts, self.n_random)
         elif self.named is not None:
             controller = self.named
         elif self.g is None:
@@ -117,57 +114,6 @@ class Family:
             theta = replace(base, alpha_rear=self.g, alpha_merge=self.g, c_v=self.cv)
             controller = ScheduledController(sc, theta)
         return Setup(controller, mpc=mpc, columns=lambda: dict(counts))
-
-
-class _ZeroStash:
-    """The rl controller, keeping each step's zero-action θ of every CAV it drives (by id)."""
-
-    name = "rl"
-
-    def __init__(self, controller) -> None:
-        self.controller, self.zero = controller, {}
-
-    def thetas(self, views):
-        import numpy as np
-
-        from cavmerge.control.theta import Theta
-
-        zero = self.controller.action_map.thetas(views, np.zeros((len(views), Theta.size())))
-        self.zero = {v.vid: z for v, z in zip(views, zero, strict=True)}
-        return self.controller.thetas(views)
-
-
-def theta_fallback(sc, controller, counts: dict, n_random: int):
-    """(controller, MPC) of ``--fallback-policies``: an infeasible solve with the policy's θ is
-    solved again from the same warm start with that CAV's zero-action θ, then with each of
-    the oracle's candidates, the first feasible one kept."""
-    from cavmerge.control.mpc import MPC
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from theta_oracle import candidates
-
-    stash = _ZeroStash(controller)
-    cands = candidates("conservative", n_random, sc.theta_bounds_params())
-
-    class ZeroFallbackMPC(MPC):
-        def solve(self, key, x0, road, theta, ip=None, ic=None):
-            warm = self._warm.get(key)
-            res = super().solve(key, x0, road, theta, ip, ic)
-            zero = stash.zero.get(key)
-            if not res.infeasible or zero is None:
-                return res
-            counts["first_infeasible"] += 1
-            after = self._warm.get(key)
-            for cand in [zero, *cands]:
-                self._warm[key] = warm
-                alt = super().solve(key, x0, road, cand, ip, ic)
-                if not alt.infeasible:
-                    counts["rescued"] += 1
-                    return alt
-            self._warm[key] = after  # the policy's solve stands, with its warm start
-            return res
-
-    return stash, ZeroFallbackMPC(sc.geometry_params(), sc.limits(), sc.barrier_params(), sc.mpc_settings())
 
 
 def point(rate: float, share: float) -> dict:
@@ -188,8 +134,9 @@ def runs_row(run: dict) -> dict:
         **{k: run[k] for k in METRICS},
         # every CAV that entered: also those after the first n_vehicles to leave
         "breaches": run["breaches"] + run["breaches_not_counted"],
-        "first_infeasible": run["first_infeasible"],
-        "rescued": run["rescued"],
+        # the oracle's counts, or the rl controller's own θ fallback's (the run summary's)
+        "first_infeasible": run["first_infeasible"] + run["theta_fallback_tried"],
+        "rescued": run["rescued"] + run["theta_fallback_rescued"],
     }
 
 
@@ -453,35 +400,41 @@ def main() -> None:
     # the shipped schedule always (the oracle's base), then the family, then the oracle
     specs = [(SCHEDULE_G, SCHEDULE_CV), *((g, SCHEDULE_CV) for g in args.gains)]
     specs += [*((SCHEDULE_G, cv) for cv in args.cv), *([] if args.final else [(None, None)])]
-    specs = [(g, cv, None, False) for g, cv in dict.fromkeys(specs)]
-    specs += [(None, None, c, False) for c in args.controllers]
-    specs += [
-        (None, None, f"{p.partition('=')[0]}={Path(p.partition('=')[2]).resolve()}", fb)
-        for fb, ps in ((False, args.policies), (True, args.fallback_policies))
-        for p in ps
-    ]
-    cases = [
-        Case(
-            Family(g, cv, args.random, named, fb),
-            seed,
-            args.scenario.resolve(),
-            point(r, s),
-            label=spec_name(g, cv, named and named.partition("=")[0]),
-            columns={"g": g, "cv": cv, "rate_vps": r, "cav_share": s},
-        )
-        for r in args.rates
-        for s in args.shares
-        for seed in args.seeds
-        for g, cv, named, fb in specs
-        if (spec_name(g, cv, named and named.partition("=")[0]), r, s, seed) not in have
-    ]
-    print(f"{len(cases)} runs to do ({len(have)} kept), {args.workers} workers", flush=True)
-    rows = done.to_dict("records")
-    try:
-        run_cases(cases, rows, runs_path, len(have) + len(cases), args.workers)
-    except KeyboardInterrupt:
-        print(f"interrupted: {len(rows)} runs kept in {runs_path} (--resume continues)", file=sys.stderr)
-        sys.exit(130)
+    specs = [(g, cv, None) for g, cv in dict.fromkeys(specs)]
+    specs += [(None, None, c) for c in args.controllers]
+    from cavmerge.io import temporary_dir
+
+    with temporary_dir("cavmerge_headroom_") as scratch:
+        policies = [(p.partition("=")[0], Path(p.partition("=")[2]).resolve()) for p in args.policies]
+        if args.fallback_policies:  # each a copy with the θ fallback on, for this study only
+            from cavmerge.rl.controller import write_fallback
+
+            for i, p in enumerate(args.fallback_policies):
+                label, _, path = p.partition("=")
+                policies.append((label, write_fallback(path, Path(scratch) / f"fallback_{i}.zip")))
+        specs += [(None, None, f"{label}={path}") for label, path in policies]
+        cases = [
+            Case(
+                Family(g, cv, args.random, named),
+                seed,
+                args.scenario.resolve(),
+                point(r, s),
+                label=spec_name(g, cv, named and named.partition("=")[0]),
+                columns={"g": g, "cv": cv, "rate_vps": r, "cav_share": s},
+            )
+            for r in args.rates
+            for s in args.shares
+            for seed in args.seeds
+            for g, cv, named in specs
+            if (spec_name(g, cv, named and named.partition("=")[0]), r, s, seed) not in have
+        ]
+        print(f"{len(cases)} runs to do ({len(have)} kept), {args.workers} workers", flush=True)
+        rows = done.to_dict("records")
+        try:
+            run_cases(cases, rows, runs_path, len(have) + len(cases), args.workers)
+        except KeyboardInterrupt:
+            print(f"interrupted: {len(rows)} runs kept in {runs_path} (--resume continues)", file=sys.stderr)
+            sys.exit(130)
     out = summarise(pd.DataFrame(rows), args.out)
     print(json.dumps(out))
 

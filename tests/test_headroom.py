@@ -64,6 +64,8 @@ def test_a_tiny_study_writes_its_tables_and_refuses_test_seeds(tmp_path: Path) -
     metrics = ["infeasible_total", "travel_time_s_mean", "half_u2_mean", "fuel_ml_mean"]
     fb, rl = runs[runs.spec == "fb"].iloc[0], runs[runs.spec == "rl"].iloc[0]
     assert fb[metrics].tolist() == rl[metrics].tolist() and fb.rescued <= fb.first_infeasible
+    # both counted by the simulation (the run summary's theta_fallback_* columns)
+    assert [fb.first_infeasible, fb.rescued] == [rl.first_infeasible, rl.rescued]
     already = subprocess.run(
         [*cmd[:3], str(tmp_path / "y"), "--fallback-policies", f"x={DEFAULT_POLICY}"],
         capture_output=True, text=True, timeout=120,

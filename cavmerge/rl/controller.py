@@ -169,6 +169,13 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     )
 
 
+def _load_model(src: str | Path) -> DualRateSAC:
+    """The model of a checked policy file, torch's compile cache in a scratch folder
+    (`load_policy`'s note): a library caller's temp dir is left as it was."""
+    with scratch_env_dir("TORCHINDUCTOR_CACHE_DIR", "cavmerge_torch_"):
+        return DualRateSAC.load(Path(src), device="cpu")
+
+
 def write_reach(
     src: str | Path, dst: str | Path, reach: float = 1.0, fields: Sequence[str] | None = None
 ) -> Path:
@@ -194,7 +201,7 @@ def write_reach(
                 f"--fields must be a non-empty subset of the policy's {list(moved)}, got {list(fields)}"
             )
         settings["residual_fields"] = [f for f in moved if f in fields]
-    model = DualRateSAC.load(Path(src), device="cpu")
+    model = _load_model(src)
     model.action_settings = {**model.action_settings, **settings}
     return atomic_save(model.save, dst)
 
@@ -205,7 +212,7 @@ def write_fallback(src: str | Path, dst: str | Path, on: bool = True) -> Path:
     from cavmerge.io import atomic_save
 
     load_policy(src)  # checks the file first
-    model = DualRateSAC.load(Path(src), device="cpu")
+    model = _load_model(src)
     model.action_settings = {**model.action_settings, "theta_fallback": bool(on)}
     return atomic_save(model.save, dst)
 
@@ -224,7 +231,7 @@ def write_average(srcs: Sequence[str | Path], dst: str | Path) -> Path:
     for src in srcs[1:]:
         if load_policy(src).action_map != first.action_map:
             raise ConfigError(f"average: {src} maps actions otherwise than {srcs[0]}")
-    models = [DualRateSAC.load(Path(src), device="cpu") for src in srcs]
+    models = [_load_model(src) for src in srcs]
     states = [m.policy.state_dict() for m in models]
     for src, m, st in zip(srcs[1:], models[1:], states[1:], strict=True):
         same = st.keys() == states[0].keys() and all(st[k].shape == states[0][k].shape for k in st)

@@ -130,6 +130,8 @@ def summarise(
     summary["infeasible_not_counted"] = int(sum(m["infeasible_steps"] for m in others))
     summary["breaches_not_counted"] = int(sum(m["breaches"] for m in others))
     summary["in_zone_at_cap"] = len(sim.vehicles) if len(sim.finished) < sim.n_target else 0
+    summary["theta_fallback_tried"] = sim.theta_fallback_counts["first_infeasible"]
+    summary["theta_fallback_rescued"] = sim.theta_fallback_counts["rescued"]
     report_safety(summary, [*vehicles, *others], sim.collision_pairs)
     return vehicles, summary
 

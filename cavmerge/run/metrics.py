@@ -70,6 +70,7 @@ SUMMARY_COLUMNS = (
     "admission_wait_s_mean", "admission_wait_s_max", "fez_time_s_mean", "unsafe_at_entry",
     "entry_contract_violations", "breaches", "collisions",
     "cavs_not_counted", "infeasible_not_counted", "breaches_not_counted", "in_zone_at_cap",
+    "theta_fallback_tried", "theta_fallback_rescued",
     "min_b_rear", "min_b_merge_at_mp", "min_boundary_margin_m", "solve_ms_median", "solve_ms_p95",
     "wall_s",
 )  # fmt: skip
@@ -194,6 +195,16 @@ SUMMARY_COLUMN_DOCS: dict[str, tuple[str, str]] = {
         "vehicles still in the CZ when the run stopped at time_cap_s before n_vehicles had left (a deadlock "
         "or "
         "a queue that did not clear: a failure, not a result; also said on stderr)",
+    ),
+    "theta_fallback_tried": (
+        "steps",
+        "CAV steps whose solve with the controller's θ was infeasible and were solved again with its θ "
+        "fallback (rl with theta_fallback on; 0 for every other controller), every CAV of the run",
+    ),
+    "theta_fallback_rescued": (
+        "steps",
+        "of those, the steps a fallback θ made feasible (each counts as feasible in infeasible_total; "
+        "tried - rescued are infeasible)",
     ),
     "min_b_rear": ("m²/s²", "minimum of the vehicles' min_b_rear"),
     "min_b_merge_at_mp": ("m", "minimum of the vehicles' b_merge_at_mp"),
@@ -609,6 +620,8 @@ def run_summary(
         "infeasible_not_counted": 0,
         "breaches_not_counted": 0,
         "in_zone_at_cap": 0,
+        "theta_fallback_tried": 0,  # (`experiment.summarise`: the simulation's counts)
+        "theta_fallback_rescued": 0,
         "min_b_rear": stat("min_b_rear", "min"),
         "min_b_merge_at_mp": stat("b_merge_at_mp", "min"),
         "min_boundary_margin_m": stat("min_boundary_margin_m", "min"),

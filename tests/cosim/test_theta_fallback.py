@@ -99,11 +99,12 @@ class _RandomWithFallback:
 
 
 def _comparable(summary: dict) -> dict:
-    """A run summary without its solve timings (and NaNs, which compare unequal)."""
+    """A run summary without its solve timings, its fallback counts (and NaNs, which compare
+    unequal)."""
     return {
         k: v
         for k, v in summary.items()
-        if "solve_ms" not in k and not (isinstance(v, float) and math.isnan(v))
+        if "solve_ms" not in k and "theta_fallback" not in k and not (isinstance(v, float) and math.isnan(v))
     }
 
 
@@ -128,6 +129,9 @@ def test_a_run_with_the_fallback_rescues_its_infeasible_steps_and_counts_them() 
     assert plain["infeasible_total"] > 0 and none_sim.theta_fallback_counts["first_infeasible"] == len(
         none.asked
     )
+    # the summary's columns are the simulation's counts: 0 without a fallback, tried = asked
+    assert (plain["theta_fallback_tried"], plain["theta_fallback_rescued"]) == (0, 0)
+    assert (same["theta_fallback_tried"], same["theta_fallback_rescued"]) == (len(none.asked), 0)
 
     strong = preset("aggressive")
     ctrl = _RandomWithFallback(sc, [preset("conservative"), strong])
@@ -137,6 +141,10 @@ def test_a_run_with_the_fallback_rescues_its_infeasible_steps_and_counts_them() 
     assert 0 < counts["rescued"] <= counts["first_infeasible"]
     left = summary["infeasible_total"] + summary["infeasible_not_counted"]
     assert left == counts["first_infeasible"] - counts["rescued"]
+    assert (summary["theta_fallback_tried"], summary["theta_fallback_rescued"]) == (
+        counts["first_infeasible"],
+        counts["rescued"],
+    )
     assert left < plain["infeasible_total"] + plain["infeasible_not_counted"]
     # a rescued step records the θ it was solved with (a fallback's), and is feasible
     fallback_thetas = {tuple(sorted(t.as_dict().items())) for t in ctrl.fallbacks}
