@@ -22,7 +22,11 @@ Rule 5 (``--max-fuel-pct PCT``) adds the same line for fuel. Rule 9
 over the level's runs of the candidate's travel time over the shipped schedule's on the
 same run (rate, share, seed) at most 1 + PCT / 100 -- a median, so that the few runs where
 the schedule jams (−24 % at 0.5–0.6 veh/s with 30 % CAVs on seeds 100–104) do not hide a
-policy that is slower at every other run of that level.
+policy that is slower at every other run of that level. Rule 13 (``--theta-fallback``):
+the candidates ran with the θ fallback, and the choice ships with it on. Rule 14
+(``--level-line``) adds issue 27's per-level acceptance line on the validation seeds: at
+EVERY demand level the means over the level's runs have the candidate's travel time within
+±0.2 % of the shipped schedule's on the same runs and its ½u² and fuel below the schedule's.
 
 Prints one row per candidate (and the shipped policy, for reference) and ONE line of JSON
 with the verdict. Reads only; writes nothing -- unless ``--ship`` is given with the
@@ -78,8 +82,14 @@ RULE_13 = (
     "policy's θ solved again with its zero action's θ, then the θ oracle's candidates), and the choice "
     "ships with it on"
 )
+RULE_14 = (
+    "; rule 14 (--level-line): eligible also only if at every demand level the means over the level's "
+    "runs have the travel time within +-{pct:g} % of the shipped schedule's on the same runs and the "
+    "½u² and the fuel below its (issue 27's acceptance line, on validation seeds)"
+)
 SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
 KEYS = ["rate_vps", "cav_share", "seed"]
+LEVEL_TRAVEL_TOL_PCT = 0.2  # rule 14: "equal travel time" (issue 27), as studies/rl_acceptance.py
 
 
 def level_travel_pct(runs, label: str) -> dict[str, float | None]:
@@ -95,6 +105,35 @@ def level_travel_pct(runs, label: str) -> dict[str, float | None]:
     return {f"{r:g}": round(float(by[r].median()), 2) if r in by else None for r in levels}
 
 
+def level_line(runs, label: str, tol_pct: float = LEVEL_TRAVEL_TOL_PCT) -> dict[str, dict | None]:
+    """Per demand level of the schedule's runs (rule 14): the means over the level's runs of
+    ``label`` and of the shipped schedule on the same runs, their relative differences [%]
+    (``travel_pct``, ``half_u2_pct``, ``fuel_pct``) and ``ok``: travel within +-``tol_pct`` %,
+    ½u² and fuel below (`studies/rl_acceptance.py`'s per-level line); None at a level where
+    ``label`` has no run (which fails the rule)."""
+    cols = ["travel_time_s_mean", "half_u2_mean", "fuel_ml_mean"]
+    own = runs[runs.spec == label][[*KEYS, *cols]]
+    sched = runs[runs.spec == SCHEDULE][[*KEYS, *cols]]
+    paired = own.merge(sched, on=KEYS, suffixes=("", "_schedule"))
+    levels = sorted(set(runs[runs.spec == SCHEDULE].rate_vps.tolist()))
+    out: dict[str, dict | None] = {}
+    for rate in levels:
+        g = paired[paired.rate_vps == rate]
+        if not len(g):
+            out[f"{rate:g}"] = None
+            continue
+        d = {c: 100.0 * (float(g[c].mean()) / float(g[f"{c}_schedule"].mean()) - 1.0) for c in cols}
+        out[f"{rate:g}"] = {
+            "travel_pct": round(d["travel_time_s_mean"], 2),
+            "half_u2_pct": round(d["half_u2_mean"], 2),
+            "fuel_pct": round(d["fuel_ml_mean"], 2),
+            "ok": bool(
+                abs(d["travel_time_s_mean"]) <= tol_pct and d["half_u2_mean"] < 0 and d["fuel_ml_mean"] < 0
+            ),
+        }
+    return out
+
+
 def candidate_row(
     runs,
     front,
@@ -102,12 +141,13 @@ def candidate_row(
     max_travel_pct: float | None = None,
     max_fuel_pct: float | None = None,
     max_level_travel_pct: float | None = None,
+    level_line_on: bool = False,
 ) -> dict:
     """The rule's inputs for one named controller of the study; with ``max_travel_pct`` (rule
     3) also eligible only with a travel time over the envelope at most that many % above the
     shipped schedule's in the same study, with ``max_fuel_pct`` (rule 5) the same for fuel,
     with ``max_level_travel_pct`` (rule 9) only with `level_travel_pct` at most that at every
-    demand level."""
+    demand level, with ``level_line_on`` (rule 14) only with `level_line` ok at every level."""
     own = runs[runs.spec == label]
     sched = runs[runs.spec == SCHEDULE].merge(own[KEYS], on=KEYS)
     levels = front[(front.spec == label) & (front.rate_vps != "envelope")]
@@ -161,6 +201,20 @@ def candidate_row(
                 f"median travel time over the schedule's above +{max_level_travel_pct:g} % at "
                 f"{', '.join(over) or 'every level (no paired runs)'} veh/s"
             )
+    if level_line_on:
+        line = row["level_line"] = level_line(runs, label)
+        bad = []
+        for lv, v in line.items():
+            if v is None:
+                bad.append(f"{lv} (no run)")
+            elif not v["ok"]:
+                bad.append(f"{lv} (travel {v['travel_pct']:+.2f} %, ½u² {v['half_u2_pct']:+.2f} %, "
+                           f"fuel {v['fuel_pct']:+.2f} %)")  # fmt: skip
+        if bad or not line:
+            why.append(
+                f"not at the schedule's travel time (+-{LEVEL_TRAVEL_TOL_PCT:g} %) with less ½u² and fuel at "
+                f"{', '.join(bad) or 'every level (no paired runs)'} veh/s"
+            )
     row["eligible"] = not why
     row["why_not"] = "; ".join(why)
     return row
@@ -175,10 +229,11 @@ def select(
     shipped_bar: bool = True,
     max_fuel_pct: float | None = None,
     max_level_travel_pct: float | None = None,
+    level_line_on: bool = False,
 ) -> dict:
     """The rule's verdict: every candidate's row, the chosen one and whether it ships (with
     ``shipped_bar`` False, rule 4: the shipped policy's row is reported, not a bar)."""
-    limits = (max_travel_pct, max_fuel_pct, max_level_travel_pct)
+    limits = (max_travel_pct, max_fuel_pct, max_level_travel_pct, level_line_on)
     rows = [candidate_row(runs, front, c, *limits) for c in candidates]
     ref = candidate_row(runs, front, shipped, *limits)
     eligible = [r for r in rows if r["eligible"]]
@@ -245,6 +300,9 @@ def main() -> None:
                     help="the candidates' checkpoints (for --ship)")  # fmt: skip
     ap.add_argument("--ship", action="store_true", help="ship the verdict's choice (if it ships)")
     ap.add_argument("--into", type=Path, metavar="DIR", help="where to ship (default: the package's folder)")
+    ap.add_argument("--level-line", action="store_true",
+                    help="rule 14: eligible only at the schedule's travel time (+-0.2 %%) with less ½u² and "
+                    "fuel at every demand level (means over the level's runs)")  # fmt: skip
     ap.add_argument("--theta-fallback", action="store_true",
                     help="ship the choice run with the θ fallback (rule 13: candidates measured with "
                     "studies/headroom.py --fallback-policies)")  # fmt: skip
@@ -281,6 +339,7 @@ def main() -> None:
         not args.no_shipped_bar,
         args.max_fuel_pct,
         args.max_level_travel_pct,
+        args.level_line,
     )
     print(_table(verdict))
     print(json.dumps(verdict))
@@ -292,6 +351,8 @@ def main() -> None:
             rule += RULE_4
         if args.max_level_travel_pct is not None:
             rule += RULE_9.format(pct=args.max_level_travel_pct)
+        if args.level_line:
+            rule += RULE_14.format(pct=LEVEL_TRAVEL_TOL_PCT)
         if args.theta_fallback:
             rule += RULE_13
         seeds = sorted(set(runs.seed))

@@ -233,6 +233,43 @@ def test_rule_9_also_needs_the_median_paired_travel_time_within_its_share_at_eve
     assert row["travel_pct_by_level"] == {"0.1": None, "0.2": 0.0} and "0.1 (no run)" in row["why_not"]
 
 
+def test_rule_14_also_needs_the_schedules_travel_time_with_less_half_u2_and_fuel_at_every_level():
+    runs, front = _study_with_schedule(travel=12.0, fuel=12.5)
+    # the schedule at every level: 12 s, ½u² 5, fuel 12.5 mL; d: the lowest gap but 1 % faster at
+    # 0.1 with 10 % more ½u² there; e: 0.1 % slower, 1 % less ½u², 0.5 % less fuel at each level
+    runs["travel_time_s_mean"], runs["half_u2_mean"], runs["fuel_ml_mean"] = 12.0, 5.0, 12.5
+    d01 = (runs.spec == "d") & (runs.rate_vps == 0.1)
+    runs.loc[runs.spec == "d", ["half_u2_mean", "fuel_ml_mean"]] = (4.9, 12.4)
+    runs.loc[d01, ["travel_time_s_mean", "half_u2_mean"]] = (11.88, 5.5)
+    runs.loc[runs.spec == "e", ["travel_time_s_mean", "half_u2_mean", "fuel_ml_mean"]] = (
+        12.012,
+        4.95,
+        12.4375,
+    )
+    assert SEL.select(runs, front, ["d", "e"], max_travel_pct=1.0)["chosen"] == "d"  # rules 1-9 see no fault
+    v = SEL.select(runs, front, ["d", "e"], max_travel_pct=1.0, level_line_on=True)
+    rows = {r["label"]: r for r in v["candidates"]}
+    assert rows["d"]["level_line"]["0.1"] == {"travel_pct": -1.0, "half_u2_pct": 10.0, "fuel_pct": -0.8,
+                                              "ok": False}  # fmt: skip
+    assert rows["d"]["level_line"]["0.2"]["ok"] and not rows["d"]["eligible"]
+    assert "0.1 (travel -1.00 %, ½u² +10.00 %, fuel -0.80 %) veh/s" in rows["d"]["why_not"]
+    assert rows["e"]["eligible"] and v["chosen"] == "e" and v["ships"]
+    assert rows["e"]["level_line"]["0.2"] == {
+        "travel_pct": 0.1,
+        "half_u2_pct": -1.0,
+        "fuel_pct": -0.5,
+        "ok": True,
+    }
+    # slower by more than 0.2 %, or equal in ½u², fails as well; a level without a run too
+    runs.loc[runs.spec == "e", "travel_time_s_mean"] = 12.03
+    assert not SEL.candidate_row(runs, front, "e", level_line_on=True)["eligible"]
+    runs.loc[runs.spec == "e", ["travel_time_s_mean", "half_u2_mean"]] = (12.0, 5.0)
+    assert not SEL.candidate_row(runs, front, "e", level_line_on=True)["eligible"]
+    runs = runs[~((runs.spec == "e") & (runs.rate_vps == 0.1))]
+    row = SEL.candidate_row(runs, front, "e", level_line_on=True)
+    assert row["level_line"]["0.1"] is None and "0.1 (no run)" in row["why_not"]
+
+
 def test_rule_5_without_no_shipped_bar_is_refused(tmp_path: Path):
     p = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path), "--candidates", "d", "--max-fuel-pct", "0"],
                        capture_output=True, text=True, timeout=60)  # fmt: skip
