@@ -752,7 +752,10 @@ def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: En
     ``(transitions, counters)``; ``("snapshot",)`` -> ``(collector snapshot, torch RNG
     state)``; ``("restore", snapshot, torch RNG state)`` -> ``counters`` (the run replayed,
     `FleetCollector.restore`); ``("close",)`` or a closed pipe: close and exit. Ctrl-C and
-    SIGTERM are ignored (the learner closes its workers)."""
+    SIGTERM are ignored (the learner closes its workers). The actor's state and the RNG
+    state travel as numpy arrays: a torch tensor sent through a pipe is shared through a
+    file descriptor that multiprocessing hands over with a listening socket in a
+    ``pymp-*`` folder of the temp dir, which stays there when the process is killed."""
     from stable_baselines3.sac.policies import SACPolicy
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -781,10 +784,10 @@ def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: En
                 return
             if msg[0] in ("snapshot", "restore"):
                 if msg[0] == "snapshot":
-                    reply: Any = (collector.snapshot(), torch.get_rng_state())
+                    reply: Any = (collector.snapshot(), torch.get_rng_state().numpy().copy())
                 else:
                     collector.restore(msg[1])
-                    torch.set_rng_state(msg[2])
+                    torch.set_rng_state(torch.from_numpy(np.asarray(msg[2], dtype=np.uint8)))
                     reply = _worker_counters(collector)
                 try:
                     conn.send(reply)
@@ -795,7 +798,7 @@ def _worker_main(conn: Any, base: Scenario, config: StudyEnvConfig, envelope: En
                 return
             _, n, state, at_random, price, fuel_price = msg
             if state is not None:
-                policy.actor.load_state_dict(state)
+                policy.actor.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
             use_random[0] = bool(at_random)
             collector.set_time_price(price)
             collector.set_fuel_price(fuel_price)
@@ -897,8 +900,8 @@ class ParallelFleet:
     def _send(self, i: int, model: Any) -> None:
         at_random = model.num_timesteps < model.learning_starts
         state = None
-        if not at_random:
-            state = {k: v.detach().cpu().clone() for k, v in model.actor.state_dict().items()}
+        if not at_random:  # numpy arrays, not tensors (`_worker_main`'s note)
+            state = {k: v.detach().cpu().numpy().copy() for k, v in model.actor.state_dict().items()}
         self._conns[i].send(("collect", self.batch, state, at_random, self.time_price, self.fuel_price))
 
     def transitions(self, model: Any) -> list[Transition]:
@@ -950,7 +953,7 @@ class ParallelFleet:
             return
         self._spawn(model)
         for i, (snap, torch_rng) in enumerate(state["snapshots"]):
-            self._conns[i].send(("restore", snap, torch_rng))
+            self._conns[i].send(("restore", snap, np.asarray(torch_rng, dtype=np.uint8)))
         for i in range(self.n):
             self._recv(i)
         self._next = int(state["next"])

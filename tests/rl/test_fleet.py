@@ -340,7 +340,8 @@ def test_training_seeds_never_meet_validation_or_test_seeds(tmp_path: Path) -> N
             load_train_config(bad)
 
 
-def _parallel_training(seed: int, n: int):
+def _parallel_training(seed: int, n: int, probe=None):
+    """``probe(collector)``: called after each batch fetched, while the workers run."""
     cfg = parse_train_config({**CONFIG, "seed": seed, "fleet": {**CONFIG["fleet"], "workers": 2}})
     env = FleetVecEnv(
         ParallelFleet(load_scenario(TINY), cfg.env_config(), 2, cfg.fleet.envelope(), seed=seed)
@@ -351,6 +352,8 @@ def _parallel_training(seed: int, n: int):
     def recording(model):
         out = fetch(model)
         got.extend(out)
+        if probe is not None:
+            probe(env.collector)
         return out
 
     env.collector.transitions = recording
@@ -384,6 +387,27 @@ def test_worker_processes_feed_the_buffer_in_a_fixed_order() -> None:
     model2, _, _ = _parallel_training(7, n)
     assert np.array_equal(model2.replay_buffer.observations[:n], buf.observations[:n])
     assert np.array_equal(model2.replay_buffer.actions[:n], buf.actions[:n])
+
+
+@pytest.mark.slow
+def test_the_workers_pipes_leave_nothing_in_the_temp_dir(tmp_path: Path, monkeypatch) -> None:
+    """The actor's state and the RNG states cross the pipes as numpy arrays: a torch tensor
+    would be shared through a file descriptor that multiprocessing hands over with a socket
+    in a ``pymp-*`` folder of the temp dir, left there when the process is killed."""
+    monkeypatch.setenv("TMPDIR", str(tmp_path))  # the spawned workers' temp dir
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # this process's
+    seen: list[str] = []
+    snapped: list[bool] = []
+
+    def probe(collector) -> None:
+        if len(snapped) < 2 and collector._procs:  # (the state's snapshots: worker -> learner)
+            collector.exact_state()
+            snapped.append(True)
+        seen.extend(e.name for e in tmp_path.iterdir() if e.name.startswith("pymp-"))
+
+    model, got, _ = _parallel_training(7, 500, probe)
+    assert len(got) >= 500 and model._n_updates > 0 and snapped  # the actor's state was sent
+    assert seen == []
 
 
 RESUME_CONFIG = """\
