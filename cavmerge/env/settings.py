@@ -259,6 +259,15 @@ class StudyEnvConfig(_EnvConfig):
         allow_inf_nan=False,
         description="fuel_price = budget: the fuel held to the schedule's on the runs plus this many %",
     )
+    time_budget_pct: float = Field(
+        0.0,
+        gt=-50,
+        le=50,
+        allow_inf_nan=False,
+        description=(
+            '[fleet] budget = "runs": the travel time held to the schedule\'s on the runs plus this many %'
+        ),
+    )
     action_map: controllers.ActionMode = Field(
         _ACTION.action_map, description="how an action becomes θ: the affine map (absolute) or a residual"
     )

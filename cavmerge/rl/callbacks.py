@@ -165,8 +165,9 @@ class RunsBudgetCallback(BaseCallback):
     = "runs"``): every ``every`` env steps (transitions) the current actor drives EVERY CAV of
     the runs of the ``scenario`` file at ``points`` x ``seeds`` (`cavmerge.study.evaluation`,
     ``workers`` processes), and their mean travel time ``m`` is held to the gain schedule's
-    ``B`` on the same runs (measured once, at the start):
-    ``w <- clip(w * exp(rate * (m - B) / B), 0, time_price_max)``.
+    ``B`` on the same runs (measured once, at the start; times ``1 + time_budget_pct / 100``,
+    the schedule's exactly by default): ``w <- clip(w * exp(rate * (m - B) / B), 0,
+    time_price_max)``.
 
     Unlike `TimeBudgetCallback` (an eval env whose other CAVs follow their study behaviour) it
     sees what a policy costs when all CAVs follow it: the queues and admission waits one CAV's
@@ -269,10 +270,11 @@ class RunsBudgetCallback(BaseCallback):
             )
         if st["budget"] is None:
             travel, fuel_runs = self.runs("scheduled")
-            st["budget"], fuel = float(np.mean(travel)), float(np.mean(fuel_runs))
-            st["evaluations"].append([int(self.num_timesteps), st["budget"], st["price"]])
+            margin = 1 + self.cfg.time_budget_pct / 100
+            st["budget"], fuel = float(np.mean(travel)) * margin, float(np.mean(fuel_runs))
+            st["evaluations"].append([int(self.num_timesteps), float(np.mean(travel)), st["price"]])
             if self._keeps_runs():
-                st["budget_runs"] = travel
+                st["budget_runs"] = [t * margin for t in travel]
             if self.per == "level":
                 st["levels"] = list(self.levels)
                 st["level_prices"] = [float(self.cfg.w_time)] * len(self.levels)

@@ -292,6 +292,16 @@ def parse_train_config(
             f"{source}: env.fuel_price = 'budget' is held to the runs of a fleet training: it needs "
             "env.episodes = 'fleet' and fleet.budget = 'runs'"
         )
+    if (
+        isinstance(env, StudyEnvConfig)
+        and env.time_budget_pct != 0
+        and not (env.time_price == "budget" and env.episodes == "fleet" and cfg.fleet.budget == "runs")
+    ):
+        raise ConfigError(
+            f"{source}: env.time_budget_pct = {env.time_budget_pct!r} moves the budget of a fleet "
+            "training's runs: it needs env.time_price = 'budget', env.episodes = 'fleet' and "
+            "fleet.budget = 'runs'"
+        )
     if cfg.scenario is not None:
         path = cfg.scenario if cfg.scenario.is_absolute() else (base_dir or Path.cwd()) / cfg.scenario
         path = path.resolve()

@@ -187,13 +187,18 @@ def test_a_paired_median_budget_holds_the_median_run_to_the_schedules_same_run(t
     seeds = [1000, 1001, 1002]
     cfg = _config(budget_seeds=seeds, budget_stat="paired_median")
     cfg["env"].update(
-        {"fuel_price": "budget", "w_fuel": 3.0, "fuel_price_rate": 6.0, "fuel_budget_pct": -1.5}
-    )
+        {"fuel_price": "budget", "w_fuel": 3.0, "fuel_price_rate": 6.0, "fuel_budget_pct": -1.5,
+         "time_budget_pct": 0.1}
+    )  # fmt: skip
     out = tmp_path / "run"
     res = train(parse_train_config(cfg), out, quiet=True)
     st = DualRateSAC.load(res.policy, device="cpu").time_budget
     sched = evaluate(TINY, ["scheduled"], seeds, overrides=budget_point(*POINT), workers=1)
-    assert st["budget_runs"] == pytest.approx(list(sched.travel_time_s_mean), rel=0, abs=1e-12)
+    # (each run's travel time held 0.1 % above the schedule's: time_budget_pct)
+    want_t = [t * 1.001 for t in sched.travel_time_s_mean]
+    assert st["budget_runs"] == pytest.approx(want_t, rel=0, abs=1e-12)
+    assert st["budget"] == pytest.approx(statistics.fmean(want_t), rel=1e-12)
+    assert st["evaluations"][0][1] == pytest.approx(statistics.fmean(sched.travel_time_s_mean), rel=1e-12)
     assert st["fuel_budget_runs"] == pytest.approx([f * 0.985 for f in sched.fuel_ml_mean], rel=0, abs=1e-12)
     (ckpt,) = [c for c in (out / "checkpoints").glob("sac_200_steps.zip")]
     policy = evaluate(
@@ -215,6 +220,26 @@ def test_a_paired_median_budget_holds_the_median_run_to_the_schedules_same_run(t
             assert fruns == pytest.approx(list(policy.fuel_ml_mean), rel=0, abs=1e-12)
     assert [e[0] for e in st["evaluations"]] == [0, 200, 400]
     assert st["price"] == pytest.approx(price, rel=1e-12) and st["fuel_price"] == pytest.approx(fuel_price)
+
+
+@pytest.mark.parametrize(
+    ("fleet", "env"),
+    [({"budget": "eval"}, {}), ({}, {"time_price": "fixed"}), ({}, {"episodes": "study"})],
+)
+def test_a_time_budget_margin_needs_the_runs_budget(fleet, env) -> None:
+    cfg = _config(**fleet)
+    cfg["env"].update({"time_budget_pct": 0.1, **env})
+    with pytest.raises(ConfigError) as exc:
+        parse_train_config(cfg)
+    assert "env.time_budget_pct = 0.1" in str(exc.value) and "fleet.budget = 'runs'" in str(exc.value)
+
+
+def test_a_time_budget_margin_outside_its_range_is_refused_by_name() -> None:
+    cfg = _config()
+    cfg["env"]["time_budget_pct"] = -60.0
+    with pytest.raises(ConfigError) as exc:
+        parse_train_config(cfg)
+    assert "env.time_budget_pct" in str(exc.value) and "-60" in str(exc.value)
 
 
 def test_a_budget_stat_outside_its_choices_is_refused_by_name() -> None:
