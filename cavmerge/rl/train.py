@@ -359,10 +359,13 @@ def _invocation(
     start: int,
     wall: float,
     status: str,
-    started_at: str,
+    started: tuple[str, str],
 ) -> dict[str, Any]:
-    """train.json's entry of this invocation at the model's current step."""
+    """train.json's entry of this invocation at the model's current step; ``started`` is the
+    UTC time and the git commit of the checkout when it started (a commit made while it runs
+    is not the code it ran)."""
     end = int(model.num_timesteps)
+    started_at, commit = started
     return {
         "command": cmd,
         "resumed_from": None if ckpt is None else str(ckpt.model),
@@ -380,7 +383,7 @@ def _invocation(
         "safety_breaches_total": model.safety_breaches,
         "mpc_infeasible_steps_total": model.mpc_infeasible_steps,
         "versions": versions(),
-        "git_commit": git_commit(),
+        "git_commit": commit,
     }
 
 
@@ -446,14 +449,12 @@ def _train(
         logger = make_logger(out)
         model.set_logger(logger)
         start = int(model.num_timesteps)
-        started_at = datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
+        started = (datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds"), git_commit())
         t_start = time.perf_counter()
 
         def running(_steps: int) -> None:  # at each checkpoint: what a kill after it leaves
             wall = time.perf_counter() - t_start
-            _write_train_json(
-                out, _invocation(model, cfg, cmd, ckpt, dev, start, wall, "running", started_at)
-            )
+            _write_train_json(out, _invocation(model, cfg, cmd, ckpt, dev, start, wall, "running", started))
 
         checkpoints = StepCheckpoints(
             cfg.train.checkpoint_freq_steps,
@@ -480,9 +481,7 @@ def _train(
         # the closing writes and clean-up run to their end whatever signal comes now; one that
         # comes here, after the last step, is too late to stop anything (the training is done)
         with deferred_sigint(raise_pending=False):
-            result = _finish(
-                model, cfg, out, checkpoints, cmd, ckpt, dev, start, wall, interrupted, started_at
-            )
+            result = _finish(model, cfg, out, checkpoints, cmd, ckpt, dev, start, wall, interrupted, started)
             _close(logger, eval_env, train_env)
         if interrupted:
             raise TrainingInterrupted(result, signum)
@@ -704,7 +703,7 @@ def _finish(
     start: int,
     wall: float,
     interrupted: bool,
-    started_at: str,
+    started: tuple[str, str],
 ) -> TrainResult:
     """The last checkpoint, policy.zip (unless interrupted) and train.json."""
     last = checkpoints.save(model)
@@ -713,7 +712,7 @@ def _finish(
         atomic_save(model.save, policy)
     end = int(model.num_timesteps)
     status = "interrupted" if interrupted else "finished"
-    _write_train_json(out, _invocation(model, cfg, cmd, ckpt, dev, start, wall, status, started_at))
+    _write_train_json(out, _invocation(model, cfg, cmd, ckpt, dev, start, wall, status, started))
     return TrainResult(out, start, end, wall, policy, last, interrupted)
 
 

@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -536,3 +537,28 @@ def test_checkpoints_keep_the_policies_at_the_selection_interval(tmp_path: Path)
     assert zips == [100, 200, 300, 350]
     with pytest.raises(ValueError, match="keep_policies_every_steps = 75 is not a multiple"):
         TrainSettings(checkpoint_freq_steps=50, keep_policies_every_steps=75)
+
+
+def test_train_json_names_the_commit_its_invocation_started_from(tmp_path: Path, monkeypatch) -> None:
+    """A commit made while a training runs is not the code it ran: every train.json entry of
+    an invocation (its "running" ones at the checkpoints and its end's) names the commit
+    read when it started (a real, short training of the three-vehicle env)."""
+    from cavmerge.rl import train as train_mod
+
+    commits = iter(["commit-at-start"])
+    monkeypatch.setattr(train_mod, "git_commit", lambda: next(commits, "commit-made-while-it-ran"))
+    seen: list[str] = []
+    write = train_mod._write_train_json
+    monkeypatch.setattr(
+        train_mod,
+        "_write_train_json",
+        lambda out, entry: (seen.append(entry["git_commit"]), write(out, entry)),
+    )
+    text = TINY_CONFIG.format(scenario=TINY_SCENARIO.as_posix(), steps=300).replace(
+        "checkpoint_freq_steps = 200", "checkpoint_freq_steps = 100"
+    )
+    res = train_mod.train(parse_train_config(tomllib.loads(text)), tmp_path / "run", quiet=True)
+    assert res.steps_end == 300 and len(seen) >= 3  # the checkpoints' entries and the end's
+    assert set(seen) == {"commit-at-start"}
+    (entry,) = json.loads((tmp_path / "run" / "train.json").read_text())["invocations"]
+    assert entry["git_commit"] == "commit-at-start" and entry["status"] == "finished"
