@@ -240,6 +240,11 @@ def test_run_summary_values():
         np.std(fuel, ddof=1)
     )
     assert s["fuel_sumo_mg_mean"] == 0.0 and s["fuel_sumo_mg_std"] == 0.0
+    # the traffic columns: every vehicle, the human driver h (11 s, ½ 9 DT) included
+    assert s["traffic_n_vehicles"] == 3 and s["traffic_travel_time_s_mean"] == pytest.approx(37 / 3)
+    assert s["traffic_half_u2_mean"] == pytest.approx((0.5 + 4 + 4.5) * DT / 3)
+    assert s["traffic_fuel_ml_mean"] == pytest.approx(np.mean([m["fuel_ml"] for m in vm]))
+    assert s["traffic_fuel_ml_mean"] != pytest.approx(s["fuel_ml_mean"])  # h's fuel differs from a's and b's
     assert s["infeasible_total"] == 2 and s["infeasible_rear"] == 1 and s["infeasible_solver"] == 1
     # b starts outside its rear-end safe set and never gets inside: an entry effect, no breach
     assert s["infeasible_at_entry"] == 2 and s["breaches"] == 0 and s["unsafe_at_entry"] == 1

@@ -66,6 +66,7 @@ VEHICLE_COLUMNS = (
 SUMMARY_COLUMNS = (
     "controller", "seed", "n_vehicles", "travel_time_s_mean", "travel_time_s_std", "time_to_merge_s_mean",
     "half_u2_mean", "half_u2_std", "fuel_ml_mean", "fuel_ml_std", "fuel_sumo_mg_mean", "fuel_sumo_mg_std",
+    "traffic_n_vehicles", "traffic_travel_time_s_mean", "traffic_half_u2_mean", "traffic_fuel_ml_mean",
     "infeasible_total", *(f"infeasible_{c}" for c in (*SAFETY, "solver")), "infeasible_at_entry",
     "admission_wait_s_mean", "admission_wait_s_max", "fez_time_s_mean", "unsafe_at_entry",
     "entry_contract_violations", "breaches", "collisions",
@@ -162,6 +163,17 @@ SUMMARY_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "fuel_ml_std": ("mL", "polynomial fuel, sample std"),
     "fuel_sumo_mg_mean": ("mg", "SUMO fuel, mean"),
     "fuel_sumo_mg_std": ("mg", "SUMO fuel, sample std"),
+    "traffic_n_vehicles": (
+        "veh",
+        "every vehicle that left the CZ, CAVs and human-driven (the first demand.n_vehicles to leave)",
+    ),
+    "traffic_travel_time_s_mean": ("s", "travel time, mean over every vehicle of traffic_n_vehicles"),
+    "traffic_half_u2_mean": ("m²/s³", "½u², mean over every vehicle of traffic_n_vehicles"),
+    "traffic_fuel_ml_mean": (
+        "mL",
+        "polynomial fuel, mean over every vehicle of traffic_n_vehicles (with human drivers: what the CAVs' "
+        "driving costs or saves the others shows here, not in fuel_ml_mean)",
+    ),
     "infeasible_total": ("steps", "Σ infeasible_steps"),
     **{f"infeasible_{c}": ("steps", f"Σ of the vehicles' infeasible_{c}") for c in (*SAFETY, "solver")},
     "infeasible_at_entry": ("steps", "Σ of the vehicles' infeasible_at_entry"),
@@ -601,6 +613,11 @@ def run_summary(
         "fuel_ml_std": stat("fuel_ml", "std"),
         "fuel_sumo_mg_mean": stat("fuel_sumo_mg", "mean"),
         "fuel_sumo_mg_std": stat("fuel_sumo_mg", "std"),
+        # the traffic: every vehicle of the rows, the human drivers' included
+        "traffic_n_vehicles": len(vehicle_rows),
+        "traffic_travel_time_s_mean": column_stat([m.get("travel_time_s") for m in vehicle_rows], "mean"),
+        "traffic_half_u2_mean": column_stat([m.get("half_u2") for m in vehicle_rows], "mean"),
+        "traffic_fuel_ml_mean": column_stat([m.get("fuel_ml") for m in vehicle_rows], "mean"),
         "infeasible_total": total("infeasible_steps"),
         **{f"infeasible_{c}": total(f"infeasible_{c}") for c in (*SAFETY, "solver")},
         "infeasible_at_entry": total("infeasible_at_entry"),
