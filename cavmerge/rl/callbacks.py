@@ -270,9 +270,9 @@ class RunsBudgetCallback(BaseCallback):
             )
         if st["budget"] is None:
             travel, fuel_runs = self.runs("scheduled")
-            margin = 1 + self.cfg.time_budget_pct / 100
-            st["budget"], fuel = float(np.mean(travel)) * margin, float(np.mean(fuel_runs))
-            st["evaluations"].append([int(self.num_timesteps), float(np.mean(travel)), st["price"]])
+            schedule, margin = float(np.mean(travel)), 1 + self.cfg.time_budget_pct / 100
+            st["budget"], fuel = schedule * margin, float(np.mean(fuel_runs))
+            st["evaluations"].append([int(self.num_timesteps), schedule, st["price"]])
             if self._keeps_runs():
                 st["budget_runs"] = [t * margin for t in travel]
             if self.per == "level":

@@ -594,8 +594,10 @@ def run_summary(
     cav = [m for m in vehicle_rows if m["is_cav"]]
     solve_median, solve_p95 = solve_ms_stats(steps, {m["vehicle_id"] for m in cav})
 
-    def stat(column: str, how: str) -> float:  # NaNs left out; NaN when nothing is left
-        return column_stat([m.get(column) for m in cav], how)
+    def stat(column: str, how: str, rows: Sequence[dict[str, Any]] = cav) -> float:
+        """``how`` of ``column`` over ``rows`` (the CAVs by default); NaNs left out, NaN when
+        nothing is left."""
+        return column_stat([m.get(column) for m in rows], how)
 
     def total(column: str) -> int:
         return int(sum(v for m in cav if (v := m.get(column)) is not None and v == v))
@@ -615,9 +617,9 @@ def run_summary(
         "fuel_sumo_mg_std": stat("fuel_sumo_mg", "std"),
         # the traffic: every vehicle of the rows, the human drivers' included
         "traffic_n_vehicles": len(vehicle_rows),
-        "traffic_travel_time_s_mean": column_stat([m.get("travel_time_s") for m in vehicle_rows], "mean"),
-        "traffic_half_u2_mean": column_stat([m.get("half_u2") for m in vehicle_rows], "mean"),
-        "traffic_fuel_ml_mean": column_stat([m.get("fuel_ml") for m in vehicle_rows], "mean"),
+        "traffic_travel_time_s_mean": stat("travel_time_s", "mean", vehicle_rows),
+        "traffic_half_u2_mean": stat("half_u2", "mean", vehicle_rows),
+        "traffic_fuel_ml_mean": stat("fuel_ml", "mean", vehicle_rows),
         "infeasible_total": total("infeasible_steps"),
         **{f"infeasible_{c}": total(f"infeasible_{c}") for c in (*SAFETY, "solver")},
         "infeasible_at_entry": total("infeasible_at_entry"),
