@@ -8,9 +8,18 @@ the per-seed means / sqrt(number of seeds): how much the validation seeds alone 
 the per-level means, and the infeasible steps of each. A difference many standard errors
 from 0 is not the seeds' noise (docs/results.md, "A rerun of the shipped training").
 
+Per demand level also (``levels``): the mean, its standard error over the seeds, the spread
+of one run's difference (``run_sd_pct``: the sample standard deviation over that level's
+runs) and, for the travel time, what that spread means for a line of ``+-band`` % on a grid of
+``grid_runs`` runs per level (default +-0.2 % on 15 runs: issue 27's equal-travel-time line on
+the envelope grid, 5 CAV shares x 3 seeds): ``grid_se_pct`` = run_sd / sqrt(grid_runs) and
+``p_in_band_if_equal``, the chance that such a level mean lands within the band for a
+controller whose travel time is B's in expectation (normal approximation).
+
 Prints a table and ONE line of JSON. Reads only.
 
     .venv/bin/python studies/paired_runs.py results/headroom_rerun_3ed01f8 c600k c600k_rerun
+        [--band 0.2] [--grid-runs 15]
 """
 
 from __future__ import annotations
@@ -25,7 +34,26 @@ KEYS = ["rate_vps", "cav_share", "seed"]
 METRICS = ("half_u2_mean", "fuel_ml_mean", "travel_time_s_mean")
 
 
-def compare(runs, a: str, b: str) -> dict:
+def _levels(rel, band: float, grid_runs: int, travel: bool) -> dict:
+    """Per demand level: mean, its SE over the seeds, one run's spread (and the band's odds)."""
+    out = {}
+    for rate, lv in rel.groupby(level="rate_vps"):
+        per_seed = lv.groupby(level="seed").mean()
+        se = float(per_seed.std(ddof=1)) / math.sqrt(len(per_seed)) if len(per_seed) > 1 else math.nan
+        sd = float(lv.std(ddof=1)) if len(lv) > 1 else math.nan
+        row = {"mean_pct": round(float(lv.mean()), 3), "se_pct": None if math.isnan(se) else round(se, 3),
+               "run_sd_pct": None if math.isnan(sd) else round(sd, 3), "runs": len(lv)}  # fmt: skip
+        if travel and not math.isnan(sd):
+            grid_se = sd / math.sqrt(grid_runs)
+            row["grid_se_pct"] = round(grid_se, 3)
+            row["p_in_band_if_equal"] = (
+                1.0 if grid_se == 0 else round(math.erf(band / grid_se / math.sqrt(2)), 3)
+            )
+        out[f"{rate:g}"] = row
+    return out
+
+
+def compare(runs, a: str, b: str, band: float = 0.2, grid_runs: int = 15) -> dict:
     """The paired comparison of ``b`` against ``a`` (module doc) from a ``runs.csv`` table."""
     left = runs[runs.spec == a].set_index(KEYS)
     right = runs[runs.spec == b].set_index(KEYS)
@@ -47,8 +75,10 @@ def compare(runs, a: str, b: str) -> dict:
             "by_rate_pct": {
                 f"{r:g}": round(float(v), 1) for r, v in rel.groupby(level="rate_vps").mean().items()
             },
+            "levels": _levels(rel, band, grid_runs, m == "travel_time_s_mean"),
         }
     out["infeasible"] = {a: int(left.infeasible_total.sum()), b: int(right.infeasible_total.sum())}
+    out["band_pct"], out["grid_runs"] = band, grid_runs
     return out
 
 
@@ -57,7 +87,15 @@ def main() -> None:
     ap.add_argument("study", type=Path, help="a studies/headroom.py --out folder (its runs.csv)")
     ap.add_argument("a")
     ap.add_argument("b")
+    ap.add_argument("--band", type=float, default=0.2, help="the travel-time line, +- this many %% (0.2)")
+    ap.add_argument(
+        "--grid-runs", type=int, default=15, help="runs per level of the grid the line is read on"
+    )
     args = ap.parse_args()
+    if not (args.band > 0 and math.isfinite(args.band)):
+        ap.error(f"--band: {args.band} is not a positive number of %")
+    if args.grid_runs < 1:
+        ap.error(f"--grid-runs: {args.grid_runs} is not a positive number of runs")
     path = args.study / "runs.csv"
     if not path.is_file():
         print(f"paired_runs.py: {path}: no such file (a studies/headroom.py --out folder?)", file=sys.stderr)
@@ -70,7 +108,7 @@ def main() -> None:
             print(f"paired_runs.py: {path}: no runs of {name!r}", file=sys.stderr)
             sys.exit(2)
     try:
-        out = compare(runs, args.a, args.b)
+        out = compare(runs, args.a, args.b, args.band, args.grid_runs)
     except ValueError as exc:
         print(f"paired_runs.py: {path}: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -80,6 +118,15 @@ def main() -> None:
         levels = ", ".join(f"{k}: {v:+.1f}" for k, v in r["by_rate_pct"].items())
         print(f"  {m:20s} {r['diff_pct']:+.2f} % +- {r['se_pct']} (z {r['z']}); by veh/s {levels}")
     print(f"  infeasible steps     {out['infeasible']}")
+    print(
+        f"  travel time by level (mean +- SE over the seeds; one run's sd; on {args.grid_runs} runs "
+        f"per level the SE and the odds of +-{args.band:g} % for an equal controller):"
+    )
+    for k, r in out["travel_time_s_mean"]["levels"].items():
+        print(
+            f"    {k} veh/s: {r['mean_pct']:+.2f} +- {r['se_pct']} %, run sd {r['run_sd_pct']} %, "
+            f"grid SE {r.get('grid_se_pct')} %, p {r.get('p_in_band_if_equal')}"
+        )
     print(json.dumps(out))
 
 

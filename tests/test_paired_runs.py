@@ -56,6 +56,27 @@ def test_the_differences_and_their_standard_error_over_the_seeds():
     assert out["infeasible"] == {"A": 0, "B": 2}  # over the paired runs only
 
 
+def test_per_level_spread_and_the_odds_of_a_travel_time_band():
+    runs = _runs()
+    # B's travel time at 0.5 veh/s: -1 % on seed 100, +3 % on seed 101 (mean +1, run sd 2.83)
+    for seed, f in ((100, 0.99), (101, 1.03)):
+        at = (runs.spec == "B") & (runs.rate_vps == 0.5) & (runs.seed == seed)
+        runs.loc[at, "travel_time_s_mean"] *= f
+    out = PR.compare(runs, "A", "B", band=0.5, grid_runs=8)
+    lv = out["travel_time_s_mean"]["levels"]
+    assert lv["0.1"] == {"mean_pct": 0.0, "se_pct": 0.0, "run_sd_pct": 0.0, "runs": 2, "grid_se_pct": 0.0,
+                         "p_in_band_if_equal": 1.0}  # fmt: skip
+    sd = math.sqrt(8.0)  # the two runs' differences -1 and +3
+    assert lv["0.5"]["mean_pct"] == pytest.approx(1.0)
+    assert lv["0.5"]["run_sd_pct"] == pytest.approx(sd, abs=1e-3)
+    assert lv["0.5"]["se_pct"] == pytest.approx(2.0)  # per-seed means -1, +3: sd 2.83 / sqrt(2)
+    assert lv["0.5"]["grid_se_pct"] == pytest.approx(1.0, abs=1e-3)  # 2.83 / sqrt(8)
+    assert lv["0.5"]["p_in_band_if_equal"] == pytest.approx(0.383, abs=1e-3)  # P(|Z| < 0.5)
+    assert "p_in_band_if_equal" not in out["half_u2_mean"]["levels"]["0.5"]  # travel time only
+    assert out["half_u2_mean"]["levels"]["0.1"]["se_pct"] == pytest.approx(5.0)
+    assert out["band_pct"] == 0.5 and out["grid_runs"] == 8
+
+
 def test_no_common_run_is_an_error():
     runs = _runs()
     runs.loc[runs.spec == "B", "seed"] = 105
@@ -72,6 +93,8 @@ def test_the_cli_prints_one_json_line_and_refuses_bad_input(tmp_path):
     for args, msg in (
         ([str(tmp_path), "A", "C"], "no runs of 'C'"),
         ([str(tmp_path / "x"), "A", "B"], "no such file"),
+        ([str(tmp_path), "A", "B", "--band", "-1"], "--band: -1.0"),
+        ([str(tmp_path), "A", "B", "--grid-runs", "0"], "--grid-runs: 0"),
     ):
         p = subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True)
         assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr

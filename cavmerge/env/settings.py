@@ -193,6 +193,15 @@ class StudyEnvConfig(_EnvConfig):
     )
     w_half_u2: float = Field(1.0, ge=0, allow_inf_nan=False, description="reward: per m²/s³ of ½ a² dt")
     w_fuel: float = Field(3.0, ge=0, allow_inf_nan=False, description="reward: per mL of polynomial fuel")
+    w_action: float = Field(
+        0.0,
+        ge=0,
+        allow_inf_nan=False,
+        description=(
+            "reward: per s of the action's Σ a_i² (each a_i in [-1, 1]; with the residual map a = 0 is "
+            "the zero action, the schedule it moves): the cost of moving θ (0: none)"
+        ),
+    )
     w_time: float = Field(
         20.0,
         ge=0,

@@ -30,6 +30,10 @@ i_p and i_c are the core's). Reward in the study's units (`metrics`), per step o
 
     r = -(w_half_u2 * ½ a² dt + w_fuel * f_v(v, a) dt + w_time * τ)
         - infeasible_penalty * [step infeasible] - termination_penalty * [breach]
+        - w_action * Σ_i act_i² dt
+
+(``act``: the agent's action, each entry in [-1, 1]; ``w_action`` is 0 by default: with the
+residual map it prices moving θ off the schedule the residual moves),
 
 with τ = dt (``time_cost = "per_step"``) or τ = dt - Δs / v_des (``"progress"``, the
 default: the time lost this step against driving at v_des; its episode sum is the time in
@@ -84,7 +88,7 @@ from cavmerge.io import temporary_dir
 from cavmerge.run.metrics import Breaches, fuel_rate_ml_s
 
 STUDY_ENV_ID = "cavmerge/StudyMerge-v0"
-STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "others_time", "infeasibility", "termination")
+STUDY_REWARD_TERMS = ("half_u2", "fuel", "time", "others_time", "infeasibility", "termination", "action")
 WAIT_LIMIT_S = 600.0  # [s] simulated time a reset may wait for the next CAV to enter
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (n, 14) -> actions (n, |θ|)
@@ -268,6 +272,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "others_time": self._others_lost(behind, waits),
             "infeasibility": float(infeasible),
             "termination": float(breach),
+            "action": float(np.sum(np.square(a, dtype=np.float64))) * self.dt,
         }
         terms = self._reward(raw)
         terminated = bool(reached_exit or breach)
@@ -401,4 +406,5 @@ def reward_weights(
         "others_time": time_price * cfg.w_others_time,
         "infeasibility": cfg.infeasible_penalty,
         "termination": cfg.termination_penalty,
+        "action": cfg.w_action,
     }

@@ -79,7 +79,7 @@ def time_budget_eval_config(cfg: StudyEnvConfig) -> StudyEnvConfig:
     return cfg.model_copy(
         update={
             "w_half_u2": 0.0, "w_fuel": 0.0, "w_time": 1.0, "infeasible_penalty": 0.0,
-            "termination_penalty": 0.0, "time_price": "fixed",
+            "termination_penalty": 0.0, "time_price": "fixed", "w_action": 0.0,
         }
     )  # fmt: skip
 

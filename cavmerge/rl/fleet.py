@@ -394,6 +394,7 @@ class FleetCollector:
             "others_time": self._others_lost(sim, behind),
             "infeasibility": float(res.infeasible),
             "termination": float(breach),
+            "action": float(np.sum(np.square(a, dtype=np.float64))) * dt,
         }
         weights = self._weights()
         terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}

@@ -60,8 +60,9 @@ def test_check_env(make_env) -> None:
 
 
 def test_episodes_are_fresh_entries_of_one_run_and_the_reward_is_in_study_units(make_env) -> None:
-    env = make_env(study_behaviours=("scheduled",), p_self=0.0)
+    env = make_env(study_behaviours=("scheduled",), p_self=0.0, w_action=0.25)
     a = PRESETS["conservative"].to_action(env.theta_bounds).astype(np.float32)
+    assert float(np.sum(a.astype(np.float64) ** 2)) > 0.1  # an action off the zero one: a cost
     egos, runs = [], set()
     for k in range(3):
         rows: list = []
@@ -80,6 +81,11 @@ def test_episodes_are_fresh_entries_of_one_run_and_the_reward_is_in_study_units(
             assert terms["half_u2"] == pytest.approx(-w.w_half_u2 * 0.5 * row.a_mps2**2 * 0.2)
             assert terms["fuel"] == pytest.approx(-w.w_fuel * fuel_rate_ml_s(row.v_mps, row.a_mps2) * 0.2)
             assert terms["time"] == pytest.approx(-w.w_time * 0.2)
+            # w_action: the action's Σ a_i² per s (raw), priced at w_action
+            assert info["reward_raw"]["action"] == pytest.approx(
+                float(np.sum(a.astype(np.float64) ** 2)) * 0.2
+            )
+            assert terms["action"] == pytest.approx(-0.25 * info["reward_raw"]["action"])
         # the episode's ½u² is the ego's metric in the run (the same rows)
         assert sum(-s[2]["reward_terms"]["half_u2"] for s in steps[1:]) == pytest.approx(
             env.config.w_half_u2 * sum(0.5 * r.a_mps2**2 * 0.2 for r in rows)

@@ -63,7 +63,7 @@ CONFIG = {
             "train_freq_steps": 4, "gradient_steps": 1},
     "fleet": {"rate_vps": [0.3, 0.5], "cav_share": [0.5, 1.0]},
     "env": {"episodes": "fleet", "time_cost": "progress", "w_time": 2.0, "w_fuel": 3.0,
-            "w_others_time": 0.5, "infeasible_penalty": 50.0,
+            "w_others_time": 0.5, "infeasible_penalty": 50.0, "w_action": 0.3,
             # the affine map and a fixed time price (the defaults are the shipped design's
             # residual map and a budget, which needs evaluations)
             "action_map": "absolute", "time_price": "fixed"},
@@ -191,6 +191,9 @@ def test_per_vehicle_rewards_are_the_study_metrics(fleet_run) -> None:
         assert raw["half_u2"] == pytest.approx(m["half_u2"], rel=1e-12)
         assert raw["fuel"] == pytest.approx(m["fuel_ml"], rel=1e-12)
         assert raw["infeasibility"] == m["infeasible_steps"]
+        # the action's cost: its Σ a_i² per s, each transition's own action (what the buffer keeps)
+        acts = sum(float(np.sum(np.square(t.action, dtype=np.float64))) for t in trs) * 0.2
+        assert raw["action"] == pytest.approx(acts, rel=1e-12) and acts > 0
         # the time term's sum: the time in the CZ (the travel time less the wait and insertion
         # delay before the origin, which are charged to the vehicles that cause them) less path / v_des
         row0 = first[(run, veh.vid)]
@@ -203,6 +206,7 @@ def test_per_vehicle_rewards_are_the_study_metrics(fleet_run) -> None:
         want = -(
             env.w_half_u2 * m["half_u2"] + env.w_fuel * m["fuel_ml"] + env.w_time * raw["time"]
             + env.infeasible_penalty * m["infeasible_steps"] + env.w_time * env.w_others_time * raw["others_time"]
+            + env.w_action * acts
         )  # fmt: skip
         assert sum(t.reward for t in trs) == pytest.approx(want, rel=1e-9)
         checked += 1

@@ -247,16 +247,12 @@ def test_time_budget_price_follows_the_evaluations(tmp_path: Path) -> None:
         "time_price": "budget",
         "time_price_rate": 3.0,
         "residual_fields": ["c_v"],
+        "w_action": 0.5,  # the training env's action cost: not in the eval env's time-only reward
     }
     cfg = _tiny_budget_config(env_over, 90, tmp_path)
     ev = time_budget_eval_config(cfg.env_config())
-    assert (ev.w_time, ev.w_half_u2, ev.w_fuel, ev.infeasible_penalty, ev.termination_penalty) == (
-        1,
-        0,
-        0,
-        0,
-        0,
-    )
+    got = (ev.w_time, ev.w_half_u2, ev.w_fuel, ev.infeasible_penalty, ev.termination_penalty, ev.w_action)
+    assert got == (1, 0, 0, 0, 0, 0) and cfg.env_config().w_action == 0.5
     res = train(cfg, tmp_path / "run", quiet=True)
     with np.load(tmp_path / "run" / "eval" / "evaluations.npz") as npz:
         lost = -npz["results"].mean(axis=1)
