@@ -198,8 +198,9 @@ class StudyEnvConfig(_EnvConfig):
         ge=0,
         allow_inf_nan=False,
         description=(
-            "reward: per s of the action's Σ a_i² (each a_i in [-1, 1]; with the residual map a = 0 is "
-            "the zero action, the schedule it moves): the cost of moving θ (0: none)"
+            "reward: per s of the action's Σ a_i² over all its entries (each in [-1, 1]; with the "
+            "residual map a = 0 is the zero action, and entries outside residual_fields, which move "
+            "nothing, are charged too): the cost of moving θ (0: none)"
         ),
     )
     w_time: float = Field(
