@@ -34,12 +34,18 @@ KEYS = ["rate_vps", "cav_share", "seed"]
 METRICS = ("half_u2_mean", "fuel_ml_mean", "travel_time_s_mean")
 
 
+def _se_over_seeds(rel) -> float:
+    """The standard error of ``rel``'s mean over the seeds: the spread of the per-seed means /
+    sqrt(number of seeds) (nan with one seed)."""
+    per_seed = rel.groupby(level="seed").mean()
+    return float(per_seed.std(ddof=1)) / math.sqrt(len(per_seed)) if len(per_seed) > 1 else math.nan
+
+
 def _levels(rel, band: float, grid_runs: int, travel: bool) -> dict:
     """Per demand level: mean, its SE over the seeds, one run's spread (and the band's odds)."""
     out = {}
     for rate, lv in rel.groupby(level="rate_vps"):
-        per_seed = lv.groupby(level="seed").mean()
-        se = float(per_seed.std(ddof=1)) / math.sqrt(len(per_seed)) if len(per_seed) > 1 else math.nan
+        se = _se_over_seeds(lv)
         sd = float(lv.std(ddof=1)) if len(lv) > 1 else math.nan
         row = {"mean_pct": round(float(lv.mean()), 3), "se_pct": None if math.isnan(se) else round(se, 3),
                "run_sd_pct": None if math.isnan(sd) else round(sd, 3), "runs": len(lv)}  # fmt: skip
@@ -65,8 +71,7 @@ def compare(runs, a: str, b: str, band: float = 0.2, grid_runs: int = 15) -> dic
     out: dict = {"a": a, "b": b, "runs": len(both), "seeds": [int(s) for s in seeds]}
     for m in METRICS:
         rel = 100.0 * (right[m] - left[m]) / left[m]
-        per_seed = rel.groupby(level="seed").mean()
-        se = float(per_seed.std(ddof=1)) / math.sqrt(len(per_seed)) if len(per_seed) > 1 else math.nan
+        se = _se_over_seeds(rel)
         mean = float(rel.mean())
         out[m] = {
             "diff_pct": round(mean, 2),

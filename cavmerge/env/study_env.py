@@ -272,7 +272,7 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             "others_time": self._others_lost(behind, waits),
             "infeasibility": float(infeasible),
             "termination": float(breach),
-            "action": float(np.sum(np.square(a, dtype=np.float64))) * self.dt,
+            "action": action_term(a, self.dt),
         }
         terms = self._reward(raw)
         terminated = bool(reached_exit or breach)
@@ -391,6 +391,12 @@ class StudyMergeEnv(gym.Env[np.ndarray, np.ndarray]):
             self.close()
         except Exception:
             pass
+
+
+def action_term(action: np.ndarray, dt: float) -> float:
+    """The raw ``action`` reward term of one step: Σ a_i² dt over every entry of the action (the
+    study env's and the fleet collector's one definition; priced at ``w_action``)."""
+    return float(np.sum(np.square(action, dtype=np.float64))) * dt
 
 
 def reward_weights(

@@ -73,7 +73,7 @@ from cavmerge.env.merge_env import (
     _release,
 )
 from cavmerge.env.settings import StudyEnvConfig
-from cavmerge.env.study_env import STUDY_REWARD_TERMS, reward_weights
+from cavmerge.env.study_env import STUDY_REWARD_TERMS, action_term, reward_weights
 from cavmerge.errors import ConfigError
 from cavmerge.io import temporary_dir
 from cavmerge.rl.sac import DualRateSAC
@@ -394,7 +394,7 @@ class FleetCollector:
             "others_time": self._others_lost(sim, behind),
             "infeasibility": float(res.infeasible),
             "termination": float(breach),
-            "action": float(np.sum(np.square(a, dtype=np.float64))) * dt,
+            "action": action_term(a, dt),
         }
         weights = self._weights()
         terms = {k: -weights[k] * raw[k] for k in STUDY_REWARD_TERMS}
