@@ -8,8 +8,10 @@ schedules of the family that no other beats in both mean travel time and mean ½
 point's gap to it [%] (`headroom.front_gap_pct`: how far above (+) or below (-) the front's
 ½u² at the point's travel time; none outside the front's travel range widened by 0.2 %), the
 gap of the family's own gain schedule (g = 0.5, c_v = 1) to its own front, and per point the
-mean of its gaps over the levels (none if a level had none). Issue 27's front line is that
-mean at -3 % or below.
+mean of its gaps over the levels (none if a level had none), and its pooled gap: the point of
+all its runs against the front of the family's points over all runs (the envelope's pooled
+front, as `studies/headroom.py` gives it). Issue 27's front line is read as either at -3 % or
+below.
 
 With ``--leave-one-seed-out`` the same again with each seed left out in turn (the front made
 anew from the family's other runs), and per point and level the range of its gaps over those
@@ -90,7 +92,21 @@ def gaps(family_runs, point_runs, specs: list[str] | None = None) -> dict:
         s: None if not g or any(v is None for v in g.values()) else round(sum(g.values()) / len(g), 2)
         for s, g in out.items()
     }
-    return {"front": levels, "gap_pct": out, "gap_pct_mean_over_levels": means}
+    m = fam.groupby("spec", as_index=False)[list(hr.METRICS)].mean()
+    on = m[hr.pareto(list(zip(m.travel_time_s_mean, m.half_u2_mean, strict=True)))]
+    pooled = {}
+    for s in names:
+        mine = point_runs[point_runs.spec == s]
+        pooled[s] = hr.front_gap_pct(
+            on, float(mine.travel_time_s_mean.mean()), float(mine.half_u2_mean.mean())
+        )
+    own = m[m.spec == itself]
+    pooled[ITSELF] = (
+        hr.front_gap_pct(on, float(own.travel_time_s_mean.iloc[0]), float(own.half_u2_mean.iloc[0]))
+        if len(own)
+        else None
+    )
+    return {"front": levels, "gap_pct": out, "gap_pct_mean_over_levels": means, "pooled_gap_pct": pooled}
 
 
 def leave_one_seed_out(family_runs, point_runs, specs: list[str] | None = None) -> dict:
@@ -111,6 +127,7 @@ def leave_one_seed_out(family_runs, point_runs, specs: list[str] | None = None) 
     for spec in subsets[0]["gap_pct"]:
         by_level = {k: span([o["gap_pct"][spec][k] for o in subsets]) for k in subsets[0]["gap_pct"][spec]}
         by_level["mean"] = span([o["gap_pct_mean_over_levels"][spec] for o in subsets])
+        by_level["pooled"] = span([o["pooled_gap_pct"][spec] for o in subsets])
         out[spec] = by_level
     return {"seeds_left_out": seeds, "loo": out}
 
@@ -143,18 +160,19 @@ def main() -> None:
         sys.exit(2)
     keys = list(out["front"])
     print(f"gap to the schedule front of {args.family} [% of its ½u²] by veh/s per road:")
-    print(f"  {'':32s}" + "".join(f"{k:>9s}" for k in keys) + "     mean")
+    print(f"  {'':32s}" + "".join(f"{k:>9s}" for k in keys) + "     mean   pooled")
     fmt = lambda v: f"{v:+9.2f}" if v is not None else f"{'—':>9s}"
     for s, g in out["gap_pct"].items():
-        print(f"  {s:32s}" + "".join(fmt(g[k]) for k in keys) + fmt(out["gap_pct_mean_over_levels"][s]))
+        tail = fmt(out["gap_pct_mean_over_levels"][s]) + fmt(out["pooled_gap_pct"][s])
+        print(f"  {s:32s}" + "".join(fmt(g[k]) for k in keys) + tail)
     for k, on in out["front"].items():
         print(f"  front at {k} veh/s: {', '.join(on)}")
     if "loo" in out:
         rng = lambda v: f"{v[0]:+.1f}..{v[1]:+.1f}".rjust(13) if v else f"{'—':>13s}"
         print(f"  with one of the seeds {out['seeds_left_out']} left out, the range of each gap:")
-        print(f"  {'':32s}" + "".join(f"{k:>13s}" for k in [*keys, "mean"]))
+        print(f"  {'':32s}" + "".join(f"{k:>13s}" for k in [*keys, "mean", "pooled"]))
         for s, g in out["loo"].items():
-            print(f"  {s:32s}" + "".join(rng(g[k]) for k in [*keys, "mean"]))
+            print(f"  {s:32s}" + "".join(rng(g[k]) for k in [*keys, "mean", "pooled"]))
     print(json.dumps(out))
 
 

@@ -55,6 +55,10 @@ def test_each_point_against_the_other_studys_front():
     assert g[FG.ITSELF] == {"0.1": 0.0, "0.5": pytest.approx(28.57)}
     assert out["gap_pct_mean_over_levels"] == {"P": pytest.approx(-7.86, abs=0.01), "Q": None, "R": None,
                                                FG.ITSELF: pytest.approx(14.29, abs=0.01)}  # fmt: skip
+    # pooled over both levels: the family's points (9.85, 4.5), (9.95, 4.25), (10.1, 3.0), all on
+    # the front; P's runs (10.0 s, 3.225) against 3.833 there, R's (10.0, 3.6), Q's 9.4 s outside
+    assert out["pooled_gap_pct"] == {"P": pytest.approx(-15.87, abs=0.01), "Q": None,
+                                     "R": pytest.approx(-6.09, abs=0.01), FG.ITSELF: 0.0}  # fmt: skip
 
 
 def test_only_the_named_points_and_runs_off_the_familys_grid_refused():
@@ -77,6 +81,7 @@ def test_leaving_a_seed_out_gives_the_range_of_each_gap():
     assert p["0.1"] == [pytest.approx(-5.71), pytest.approx(4.29)]  # 3.65 against 3.5 (seed 100 out)
     assert p["0.5"] == [pytest.approx(-10.0), pytest.approx(0.0)]
     assert p["mean"] == [pytest.approx(-7.86, abs=0.01), pytest.approx(2.14, abs=0.01)]
+    assert p["pooled"] == [pytest.approx(-15.87, abs=0.01), pytest.approx(-6.74, abs=0.01)]
     with pytest.raises(ValueError, match="two seeds"):
         FG.leave_one_seed_out(_table(FAMILY, seeds=(100,)), _table(POINTS, seeds=(100,)))
 
