@@ -87,6 +87,11 @@ RULE_14 = (
     "runs have the travel time within +-{pct:g} % of the shipped schedule's on the same runs and the "
     "½u² and the fuel below its (issue 27's acceptance line, on validation seeds)"
 )
+RULE_14_SE = (
+    " (--level-line-se): the travel time within +-{pct:g} % or within {k:g} standard errors of that "
+    "level's paired mean (the spread of its per-seed means of the runs' relative differences / "
+    "sqrt(seeds)), whichever is wider"
+)
 SCHEDULE = "schedule g=0.5 cv=1"  # the shipped `scheduled` controller in headroom.py's names
 KEYS = ["rate_vps", "cav_share", "seed"]
 LEVEL_TRAVEL_TOL_PCT = 0.2  # rule 14: "equal travel time" (issue 27), as studies/rl_acceptance.py
@@ -105,12 +110,20 @@ def level_travel_pct(runs, label: str) -> dict[str, float | None]:
     return {f"{r:g}": round(float(by[r].median()), 2) if r in by else None for r in levels}
 
 
-def level_line(runs, label: str, tol_pct: float = LEVEL_TRAVEL_TOL_PCT) -> dict[str, dict | None]:
+def level_line(
+    runs, label: str, tol_pct: float = LEVEL_TRAVEL_TOL_PCT, se_k: float | None = None
+) -> dict[str, dict | None]:
     """Per demand level of the schedule's runs (rule 14): the means over the level's runs of
     ``label`` and of the shipped schedule on the same runs, their relative differences [%]
     (``travel_pct``, ``half_u2_pct``, ``fuel_pct``) and ``ok``: travel within +-``tol_pct`` %,
     ½u² and fuel below (`studies/rl_acceptance.py`'s per-level line); None at a level where
-    ``label`` has no run (which fails the rule)."""
+    ``label`` has no run (which fails the rule).
+
+    With ``se_k`` (``--level-line-se``, a reading of the line the busy levels' runs can decide,
+    docs/results.md "How finely the level line can be read") the travel band is the wider of
+    +-``tol_pct`` % and ``se_k`` standard errors of the level's paired mean: the sample spread
+    of its per-seed means of the runs' relative travel differences [%] / sqrt(seeds) (0 with
+    one seed); each level then also gives ``band_pct``."""
     cols = ["travel_time_s_mean", "half_u2_mean", "fuel_ml_mean"]
     own = runs[runs.spec == label][[*KEYS, *cols]]
     sched = runs[runs.spec == SCHEDULE][[*KEYS, *cols]]
@@ -123,12 +136,19 @@ def level_line(runs, label: str, tol_pct: float = LEVEL_TRAVEL_TOL_PCT) -> dict[
             out[f"{rate:g}"] = None
             continue
         d = {c: 100.0 * (float(g[c].mean()) / float(g[f"{c}_schedule"].mean()) - 1.0) for c in cols}
+        band = tol_pct
+        if se_k is not None:
+            rel = 100.0 * (g.travel_time_s_mean / g.travel_time_s_mean_schedule - 1.0)
+            per_seed = rel.groupby(g.seed).mean()
+            se = float(per_seed.std(ddof=1)) / math.sqrt(len(per_seed)) if len(per_seed) > 1 else 0.0
+            band = max(tol_pct, se_k * se)
         out[f"{rate:g}"] = {
             "travel_pct": round(d["travel_time_s_mean"], 2),
             "half_u2_pct": round(d["half_u2_mean"], 2),
             "fuel_pct": round(d["fuel_ml_mean"], 2),
+            **({"band_pct": round(band, 3)} if se_k is not None else {}),
             "ok": bool(
-                abs(d["travel_time_s_mean"]) <= tol_pct and d["half_u2_mean"] < 0 and d["fuel_ml_mean"] < 0
+                abs(d["travel_time_s_mean"]) <= band and d["half_u2_mean"] < 0 and d["fuel_ml_mean"] < 0
             ),
         }
     return out
@@ -142,12 +162,14 @@ def candidate_row(
     max_fuel_pct: float | None = None,
     max_level_travel_pct: float | None = None,
     level_line_on: bool = False,
+    level_line_se: float | None = None,
 ) -> dict:
     """The rule's inputs for one named controller of the study; with ``max_travel_pct`` (rule
     3) also eligible only with a travel time over the envelope at most that many % above the
     shipped schedule's in the same study, with ``max_fuel_pct`` (rule 5) the same for fuel,
     with ``max_level_travel_pct`` (rule 9) only with `level_travel_pct` at most that at every
-    demand level, with ``level_line_on`` (rule 14) only with `level_line` ok at every level."""
+    demand level, with ``level_line_on`` (rule 14) only with `level_line` ok at every level (its
+    travel band widened by ``level_line_se`` standard errors where given)."""
     own = runs[runs.spec == label]
     sched = runs[runs.spec == SCHEDULE].merge(own[KEYS], on=KEYS)
     levels = front[(front.spec == label) & (front.rate_vps != "envelope")]
@@ -202,7 +224,7 @@ def candidate_row(
                 f"{', '.join(over) or 'every level (no paired runs)'} veh/s"
             )
     if level_line_on:
-        line = row["level_line"] = level_line(runs, label)
+        line = row["level_line"] = level_line(runs, label, se_k=level_line_se)
         bad = []
         for lv, v in line.items():
             if v is None:
@@ -211,8 +233,9 @@ def candidate_row(
                 bad.append(f"{lv} (travel {v['travel_pct']:+.2f} %, ½u² {v['half_u2_pct']:+.2f} %, "
                            f"fuel {v['fuel_pct']:+.2f} %)")  # fmt: skip
         if bad or not line:
+            band = f"+-{LEVEL_TRAVEL_TOL_PCT:g} %" + (f" or {level_line_se:g} SE" if level_line_se else "")
             why.append(
-                f"not at the schedule's travel time (+-{LEVEL_TRAVEL_TOL_PCT:g} %) with less ½u² and fuel at "
+                f"not at the schedule's travel time ({band}) with less ½u² and fuel at "
                 f"{', '.join(bad) or 'every level (no paired runs)'} veh/s"
             )
     row["eligible"] = not why
@@ -230,10 +253,11 @@ def select(
     max_fuel_pct: float | None = None,
     max_level_travel_pct: float | None = None,
     level_line_on: bool = False,
+    level_line_se: float | None = None,
 ) -> dict:
     """The rule's verdict: every candidate's row, the chosen one and whether it ships (with
     ``shipped_bar`` False, rule 4: the shipped policy's row is reported, not a bar)."""
-    limits = (max_travel_pct, max_fuel_pct, max_level_travel_pct, level_line_on)
+    limits = (max_travel_pct, max_fuel_pct, max_level_travel_pct, level_line_on, level_line_se)
     rows = [candidate_row(runs, front, c, *limits) for c in candidates]
     ref = candidate_row(runs, front, shipped, *limits)
     eligible = [r for r in rows if r["eligible"]]
@@ -303,6 +327,10 @@ def main() -> None:
     ap.add_argument("--level-line", action="store_true",
                     help="rule 14: eligible only at the schedule's travel time (+-0.2 %%) with less ½u² and "
                     "fuel at every demand level (means over the level's runs)")  # fmt: skip
+    ap.add_argument("--level-line-se", type=float, metavar="K",
+                    help="with --level-line: the travel band the wider of +-0.2 %% and K standard errors of "
+                    "the level's paired mean (a reading the busy levels can decide; not issue 27's as "
+                    "written)")  # fmt: skip
     ap.add_argument("--theta-fallback", action="store_true",
                     help="ship the choice run with the θ fallback (rule 13: candidates measured with "
                     "studies/headroom.py --fallback-policies)")  # fmt: skip
@@ -317,6 +345,13 @@ def main() -> None:
         policies[label] = Path(path)
     if args.ship and not policies:
         _usage_error("--ship needs --policies LABEL=PATH for the candidates")
+    if args.level_line_se is not None:
+        if not args.level_line:
+            _usage_error("--level-line-se widens rule 14's band: give --level-line too")
+        if not (math.isfinite(args.level_line_se) and args.level_line_se > 0):
+            _usage_error(
+                f"--level-line-se: {args.level_line_se:g} is not a positive number of standard errors"
+            )
     if args.max_fuel_pct is not None and not args.no_shipped_bar:
         _usage_error("--max-fuel-pct is rule 5, which has no shipped-policy bar: give --no-shipped-bar too")
     for name in ("runs.csv", "front.csv"):
@@ -340,6 +375,7 @@ def main() -> None:
         args.max_fuel_pct,
         args.max_level_travel_pct,
         args.level_line,
+        args.level_line_se,
     )
     print(_table(verdict))
     print(json.dumps(verdict))
@@ -353,6 +389,8 @@ def main() -> None:
             rule += RULE_9.format(pct=args.max_level_travel_pct)
         if args.level_line:
             rule += RULE_14.format(pct=LEVEL_TRAVEL_TOL_PCT)
+            if args.level_line_se is not None:
+                rule += RULE_14_SE.format(pct=LEVEL_TRAVEL_TOL_PCT, k=args.level_line_se)
         if args.theta_fallback:
             rule += RULE_13
         seeds = sorted(set(runs.seed))

@@ -274,3 +274,41 @@ def test_rule_5_without_no_shipped_bar_is_refused(tmp_path: Path):
     p = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path), "--candidates", "d", "--max-fuel-pct", "0"],
                        capture_output=True, text=True, timeout=60)  # fmt: skip
     assert p.returncode == 2 and "--no-shipped-bar" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_rule_14_with_standard_errors_widens_the_travel_band_by_the_levels_own_spread():
+    # two seeds per level; f at 0.2 veh/s +0.2 % on seed 100 and +0.8 % on seed 101: mean +0.5 %,
+    # per-seed means 0.2 and 0.8, SE = 0.424 / sqrt(2) = 0.3, so 2 SE = 0.6 holds it and 1 SE not
+    rows = []
+    for spec in (SCHED, "f"):
+        for rate in (0.1, 0.2):
+            for seed, up in ((100, 1.002), (101, 1.008)):
+                slower = spec == "f" and rate == 0.2
+                rows.append({"spec": spec, "rate_vps": rate, "cav_share": 1.0, "seed": seed,
+                             "travel_time_s_mean": 12.0 * (up if slower else 1.0),
+                             "half_u2_mean": 4.9 if spec == "f" else 5.0, "fuel_ml_mean": 12.4 if spec == "f" else 12.5,
+                             "infeasible_total": 0, "breaches": 0, "collisions": 0})  # fmt: skip
+    runs = pd.DataFrame(rows)
+    assert not SEL.level_line(runs, "f")["0.2"]["ok"]  # +0.5 % is outside +-0.2 %
+    line = SEL.level_line(runs, "f", se_k=2.0)
+    assert line["0.2"]["travel_pct"] == 0.5 and line["0.2"]["band_pct"] == 0.6 and line["0.2"]["ok"]
+    assert line["0.1"] == {
+        "travel_pct": 0.0,
+        "half_u2_pct": -2.0,
+        "fuel_pct": -0.8,
+        "band_pct": 0.2,
+        "ok": True,
+    }
+    assert not SEL.level_line(runs, "f", se_k=1.0)["0.2"]["ok"]  # band 0.3
+    _, front = _study(f=((-1.0, -1.0), (0, 0), (0, 0)))
+    row = SEL.candidate_row(runs, front, "f", level_line_on=True, level_line_se=1.0)
+    assert not row["eligible"] and "(+-0.2 % or 1 SE)" in row["why_not"]
+    assert SEL.candidate_row(runs, front, "f", level_line_on=True, level_line_se=2.0)["eligible"]
+
+
+def test_level_line_se_needs_level_line_and_a_positive_number(tmp_path: Path):
+    for extra, msg in ((["--level-line-se", "2"], "give --level-line too"),
+                       (["--level-line", "--level-line-se", "-1"], "-1 is not a positive number")):  # fmt: skip
+        p = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path), "--candidates", "d", *extra],
+                           capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1
