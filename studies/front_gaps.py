@@ -39,15 +39,28 @@ ITSELF = "scheduled (the family's own)"
 
 
 def _headroom():
-    """studies/headroom.py as a module (its front and gap functions: one definition)."""
-    import importlib.util
+    """studies/headroom.py as a module (its front and gap functions: one definition), imported
+    as the studies import each other (headroom.py its theta_oracle)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import headroom
 
-    path = Path(__file__).with_name("headroom.py")
-    spec = importlib.util.spec_from_file_location("headroom_study", path)
-    assert spec is not None and spec.loader is not None, path
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return headroom
+
+
+def _front_gaps(hr, fam, points, names: list[str], itself: str) -> tuple[list[str], dict]:
+    """The front of the schedule runs ``fam`` (their means per spec) and the gap to it of each of
+    ``names`` in ``points`` and of ``itself``, a point of that front's own table (None without runs)."""
+    m = fam.groupby("spec", as_index=False)[list(hr.METRICS)].mean()
+    on = m[hr.pareto(list(zip(m.travel_time_s_mean, m.half_u2_mean, strict=True)))]
+
+    def gap(runs):
+        if not len(runs):
+            return None
+        return hr.front_gap_pct(on, float(runs.travel_time_s_mean.mean()), float(runs.half_u2_mean.mean()))
+
+    out = {s: gap(points[points.spec == s]) for s in names}
+    out[ITSELF] = gap(m[m.spec == itself])
+    return sorted(on.spec), out
 
 
 def gaps(family_runs, point_runs, specs: list[str] | None = None) -> dict:
@@ -72,40 +85,16 @@ def gaps(family_runs, point_runs, specs: list[str] | None = None) -> dict:
     out: dict = {s: {} for s in [*names, ITSELF]}
     for rate in sorted(fam.rate_vps.unique()):
         key = f"{rate:g}"
-        m = fam[fam.rate_vps == rate].groupby("spec", as_index=False)[list(hr.METRICS)].mean()
-        on = m[hr.pareto(list(zip(m.travel_time_s_mean, m.half_u2_mean, strict=True)))]
-        levels[key] = sorted(on.spec)
-        for s in names:
-            mine = point_runs[(point_runs.spec == s) & (point_runs.rate_vps == rate)]
-            out[s][key] = (
-                hr.front_gap_pct(on, float(mine.travel_time_s_mean.mean()), float(mine.half_u2_mean.mean()))
-                if len(mine)
-                else None
-            )
-        own = m[m.spec == itself]
-        out[ITSELF][key] = (
-            hr.front_gap_pct(on, float(own.travel_time_s_mean.iloc[0]), float(own.half_u2_mean.iloc[0]))
-            if len(own)
-            else None
+        levels[key], by_spec = _front_gaps(
+            hr, fam[fam.rate_vps == rate], point_runs[point_runs.rate_vps == rate], names, itself
         )
+        for s, g in by_spec.items():
+            out[s][key] = g
     means = {
         s: None if not g or any(v is None for v in g.values()) else round(sum(g.values()) / len(g), 2)
         for s, g in out.items()
     }
-    m = fam.groupby("spec", as_index=False)[list(hr.METRICS)].mean()
-    on = m[hr.pareto(list(zip(m.travel_time_s_mean, m.half_u2_mean, strict=True)))]
-    pooled = {}
-    for s in names:
-        mine = point_runs[point_runs.spec == s]
-        pooled[s] = hr.front_gap_pct(
-            on, float(mine.travel_time_s_mean.mean()), float(mine.half_u2_mean.mean())
-        )
-    own = m[m.spec == itself]
-    pooled[ITSELF] = (
-        hr.front_gap_pct(on, float(own.travel_time_s_mean.iloc[0]), float(own.half_u2_mean.iloc[0]))
-        if len(own)
-        else None
-    )
+    _, pooled = _front_gaps(hr, fam, point_runs, names, itself)
     return {"front": levels, "gap_pct": out, "gap_pct_mean_over_levels": means, "pooled_gap_pct": pooled}
 
 

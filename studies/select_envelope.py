@@ -110,6 +110,15 @@ def level_travel_pct(runs, label: str) -> dict[str, float | None]:
     return {f"{r:g}": round(float(by[r].median()), 2) if r in by else None for r in levels}
 
 
+def _se_over_seeds(rel) -> float:
+    """`studies/paired_runs.py`'s standard error over the seeds (one definition), imported as the
+    studies import each other."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paired_runs import _se_over_seeds
+
+    return _se_over_seeds(rel)
+
+
 def level_line(
     runs, label: str, tol_pct: float = LEVEL_TRAVEL_TOL_PCT, se_k: float | None = None
 ) -> dict[str, dict | None]:
@@ -139,9 +148,8 @@ def level_line(
         band = tol_pct
         if se_k is not None:
             rel = 100.0 * (g.travel_time_s_mean / g.travel_time_s_mean_schedule - 1.0)
-            per_seed = rel.groupby(g.seed).mean()
-            se = float(per_seed.std(ddof=1)) / math.sqrt(len(per_seed)) if len(per_seed) > 1 else 0.0
-            band = max(tol_pct, se_k * se)
+            se = _se_over_seeds(rel.set_axis(g.seed.rename("seed")))  # nan with one seed
+            band = max(tol_pct, se_k * (0.0 if math.isnan(se) else se))
         out[f"{rate:g}"] = {
             "travel_pct": round(d["travel_time_s_mean"], 2),
             "half_u2_pct": round(d["half_u2_mean"], 2),
